@@ -1,0 +1,44 @@
+"""Ingest, read and delete frames."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from starlette.concurrency import run_in_threadpool
+
+from aircode_schemas import ErrorBody, FrameCreate, FrameCreated, FramePublic
+from aircode_server.api.deps import Service, multipart_openapi, parse_metadata, read_multipart, require_part
+
+router = APIRouter(prefix="/v1/frames", tags=["frames"])
+
+_ERRORS = {413: {"model": ErrorBody}, 415: {"model": ErrorBody}, 422: {"model": ErrorBody}}
+
+FRAME_PARTS = {
+    "image": "JPEG or PNG file",
+    "metadata": 'JSON: {"robot_id", "map_id", "timestamp", "pose": {"position": [x,y,z], "orientation": [qx,qy,qz,qw]}, "regions": [{"bbox": [x0,y0,x1,y1]} | {"polygon": [[x,y],...]}, "label", "track_id"]}',
+}
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=FrameCreated,
+    responses=_ERRORS,
+    openapi_extra=multipart_openapi(FRAME_PARTS),
+    summary="Ingest a frame: encode its objects and store them",
+)
+async def add_frame(request: Request, service: Service) -> FrameCreated:
+    body = await read_multipart(request)
+    meta = parse_metadata(body, FrameCreate)
+    image = service.decode_image(require_part(body, "image"))
+    return await run_in_threadpool(service.add_frame, image, meta)
+
+
+@router.get("/{frame_id}", response_model=FramePublic, responses={404: {"model": ErrorBody}})
+def get_frame(frame_id: int, service: Service) -> FramePublic:
+    return service.get_frame(frame_id)
+
+
+@router.delete("/{frame_id}", status_code=204, responses={404: {"model": ErrorBody}})
+def delete_frame(frame_id: int, service: Service) -> Response:
+    service.delete_frame(frame_id)
+    return Response(status_code=204)

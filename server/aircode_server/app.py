@@ -1,0 +1,61 @@
+"""FastAPI application factory.
+
+``create_app(settings)`` builds the app; its lifespan loads the encoder and opens the
+store, so importing this module is cheap and tests can pass their own settings.
+"""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from aircode_server import __version__
+from aircode_server.config import Settings, get_settings
+from aircode_server.errors import install_error_handlers
+
+log = logging.getLogger("aircode_server")
+
+
+def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        from aircode_server.service import AirCodeService
+
+        svc = service or AirCodeService.open(settings)
+        app.state.service = svc
+        log.info(
+            "aircode-db ready: weights=%s keypoints=%s objects=%d data_dir=%s",
+            svc.weights_id, svc.keypoints_name, svc.object_count(), settings.data_dir,
+        )
+        try:
+            yield
+        finally:
+            if service is None:
+                svc.close()
+            log.info("aircode-db stopped; index saved")
+
+    app = FastAPI(
+        title="aircode-db",
+        version=__version__,
+        description=(
+            "Object-descriptor database for robots: post frames with pose and object regions, "
+            "ask whether an object was seen before (revisit) and which stored frames show what "
+            "the robot sees now (relocalization). Poses are world-from-camera, position [x, y, z] "
+            "in metres, orientation quaternion [qx, qy, qz, qw]."
+        ),
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    install_error_handlers(app)
+
+    from aircode_server.api import descriptors, frames, health, query
+
+    app.include_router(health.router)
+    app.include_router(frames.router)
+    app.include_router(query.router)
+    app.include_router(descriptors.router)
+    return app

@@ -1,0 +1,84 @@
+"""The ``aircode-db`` command line: serve, demo, train, eval."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from aircode_server.app import create_app
+    from aircode_server.config import Settings
+
+    overrides = {"data_dir": Path(args.data_dir)}
+    if args.keypoints:
+        overrides["keypoints"] = args.keypoints
+    if args.weights:
+        overrides["weights_path"] = Path(args.weights)
+    if args.allow_untrained:
+        overrides["allow_untrained"] = True
+    settings = Settings(**overrides)
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    app = create_app(settings)
+    uvicorn.run(app, host=args.host, port=args.port, log_level=settings.log_level, timeout_graceful_shutdown=30)
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from aircode_server.demo import run_demo
+
+    return run_demo(out=Path(args.out), keep=args.keep)
+
+
+def _train(argv: list[str]) -> int:
+    from aircode_server.training.train import train_main
+
+    return train_main(argv)
+
+
+def _eval(argv: list[str]) -> int:
+    from aircode_server.evaluation.run import eval_main
+
+    return eval_main(argv)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="aircode-db", description="AirCode object-descriptor database for robots")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("serve", help="run the HTTP server (embedded SQLite + FAISS in --data-dir)")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--data-dir", default="./aircode-data")
+    s.add_argument("--keypoints", choices=["sift", "superpoint"], default=None)
+    s.add_argument("--weights", default=None, help="AirCode weights file (default: the shipped one)")
+    s.add_argument("--allow-untrained", action="store_true", help="development only: random encoder weights")
+    s.set_defaults(func=_serve)
+
+    d = sub.add_parser("demo", help="start a server, ingest sample frames, query changed views, draw matches")
+    d.add_argument("--out", default="aircode-demo", help="folder for the demo's PNG and data")
+    d.add_argument("--keep", action="store_true", help="keep the demo's data directory")
+    d.set_defaults(func=_demo)
+
+    sub.add_parser("train", help="train AirCode weights (see 'aircode-db train --help')", add_help=False)
+    sub.add_parser("eval", help="evaluate matching and relocalization (see 'aircode-db eval --help')", add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # train/eval own their argument parsers.
+    if argv and argv[0] == "train":
+        return _train(argv[1:])
+    if argv and argv[0] == "eval":
+        return _eval(argv[1:])
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,50 @@
+"""Server settings, read from the environment (prefix ``AIRCODE_``) or a ``.env`` file.
+
+Tests build a :class:`Settings` directly and pass it to ``create_app``; nothing is read
+at import time.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="AIRCODE_", env_file=".env", extra="ignore")
+
+    data_dir: Path = Field(Path("./aircode-data"), description="SQLite file and index live here")
+    keypoints: Literal["sift", "superpoint"] = Field("sift", description="key-point backend")
+    weights_path: Path | None = Field(None, description="AirCode weights; default: the file shipped for the backend")
+    superpoint_weights: Path | None = Field(None, description="superpoint_v1.pth-style state dict (superpoint only)")
+    allow_untrained: bool = Field(False, description="run with random weights (development only; reported as untrained)")
+    index_kind: str = Field("flat", description="vector index: flat (FAISS exact), numpy, or an approximate kind")
+    min_score: float | None = Field(
+        None, description="default match threshold; None = the threshold recorded in the weights' model card"
+    )
+    max_keypoints_per_object: int = Field(512, ge=5)
+    min_keypoints: int = Field(5, ge=1)
+    torch_threads: int | None = Field(None, description="torch intra-op threads; None = torch default")
+    relocalize_shortlist: int = Field(64, ge=1, description="neighbours fetched per query object for relocalization")
+
+    # Limits on client input (each answered with 413/422 naming the limit).
+    max_upload_bytes: int = Field(20 * 1024 * 1024, description="largest accepted request body part")
+    max_image_pixels: int = Field(40_000_000, description="largest decoded image (width * height)")
+    max_regions: int = Field(256, description="most regions per frame")
+    max_k: int = Field(100, description="largest k for revisit queries")
+    max_top_n: int = Field(100, description="largest top_n for relocalization")
+    max_descriptors_per_request: int = Field(100_000)
+
+    log_level: str = "info"
+
+
+FALLBACK_MIN_SCORE = 0.8
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,367 @@
+"""The service layer: request models in, response models out.
+
+Data flows one way: decoded image + metadata -> encoder -> store -> query -> response.
+Routers stay thin and call these methods (from a threadpool: encoding is CPU work).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from aircode_schemas import (
+    DescriptorBatchMeta,
+    DescriptorsAdded,
+    DescriptorSearchRequest,
+    DescriptorSearchResult,
+    FrameCreate,
+    FrameCreated,
+    FramePublic,
+    Match,
+    MatchedPair,
+    ObjectCreated,
+    ObjectPublic,
+    ObjectQueryResult,
+    Pose,
+    QueryObjectsRequest,
+    QueryObjectsResult,
+    RelocalizationCandidate,
+    RelocalizeRequest,
+    RelocalizeResult,
+    SkippedRegion,
+)
+from aircode_server.config import FALLBACK_MIN_SCORE, Settings
+from aircode_server.errors import Conflict, LimitExceeded, NotFound
+from aircode_server.imageio import decode_image
+
+log = logging.getLogger("aircode_server")
+
+
+@dataclass
+class AirCodeService:
+    settings: Settings
+    pipeline: Any
+    store: Any
+
+    @classmethod
+    def open(cls, settings: Settings) -> AirCodeService:
+        from aircode_server.encoder.pipeline import EncoderPipeline
+        from aircode_server.store.store import Store
+
+        pipeline = EncoderPipeline(
+            keypoints=settings.keypoints,
+            weights_path=settings.weights_path,
+            superpoint_weights=settings.superpoint_weights,
+            max_keypoints_per_object=settings.max_keypoints_per_object,
+            min_keypoints=settings.min_keypoints,
+            num_threads=settings.torch_threads,
+            allow_untrained=settings.allow_untrained,
+        )
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        store = Store(settings.data_dir, dim=2048, index_kind=settings.index_kind)
+        return cls(settings, pipeline, store)
+
+    # ---- properties reported by /healthz -------------------------------------------------
+    @property
+    def weights_id(self) -> str:
+        return self.pipeline.weights_id
+
+    @property
+    def keypoints_name(self) -> str:
+        return self.pipeline.keypoints_name
+
+    @property
+    def model_card(self) -> dict | None:
+        return self.pipeline.model_card
+
+    @property
+    def default_min_score(self) -> float:
+        if self.settings.min_score is not None:
+            return self.settings.min_score
+        card = self.pipeline.model_card or {}
+        thr = card.get("threshold")
+        return float(thr) if thr is not None else FALLBACK_MIN_SCORE
+
+    def object_count(self) -> int:
+        return int(self.store.stats()["objects"])
+
+    def stats(self) -> dict:
+        return self.store.stats()
+
+    def close(self) -> None:
+        self.store.close()
+
+    # ---- helpers ---------------------------------------------------------------------------
+    def decode_image(self, data: bytes) -> np.ndarray:
+        return decode_image(data, max_pixels=self.settings.max_image_pixels)
+
+    def _check_regions(self, regions) -> None:
+        if regions is not None and len(regions) > self.settings.max_regions:
+            raise LimitExceeded(
+                f"{len(regions)} regions is above the limit max_regions={self.settings.max_regions}",
+                details={"limit": "max_regions", "value": self.settings.max_regions},
+            )
+
+    def _encode(self, image: np.ndarray, regions):
+        self._check_regions(regions)
+        return self.pipeline.encode(image, regions)
+
+    def _filters(self, req):
+        from aircode_server.store.store import SearchFilters
+
+        return SearchFilters(
+            map_id=req.map_id,
+            robot_id=req.robot_id,
+            exclude_frame_ids=tuple(req.exclude_frame_ids or ()),
+            time_min=req.time_min,
+            time_max=req.time_max,
+        )
+
+    @staticmethod
+    def _pose(row) -> Pose | None:
+        if row.pose is None:
+            return None
+        position, orientation = row.pose
+        return Pose(position=list(position), orientation=list(orientation))
+
+    def _match(self, obj, score: float) -> Match:
+        return Match(
+            object_id=obj.object_id,
+            frame_id=obj.frame_id,
+            robot_id=obj.robot_id,
+            map_id=obj.map_id,
+            score=float(score),
+            bbox=list(obj.bbox),
+            label=obj.label,
+            track_id=obj.track_id,
+            pose=self._pose(obj),
+            timestamp=obj.timestamp,
+        )
+
+    @staticmethod
+    def _skipped(encoded) -> list[SkippedRegion]:
+        return [SkippedRegion(region_index=s.region_index, reason=s.reason) for s in encoded.skipped]
+
+    # ---- ingest -----------------------------------------------------------------------------
+    def _frame_record(self, meta, width: int, height: int):
+        from aircode_server.store.store import FrameRecord
+
+        pose = None
+        if meta.pose is not None:
+            pose = (tuple(meta.pose.position), tuple(meta.pose.orientation))
+        return FrameRecord(
+            robot_id=meta.robot_id,
+            map_id=meta.map_id,
+            timestamp=meta.timestamp if meta.timestamp is not None else time.time(),
+            pose=pose,
+            width=width,
+            height=height,
+        )
+
+    def add_frame(self, image: np.ndarray, meta: FrameCreate) -> FrameCreated:
+        from aircode_server.store.store import ObjectRecord
+
+        encoded = self._encode(image, meta.regions)
+        frame = self._frame_record(meta, encoded.width, encoded.height)
+        objects = [
+            ObjectRecord(
+                region_index=o.region_index,
+                bbox=tuple(float(v) for v in o.bbox),
+                label=o.label,
+                track_id=o.track_id,
+                num_keypoints=o.num_keypoints,
+                descriptor=o.descriptor,
+                encoder_version=self.weights_id,
+            )
+            for o in encoded.objects
+        ]
+        frame_id, object_ids = self.store.add_frame(frame, objects)
+        return FrameCreated(
+            frame_id=frame_id,
+            objects=[
+                ObjectCreated(
+                    object_id=oid,
+                    region_index=o.region_index,
+                    bbox=list(o.bbox),
+                    num_keypoints=o.num_keypoints,
+                    label=o.label,
+                    track_id=o.track_id,
+                )
+                for oid, o in zip(object_ids, objects)
+            ],
+            skipped=self._skipped(encoded),
+        )
+
+    def add_descriptors(self, descriptors: np.ndarray, meta: DescriptorBatchMeta) -> DescriptorsAdded:
+        from aircode_server.store.store import ObjectRecord
+
+        if meta.encoder_version is not None and meta.encoder_version != self.weights_id:
+            raise Conflict(
+                f"descriptors were made with encoder '{meta.encoder_version}' but this server stores "
+                f"'{self.weights_id}'; descriptors of different weights cannot be compared"
+            )
+        expected = sum(len(f.regions) for f in meta.frames)
+        if descriptors.shape[0] != expected:
+            raise LimitExceeded(
+                f"metadata lists {expected} regions but the descriptors array has {descriptors.shape[0]} rows",
+                code="shape_mismatch",
+            )
+        norms = np.linalg.norm(descriptors, axis=1)
+        if np.any(norms < 1e-6):
+            raise LimitExceeded("descriptor rows must be non-zero (they are L2-normalised)", code="invalid_descriptors")
+        descriptors = descriptors / norms[:, None]
+        batch, row = [], 0
+        for f in meta.frames:
+            if f.num_keypoints is not None and len(f.num_keypoints) != len(f.regions):
+                raise LimitExceeded("num_keypoints must have one entry per region", code="shape_mismatch")
+            self._check_regions(f.regions)
+            objs = []
+            for i, region in enumerate(f.regions):
+                bbox = region.bbox if region.bbox is not None else _polygon_bbox(region.polygon)
+                objs.append(
+                    ObjectRecord(
+                        region_index=i,
+                        bbox=tuple(float(v) for v in bbox),
+                        label=region.label,
+                        track_id=region.track_id,
+                        num_keypoints=int(f.num_keypoints[i]) if f.num_keypoints else 0,
+                        descriptor=descriptors[row],
+                        encoder_version=meta.encoder_version or self.weights_id,
+                    )
+                )
+                row += 1
+            batch.append((self._frame_record(f, f.width, f.height), objs))
+        results = self.store.add_frames(batch)
+        frames = []
+        for (frame_id, object_ids), (_, objs) in zip(results, batch):
+            frames.append(
+                FrameCreated(
+                    frame_id=frame_id,
+                    objects=[
+                        ObjectCreated(
+                            object_id=oid,
+                            region_index=o.region_index,
+                            bbox=list(o.bbox),
+                            num_keypoints=o.num_keypoints,
+                            label=o.label,
+                            track_id=o.track_id,
+                        )
+                        for oid, o in zip(object_ids, objs)
+                    ],
+                    skipped=[],
+                )
+            )
+        return DescriptorsAdded(frames=frames)
+
+    # ---- read / delete ----------------------------------------------------------------------
+    def get_frame(self, frame_id: int) -> FramePublic:
+        row = self.store.get_frame(frame_id)
+        if row is None:
+            raise NotFound(f"frame {frame_id} does not exist")
+        return FramePublic(
+            frame_id=row.frame_id,
+            robot_id=row.robot_id,
+            map_id=row.map_id,
+            timestamp=row.timestamp,
+            pose=self._pose(row),
+            width=row.width,
+            height=row.height,
+            created_at=row.created_at,
+            objects=[
+                ObjectPublic(
+                    object_id=o.object_id,
+                    region_index=o.region_index,
+                    bbox=list(o.bbox),
+                    num_keypoints=o.num_keypoints,
+                    label=o.label,
+                    track_id=o.track_id,
+                    encoder_version=o.encoder_version,
+                )
+                for o in row.objects
+            ],
+        )
+
+    def delete_frame(self, frame_id: int) -> None:
+        if not self.store.delete_frame(frame_id):
+            raise NotFound(f"frame {frame_id} does not exist")
+
+    # ---- queries ----------------------------------------------------------------------------
+    def _check_k(self, value: int, limit: int, name: str) -> None:
+        if value > limit:
+            raise LimitExceeded(f"{name}={value} is above the limit max_{name}={limit}", details={"limit": f"max_{name}", "value": limit})
+
+    def _matches(self, hits_per_query, k: int, min_score: float) -> list[list[Match]]:
+        from aircode_server.query.revisit import revisit_matches
+
+        ranked = [revisit_matches(h, min_score=min_score, k=k) for h in hits_per_query]
+        ids = sorted({h.object_id for hs in ranked for h in hs})
+        rows = self.store.objects_by_id(ids) if ids else {}
+        return [[self._match(rows[h.object_id], h.score) for h in hs if h.object_id in rows] for hs in ranked]
+
+    def query_objects(self, image: np.ndarray, req: QueryObjectsRequest) -> QueryObjectsResult:
+        self._check_k(req.k, self.settings.max_k, "k")
+        encoded = self._encode(image, req.regions)
+        min_score = req.min_score if req.min_score is not None else self.default_min_score
+        results: list[ObjectQueryResult] = []
+        if encoded.objects:
+            queries = np.stack([o.descriptor for o in encoded.objects]).astype(np.float32)
+            hits = self.store.search(queries, req.k, self._filters(req))
+            for obj, matches in zip(encoded.objects, self._matches(hits, req.k, min_score)):
+                results.append(
+                    ObjectQueryResult(
+                        region_index=obj.region_index, bbox=list(obj.bbox), num_keypoints=obj.num_keypoints, matches=matches
+                    )
+                )
+        return QueryObjectsResult(objects=results, skipped=self._skipped(encoded))
+
+    def search_descriptors(self, descriptors: np.ndarray, req: DescriptorSearchRequest) -> DescriptorSearchResult:
+        self._check_k(req.k, self.settings.max_k, "k")
+        min_score = req.min_score if req.min_score is not None else self.default_min_score
+        norms = np.linalg.norm(descriptors, axis=1, keepdims=True)
+        queries = (descriptors / np.maximum(norms, 1e-12)).astype(np.float32)
+        hits = self.store.search(queries, req.k, self._filters(req))
+        return DescriptorSearchResult(results=self._matches(hits, req.k, min_score))
+
+    def relocalize(self, image: np.ndarray, req: RelocalizeRequest) -> RelocalizeResult:
+        from aircode_server.query.relocalize import relocalize_frames
+
+        self._check_k(req.top_n, self.settings.max_top_n, "top_n")
+        encoded = self._encode(image, req.regions)
+        min_score = req.min_score if req.min_score is not None else self.default_min_score
+        if not encoded.objects:
+            return RelocalizeResult(candidates=[], skipped=self._skipped(encoded))
+        queries = np.stack([o.descriptor for o in encoded.objects]).astype(np.float32)
+        hits = self.store.search(queries, max(self.settings.relocalize_shortlist, req.top_n), self._filters(req))
+        ids = sorted({h.object_id for hs in hits for h in hs})
+        rows = self.store.objects_by_id(ids) if ids else {}
+        hits = [[h for h in hs if h.object_id in rows] for hs in hits]
+        object_frame = {oid: r.frame_id for oid, r in rows.items()}
+        region_indices = [o.region_index for o in encoded.objects]
+        ranked = relocalize_frames(
+            dict(zip(region_indices, hits)), object_frame, min_score=min_score, top_n=req.top_n
+        )
+        candidates = []
+        for cand in ranked:
+            frame = next(rows[p.object_id] for p in cand.pairs)
+            candidates.append(
+                RelocalizationCandidate(
+                    frame_id=cand.frame_id,
+                    score=float(cand.score),
+                    robot_id=frame.robot_id,
+                    map_id=frame.map_id,
+                    pose=self._pose(frame),
+                    timestamp=frame.timestamp,
+                    pairs=[MatchedPair(region_index=p.region_index, object_id=p.object_id, score=float(p.score)) for p in cand.pairs],
+                )
+            )
+        return RelocalizeResult(candidates=candidates, skipped=self._skipped(encoded))
+
+
+def _polygon_bbox(polygon) -> list[float]:
+    xs = [p[0] for p in polygon]
+    ys = [p[1] for p in polygon]
+    return [min(xs), min(ys), max(xs), max(ys)]
