@@ -1,0 +1,170 @@
+"""Key-point extractors: one call per frame, gray uint8 image in, key-points + descriptors out.
+
+Every extractor is called as ``extractor(gray)`` with ``gray`` a (H, W) uint8 array and returns
+    keypoints:   (N, 2) float32 [x, y] pixels (pixel centres at integer coordinates)
+    descriptors: (N, descriptor_dim) float32, L2-normalised rows
+    scores:      (N,) float32, larger = stronger; rows are sorted by descending score
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+
+# Descriptor size of each backend; AirCode's N_p and the weights' compatibility check use it.
+KEYPOINT_DIMS: dict[str, int] = {"sift": 128, "superpoint": 256}
+
+
+class KeypointExtractor(Protocol):
+    name: str
+    descriptor_dim: int
+    default_conf: dict[str, Any]
+    conf: dict[str, Any]
+
+    def __call__(self, gray: np.ndarray) -> dict[str, np.ndarray]: ...
+
+
+def check_gray(gray: Any) -> np.ndarray:
+    """Raise on anything but a (H, W) uint8 array; return it contiguous."""
+    if not isinstance(gray, np.ndarray):
+        raise TypeError(f"gray image must be a numpy array, got {type(gray).__name__}")
+    if gray.ndim != 2:
+        raise ValueError(f"gray image has shape {gray.shape}, expected (H, W)")
+    if gray.dtype != np.uint8:
+        raise ValueError(f"gray image has dtype {gray.dtype}, expected uint8")
+    if gray.shape[0] < 8 or gray.shape[1] < 8:
+        raise ValueError(f"gray image has shape {gray.shape}, expected H and W >= 8")
+    return np.ascontiguousarray(gray)
+
+
+def _merge_conf(default: dict[str, Any], conf: dict[str, Any], who: str) -> dict[str, Any]:
+    unknown = set(conf) - set(default)
+    if unknown:
+        raise ValueError(f"unknown {who} conf keys {sorted(unknown)}; known: {sorted(default)}")
+    return {**default, **conf}
+
+
+def _empty(dim: int) -> dict[str, np.ndarray]:
+    return {
+        "keypoints": np.zeros((0, 2), np.float32),
+        "descriptors": np.zeros((0, dim), np.float32),
+        "scores": np.zeros((0,), np.float32),
+    }
+
+
+class SiftExtractor:
+    """OpenCV SIFT with RootSIFT descriptors (Arandjelovic & Zisserman 2012).
+
+    RootSIFT = sqrt of the L1-normalised SIFT vector, so rows are non-negative with unit L2
+    norm and their inner product is the Hellinger kernel, which matches SIFT better than L2.
+    """
+
+    name = "sift"
+    descriptor_dim = KEYPOINT_DIMS["sift"]
+    default_conf: dict[str, Any] = {
+        "max_keypoints": 2048,  # strongest key-points (by detector response) kept per frame
+        "contrast_threshold": 0.04,  # OpenCV default; lower finds more, weaker key-points
+        "edge_threshold": 10.0,  # OpenCV default; rejects edge-like responses
+        "sigma": 1.6,  # OpenCV default; Gaussian at octave 0
+        "n_octave_layers": 3,  # OpenCV default
+        "root_sift": True,  # False = plain L2-normalised SIFT (not what the weights are trained on)
+    }
+
+    def __init__(self, **conf: Any):
+        self.conf = _merge_conf(self.default_conf, conf, "sift")
+        # nfeatures=0: OpenCV's own cap can keep extra duplicate-orientation points; we cap below.
+        self._sift = cv2.SIFT_create(
+            nfeatures=0,
+            nOctaveLayers=int(self.conf["n_octave_layers"]),
+            contrastThreshold=float(self.conf["contrast_threshold"]),
+            edgeThreshold=float(self.conf["edge_threshold"]),
+            sigma=float(self.conf["sigma"]),
+        )
+
+    def __call__(self, gray: np.ndarray) -> dict[str, np.ndarray]:
+        gray = check_gray(gray)
+        cv_keypoints, descriptors = self._sift.detectAndCompute(gray, None)
+        if descriptors is None or len(cv_keypoints) == 0:
+            return _empty(self.descriptor_dim)
+        keypoints = np.array([k.pt for k in cv_keypoints], dtype=np.float32).reshape(-1, 2)
+        scores = np.array([k.response for k in cv_keypoints], dtype=np.float32)
+        # Stable sort: equal responses keep OpenCV's order, so results are reproducible.
+        order = np.argsort(-scores, kind="stable")
+        limit = int(self.conf["max_keypoints"])
+        if limit >= 0:
+            order = order[:limit]
+        keypoints, scores = keypoints[order], scores[order]
+        descriptors = descriptors[order].astype(np.float32)
+        if self.conf["root_sift"]:
+            descriptors /= np.maximum(descriptors.sum(axis=1, keepdims=True), 1e-12)
+            descriptors = np.sqrt(descriptors)
+        else:
+            descriptors /= np.maximum(np.linalg.norm(descriptors, axis=1, keepdims=True), 1e-12)
+        return {"keypoints": keypoints, "descriptors": descriptors.astype(np.float32), "scores": scores}
+
+
+class SuperPointExtractor:
+    """SuperPoint (our implementation) on CPU or GPU; needs a superpoint_v1.pth-layout state dict."""
+
+    name = "superpoint"
+    descriptor_dim = KEYPOINT_DIMS["superpoint"]
+    default_conf: dict[str, Any] = {
+        "weights_path": None,  # required: state dict with the superpoint_v1.pth key names
+        "max_keypoints": 2048,  # strongest key-points (by detector probability) kept per frame
+        "keypoint_threshold": 0.005,  # minimum detector probability
+        "nms_radius": 4,  # pixels
+        "remove_borders": 4,  # pixels
+        "device": "cpu",  # torch device for the network
+    }
+
+    def __init__(self, **conf: Any):
+        import torch
+
+        from .superpoint import load_superpoint
+
+        self.conf = _merge_conf(self.default_conf, conf, "superpoint")
+        if self.conf["weights_path"] is None:
+            raise ValueError(
+                "the 'superpoint' key-points need conf weights_path (a superpoint_v1.pth-layout state dict); "
+                "none ships with aircode-db"
+            )
+        self._torch = torch
+        self.device = torch.device(self.conf["device"])
+        self.model = load_superpoint(
+            Path(self.conf["weights_path"]),
+            max_keypoints=int(self.conf["max_keypoints"]),
+            keypoint_threshold=float(self.conf["keypoint_threshold"]),
+            nms_radius=int(self.conf["nms_radius"]),
+            remove_borders=int(self.conf["remove_borders"]),
+        ).to(self.device)
+        if self.model.conf["descriptor_dim"] != self.descriptor_dim:
+            raise ValueError(
+                f"SuperPoint weights give {self.model.conf['descriptor_dim']}-d descriptors, expected {self.descriptor_dim}"
+            )
+
+    def __call__(self, gray: np.ndarray) -> dict[str, np.ndarray]:
+        gray = check_gray(gray)
+        torch = self._torch
+        image = torch.from_numpy(gray).to(self.device, torch.float32).div_(255.0)[None, None]
+        with torch.inference_mode():
+            out = self.model({"image": image})
+        keypoints = out["keypoints"][0].cpu().numpy().astype(np.float32)
+        scores = out["scores"][0].cpu().numpy().astype(np.float32)
+        descriptors = out["descriptors"][0].cpu().numpy().astype(np.float32)
+        order = np.argsort(-scores, kind="stable")
+        return {"keypoints": keypoints[order], "descriptors": descriptors[order], "scores": scores[order]}
+
+
+_EXTRACTORS = {"sift": SiftExtractor, "superpoint": SuperPointExtractor}
+
+
+def build_keypoint_extractor(name: str = "sift", **conf: Any) -> KeypointExtractor:
+    """Build the named extractor ("sift" or "superpoint") with conf overriding its default_conf."""
+    try:
+        cls = _EXTRACTORS[name]
+    except KeyError:
+        raise ValueError(f"unknown key-points backend {name!r}; known: {sorted(_EXTRACTORS)}") from None
+    return cls(**conf)

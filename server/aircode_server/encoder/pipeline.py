@@ -1,0 +1,214 @@
+"""Frame -> object descriptors: gray conversion, key-points once per frame, regions, one AirCode pass.
+
+EncoderPipeline is what the server loads once in its lifespan and calls per request.
+It never decodes image bytes: callers hand it a numpy image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from .aircode import AirCode
+from .errors import WeightsError
+from .keypoints import KEYPOINT_DIMS, build_keypoint_extractor
+from .regions import keypoints_in_region, normalize_positions, prepare_regions
+from .weights import default_weights_path, load_weights, weights_id_for
+
+UNTRAINED_SEED = 0  # the random init used with allow_untrained=True, so its id is reproducible
+
+
+@dataclass
+class EncodedObject:
+    region_index: int
+    bbox: list[float]  # [x0, y0, x1, y1] clipped to the image
+    num_keypoints: int  # key-points that went into the descriptor (after the per-object cap)
+    label: str | None
+    track_id: int | None
+    descriptor: np.ndarray  # (2048,) float32, unit L2 norm
+
+
+@dataclass
+class SkippedRegion:
+    region_index: int
+    reason: str
+
+
+@dataclass
+class EncodedFrame:
+    width: int
+    height: int
+    objects: list[EncodedObject] = field(default_factory=list)
+    skipped: list[SkippedRegion] = field(default_factory=list)
+    num_keypoints: int = 0  # key-points detected in the whole frame
+
+
+def to_gray(image: Any) -> np.ndarray:
+    """(H, W) or (H, W, 1) / (H, W, 3) RGB / (H, W, 4) RGBA uint8 -> (H, W) uint8."""
+    if not isinstance(image, np.ndarray):
+        raise TypeError(f"image must be a numpy array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"image has dtype {image.dtype}, expected uint8")
+    if image.ndim == 2:
+        return np.ascontiguousarray(image)
+    if image.ndim == 3 and image.shape[2] == 1:
+        return np.ascontiguousarray(image[:, :, 0])
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    if image.ndim == 3 and image.shape[2] == 4:
+        return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGBA2GRAY)
+    raise ValueError(f"image has shape {image.shape}, expected (H, W), (H, W, 3) RGB or (H, W, 4) RGBA")
+
+
+class EncoderPipeline:
+    """Loads the key-point extractor and AirCode weights; encodes frames and key-point sets.
+
+    Args:
+        keypoints: key-points backend, "sift" (shipped weights) or "superpoint".
+        weights_path: AirCode weights file; None = the shipped file for ``keypoints``.
+        superpoint_weights: superpoint_v1.pth-layout state dict (needed for "superpoint").
+        max_keypoints_per_object: strongest key-points kept per object (attention is O(n^2)).
+        min_keypoints: objects with fewer key-points are skipped (the paper uses 5).
+        num_threads: torch CPU threads (None = leave torch's setting alone).
+        allow_untrained: with no weights file, use a seeded random init (trained=False)
+            instead of raising. Its descriptors are nearly parallel: for tests and demos only.
+        keypoint_conf: overrides of the extractor's default_conf (e.g. max_keypoints per frame).
+        device: torch device for AirCode.
+    """
+
+    def __init__(
+        self,
+        keypoints: str = "sift",
+        weights_path: str | Path | None = None,
+        superpoint_weights: str | Path | None = None,
+        max_keypoints_per_object: int = 512,
+        min_keypoints: int = 5,
+        num_threads: int | None = None,
+        *,
+        allow_untrained: bool = False,
+        keypoint_conf: dict[str, Any] | None = None,
+        device: str = "cpu",
+    ):
+        if keypoints not in KEYPOINT_DIMS:
+            raise ValueError(f"unknown key-points backend {keypoints!r}; known: {sorted(KEYPOINT_DIMS)}")
+        if min_keypoints < 1:
+            raise ValueError(f"min_keypoints must be >= 1, got {min_keypoints}")
+        if max_keypoints_per_object < min_keypoints:
+            raise ValueError(
+                f"max_keypoints_per_object ({max_keypoints_per_object}) must be >= min_keypoints ({min_keypoints})"
+            )
+        if num_threads is not None:
+            torch.set_num_threads(int(num_threads))
+        self.keypoints_name = keypoints
+        self.max_keypoints_per_object = int(max_keypoints_per_object)
+        self.min_keypoints = int(min_keypoints)
+        self.device = torch.device(device)
+
+        extractor_conf = dict(keypoint_conf or {})
+        if keypoints == "superpoint":
+            extractor_conf.setdefault("weights_path", superpoint_weights)
+            extractor_conf.setdefault("device", device)
+        self.extractor = build_keypoint_extractor(keypoints, **extractor_conf)
+
+        path = Path(weights_path) if weights_path is not None else default_weights_path(keypoints)
+        if path.is_file() or weights_path is not None:
+            model, info = load_weights(path, keypoints=keypoints)
+            self.weights_id, self.trained, self.model_card = info.id, info.trained, info.model_card
+            self.weights_path: Path | None = path
+        elif allow_untrained:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(UNTRAINED_SEED)
+                model = AirCode(descriptor_dim=KEYPOINT_DIMS[keypoints]).eval()
+            self.weights_id = weights_id_for(model, keypoints=keypoints, trained=False)
+            self.trained = False
+            self.model_card = {"note": "random initialisation, never trained; descriptors are not discriminative"}
+            self.weights_path = None
+        else:
+            raise WeightsError(
+                f"no trained weights are shipped for key-points '{keypoints}' (expected {path}); "
+                "train them (aircode_server.training) or pass allow_untrained=True for tests"
+            )
+        self.model = model.to(self.device).eval()
+        self.descriptor_dim = int(self.model.output_dim)
+
+    def encode_sets(self, sets: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+        """[(positions (n_i, 2) normalised to [-1, 1], descriptors (n_i, N_p)), ...] -> (M, 2048) float32.
+
+        All sets go through one batched forward pass; every set needs at least one key-point.
+        """
+        if len(sets) == 0:
+            return np.zeros((0, self.descriptor_dim), np.float32)
+        tensors = []
+        for i, (positions, descriptors) in enumerate(sets):
+            positions = np.asarray(positions, np.float32)
+            descriptors = np.asarray(descriptors, np.float32)
+            n = positions.shape[0] if positions.ndim == 2 else -1
+            if positions.ndim != 2 or positions.shape[1] != 2:
+                raise ValueError(f"set {i}: positions have shape {positions.shape}, expected (n, 2)")
+            if descriptors.shape != (n, self.model.descriptor_dim):
+                raise ValueError(
+                    f"set {i}: descriptors have shape {descriptors.shape}, expected ({n}, {self.model.descriptor_dim})"
+                )
+            if n == 0:
+                raise ValueError(f"set {i} has no key-points; AirCode needs at least one per object")
+            tensors.append((torch.from_numpy(positions), torch.from_numpy(descriptors)))
+        with torch.inference_mode():
+            batch = {k: v.to(self.device) for k, v in AirCode.pad(tensors).items()}
+            descriptor = self.model(batch)["descriptor"]
+        return descriptor.float().cpu().numpy()
+
+    def encode(self, image: np.ndarray, regions: list[Any] | None = None) -> EncodedFrame:
+        """Encode the objects of one frame.
+
+        image: (H, W) gray or (H, W, 3) RGB uint8. regions: wire Regions / dicts (see
+        regions.py), None = the whole frame is one object. Regions that cannot be encoded are
+        listed in ``skipped`` with a reason; they never fail the frame.
+        """
+        gray = to_gray(image)
+        height, width = gray.shape
+        specs = prepare_regions(regions, height, width)
+        features = self.extractor(gray)
+        frame = EncodedFrame(width=int(width), height=int(height), num_keypoints=int(features["keypoints"].shape[0]))
+
+        pending = []
+        sets = []
+        for spec in specs:
+            if spec.skip_reason is not None:
+                frame.skipped.append(SkippedRegion(spec.index, spec.skip_reason))
+                continue
+            inside = keypoints_in_region(features["keypoints"], spec)
+            if inside.size < self.min_keypoints:
+                frame.skipped.append(
+                    SkippedRegion(
+                        spec.index,
+                        f"only {inside.size} key-points inside the region (minimum {self.min_keypoints})",
+                    )
+                )
+                continue
+            if inside.size > self.max_keypoints_per_object:
+                # Extractor rows are sorted by descending score, so the first ones are the strongest.
+                strongest = np.argsort(-features["scores"][inside], kind="stable")[: self.max_keypoints_per_object]
+                inside = np.sort(inside[strongest])
+            positions = normalize_positions(features["keypoints"][inside], spec.bbox)
+            sets.append((positions, features["descriptors"][inside]))
+            pending.append((spec, int(inside.size)))
+
+        descriptors = self.encode_sets(sets)
+        for (spec, count), descriptor in zip(pending, descriptors):
+            frame.objects.append(
+                EncodedObject(
+                    region_index=spec.index,
+                    bbox=[float(v) for v in spec.bbox],
+                    num_keypoints=count,
+                    label=spec.label,
+                    track_id=spec.track_id,
+                    descriptor=descriptor.astype(np.float32),
+                )
+            )
+        frame.skipped.sort(key=lambda s: s.region_index)
+        return frame

@@ -1,0 +1,143 @@
+"""Object regions of a frame: clip boxes, rasterise polygons, pick the key-points inside.
+
+A region is a wire ``Region`` (pydantic) or a dict with exactly one of
+    bbox:    [x0, y0, x1, y1] pixels
+    polygon: [[x, y], ...] pixels (>= 3 vertices)
+    mask:    (H, W) bool array of the frame size (for evaluation / training with masks)
+and optional ``label`` and ``track_id``. Pixel centres are at integer coordinates, so the
+image covers [0, W] x [0, H] as a box and pixel (r, c) holds the point (c, r).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+OUTSIDE_IMAGE = "region lies outside the image"
+EMPTY_MASK = "region mask covers no pixel of the image"
+
+
+@dataclass
+class RegionSpec:
+    index: int  # position of the region in the request (0 for the whole-frame default)
+    bbox: list[float]  # [x0, y0, x1, y1] clipped to the image
+    mask: np.ndarray | None  # (H, W) bool, None for box-only regions
+    label: str | None = None
+    track_id: int | None = None
+    skip_reason: str | None = None  # set when the region cannot be encoded at all
+
+
+def _get(region: Any, key: str) -> Any:
+    if isinstance(region, dict):
+        return region.get(key)
+    return getattr(region, key, None)
+
+
+def _clip_box(box: list[float], height: int, width: int) -> list[float]:
+    x0, y0, x1, y1 = (float(v) for v in box)
+    return [min(max(x0, 0.0), width), min(max(y0, 0.0), height), min(max(x1, 0.0), width), min(max(y1, 0.0), height)]
+
+
+def _mask_box(mask: np.ndarray) -> list[float] | None:
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return None
+    # Pixel (r, c) covers [c - 0.5, c + 0.5]; clip so the box stays inside [0, W] x [0, H].
+    h, w = mask.shape
+    return _clip_box([cols[0] - 0.5, rows[0] - 0.5, cols[-1] + 0.5, rows[-1] + 0.5], h, w)
+
+
+def _polygon_mask(polygon: Any, height: int, width: int) -> np.ndarray:
+    points = np.asarray(polygon, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2 or points.shape[0] < 3:
+        raise ValueError(f"polygon has shape {points.shape}, expected (n >= 3, 2)")
+    shift = 4  # sub-pixel vertices: OpenCV takes fixed-point coordinates with 4 fractional bits
+    fixed = np.round(points * (1 << shift)).astype(np.int32)
+    canvas = np.zeros((height, width), np.uint8)
+    cv2.fillPoly(canvas, [fixed], 1, lineType=cv2.LINE_8, shift=shift)
+    return canvas.astype(bool)
+
+
+def prepare_regions(regions: list[Any] | None, height: int, width: int) -> list[RegionSpec]:
+    """Turn request regions into RegionSpecs for an (height, width) frame.
+
+    None means "the whole frame is one object" (index 0); an empty list means no objects.
+    Regions that cannot be encoded come back with ``skip_reason`` set instead of raising,
+    so one bad region does not fail the frame.
+    """
+    height, width = int(height), int(width)
+    if height <= 0 or width <= 0:
+        raise ValueError(f"frame size must be positive, got height={height}, width={width}")
+    if regions is None:
+        return [RegionSpec(index=0, bbox=[0.0, 0.0, float(width), float(height)], mask=None)]
+    specs = []
+    for index, region in enumerate(regions):
+        bbox, polygon, mask = _get(region, "bbox"), _get(region, "polygon"), _get(region, "mask")
+        given = sum(v is not None for v in (bbox, polygon, mask))
+        if given != 1:
+            raise ValueError(f"region {index} needs exactly one of 'bbox', 'polygon' or 'mask', got {given}")
+        spec = RegionSpec(index=index, bbox=[0.0, 0.0, 0.0, 0.0], mask=None,
+                          label=_get(region, "label"), track_id=_get(region, "track_id"))
+        if bbox is not None:
+            if len(bbox) != 4:
+                raise ValueError(f"region {index} bbox has {len(bbox)} values, expected 4 [x0, y0, x1, y1]")
+            if not (bbox[2] > bbox[0] and bbox[3] > bbox[1]):
+                raise ValueError(f"region {index} bbox must have x1 > x0 and y1 > y0, got {list(bbox)}")
+            spec.bbox = _clip_box(bbox, height, width)
+            if not (spec.bbox[2] > spec.bbox[0] and spec.bbox[3] > spec.bbox[1]):
+                spec.skip_reason = OUTSIDE_IMAGE
+        else:
+            if polygon is not None:
+                spec.mask = _polygon_mask(polygon, height, width)
+                reason = OUTSIDE_IMAGE
+            else:
+                mask = np.asarray(mask)
+                if mask.shape != (height, width):
+                    raise ValueError(f"region {index} mask has shape {mask.shape}, expected ({height}, {width})")
+                spec.mask = mask.astype(bool)
+                reason = EMPTY_MASK
+            box = _mask_box(spec.mask)
+            if box is None:
+                spec.skip_reason = reason
+            elif polygon is not None:
+                # The vertices bound the object more exactly than the rasterised pixels do.
+                points = np.asarray(polygon, dtype=np.float64)
+                spec.bbox = _clip_box([*points.min(axis=0), *points.max(axis=0)], height, width)
+            else:
+                spec.bbox = box
+        specs.append(spec)
+    return specs
+
+
+def keypoints_in_region(keypoints: np.ndarray, spec: RegionSpec) -> np.ndarray:
+    """Indices (int64, ascending) of the (N, 2) [x, y] key-points that lie inside the region."""
+    keypoints = np.asarray(keypoints)
+    if keypoints.ndim != 2 or keypoints.shape[1] != 2:
+        raise ValueError(f"keypoints have shape {keypoints.shape}, expected (N, 2)")
+    if spec.skip_reason is not None or keypoints.shape[0] == 0:
+        return np.zeros((0,), np.int64)
+    x, y = keypoints[:, 0], keypoints[:, 1]
+    x0, y0, x1, y1 = spec.bbox
+    inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+    if spec.mask is not None:
+        h, w = spec.mask.shape
+        cols = np.clip(np.round(x).astype(np.int64), 0, w - 1)
+        rows = np.clip(np.round(y).astype(np.int64), 0, h - 1)
+        inside &= spec.mask[rows, cols]
+    return np.flatnonzero(inside).astype(np.int64)
+
+
+def normalize_positions(keypoints: np.ndarray, bbox: list[float]) -> np.ndarray:
+    """(n, 2) pixel [x, y] -> (n, 2) float32 in [-1, 1], origin at the box centre, per-axis half-size = 1."""
+    keypoints = np.asarray(keypoints, dtype=np.float32)
+    if keypoints.ndim != 2 or keypoints.shape[1] != 2:
+        raise ValueError(f"keypoints have shape {keypoints.shape}, expected (n, 2)")
+    x0, y0, x1, y1 = (float(v) for v in bbox)
+    centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2], np.float32)
+    # A degenerate (one-pixel) box would divide by ~0; half a pixel is the finest real extent.
+    half = np.maximum(np.array([(x1 - x0) / 2, (y1 - y0) / 2], np.float32), 0.5)
+    return np.clip((keypoints - centre) / half, -1.0, 1.0).astype(np.float32)
