@@ -1,0 +1,161 @@
+"""AirCode model: shapes, bad input, order invariance, padding equivalence, robustness to one key-point."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from aircode_server.encoder.aircode import AirCode
+from aircode_server.encoder.weights import default_weights_path, load_weights
+
+SMALL = {"descriptor_dim": 32, "head_dim": 64, "output_dim": 256}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _sets(sizes, dim, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    out = []
+    for n in sizes:
+        desc = F.normalize(torch.rand(n, dim, generator=gen), dim=-1)
+        pos = torch.rand(n, 2, generator=gen) * 2 - 1
+        out.append((pos, desc))
+    return out
+
+
+def test_default_conf_shapes_and_unit_norm():
+    torch.manual_seed(0)
+    model = AirCode().eval()
+    assert model.node_dim == 128 + 16
+    batch = AirCode.pad(_sets([7, 30], 128))
+    with torch.inference_mode():
+        out = model(batch)
+    assert out["descriptor"].shape == (2, 2048)
+    assert out["location"].shape == (2, 30, 2048)
+    torch.testing.assert_close(out["descriptor"].norm(dim=-1), torch.ones(2))
+    assert torch.all(out["location"][0, 7:] == 0), "location must be zero at padding"
+    assert torch.all(out["location"] >= 0), "x^L comes out of a ReLU"
+    # About 10 M parameters, as the method describes (fp16 file < 25 MB).
+    assert 8e6 < sum(p.numel() for p in model.parameters()) < 12e6
+
+
+def test_conf_merging_and_unknown_key():
+    model = AirCode({"descriptor_dim": 256}, output_dim=512)
+    assert model.conf["descriptor_dim"] == 256 and model.conf["output_dim"] == 512
+    assert model.conf["num_heads"] == 4
+    with pytest.raises(ValueError, match="unknown AirCode conf keys"):
+        AirCode(hidden=3)
+
+
+@pytest.mark.parametrize(
+    "descriptors, positions, mask, message",
+    [
+        ((2, 5, 31), (2, 5, 2), None, r"descriptors has shape \(2, 5, 31\), expected \(2, 5, 32\)"),
+        ((5, 32), (5, 2), None, r"descriptors has shape \(5, 32\), expected \(\*, \*, 32\)"),
+        ((2, 5, 32), (2, 5, 3), None, r"positions has shape \(2, 5, 3\), expected \(2, 5, 2\)"),
+        ((2, 5, 32), (2, 4, 2), None, r"positions has shape \(2, 4, 2\), expected \(2, 5, 2\)"),
+        ((2, 5, 32), (2, 5, 2), (2, 6), r"mask has shape \(2, 6\), expected \(2, 5\)"),
+    ],
+)
+def test_bad_shapes_name_actual_and_expected(descriptors, positions, mask, message):
+    model = AirCode(SMALL).eval()
+    data = {"descriptors": torch.rand(descriptors), "positions": torch.rand(positions)}
+    if mask is not None:
+        data["mask"] = torch.ones(mask, dtype=torch.bool)
+    with pytest.raises(ValueError, match=message):
+        model(data)
+
+
+def test_object_without_keypoints_is_rejected():
+    model = AirCode(SMALL).eval()
+    batch = AirCode.pad(_sets([4, 6], 32))
+    batch["mask"][1] = False
+    with pytest.raises(ValueError, match=r"objects \[1\] have no key-points"):
+        model(batch)
+
+
+def test_descriptor_is_invariant_to_keypoint_order():
+    torch.manual_seed(1)
+    model = AirCode().eval()
+    (pos, desc), = _sets([60], 128, seed=3)
+    perm = torch.randperm(60, generator=torch.Generator().manual_seed(5))
+    with torch.inference_mode():
+        a = model(AirCode.pad([(pos, desc)]))
+        b = model(AirCode.pad([(pos[perm], desc[perm])]))
+        fewer = model(AirCode.pad([(pos[:30], desc[:30])]))["descriptor"]
+    assert (a["descriptor"] - b["descriptor"]).abs().max() < 1e-6
+    # Per-key-point features depend on the whole graph through attention, yet must follow the
+    # permutation exactly (equivariance); this is the strong form of the property.
+    assert (a["location"][0, perm] - b["location"][0]).abs().max() < 1e-5
+    # Not vacuous: a random init is nearly collapsed, but a different set still moves D far more.
+    assert (a["descriptor"] - fewer).abs().max() > 1e-3
+
+
+def test_batched_equals_one_by_one_in_eval_mode():
+    torch.manual_seed(2)
+    model = AirCode().eval()
+    # Put non-trivial running statistics into the BatchNorms so eval mode is really exercised.
+    model.train()
+    with torch.no_grad():
+        model(AirCode.pad(_sets([40, 25], 128, seed=9)))
+    model.eval()
+    sets = _sets([5, 37, 120, 64], 128, seed=7)
+    with torch.inference_mode():
+        batched = model(AirCode.pad(sets))
+        for i, s in enumerate(sets):
+            single = model(AirCode.pad([s]))
+            n = s[0].shape[0]
+            assert (batched["descriptor"][i] - single["descriptor"][0]).abs().max() < 1e-4
+            assert (batched["location"][i, :n] - single["location"][0]).abs().max() < 1e-4
+
+
+def test_padding_does_not_enter_training_batchnorm():
+    """In train mode extra padding with garbage values changes neither outputs nor BN running stats."""
+    torch.manual_seed(3)
+    sets = _sets([9, 14], 32, seed=11)
+    model_a = AirCode(SMALL).train()
+    model_b = AirCode(SMALL).train()
+    model_b.load_state_dict(model_a.state_dict())
+    tight = AirCode.pad(sets)
+    loose = {k: v.clone() for k, v in tight.items()}
+    extra = 20
+    loose["descriptors"] = torch.cat([loose["descriptors"], torch.rand(2, extra, 32) * 50], dim=1)
+    loose["positions"] = torch.cat([loose["positions"], torch.rand(2, extra, 2) * 50], dim=1)
+    loose["mask"] = torch.cat([loose["mask"], torch.zeros(2, extra, dtype=torch.bool)], dim=1)
+    out_a = model_a(tight)
+    out_b = model_b(loose)
+    assert (out_a["descriptor"] - out_b["descriptor"]).abs().max() < 1e-5
+    for (name, buf_a), (_, buf_b) in zip(model_a.named_buffers(), model_b.named_buffers()):
+        assert torch.allclose(buf_a, buf_b, atol=1e-5), name
+    # Gradients flow to every parameter (the losses train through both descriptor and location).
+    (out_b["descriptor"].sum() + out_b["location"].mean()).backward()
+    missing = [n for n, p in model_b.named_parameters() if p.grad is None]
+    assert not missing
+
+
+def test_pad_checks_shapes():
+    with pytest.raises(ValueError, match=r"descriptors\[1\] has shape \(4, 16\), expected \(4, 32\)"):
+        AirCode.pad([(torch.zeros(3, 2), torch.zeros(3, 32)), (torch.zeros(4, 2), torch.zeros(4, 16))])
+    with pytest.raises(ValueError, match="at least one"):
+        AirCode.pad([])
+
+
+def test_adding_one_keypoint_changes_trained_descriptor_little():
+    path = default_weights_path("sift")
+    if not path.is_file():
+        pytest.skip(f"no shipped trained weights at {path} yet (the training step writes them)")
+    model, info = load_weights(path, keypoints="sift")
+    assert info.trained
+    sets = _sets([101], 128, seed=21)
+    pos, desc = sets[0]
+    with torch.inference_mode():
+        base = model(AirCode.pad([(pos[:100], desc[:100])]))["descriptor"][0]
+        more = model(AirCode.pad([(pos, desc)]))["descriptor"][0]
+    assert float(base @ more) > 0.9
