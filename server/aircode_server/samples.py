@@ -1,0 +1,106 @@
+"""Rendered sample frames for the demo and the tests: textured objects on a plain floor.
+
+Rendering (instead of shipping photos) keeps the package small and the licences simple;
+each object is a distinct patch of shapes and strokes, so SIFT finds plenty of key-points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class SampleFrame:
+    image: np.ndarray                      # H x W x 3 RGB uint8
+    boxes: list[list[float]]               # [x0, y0, x1, y1] per object
+    labels: list[str]
+    pose: dict                             # world-from-camera pose
+
+
+def _object_patch(rng: np.random.Generator, size: int) -> np.ndarray:
+    patch = np.full((size, size, 3), rng.integers(40, 215, 3), np.uint8)
+    for _ in range(int(rng.integers(14, 24))):
+        color = tuple(int(c) for c in rng.integers(0, 255, 3))
+        kind = rng.integers(0, 4)
+        p = rng.integers(0, size, 2)
+        if kind == 0:
+            cv2.circle(patch, tuple(int(v) for v in p), int(rng.integers(4, size // 5)), color, -1)
+        elif kind == 1:
+            q = rng.integers(0, size, 2)
+            cv2.rectangle(patch, tuple(int(v) for v in p), tuple(int(v) for v in q), color, -1)
+        elif kind == 2:
+            q = rng.integers(0, size, 2)
+            cv2.line(patch, tuple(int(v) for v in p), tuple(int(v) for v in q), color, int(rng.integers(1, 5)))
+        else:
+            text = "".join(chr(int(c)) for c in rng.integers(65, 90, 3))
+            cv2.putText(patch, text, tuple(int(v) for v in p), cv2.FONT_HERSHEY_SIMPLEX, 0.8, color, 2)
+    cv2.rectangle(patch, (0, 0), (size - 1, size - 1), (20, 20, 20), 3)
+    return patch
+
+
+LABELS = ["crate", "sign", "poster", "cabinet", "box", "panel", "door", "shelf"]
+
+
+def render_scene(seed: int, width: int = 640, height: int = 480, n_objects: int = 3) -> SampleFrame:
+    """A frame with ``n_objects`` distinct textured objects, fully determined by ``seed``."""
+    rng = np.random.default_rng(seed)
+    base = rng.integers(90, 170)
+    floor = np.full((height, width, 3), base, np.uint8)
+    floor = cv2.GaussianBlur(
+        (floor.astype(np.int16) + rng.normal(0, 6, floor.shape)).clip(0, 255).astype(np.uint8), (0, 0), 3
+    )
+    boxes, labels = [], []
+    cols = np.linspace(20, width - 20, n_objects + 1)
+    for i in range(n_objects):
+        size = int(rng.integers(130, 170))
+        x0 = int(rng.integers(int(cols[i]), max(int(cols[i]) + 1, int(cols[i + 1]) - size)))
+        y0 = int(rng.integers(30, height - size - 30))
+        floor[y0 : y0 + size, x0 : x0 + size] = _object_patch(rng, size)
+        boxes.append([float(x0), float(y0), float(x0 + size), float(y0 + size)])
+        labels.append(LABELS[int(rng.integers(0, len(LABELS)))])
+    yaw = float(rng.uniform(-np.pi, np.pi))
+    pose = {
+        "position": [float(v) for v in rng.uniform(-10, 10, 3) * [1, 1, 0.1]],
+        "orientation": [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))],
+    }
+    return SampleFrame(floor, boxes, labels, pose)
+
+
+def changed_view(
+    frame: SampleFrame, seed: int, *, strength: float = 1.0, brightness: float = 1.25
+) -> SampleFrame:
+    """The same scene seen again: a random homography, a brightness change and sensor noise."""
+    rng = np.random.default_rng(seed)
+    h, w = frame.image.shape[:2]
+    src = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+    jitter = rng.uniform(-1, 1, (4, 2)) * np.float32([w, h]) * 0.06 * strength
+    angle = np.deg2rad(rng.uniform(-8, 8) * strength)
+    scale = 1.0 + rng.uniform(-0.1, 0.1) * strength
+    c, s = np.cos(angle) * scale, np.sin(angle) * scale
+    centre = np.float32([w / 2, h / 2])
+    rot = (src - centre) @ np.float32([[c, s], [-s, c]]) + centre
+    dst = (rot + jitter).astype(np.float32)
+    H = cv2.getPerspectiveTransform(src, dst)
+    warped = cv2.warpPerspective(frame.image, H, (w, h), borderMode=cv2.BORDER_REFLECT)
+    warped = (warped.astype(np.float32) * brightness + rng.normal(0, 3, warped.shape)).clip(0, 255).astype(np.uint8)
+    boxes = []
+    for x0, y0, x1, y1 in frame.boxes:
+        pts = np.float32([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])[None]
+        q = cv2.perspectiveTransform(pts, H)[0]
+        boxes.append([float(max(0, q[:, 0].min())), float(max(0, q[:, 1].min())), float(min(w, q[:, 0].max())), float(min(h, q[:, 1].max()))])
+    return SampleFrame(warped, boxes, list(frame.labels), dict(frame.pose))
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    assert ok
+    return buf.tobytes()
+
+
+def encode_jpeg(image: np.ndarray, quality: int = 92) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    assert ok
+    return buf.tobytes()

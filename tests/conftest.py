@@ -1,0 +1,91 @@
+"""Shared fixtures: a real uvicorn server on a loopback port, driven through the SDK."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "datasets"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServerProcess:
+    """``aircode-db serve`` in a child process, so restarts and kills are real."""
+
+    def __init__(self, data_dir: Path, extra_env: dict | None = None, args: list[str] | None = None):
+        self.data_dir = data_dir
+        self.extra_env = extra_env or {}
+        self.args = args or []
+        self.port = free_port()
+        self.proc: subprocess.Popen | None = None
+        self.log = data_dir.parent / f"server-{self.port}.log"
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout: float = 90.0) -> ServerProcess:
+        env = dict(os.environ)
+        env.setdefault("AIRCODE_TORCH_THREADS", "1")
+        env["PYTHONPATH"] = os.pathsep.join(
+            [str(ROOT / "schemas"), str(ROOT / "server"), str(ROOT / "client"), env.get("PYTHONPATH", "")]
+        )
+        env.update(self.extra_env)
+        cmd = [sys.executable, "-m", "aircode_server.cli", "serve", "--host", "127.0.0.1",
+               "--port", str(self.port), "--data-dir", str(self.data_dir), *self.args]
+        self._logf = open(self.log, "ab")
+        self.proc = subprocess.Popen(cmd, env=env, stdout=self._logf, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log.read_text()[-3000:]}")
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        self.stop()
+        raise RuntimeError(f"server did not become healthy:\n{self.log.read_text()[-3000:]}")
+
+    def stop(self, kill: bool = False) -> None:
+        if self.proc and self.proc.poll() is None:
+            if kill:
+                self.proc.kill()
+            else:
+                self.proc.terminate()
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.proc = None
+        if getattr(self, "_logf", None):
+            self._logf.close()
+
+
+@pytest.fixture
+def server_factory(tmp_path):
+    started: list[ServerProcess] = []
+
+    def make(data_dir: Path | None = None, **kw) -> ServerProcess:
+        srv = ServerProcess(data_dir or (tmp_path / "data"), **kw)
+        started.append(srv)
+        return srv.start()
+
+    yield make
+    for srv in started:
+        srv.stop()

@@ -1,0 +1,246 @@
+"""End to end: a real uvicorn server on loopback, a real SQLite file and FAISS index, the real SDK."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+from aircode_client import AirCodeAPIError, Client
+from aircode_server.samples import changed_view, encode_jpeg, encode_png, render_scene
+
+pytestmark = pytest.mark.integration
+
+N_SCENES = 4
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return [render_scene(seed) for seed in range(N_SCENES)]
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory, scenes):
+    """One server with the sample scenes ingested, shared by the tests of this module."""
+    from conftest import ServerProcess
+
+    data_dir = tmp_path_factory.mktemp("live") / "data"
+    srv = ServerProcess(data_dir).start()
+    db = Client(srv.url, timeout=60)
+    created = []
+    for i, sc in enumerate(scenes):
+        regions = [{"bbox": b, "label": l, "track_id": j} for j, (b, l) in enumerate(zip(sc.boxes, sc.labels))]
+        created.append(
+            db.add_frame(encode_jpeg(sc.image), robot_id=f"robot-{i % 2}", map_id="lab", pose=sc.pose,
+                         timestamp=1000.0 + i, regions=regions)
+        )
+    yield srv, db, created
+    db.close()
+    srv.stop()
+
+
+def test_health_reports_trained_weights(live):
+    srv, db, created = live
+    h = db.health()
+    assert h.status == "ok"
+    assert h.keypoints == "sift"
+    assert h.weights.startswith("aircode-sift128-") and not h.weights.endswith("untrained")
+    assert h.objects == sum(len(c.objects) for c in created)
+
+
+def test_ingest_reports_objects_and_skips(live):
+    srv, db, created = live
+    for c in created:
+        assert len(c.objects) == 3
+        assert all(o.num_keypoints >= 5 for o in c.objects)
+    frame = db.get_frame(created[0].frame_id)
+    assert frame.map_id == "lab" and frame.robot_id == "robot-0"
+    assert frame.pose is not None and len(frame.objects) == 3
+    assert frame.width == 640 and frame.height == 480
+
+
+def test_tiny_and_outside_regions_are_skipped_with_reason(live, scenes):
+    srv, db, _ = live
+    sc = scenes[0]
+    res = db.add_frame(
+        sc.image, robot_id="robot-x", map_id="scratch",
+        regions=[{"bbox": sc.boxes[0]}, {"bbox": [0, 0, 3, 3]}, {"bbox": [5000, 5000, 6000, 6000]}],
+    )
+    assert [o.region_index for o in res.objects] == [0]
+    reasons = {s.region_index: s.reason for s in res.skipped}
+    assert set(reasons) == {1, 2}
+    assert "key-point" in reasons[1]
+    assert "outside" in reasons[2]
+    db.delete_frame(res.frame_id)
+
+
+def test_revisit_finds_the_stored_object_in_a_changed_view(live, scenes):
+    srv, db, created = live
+    for i, sc in enumerate(scenes):
+        view = changed_view(sc, seed=100 + i)
+        res = db.query_objects(encode_png(view.image), regions=[{"bbox": b} for b in view.boxes], k=3, min_score=-1.0,
+                               map_id="lab")
+        assert len(res.objects) == 3
+        for j, obj in enumerate(res.objects):
+            top = obj.matches[0]
+            assert top.object_id == created[i].objects[j].object_id, (i, j, [m.score for m in obj.matches])
+            assert top.frame_id == created[i].frame_id
+            assert top.pose is not None and top.map_id == "lab"
+
+
+def test_relocalize_returns_the_stored_frame_first(live, scenes):
+    srv, db, created = live
+    for i, sc in enumerate(scenes):
+        view = changed_view(sc, seed=200 + i)
+        res = db.relocalize(view.image, regions=[{"bbox": b} for b in view.boxes], top_n=3, map_id="lab", min_score=0.0)
+        assert res.candidates, "no candidates"
+        best = res.candidates[0]
+        assert best.frame_id == created[i].frame_id
+        assert best.pose is not None
+        np.testing.assert_allclose(best.pose.position, sc.pose["position"], atol=1e-9)
+        assert len(best.pairs) >= 2
+
+
+def test_filters_apply_inside_the_search(live, scenes):
+    srv, db, created = live
+    view = changed_view(scenes[1], seed=7)
+    res = db.query_objects(view.image, regions=[{"bbox": view.boxes[0]}], k=5, min_score=-1.0, robot_id="robot-0")
+    assert res.objects[0].matches, "robot filter returned nothing"
+    assert all(m.robot_id == "robot-0" for m in res.objects[0].matches)
+    assert len(res.objects[0].matches) == 5  # robot-0 has 6 objects: the filter must not shrink k
+    res = db.query_objects(view.image, regions=[{"bbox": view.boxes[0]}], k=5, min_score=-1.0,
+                           exclude_frame_ids=[created[1].frame_id])
+    assert all(m.frame_id != created[1].frame_id for m in res.objects[0].matches)
+    res = db.query_objects(view.image, k=5, min_score=-1.0, map_id="no-such-map")
+    assert all(not o.matches for o in res.objects)
+
+
+def test_whole_frame_region_when_none_given(live, scenes):
+    srv, db, _ = live
+    res = db.query_objects(scenes[2].image, k=1, min_score=-1.0)
+    assert len(res.objects) == 1
+    assert res.objects[0].bbox == [0.0, 0.0, 640.0, 480.0]
+
+
+BAD_REQUESTS = [
+    ("not an image", b"hello world", {"robot_id": "r"}, 422, "invalid_image"),
+    ("truncated jpeg", "TRUNCATED", {"robot_id": "r"}, 422, "invalid_image"),
+    ("malformed metadata", "PNG", "{not json", 422, "invalid_metadata"),
+    ("metadata not an object", "PNG", "[1, 2]", 422, "invalid_metadata"),
+    ("missing robot_id", "PNG", {"map_id": "m"}, 422, "invalid_metadata"),
+    ("NaN in pose", "PNG", '{"robot_id": "r", "pose": {"position": [0, NaN, 0], "orientation": [0, 0, 0, 1]}}', 422, "invalid_metadata"),
+    ("non-unit quaternion", "PNG", {"robot_id": "r", "pose": {"position": [0, 0, 0], "orientation": [0, 0, 0, 3]}}, 422, "invalid_metadata"),
+    ("inverted bbox", "PNG", {"robot_id": "r", "regions": [{"bbox": [50, 50, 10, 10]}]}, 422, "invalid_metadata"),
+    ("unknown field", "PNG", {"robot_id": "r", "colour": "red"}, 422, "invalid_metadata"),
+    ("bad map id", "PNG", {"robot_id": "r", "map_id": "../etc"}, 422, "invalid_metadata"),
+]
+
+
+@pytest.mark.parametrize("name,image,meta,status,code", BAD_REQUESTS, ids=[b[0] for b in BAD_REQUESTS])
+def test_bad_ingest_gets_4xx_and_writes_nothing(live, scenes, name, image, meta, status, code):
+    import json
+
+    import httpx
+
+    srv, db, _ = live
+    before = db.stats()
+    good = encode_jpeg(scenes[0].image)
+    if image == "PNG":
+        image = encode_png(scenes[0].image)
+    elif image == "TRUNCATED":
+        image = good[: len(good) // 2]
+    meta_bytes = meta.encode() if isinstance(meta, str) else json.dumps(meta).encode()
+    r = httpx.post(srv.url + "/v1/frames", files={"image": ("f", image, "image/jpeg"), "metadata": ("m", meta_bytes, "application/json")}, timeout=60)
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert body["error"]["code"] == code, body
+    assert body["error"]["message"]
+    after = db.stats()
+    assert (after.frames, after.objects, after.index_size) == (before.frames, before.objects, before.index_size)
+
+
+def test_sdk_raises_one_error_type_with_status_code_and_message(live):
+    srv, db, _ = live
+    with pytest.raises(AirCodeAPIError) as info:
+        db.get_frame(987654)
+    assert info.value.status == 404 and info.value.code == "not_found" and "987654" in info.value.message
+    with pytest.raises(AirCodeAPIError) as info:
+        db.delete_frame(987654)
+    assert info.value.status == 404
+    with pytest.raises(AirCodeAPIError) as info:
+        db.add_frame(b"GIF89a not really", robot_id="r")
+    assert info.value.status == 422 and info.value.code == "invalid_image"
+
+
+def test_missing_parts_and_wrong_content_type(live):
+    import httpx
+
+    srv, db, _ = live
+    before = db.stats()
+    r = httpx.post(srv.url + "/v1/frames", files={"metadata": ("m", b'{"robot_id": "r"}', "application/json")})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "missing_part" and "image" in r.json()["error"]["message"]
+    r = httpx.post(srv.url + "/v1/frames", json={"robot_id": "r"})
+    assert r.status_code == 415 and r.json()["error"]["code"] == "unsupported_media_type"
+    r = httpx.post(srv.url + "/v1/query/objects", files={"image": ("f", b"\x89PNG\r\n\x1a\nxx", "image/png")})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_image"
+    r = httpx.get(srv.url + "/v1/frames/abc")
+    assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_request"
+    after = db.stats()
+    assert (after.frames, after.objects) == (before.frames, before.objects)
+
+
+def test_query_limits(live, scenes):
+    srv, db, _ = live
+    with pytest.raises(AirCodeAPIError) as info:
+        db.query_objects(scenes[0].image, k=10_000)
+    assert info.value.status == 422 and "max_k" in info.value.message
+    with pytest.raises(AirCodeAPIError) as info:
+        db.relocalize(scenes[0].image, top_n=0)
+    assert info.value.status == 422
+
+
+def test_delete_then_restart_gives_same_answers(tmp_path, server_factory, scenes):
+    srv = server_factory(tmp_path / "data")
+    with Client(srv.url, timeout=60) as db:
+        ids = []
+        for sc in scenes[:3]:
+            ids.append(db.add_frame(sc.image, robot_id="r", map_id="m", pose=sc.pose,
+                                    regions=[{"bbox": b} for b in sc.boxes]))
+        db.delete_frame(ids[1].frame_id)
+        with pytest.raises(AirCodeAPIError):
+            db.get_frame(ids[1].frame_id)
+        view = changed_view(scenes[0], seed=5)
+        q = dict(regions=[{"bbox": b} for b in view.boxes], k=4, min_score=-1.0)
+        before = db.query_objects(view.image, **q)
+        reloc_before = db.relocalize(view.image, regions=q["regions"], min_score=0.0)
+        stats_before = db.stats()
+        assert stats_before.frames == 2 and stats_before.objects == 6 and stats_before.index_size == 6
+        deleted_ids = {o.object_id for o in ids[1].objects}
+        assert not any(m.object_id in deleted_ids for o in before.objects for m in o.matches)
+    srv.stop()
+    srv.start()
+    with Client(srv.url, timeout=60) as db:
+        assert db.stats().model_dump() == stats_before.model_dump()
+        after = db.query_objects(view.image, **q)
+        assert [[m.object_id for m in o.matches] for o in after.objects] == [[m.object_id for m in o.matches] for o in before.objects]
+        np.testing.assert_allclose(
+            [m.score for o in after.objects for m in o.matches], [m.score for o in before.objects for m in o.matches], atol=1e-5
+        )
+        assert [c.frame_id for c in db.relocalize(view.image, regions=q["regions"], min_score=0.0).candidates] == [
+            c.frame_id for c in reloc_before.candidates
+        ]
+
+
+def test_index_file_lost_is_rebuilt_from_sqlite(tmp_path, server_factory, scenes):
+    srv = server_factory(tmp_path / "data")
+    with Client(srv.url, timeout=60) as db:
+        fr = db.add_frame(scenes[0].image, robot_id="r", regions=[{"bbox": b} for b in scenes[0].boxes])
+    srv.stop()
+    for f in (tmp_path / "data").glob("index*"):
+        f.unlink()
+    srv.start()
+    with Client(srv.url, timeout=60) as db:
+        assert db.stats().index_size == 3
+        res = db.query_objects(scenes[0].image, regions=[{"bbox": scenes[0].boxes[0]}], k=1, min_score=-1.0)
+        assert res.objects[0].matches[0].object_id == fr.objects[0].object_id
