@@ -1,0 +1,85 @@
+"""Regions: box clipping, polygon masks, outside-image skips, whole-frame default, position normalisation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from aircode_schemas.models import Region
+
+from aircode_server.encoder.regions import (
+    OUTSIDE_IMAGE,
+    keypoints_in_region,
+    normalize_positions,
+    prepare_regions,
+)
+
+
+def test_none_is_one_whole_frame_region():
+    (spec,) = prepare_regions(None, 48, 64)
+    assert spec.index == 0 and spec.bbox == [0.0, 0.0, 64.0, 48.0] and spec.mask is None
+    assert spec.skip_reason is None
+    assert prepare_regions([], 48, 64) == []
+
+
+def test_bbox_is_clipped_to_image():
+    (spec,) = prepare_regions([{"bbox": [-10, 5, 80, 60], "label": "chair", "track_id": 3}], 48, 64)
+    assert spec.bbox == [0.0, 5.0, 64.0, 48.0]
+    assert spec.label == "chair" and spec.track_id == 3 and spec.skip_reason is None
+
+
+def test_wire_region_models_are_accepted():
+    specs = prepare_regions([Region(bbox=[1, 2, 10, 20]), Region(polygon=[[0, 0], [10, 0], [0, 10]], label="x")], 48, 64)
+    assert specs[0].bbox == [1.0, 2.0, 10.0, 20.0]
+    assert specs[1].mask is not None and specs[1].label == "x"
+
+
+def test_regions_outside_the_image_are_skipped_not_raised():
+    specs = prepare_regions(
+        [{"bbox": [70, 0, 90, 10]}, {"polygon": [[-30, -30], [-10, -30], [-10, -10]]}, {"bbox": [0, 0, 5, 5]}], 48, 64
+    )
+    assert [s.skip_reason for s in specs] == [OUTSIDE_IMAGE, OUTSIDE_IMAGE, None]
+    assert [s.index for s in specs] == [0, 1, 2]
+    assert keypoints_in_region(np.array([[1.0, 1.0]]), specs[0]).size == 0
+
+
+def test_polygon_mask_selects_keypoints_inside_triangle():
+    # Right triangle with the right angle at the origin: inside means x + y < 40.
+    (spec,) = prepare_regions([{"polygon": [[0, 0], [40, 0], [0, 40]]}], 48, 64)
+    assert spec.mask.shape == (48, 64) and spec.mask.dtype == bool
+    assert spec.bbox == [0.0, 0.0, 40.0, 40.0]
+    keypoints = np.array([[5, 5], [30, 2], [30, 30], [2, 35], [39, 39], [50, 10]], np.float32)
+    inside = keypoints_in_region(keypoints, spec)
+    assert inside.tolist() == [0, 1, 3]
+    # The box alone would also take (30, 30) and (39, 39): the mask is what excludes them.
+    (box,) = prepare_regions([{"bbox": spec.bbox}], 48, 64)
+    assert keypoints_in_region(keypoints, box).tolist() == [0, 1, 2, 3, 4]
+
+
+def test_explicit_mask_regions():
+    mask = np.zeros((48, 64), bool)
+    mask[10:20, 30:40] = True
+    (spec, empty) = prepare_regions([{"mask": mask}, {"mask": np.zeros((48, 64), bool)}], 48, 64)
+    assert spec.bbox == [29.5, 9.5, 39.5, 19.5]
+    assert keypoints_in_region(np.array([[35.0, 15.0], [25.0, 15.0]]), spec).tolist() == [0]
+    assert empty.skip_reason is not None
+    with pytest.raises(ValueError, match=r"mask has shape \(10, 10\), expected \(48, 64\)"):
+        prepare_regions([{"mask": np.zeros((10, 10), bool)}], 48, 64)
+
+
+def test_bad_regions_raise_with_reason():
+    with pytest.raises(ValueError, match="exactly one of 'bbox', 'polygon' or 'mask'"):
+        prepare_regions([{"label": "nothing"}], 48, 64)
+    with pytest.raises(ValueError, match="x1 > x0"):
+        prepare_regions([{"bbox": [10, 10, 5, 20]}], 48, 64)
+    with pytest.raises(ValueError, match=r"keypoints have shape \(3,\), expected \(N, 2\)"):
+        keypoints_in_region(np.zeros(3), prepare_regions(None, 48, 64)[0])
+
+
+def test_normalize_positions_maps_box_to_unit_square():
+    bbox = [10.0, 20.0, 30.0, 60.0]
+    keypoints = np.array([[10, 20], [30, 60], [20, 40], [25, 30]], np.float32)
+    out = normalize_positions(keypoints, bbox)
+    np.testing.assert_allclose(out, [[-1, -1], [1, 1], [0, 0], [0.5, -0.5]], atol=1e-6)
+    assert out.dtype == np.float32
+    # Points a little outside (mask rounding) are clipped, never beyond [-1, 1].
+    assert np.abs(normalize_positions(np.array([[0.0, 100.0]]), bbox)).max() == 1.0
