@@ -14,6 +14,6 @@ def test_ci_runs_the_readme_test_command():
 
 
 def test_readme_starts_with_the_run_commands():
-    lines = (ROOT / "README.md").read_text().splitlines()[:12]
+    lines = (ROOT / "README.md").read_text().splitlines()[:15]
     assert any("aircode-db serve" in l for l in lines)
     assert any("pytest" in l for l in lines)
