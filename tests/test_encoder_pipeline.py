@@ -1,0 +1,157 @@
+"""EncoderPipeline on real frames: regions, skips with reasons, batched encoding, weights handling."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from aircode_server.encoder.aircode import AirCode
+from aircode_server.encoder.errors import WeightsError
+from aircode_server.encoder.pipeline import EncoderPipeline
+from aircode_server.encoder.regions import keypoints_in_region, normalize_positions, prepare_regions
+from aircode_server.encoder.weights import default_weights_path, save_weights
+
+COCO = Path("/work/shared/datasets/coco128/images/train2017")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def rgb() -> np.ndarray:
+    path = COCO / "000000000009.jpg"
+    if not path.is_file():
+        pytest.skip(f"dataset image {path} not available")
+    return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+
+
+@pytest.fixture(scope="module")
+def weights_file(tmp_path_factory) -> Path:
+    """A model with real BatchNorm statistics saved as 'trained' so the pipeline path is the shipped one."""
+    torch.manual_seed(0)
+    model = AirCode().train()
+    with torch.no_grad():
+        model({"descriptors": torch.rand(2, 50, 128), "positions": torch.rand(2, 50, 2) * 2 - 1})
+    path = tmp_path_factory.mktemp("w") / "aircode_sift.pt"
+    save_weights(path, model.eval(), keypoints="sift", model_card={"note": "test"}, trained=True)
+    return path
+
+
+def test_encode_real_frame_with_regions_and_skips(rgb, weights_file):
+    pipeline = EncoderPipeline(weights_path=weights_file, max_keypoints_per_object=200)
+    assert pipeline.trained and pipeline.weights_id.startswith("aircode-sift128-")
+    assert pipeline.keypoints_name == "sift" and pipeline.descriptor_dim == 2048
+    regions = [
+        {"bbox": [0, 0, 320, 240], "label": "left", "track_id": 7},
+        {"polygon": [[300, 150], [630, 150], [630, 470], [300, 470]], "label": "right"},
+        {"bbox": [100.0, 100.0, 101.5, 101.5]},  # too small for 5 key-points
+        {"bbox": [700, 500, 800, 600]},  # outside the 640x480 image
+    ]
+    frame = pipeline.encode(rgb, regions)
+    assert (frame.width, frame.height) == (640, 480)
+    assert [o.region_index for o in frame.objects] == [0, 1]
+    assert [s.region_index for s in frame.skipped] == [2, 3]
+    assert frame.skipped[0].reason.startswith("only ") and "(minimum 5)" in frame.skipped[0].reason
+    assert frame.skipped[1].reason == "region lies outside the image"
+    left, right = frame.objects
+    assert left.label == "left" and left.track_id == 7 and right.label == "right"
+    assert left.bbox == [0.0, 0.0, 320.0, 240.0]
+    assert 5 <= left.num_keypoints <= 200 and right.num_keypoints == 200  # capped
+    for obj in frame.objects:
+        assert obj.descriptor.shape == (2048,) and obj.descriptor.dtype == np.float32
+        assert abs(np.linalg.norm(obj.descriptor) - 1) < 1e-5
+
+    # Batched encode() equals encoding each object on its own through encode_sets, from the
+    # same strongest key-points (the pipeline caps by score).
+    features = pipeline.extractor(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+    for obj, spec in zip(frame.objects, prepare_regions(regions, 480, 640)[:2]):
+        inside = keypoints_in_region(features["keypoints"], spec)
+        inside = np.sort(inside[np.argsort(-features["scores"][inside], kind="stable")[:200]])
+        assert inside.size == obj.num_keypoints
+        single = pipeline.encode_sets(
+            [(normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside])]
+        )
+        assert np.abs(single[0] - obj.descriptor).max() < 1e-4
+
+    # Gray input gives the same result as RGB (conversion happens once, the same way).
+    gray_frame = pipeline.encode(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), regions[:1])
+    assert np.abs(gray_frame.objects[0].descriptor - left.descriptor).max() < 1e-5
+
+
+def test_whole_frame_default_with_default_caps(rgb, weights_file):
+    pipeline = EncoderPipeline(weights_path=weights_file)
+    frame = pipeline.encode(rgb)
+    assert 100 < frame.num_keypoints <= 2048
+    (obj,) = frame.objects
+    assert obj.region_index == 0 and obj.bbox == [0.0, 0.0, 640.0, 480.0]
+    assert obj.num_keypoints == 512
+    assert frame.skipped == []
+
+
+def test_blank_frame_is_skipped_with_reason(weights_file):
+    frame = EncoderPipeline(weights_path=weights_file).encode(np.full((64, 64, 3), 90, np.uint8))
+    assert frame.objects == []
+    assert frame.skipped[0].reason == "only 0 key-points inside the region (minimum 5)"
+
+
+@pytest.mark.parametrize(
+    "image, error, message",
+    [
+        (np.zeros((20, 20, 2), np.uint8), ValueError, r"shape \(20, 20, 2\)"),
+        (np.zeros((20, 20, 3), np.float32), ValueError, "dtype float32, expected uint8"),
+        ([[0, 1], [2, 3]], TypeError, "numpy array"),
+    ],
+)
+def test_bad_images(weights_file, image, error, message):
+    with pytest.raises(error, match=message):
+        EncoderPipeline(weights_path=weights_file).encode(image)
+
+
+def test_encode_sets_checks_shapes(weights_file):
+    pipeline = EncoderPipeline(weights_path=weights_file)
+    with pytest.raises(ValueError, match=r"set 0: descriptors have shape \(6, 64\), expected \(6, 128\)"):
+        pipeline.encode_sets([(np.zeros((6, 2)), np.zeros((6, 64)))])
+    with pytest.raises(ValueError, match="no key-points"):
+        pipeline.encode_sets([(np.zeros((0, 2)), np.zeros((0, 128)))])
+    assert pipeline.encode_sets([]).shape == (0, 2048)
+
+
+def test_missing_weights_are_never_silently_untrained(tmp_path):
+    if default_weights_path("sift").is_file():
+        pipeline = EncoderPipeline()  # the shipped file
+        assert pipeline.weights_path == default_weights_path("sift")
+        assert pipeline.trained == (not pipeline.weights_id.endswith("-untrained"))
+    else:
+        with pytest.raises(WeightsError, match="no trained weights are shipped for key-points 'sift'"):
+            EncoderPipeline()
+    with pytest.raises(WeightsError, match="does not exist"):
+        EncoderPipeline(weights_path=tmp_path / "nope.pt", allow_untrained=True)
+
+
+def test_untrained_is_labelled_and_reproducible(monkeypatch, tmp_path):
+    # Point the default path somewhere empty so the test does not depend on shipped weights.
+    monkeypatch.setattr(
+        "aircode_server.encoder.pipeline.default_weights_path", lambda keypoints="sift": tmp_path / "none.pt"
+    )
+    a = EncoderPipeline(allow_untrained=True)
+    b = EncoderPipeline(allow_untrained=True)
+    assert a.trained is False and a.weights_id.endswith("-untrained")
+    assert a.weights_id == b.weights_id
+    with pytest.raises(WeightsError):
+        EncoderPipeline()
+
+
+def test_mismatched_weights_refused_by_pipeline(tmp_path):
+    path = tmp_path / "sp.pt"
+    save_weights(path, AirCode(descriptor_dim=256, head_dim=16, output_dim=32), keypoints="superpoint", trained=True)
+    with pytest.raises(WeightsError, match="made for key-points 'superpoint'"):
+        EncoderPipeline(weights_path=path)
