@@ -111,7 +111,7 @@ class AirCodeService:
         return self.pipeline.encode(image, regions)
 
     def _filters(self, req):
-        from aircode_server.store.store import SearchFilters
+        from aircode_server.store.records import SearchFilters
 
         return SearchFilters(
             map_id=req.map_id,
@@ -125,8 +125,7 @@ class AirCodeService:
     def _pose(row) -> Pose | None:
         if row.pose is None:
             return None
-        position, orientation = row.pose
-        return Pose(position=list(position), orientation=list(orientation))
+        return Pose(position=list(row.pose.position), orientation=list(row.pose.orientation))
 
     def _match(self, obj, score: float) -> Match:
         return Match(
@@ -148,11 +147,11 @@ class AirCodeService:
 
     # ---- ingest -----------------------------------------------------------------------------
     def _frame_record(self, meta, width: int, height: int):
-        from aircode_server.store.store import FrameRecord
+        from aircode_server.store.records import FrameRecord, PoseRecord
 
         pose = None
         if meta.pose is not None:
-            pose = (tuple(meta.pose.position), tuple(meta.pose.orientation))
+            pose = PoseRecord(tuple(meta.pose.position), tuple(meta.pose.orientation))
         return FrameRecord(
             robot_id=meta.robot_id,
             map_id=meta.map_id,
@@ -163,7 +162,7 @@ class AirCodeService:
         )
 
     def add_frame(self, image: np.ndarray, meta: FrameCreate) -> FrameCreated:
-        from aircode_server.store.store import ObjectRecord
+        from aircode_server.store.records import ObjectRecord
 
         encoded = self._encode(image, meta.regions)
         frame = self._frame_record(meta, encoded.width, encoded.height)
@@ -197,7 +196,7 @@ class AirCodeService:
         )
 
     def add_descriptors(self, descriptors: np.ndarray, meta: DescriptorBatchMeta) -> DescriptorsAdded:
-        from aircode_server.store.store import ObjectRecord
+        from aircode_server.store.records import ObjectRecord
 
         if meta.encoder_version is not None and meta.encoder_version != self.weights_id:
             raise Conflict(
