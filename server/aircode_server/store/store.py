@@ -1,0 +1,605 @@
+"""The object store: SQLite rows (source of truth) + an in-memory vector index (derived).
+
+Durability: SQLite in WAL mode with ``synchronous=FULL``, so a frame acknowledged by
+``add_frame`` survives a crash or power loss. The index file (``data_dir/index.faiss``)
+is only a cache that makes start-up fast; at open it is checked against SQLite and
+repaired or rebuilt from the descriptor BLOBs when missing, unreadable, from another
+database, or out of step.
+
+Concurrency (the HTTP layer calls from a threadpool):
+* one writer at a time (``_write_lock``), held across the SQLite transaction *and* the
+  index mutation that follows, so the index changes in the same order as SQLite;
+* readers use one SQLite connection per thread; WAL lets them read while a write runs;
+* the index is guarded by a readers-writer lock, so searches run in parallel and a
+  frame's objects appear in (or vanish from) the index all at once;
+* a search result whose object id is not in SQLite (any more) is dropped, which covers
+  the short window between a delete's commit and its index removal.
+
+Ingest order: validate everything -> one SQLite transaction for the frame(s) and all
+objects -> commit -> add all vectors to the index in one call. If the index add fails,
+the committed rows are deleted again so the caller's error means "nothing stored".
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sqlite3
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .index import INDEX_KINDS, BaseIndex, atomic_write_bytes, load_index, make_index
+from .locks import RWLock
+from .records import (
+    FrameRecord,
+    FrameRow,
+    Hit,
+    ObjectRecord,
+    ObjectRow,
+    PoseRecord,
+    SearchFilters,
+    StoreError,
+    StoreSchemaError,
+    StoreValidationError,
+    validate_frame,
+    validate_object,
+)
+from .schema import SCHEMA_VERSION, migrate, read_meta
+
+logger = logging.getLogger(__name__)
+
+DB_FILENAME = "aircode.sqlite3"
+
+default_conf = {
+    "dim": 2048,  # descriptor length; fixed for the life of a database (checked at open)
+    "index_kind": "flat",  # a key of index.INDEX_KINDS ("flat" = exact faiss, "numpy")
+    "save_every": 1000,  # save the index file after this many write calls (0 = only on close/save_index)
+    "unit_norm_tol": 1e-3,  # reject descriptors with |norm - 1| above this; None = no check
+    "busy_timeout_s": 30.0,  # how long SQLite waits for a lock held by another connection
+    "verify_sample": 16,  # at open, compare this many vectors of a loaded index with SQLite
+    "rebuild_batch": 8192,  # descriptor BLOBs read per step when (re)building the index
+}
+
+_OBJECT_COLUMNS = (
+    "o.object_id, o.frame_id, o.region_index, o.x0, o.y0, o.x1, o.y1, o.label, o.track_id, "
+    "o.num_keypoints, o.encoder_version, "
+    "f.robot_id, f.map_id, f.timestamp, f.px, f.py, f.pz, f.qx, f.qy, f.qz, f.qw"
+)
+
+
+def _pose_from(cols: Sequence) -> PoseRecord | None:
+    if any(c is None for c in cols):
+        return None
+    return PoseRecord(position=tuple(cols[:3]), orientation=tuple(cols[3:]))
+
+
+def _object_row(r: Sequence) -> ObjectRow:
+    return ObjectRow(
+        object_id=r[0],
+        frame_id=r[1],
+        region_index=r[2],
+        bbox=(r[3], r[4], r[5], r[6]),
+        label=r[7],
+        track_id=r[8],
+        num_keypoints=r[9],
+        encoder_version=r[10],
+        robot_id=r[11],
+        map_id=r[12],
+        timestamp=r[13],
+        pose=_pose_from(r[14:21]),
+    )
+
+
+def _json_ids(ids: Iterable[int]) -> str:
+    # Id lists go to SQLite as one JSON parameter (json_each) instead of one "?" per id,
+    # so there is no limit on their length and the statement text is constant.
+    return json.dumps([int(i) for i in ids])
+
+
+class Store:
+    """SQLite + vector index. See the module docstring for the guarantees.
+
+    ``Store(data_dir, dim=2048, index_kind="flat", ...)``; keys as in ``default_conf``.
+    Use as a context manager or call ``close()`` (which saves the index).
+    """
+
+    default_conf = default_conf
+
+    def __init__(self, data_dir: str | Path, **conf):
+        unknown = set(conf) - set(default_conf)
+        if unknown:
+            raise TypeError(f"unknown Store options {sorted(unknown)}; known: {sorted(default_conf)}")
+        self.conf = {**default_conf, **conf}
+        self.dim = int(self.conf["dim"])
+        self.index_kind = str(self.conf["index_kind"])
+        if self.index_kind not in INDEX_KINDS:
+            raise ValueError(f"unknown index kind {self.index_kind!r}; known: {sorted(INDEX_KINDS)}")
+        self.data_dir = Path(data_dir)
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.db_path = self.data_dir / DB_FILENAME
+        self.index_path = self.data_dir / ("index" + INDEX_KINDS[self.index_kind].file_suffix)
+        self.index_meta_path = self.index_path.with_name(self.index_path.name + ".json")
+
+        self._write_lock = threading.Lock()
+        self._index_lock = RWLock()
+        self._conns_lock = threading.Lock()
+        self._local = threading.local()
+        self._reader_conns: dict[int, tuple[threading.Thread, sqlite3.Connection]] = {}
+        self._closed = False
+        self._writes_since_save = 0
+
+        self._writer = self._connect()
+        try:
+            self._writer.execute("PRAGMA journal_mode=WAL")
+            migrate(self._writer, self.dim)
+            meta = read_meta(self._writer)
+            stored_dim = int(meta["descriptor_dim"])
+            if stored_dim != self.dim:
+                raise StoreSchemaError(
+                    f"database {self.db_path} holds {stored_dim}-d descriptors, store opened with dim={self.dim}"
+                )
+            self.store_uuid = meta["store_uuid"]
+            self.index: BaseIndex
+            #: What happened to the index file at open: {"action": "created" | "loaded" |
+            #: "repaired" | "rebuilt", "reason": str | None, "added": n, "removed": n}.
+            self.index_status: dict = {}
+            self._open_index()
+        except BaseException:
+            self._writer.close()
+            raise
+
+    # ------------------------------------------------------------------ connections
+    def _connect(self) -> sqlite3.Connection:
+        conn = sqlite3.connect(
+            self.db_path,
+            timeout=float(self.conf["busy_timeout_s"]),
+            isolation_level=None,  # autocommit; transactions are explicit BEGIN/COMMIT
+            check_same_thread=False,  # close() runs on another thread than the readers
+        )
+        conn.execute("PRAGMA synchronous=FULL")
+        conn.execute("PRAGMA foreign_keys=ON")
+        return conn
+
+    def _reader(self) -> sqlite3.Connection:
+        self._check_open()
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = self._connect()
+            with self._conns_lock:
+                # Drop connections of threads that ended, so short-lived threads don't leak.
+                for ident, (thread, old) in list(self._reader_conns.items()):
+                    if not thread.is_alive():
+                        old.close()
+                        del self._reader_conns[ident]
+                self._reader_conns[threading.get_ident()] = (threading.current_thread(), conn)
+            self._local.conn = conn
+        return conn
+
+    @contextmanager
+    def _read_txn(self):
+        """A consistent snapshot across several SELECTs on this thread's connection."""
+        conn = self._reader()
+        conn.execute("BEGIN")
+        try:
+            yield conn
+        finally:
+            conn.execute("COMMIT")
+
+    @contextmanager
+    def _write_txn(self):
+        conn = self._writer
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield conn
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        conn.execute("COMMIT")
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise StoreError("store is closed")
+
+    # ------------------------------------------------------------------ index open / repair
+    def _all_object_ids(self, conn: sqlite3.Connection) -> np.ndarray:
+        cur = conn.execute("SELECT object_id FROM objects ORDER BY object_id")
+        return np.fromiter((r[0] for r in cur), dtype=np.int64)
+
+    def _decode(self, object_id: int, blob: bytes) -> np.ndarray:
+        vec = np.frombuffer(blob, dtype="<f4")
+        if vec.shape != (self.dim,):
+            raise StoreError(
+                f"object {object_id}: stored descriptor has {vec.shape[0]} values, expected {self.dim}"
+            )
+        return vec
+
+    def _load_descriptors(self, conn: sqlite3.Connection, ids: np.ndarray) -> np.ndarray:
+        out = np.empty((ids.size, self.dim), dtype=np.float32)
+        pos = {int(i): p for p, i in enumerate(ids)}
+        step = int(self.conf["rebuild_batch"])
+        for start in range(0, ids.size, step):
+            chunk = ids[start : start + step]
+            cur = conn.execute(
+                "SELECT object_id, descriptor FROM objects WHERE object_id IN (SELECT value FROM json_each(?))",
+                (_json_ids(chunk),),
+            )
+            for oid, blob in cur:
+                out[pos[oid]] = self._decode(oid, blob)
+        return out
+
+    def _add_from_sqlite(self, index: BaseIndex, conn: sqlite3.Connection, ids: np.ndarray) -> None:
+        step = int(self.conf["rebuild_batch"])
+        for start in range(0, ids.size, step):
+            chunk = ids[start : start + step]
+            index.add(chunk, self._load_descriptors(conn, chunk))
+
+    def _read_index_file(self) -> tuple[BaseIndex | None, str | None]:
+        if not self.index_path.exists():
+            return None, "index file missing"
+        try:
+            side = json.loads(self.index_meta_path.read_text())
+        except (OSError, ValueError) as exc:
+            return None, f"index metadata unreadable ({exc})"
+        if side.get("store_uuid") != self.store_uuid:
+            return None, "index file belongs to another database"
+        if side.get("kind") != self.index_kind or side.get("dim") != self.dim:
+            return None, f"index file is {side.get('kind')}/{side.get('dim')}, want {self.index_kind}/{self.dim}"
+        try:
+            return load_index(self.index_kind, self.index_path, self.dim), None
+        except Exception as exc:  # faiss raises RuntimeError on a truncated file
+            return None, f"index file unreadable ({type(exc).__name__}: {exc})"
+
+    def _open_index(self) -> None:
+        conn = self._writer
+        sqlite_ids = self._all_object_ids(conn)
+        index, reason = self._read_index_file()
+        status = {"action": "loaded", "reason": None, "added": 0, "removed": 0}
+        if index is not None:
+            index_ids = np.sort(index.ids())
+            extra = np.setdiff1d(index_ids, sqlite_ids, assume_unique=True)
+            missing = np.setdiff1d(sqlite_ids, index_ids, assume_unique=True)
+            common = np.intersect1d(index_ids, sqlite_ids, assume_unique=True)
+            n_check = min(int(self.conf["verify_sample"]), common.size)
+            if n_check:
+                sample = np.random.default_rng().choice(common, size=n_check, replace=False)
+                if not np.allclose(index.reconstruct(sample), self._load_descriptors(conn, sample), atol=1e-6):
+                    index, reason = None, "index vectors differ from SQLite descriptors"
+            if index is not None and (extra.size or missing.size):
+                index.remove(extra)
+                self._add_from_sqlite(index, conn, missing)
+                status = {
+                    "action": "repaired",
+                    "reason": f"index out of step: {missing.size} missing, {extra.size} extra",
+                    "added": int(missing.size),
+                    "removed": int(extra.size),
+                }
+                logger.warning(
+                    "index %s repaired: added %d missing ids, removed %d extra ids",
+                    self.index_path, missing.size, extra.size,
+                )
+        if index is None:
+            index = make_index(self.index_kind, self.dim)
+            self._add_from_sqlite(index, conn, sqlite_ids)
+            if sqlite_ids.size == 0 and not self.index_path.exists():
+                status = {"action": "created", "reason": None, "added": 0, "removed": 0}
+                logger.info("new empty index %s", self.index_path)
+            else:
+                status = {"action": "rebuilt", "reason": reason, "added": int(sqlite_ids.size), "removed": 0}
+                logger.warning(
+                    "index %s rebuilt from SQLite (%s): %d vectors", self.index_path, reason, sqlite_ids.size
+                )
+        else:
+            logger.info("index %s loaded: %d vectors", self.index_path, len(index))
+        self.index = index
+        self.index_status = status
+        if status["action"] != "loaded":
+            self._save_index_locked()
+
+    # ------------------------------------------------------------------ writes
+    def add_frame(self, frame: FrameRecord, objects: Sequence[ObjectRecord]) -> tuple[int, list[int]]:
+        """Insert one frame and its objects atomically; returns (frame_id, object_ids)."""
+        return self.add_frames([(frame, objects)])[0]
+
+    def add_frames(
+        self, items: Sequence[tuple[FrameRecord, Sequence[ObjectRecord]]]
+    ) -> list[tuple[int, list[int]]]:
+        """Insert many frames in ONE transaction (all or nothing), then index them at once.
+
+        Returns ``[(frame_id, [object_id, ...]), ...]`` in input order.
+        """
+        tol = self.conf["unit_norm_tol"]
+        prepared = []
+        for n, item in enumerate(items):
+            try:
+                frame, objects = item
+            except (TypeError, ValueError):
+                raise StoreValidationError(f"item {n} must be a (FrameRecord, [ObjectRecord]) pair") from None
+            validate_frame(frame)
+            descs = [validate_object(o, self.dim, tol) for o in objects]
+            prepared.append((frame, list(objects), descs))
+        if not prepared:
+            return []
+
+        with self._write_lock:
+            self._check_open()
+            now = time.time()
+            results: list[tuple[int, list[int]]] = []
+            with self._write_txn() as conn:
+                for frame, objects, descs in prepared:
+                    results.append(self._insert_frame(conn, frame, objects, descs, now))
+            all_ids = np.asarray([i for _, ids in results for i in ids], dtype=np.int64)
+            if all_ids.size:
+                vectors = np.stack([d for _, _, descs in prepared for d in descs])
+                try:
+                    with self._index_lock.write():
+                        self.index.add(all_ids, vectors)
+                except BaseException:
+                    logger.exception("index add failed; removing the frames just committed")
+                    with self._write_txn() as conn:
+                        conn.execute(
+                            "DELETE FROM frames WHERE frame_id IN (SELECT value FROM json_each(?))",
+                            (_json_ids(f for f, _ in results),),
+                        )
+                    raise
+            self._after_write()
+        return results
+
+    def _insert_frame(self, conn, frame: FrameRecord, objects, descs, now: float):
+        conn.execute("INSERT OR IGNORE INTO maps(map_id, created_at) VALUES (?, ?)", (frame.map_id, now))
+        pose = frame.pose.as_columns() if frame.pose is not None else (None,) * 7
+        ts = float(frame.timestamp) if frame.timestamp is not None else now
+        cur = conn.execute(
+            "INSERT INTO frames(robot_id, map_id, timestamp, px, py, pz, qx, qy, qz, qw, width, height, created_at)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (frame.robot_id, frame.map_id, ts, *pose, int(frame.width), int(frame.height), now),
+        )
+        frame_id = int(cur.lastrowid)
+        object_ids = [self._insert_object(conn, frame_id, o, d) for o, d in zip(objects, descs)]
+        return frame_id, object_ids
+
+    def _insert_object(self, conn, frame_id: int, obj: ObjectRecord, desc: np.ndarray) -> int:
+        x0, y0, x1, y1 = (float(v) for v in obj.bbox)
+        cur = conn.execute(
+            "INSERT INTO objects(frame_id, region_index, x0, y0, x1, y1, label, track_id, num_keypoints,"
+            " descriptor, encoder_version) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                frame_id,
+                int(obj.region_index),
+                x0, y0, x1, y1,
+                obj.label,
+                None if obj.track_id is None else int(obj.track_id),
+                int(obj.num_keypoints),
+                desc.astype("<f4", copy=False).tobytes(),
+                obj.encoder_version,
+            ),
+        )
+        return int(cur.lastrowid)
+
+    def delete_frame(self, frame_id: int) -> bool:
+        """Delete a frame and its objects; False when no such frame."""
+        return self.delete_frames([frame_id]) == 1
+
+    def delete_frames(self, frame_ids: Iterable[int]) -> int:
+        """Delete frames (and their objects) in one transaction; returns frames deleted."""
+        payload = _json_ids(frame_ids)
+        with self._write_lock:
+            self._check_open()
+            with self._write_txn() as conn:
+                object_ids = np.fromiter(
+                    (r[0] for r in conn.execute(
+                        "SELECT object_id FROM objects WHERE frame_id IN (SELECT value FROM json_each(?))",
+                        (payload,),
+                    )),
+                    dtype=np.int64,
+                )
+                n = conn.execute(
+                    "DELETE FROM frames WHERE frame_id IN (SELECT value FROM json_each(?))", (payload,)
+                ).rowcount
+            if object_ids.size:
+                with self._index_lock.write():
+                    self.index.remove(object_ids)
+            if n:
+                self._after_write()
+        return int(n)
+
+    def _after_write(self) -> None:
+        self._writes_since_save += 1
+        every = int(self.conf["save_every"])
+        if every > 0 and self._writes_since_save >= every:
+            try:
+                self._save_index_locked()
+            except OSError:
+                # The index file is a cache; failing to refresh it must not fail the write.
+                logger.exception("periodic index save failed")
+
+    # ------------------------------------------------------------------ index persistence
+    def _save_index_locked(self) -> None:
+        """Save the index; caller holds ``_write_lock`` (so index and SQLite agree)."""
+        with self._index_lock.read():
+            self.index.save(self.index_path)
+            count = len(self.index)
+        side = {
+            "store_uuid": self.store_uuid,
+            "kind": self.index_kind,
+            "dim": self.dim,
+            "count": count,
+            "schema_version": SCHEMA_VERSION,
+            "saved_at": time.time(),
+        }
+        atomic_write_bytes(self.index_meta_path, json.dumps(side).encode())
+        self._writes_since_save = 0
+
+    def save_index(self) -> None:
+        with self._write_lock:
+            self._check_open()
+            self._save_index_locked()
+
+    def close(self) -> None:
+        """Save the index and close all connections. Idempotent."""
+        with self._write_lock:
+            if self._closed:
+                return
+            try:
+                self._save_index_locked()
+            finally:
+                self._closed = True
+                with self._conns_lock:
+                    for _, conn in self._reader_conns.values():
+                        conn.close()
+                    self._reader_conns.clear()
+                self._writer.close()
+
+    def __enter__(self) -> "Store":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ reads
+    def get_frame(self, frame_id: int) -> FrameRow | None:
+        with self._read_txn() as conn:
+            r = conn.execute(
+                "SELECT frame_id, robot_id, map_id, timestamp, px, py, pz, qx, qy, qz, qw, width, height, created_at"
+                " FROM frames WHERE frame_id = ?",
+                (int(frame_id),),
+            ).fetchone()
+            if r is None:
+                return None
+            objs = conn.execute(
+                f"SELECT {_OBJECT_COLUMNS} FROM objects o JOIN frames f ON f.frame_id = o.frame_id"
+                " WHERE o.frame_id = ? ORDER BY o.region_index, o.object_id",
+                (int(frame_id),),
+            ).fetchall()
+        return FrameRow(
+            frame_id=r[0],
+            robot_id=r[1],
+            map_id=r[2],
+            timestamp=r[3],
+            pose=_pose_from(r[4:11]),
+            width=r[11],
+            height=r[12],
+            created_at=r[13],
+            objects=[_object_row(o) for o in objs],
+        )
+
+    def objects_by_id(self, ids: Iterable[int]) -> dict[int, ObjectRow]:
+        """Rows (with their frame's fields) for the ids that exist; unknown ids are absent."""
+        ids = [int(i) for i in ids]
+        if not ids:
+            return {}
+        conn = self._reader()
+        rows = conn.execute(
+            f"SELECT {_OBJECT_COLUMNS} FROM objects o JOIN frames f ON f.frame_id = o.frame_id"
+            " WHERE o.object_id IN (SELECT value FROM json_each(?))",
+            (_json_ids(ids),),
+        ).fetchall()
+        return {r[0]: _object_row(r) for r in rows}
+
+    def descriptors_by_id(self, ids: Iterable[int]) -> dict[int, np.ndarray]:
+        """Stored descriptors (dim,) float32 for the ids that exist."""
+        ids = [int(i) for i in ids]
+        if not ids:
+            return {}
+        conn = self._reader()
+        rows = conn.execute(
+            "SELECT object_id, descriptor FROM objects WHERE object_id IN (SELECT value FROM json_each(?))",
+            (_json_ids(ids),),
+        ).fetchall()
+        return {oid: self._decode(oid, blob).copy() for oid, blob in rows}
+
+    def _filter_ids(self, filters: SearchFilters | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(allowed_ids, excluded_ids) for the index search; None = no restriction."""
+        if filters is None or filters.is_empty():
+            return None, None
+        conn = self._reader()
+        where, params = [], []
+        if filters.map_id is not None:
+            where.append("f.map_id = ?")
+            params.append(filters.map_id)
+        if filters.robot_id is not None:
+            where.append("f.robot_id = ?")
+            params.append(filters.robot_id)
+        if filters.time_min is not None:
+            where.append("f.timestamp >= ?")
+            params.append(float(filters.time_min))
+        if filters.time_max is not None:
+            where.append("f.timestamp <= ?")
+            params.append(float(filters.time_max))
+        excluded_frames = _json_ids(filters.exclude_frame_ids or [])
+        if not where:
+            # Only exclusions: the few excluded objects are cheaper to list than all others.
+            cur = conn.execute(
+                "SELECT object_id FROM objects WHERE frame_id IN (SELECT value FROM json_each(?))",
+                (excluded_frames,),
+            )
+            return None, np.fromiter((r[0] for r in cur), dtype=np.int64)
+        if filters.exclude_frame_ids:
+            where.append("f.frame_id NOT IN (SELECT value FROM json_each(?))")
+            params.append(excluded_frames)
+        cur = conn.execute(
+            "SELECT o.object_id FROM objects o JOIN frames f ON f.frame_id = o.frame_id WHERE "
+            + " AND ".join(where),
+            params,
+        )
+        return np.fromiter((r[0] for r in cur), dtype=np.int64), None
+
+    def search(self, queries, k: int, filters: SearchFilters | None = None) -> list[list[Hit]]:
+        """Top-``k`` stored objects per query row, best first, filters applied in the index.
+
+        ``queries``: (m, dim) float32. Returns m lists of ``Hit(object_id, score)``; a list
+        is shorter than k only when fewer than k stored objects pass the filters.
+        """
+        q = np.asarray(queries)
+        if q.ndim != 2 or q.shape[1] != self.dim:
+            raise StoreValidationError(f"queries must have shape (m, {self.dim}), got {q.shape}")
+        if int(k) < 1:
+            raise StoreValidationError(f"k must be >= 1, got {k}")
+        self._check_open()
+        allowed, excluded = self._filter_ids(filters)
+        with self._index_lock.read():
+            scores, ids = self.index.search(q, int(k), allowed_ids=allowed, excluded_ids=excluded)
+        found = np.unique(ids[ids >= 0])
+        if found.size:
+            cur = self._reader().execute(
+                "SELECT object_id FROM objects WHERE object_id IN (SELECT value FROM json_each(?))",
+                (_json_ids(found),),
+            )
+            alive = {r[0] for r in cur}
+        else:
+            alive = set()
+        return [
+            [Hit(int(i), float(s)) for s, i in zip(srow, irow) if i >= 0 and int(i) in alive]
+            for srow, irow in zip(scores, ids)
+        ]
+
+    def stats(self) -> dict:
+        with self._read_txn() as conn:
+            n_maps = conn.execute("SELECT COUNT(*) FROM maps").fetchone()[0]
+            n_frames = conn.execute("SELECT COUNT(*) FROM frames").fetchone()[0]
+            n_objects = conn.execute("SELECT COUNT(*) FROM objects").fetchone()[0]
+            per_map = {m: {"frames": 0, "objects": 0} for (m,) in conn.execute("SELECT map_id FROM maps")}
+            for m, nf in conn.execute("SELECT map_id, COUNT(*) FROM frames GROUP BY map_id"):
+                per_map.setdefault(m, {"frames": 0, "objects": 0})["frames"] = nf
+            for m, no in conn.execute(
+                "SELECT f.map_id, COUNT(*) FROM objects o JOIN frames f ON f.frame_id = o.frame_id GROUP BY f.map_id"
+            ):
+                per_map.setdefault(m, {"frames": 0, "objects": 0})["objects"] = no
+        with self._index_lock.read():
+            index_size = len(self.index)
+        return {
+            "maps": n_maps,
+            "frames": n_frames,
+            "objects": n_objects,
+            "index_size": index_size,
+            "index_type": self.index_kind,
+            "per_map": per_map,
+        }
+
+    def __len__(self) -> int:
+        with self._index_lock.read():
+            return len(self.index)
