@@ -112,10 +112,13 @@ class SearchFilters:
     exclude_frame_ids: Sequence[int] | None = None
     time_min: float | None = None
     time_max: float | None = None
+    # Maps the caller's API key may read (None = all). Empty tuple = nothing matches.
+    map_ids: tuple[str, ...] | None = None
 
     def is_empty(self) -> bool:
         return (
             self.map_id is None
+            and self.map_ids is None
             and self.robot_id is None
             and not self.exclude_frame_ids
             and self.time_min is None

@@ -521,6 +521,9 @@ class Store:
         if filters.map_id is not None:
             where.append("f.map_id = ?")
             params.append(filters.map_id)
+        if filters.map_ids is not None:
+            where.append("f.map_id IN (SELECT value FROM json_each(?))")
+            params.append(json.dumps([str(m) for m in filters.map_ids]))
         if filters.robot_id is not None:
             where.append("f.robot_id = ?")
             params.append(filters.robot_id)
