@@ -98,9 +98,11 @@ def test_descriptor_is_invariant_to_keypoint_order():
     assert (a["descriptor"] - fewer).abs().max() > 1e-3
 
 
-def test_batched_equals_one_by_one_in_eval_mode():
+@pytest.mark.parametrize("ragged", [True, False], ids=["ragged-attention", "padded-attention"])
+def test_batched_equals_one_by_one_in_eval_mode(ragged):
     torch.manual_seed(2)
     model = AirCode().eval()
+    model.ragged_attention = ragged
     # Put non-trivial running statistics into the BatchNorms so eval mode is really exercised.
     model.train()
     with torch.no_grad():
@@ -116,13 +118,15 @@ def test_batched_equals_one_by_one_in_eval_mode():
             assert (batched["location"][i, :n] - single["location"][0]).abs().max() < 1e-4
 
 
-def test_padding_does_not_enter_training_batchnorm():
+@pytest.mark.parametrize("ragged", [True, False], ids=["ragged-attention", "padded-attention"])
+def test_padding_does_not_enter_training_batchnorm(ragged):
     """In train mode extra padding with garbage values changes neither outputs nor BN running stats."""
     torch.manual_seed(3)
     sets = _sets([9, 14], 32, seed=11)
     model_a = AirCode(SMALL).train()
     model_b = AirCode(SMALL).train()
     model_b.load_state_dict(model_a.state_dict())
+    model_a.ragged_attention = model_b.ragged_attention = ragged
     tight = AirCode.pad(sets)
     loose = {k: v.clone() for k, v in tight.items()}
     extra = 20
@@ -138,6 +142,21 @@ def test_padding_does_not_enter_training_batchnorm():
     (out_b["descriptor"].sum() + out_b["location"].mean()).backward()
     missing = [n for n, p in model_b.named_parameters() if p.grad is None]
     assert not missing
+
+
+def test_ragged_and_padded_attention_agree_with_gradients():
+    torch.manual_seed(4)
+    model = AirCode(SMALL).train()
+    batch = AirCode.pad(_sets([3, 17, 8], 32, seed=12))
+    results = []
+    for ragged in (True, False):
+        model.ragged_attention = ragged
+        model.zero_grad()
+        out = model(batch)
+        (out["descriptor"][:, :5].sum() + out["location"].square().mean()).backward()
+        results.append((out["descriptor"].detach(), model.layers[0].qkv.weight.grad.clone()))
+    assert (results[0][0] - results[1][0]).abs().max() < 1e-5
+    assert (results[0][1] - results[1][1]).abs().max() < 1e-5 * max(1.0, results[1][1].abs().max().item())
 
 
 def test_pad_checks_shapes():

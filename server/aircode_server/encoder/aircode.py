@@ -57,20 +57,33 @@ class GraphAttentionLayer(nn.Module):
         self.merge = nn.Linear(num_heads * head_dim, head_dim)
         self.update = _mlp([node_dim + head_dim, node_dim + head_dim, node_dim], last_activation=True)
 
-    def forward(self, nodes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """nodes: (M, N_n) real key-points of all objects; mask: (B, N) bool -> (M, N_n)."""
-        batch, length = mask.shape
-        qkv_flat = F.relu(self.qkv(nodes))  # (M, 3*H*Dh); per-node, so padding never computed
-        qkv = qkv_flat.new_zeros(batch, length, qkv_flat.shape[-1])
-        qkv[mask] = qkv_flat
-        qkv = qkv.view(batch, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv[0], qkv[1], qkv[2]  # (B, H, N, Dh)
-        scores = F.leaky_relu(q @ k.transpose(-1, -2), negative_slope=0.2)  # (B, H, N, N)
-        scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
-        attention = torch.softmax(scores, dim=-1)
-        message = attention @ v  # (B, H, N, Dh)
-        message = message.permute(0, 2, 1, 3).reshape(batch, length, self.num_heads * self.head_dim)
-        message = F.relu(self.merge(message[mask]))  # (M, Dh)
+    def forward(self, nodes: torch.Tensor, mask: torch.Tensor, counts: list[int] | None = None) -> torch.Tensor:
+        """nodes: (M, N_n) real key-points of all objects, object by object; mask: (B, N) bool -> (M, N_n).
+
+        counts (key-points per object) switches to ragged attention: one small attention per
+        object instead of one padded (B, H, N, N) product. Same maths; on a CPU it skips the
+        padded work, which dominates when object sizes differ (cost sum n_i^2 vs B * max n^2).
+        """
+        qkv_flat = F.relu(self.qkv(nodes))  # (M, 3*H*Dh); per-node, so padding is never computed
+        if counts is not None:
+            messages = []
+            for chunk in torch.split(qkv_flat, counts):
+                q, k, v = chunk.view(-1, 3, self.num_heads, self.head_dim).permute(1, 2, 0, 3)  # (H, n, Dh)
+                attention = torch.softmax(F.leaky_relu(q @ k.transpose(-1, -2), negative_slope=0.2), dim=-1)
+                messages.append((attention @ v).transpose(0, 1).reshape(-1, self.num_heads * self.head_dim))
+            message = torch.cat(messages, dim=0)
+        else:
+            batch, length = mask.shape
+            qkv = qkv_flat.new_zeros(batch, length, qkv_flat.shape[-1])
+            qkv[mask] = qkv_flat
+            qkv = qkv.view(batch, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+            q, k, v = qkv[0], qkv[1], qkv[2]  # (B, H, N, Dh)
+            scores = F.leaky_relu(q @ k.transpose(-1, -2), negative_slope=0.2)  # (B, H, N, N)
+            scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
+            attention = torch.softmax(scores, dim=-1)
+            message = (attention @ v).permute(0, 2, 1, 3).reshape(batch, length, self.num_heads * self.head_dim)
+            message = message[mask]  # (M, H*Dh)
+        message = F.relu(self.merge(message))  # (M, Dh)
         return self.update(torch.cat([nodes, message], dim=-1))
 
 
@@ -123,6 +136,9 @@ class AirCode(nn.Module):
         self.content_1 = nn.Linear(node_dim, node_dim)
         self.content_2 = nn.Linear(node_dim, output_dim)
         self.output = nn.Linear(output_dim, output_dim)
+        # None = ragged (per-object) attention on CPU, padded on other devices; True/False force
+        # one (tests check both give the same result). Not part of conf: it does not change the maths.
+        self.ragged_attention: bool | None = None
 
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         descriptors = data["descriptors"]
@@ -147,8 +163,13 @@ class AirCode(nn.Module):
         # Gather real key-points: every per-node layer below runs on (M, *) only.
         pos_feature = F.normalize(self.position_encoder(positions[mask].float()), p=2, dim=-1)
         nodes = torch.cat([descriptors[mask].float(), pos_feature], dim=-1)  # (M, N_n)
+        counts_list = counts.tolist()
+        ragged = self.ragged_attention
+        if ragged is None:
+            # Padded attention wins on accelerators (one big kernel); ragged wins on CPUs.
+            ragged = descriptors.device.type == "cpu"
         for layer in self.layers:
-            nodes = layer(nodes, mask)
+            nodes = layer(nodes, mask, counts_list if ragged else None)
         nodes = F.relu(self.graph_out(nodes))
 
         location = F.relu(self.location_2(F.relu(self.location_1(nodes))))  # (M, N_o)
