@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -9,6 +11,7 @@ import torch.nn.functional as F
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.weights import default_weights_path, load_weights
 
+COCO = Path("/work/shared/datasets/coco128/images/train2017")
 SMALL = {"descriptor_dim": 32, "head_dim": 64, "output_dim": 256}
 
 
@@ -166,15 +169,50 @@ def test_pad_checks_shapes():
         AirCode.pad([])
 
 
+def _real_object_sets(count: int, n: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(positions, RootSIFT descriptors) of n key-points in a quadrant of real COCO frames."""
+    import cv2
+    import numpy as np
+
+    from aircode_server.encoder.keypoints import build_keypoint_extractor
+    from aircode_server.encoder.regions import keypoints_in_region, normalize_positions, prepare_regions
+
+    images = sorted(COCO.glob("*.jpg"))
+    if not images:
+        pytest.skip(f"no dataset images in {COCO}")
+    extractor = build_keypoint_extractor("sift")
+    out = []
+    for path in images:
+        gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        h, w = gray.shape
+        features = extractor(gray)
+        (spec,) = prepare_regions([{"bbox": [0, 0, w / 2, h / 2]}], h, w)
+        inside = keypoints_in_region(features["keypoints"], spec)
+        if inside.size < n:
+            continue
+        inside = np.random.default_rng(len(out)).permutation(inside)[:n]
+        pos = normalize_positions(features["keypoints"][inside], spec.bbox)
+        out.append((torch.from_numpy(pos), torch.from_numpy(features["descriptors"][inside])))
+        if len(out) == count:
+            return out
+    pytest.skip(f"fewer than {count} images with {n} key-points in a quadrant")
+
+
+def _one_more_keypoint_cosines(model: AirCode) -> list[float]:
+    cosines = []
+    with torch.inference_mode():
+        for pos, desc in _real_object_sets(count=5, n=101):
+            base = model(AirCode.pad([(pos[:100], desc[:100])]))["descriptor"][0]
+            more = model(AirCode.pad([(pos, desc)]))["descriptor"][0]
+            cosines.append(float(base @ more))
+    return cosines
+
+
 def test_adding_one_keypoint_changes_trained_descriptor_little():
     path = default_weights_path("sift")
     if not path.is_file():
         pytest.skip(f"no shipped trained weights at {path} yet (the training step writes them)")
     model, info = load_weights(path, keypoints="sift")
-    assert info.trained
-    sets = _sets([101], 128, seed=21)
-    pos, desc = sets[0]
-    with torch.inference_mode():
-        base = model(AirCode.pad([(pos[:100], desc[:100])]))["descriptor"][0]
-        more = model(AirCode.pad([(pos, desc)]))["descriptor"][0]
-    assert float(base @ more) > 0.9
+    assert info.trained, f"{path} is marked untrained ({info.id})"
+    cosines = _one_more_keypoint_cosines(model)
+    assert min(cosines) > 0.9, cosines
