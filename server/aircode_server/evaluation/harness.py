@@ -1,0 +1,227 @@
+"""Shared machinery of the evaluation: key-points cached per image, object key-point
+sets cut exactly as the server cuts them, and the descriptor methods compared.
+
+Every method sees the same key-point sets: AirCode (trained weights and a random init),
+mean-pooled RootSIFT and VLAD differ only in how they aggregate them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from PIL import Image
+
+from aircode_server.encoder import keypoints_in_region, normalize_positions, prepare_regions
+from aircode_server.encoder.pipeline import to_gray
+
+from .baselines import VladCodebook, mean_pool_sets, vlad_sets
+
+
+def default_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "aircode-db" / "eval"
+
+
+def load_gray(path: Path) -> np.ndarray:
+    """Decode like the server does (PIL -> RGB -> the pipeline's gray conversion)."""
+    with Image.open(path) as img:
+        return to_gray(np.asarray(img.convert("RGB")))
+
+
+class FeatureCache:
+    """Key-points of each image, computed once: in memory for this run, on disk across runs.
+
+    The disk key hashes the image's path, size and mtime with the extractor's name and
+    conf, so a changed image or extractor setting never reuses stale key-points.
+    ``__call__(path)`` -> {"keypoints": (N,2), "descriptors": (N,D), "scores": (N,),
+    "width": int, "height": int}. ``extract(gray, key)`` does the same for an in-memory
+    image (e.g. a warped validation view), cached in memory under ``key`` only.
+    """
+
+    def __init__(self, extractor: Any, cache_dir: Path | None = None, memory_limit: int = 4000):
+        self.extractor = extractor
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self.memory: dict[str, dict] = {}
+        self.memory_limit = memory_limit
+        conf = getattr(extractor, "conf", {})
+        self._tag = hashlib.sha1(
+            json.dumps({"name": extractor.name, "conf": conf}, sort_keys=True, default=str).encode()
+        ).hexdigest()[:10]
+        self.hits = 0
+        self.misses = 0
+
+    def _disk_path(self, path: Path) -> Path | None:
+        if self.cache_dir is None:
+            return None
+        stat = path.stat()
+        key = hashlib.sha1(f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}".encode()).hexdigest()[:20]
+        return self.cache_dir / f"keypoints-{self.extractor.name}-{self._tag}" / f"{key}.npz"
+
+    def _remember(self, key: str, value: dict) -> dict:
+        if len(self.memory) >= self.memory_limit:
+            self.memory.pop(next(iter(self.memory)))
+        self.memory[key] = value
+        return value
+
+    def __call__(self, path: Path) -> dict:
+        path = Path(path)
+        key = str(path)
+        if key in self.memory:
+            self.hits += 1
+            return self.memory[key]
+        disk = self._disk_path(path)
+        if disk is not None and disk.is_file():
+            try:
+                with np.load(disk) as data:
+                    value = {k: data[k] for k in ("keypoints", "descriptors", "scores")}
+                    value["width"], value["height"] = int(data["width"]), int(data["height"])
+                self.hits += 1
+                return self._remember(key, value)
+            except (OSError, KeyError, ValueError):
+                pass  # a torn cache file is recomputed below
+        self.misses += 1
+        gray = load_gray(path)
+        value = self._extract(gray)
+        if disk is not None:
+            disk.parent.mkdir(parents=True, exist_ok=True)
+            tmp = disk.with_name(disk.stem + f".{os.getpid()}.tmp.npz")
+            np.savez(tmp, **value)
+            tmp.replace(disk)
+        return self._remember(key, value)
+
+    def extract(self, gray: np.ndarray, key: str) -> dict:
+        if key in self.memory:
+            return self.memory[key]
+        return self._remember(key, self._extract(gray))
+
+    def _extract(self, gray: np.ndarray) -> dict:
+        out = self.extractor(gray)
+        return {
+            "keypoints": out["keypoints"],
+            "descriptors": out["descriptors"],
+            "scores": out["scores"],
+            "width": int(gray.shape[1]),
+            "height": int(gray.shape[0]),
+        }
+
+
+@dataclass
+class ObjectSet:
+    """The key-points of one object, as AirCode's forward pass takes them."""
+
+    positions: np.ndarray  # (n, 2) float32 in [-1, 1], origin = box centre
+    descriptors: np.ndarray  # (n, D) float32 key-point descriptors
+    bbox: list[float]
+
+
+def object_set(
+    features: dict,
+    region: dict | None,
+    *,
+    min_keypoints: int = 5,
+    max_keypoints: int = 512,
+) -> ObjectSet | str:
+    """Cut one region's key-points as EncoderPipeline.encode does, or return why not.
+
+    ``region``: a region dict for prepare_regions (bbox / polygon / mask), None = whole
+    frame. Same clipping, same in-region test, same cap on the strongest key-points.
+    """
+    spec = prepare_regions(None if region is None else [region], features["height"], features["width"])[0]
+    if spec.skip_reason is not None:
+        return spec.skip_reason
+    inside = keypoints_in_region(features["keypoints"], spec)
+    if inside.size < min_keypoints:
+        return f"only {inside.size} key-points inside the region (minimum {min_keypoints})"
+    if inside.size > max_keypoints:
+        strongest = np.argsort(-features["scores"][inside], kind="stable")[:max_keypoints]
+        inside = np.sort(inside[strongest])
+    positions = normalize_positions(features["keypoints"][inside], spec.bbox)
+    return ObjectSet(positions, np.asarray(features["descriptors"][inside], np.float32), list(spec.bbox))
+
+
+# ---------------------------------------------------------------- methods
+
+
+@dataclass
+class Method:
+    """A way to turn key-point sets into unit-norm descriptors, plus its operating threshold."""
+
+    name: str
+    encode: Callable[[list[ObjectSet]], np.ndarray]  # [ObjectSet] -> (M, D) float32, unit rows
+    threshold: float | None = None
+    threshold_source: str = "none"
+    info: dict = field(default_factory=dict)
+
+
+def aircode_encoder(pipeline: Any, batch_size: int = 16) -> Callable[[list[ObjectSet]], np.ndarray]:
+    """Batched AirCode forward passes via ``pipeline.encode_sets``.
+
+    Sets are sorted by size before batching so that padding (and the O(n^2) attention
+    over it) stays small; the output keeps the input order.
+    """
+
+    def encode(sets: list[ObjectSet]) -> np.ndarray:
+        if not sets:
+            return np.zeros((0, int(pipeline.descriptor_dim)), np.float32)
+        order = np.argsort([s.positions.shape[0] for s in sets], kind="stable")
+        out = np.zeros((len(sets), int(pipeline.descriptor_dim)), np.float32)
+        for start in range(0, len(order), batch_size):
+            idx = order[start : start + batch_size]
+            out[idx] = pipeline.encode_sets([(sets[i].positions, sets[i].descriptors) for i in idx])
+        return out
+
+    return encode
+
+
+def meanpool_encoder(sets: list[ObjectSet]) -> np.ndarray:
+    return mean_pool_sets([s.descriptors for s in sets])
+
+
+def vlad_encoder(codebook: VladCodebook) -> Callable[[list[ObjectSet]], np.ndarray]:
+    def encode(sets: list[ObjectSet]) -> np.ndarray:
+        return vlad_sets([s.descriptors for s in sets], codebook)
+
+    return encode
+
+
+def random_init_pipeline(pipeline: Any, seed: int = 0) -> Any:
+    """A copy of ``pipeline`` (same extractor and caps) with a seeded, untrained AirCode.
+
+    The reference row of the tables: what training adds. torch is imported here only,
+    lazily, because the model must be built with a fixed seed.
+    """
+    import copy
+
+    import torch
+
+    from aircode_server.encoder import AirCode
+    from aircode_server.encoder.weights import weights_id_for
+
+    conf = dict(getattr(pipeline.model, "conf", {}) or {})
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = AirCode(conf).eval() if conf else AirCode(descriptor_dim=int(pipeline.model.descriptor_dim)).eval()
+    clone = copy.copy(pipeline)
+    clone.model = model.to(pipeline.device)
+    clone.trained = False
+    clone.weights_id = weights_id_for(model, keypoints=pipeline.keypoints_name, trained=False)
+    clone.model_card = {"note": f"random initialisation (seed {seed}), never trained"}
+    return clone
+
+
+def encode_all(method: Method, sets: list[ObjectSet]) -> np.ndarray:
+    """Run a method and check it kept its promise of one unit-norm row per set."""
+    out = np.asarray(method.encode(sets), np.float32)
+    if out.ndim != 2 or out.shape[0] != len(sets):
+        raise ValueError(f"method {method.name} returned shape {out.shape}, expected ({len(sets)}, D)")
+    if len(sets):
+        norms = np.linalg.norm(out, axis=1)
+        if not np.allclose(norms, 1.0, atol=1e-3):
+            raise ValueError(f"method {method.name} returned rows with norms {norms.min():.4g}..{norms.max():.4g}, expected 1")
+    return out

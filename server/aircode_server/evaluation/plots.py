@@ -1,0 +1,138 @@
+"""Results -> markdown tables and PR-curve figure."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+METHOD_LABELS = {
+    "aircode": "AirCode (trained)",
+    "aircode_random": "AirCode (random init)",
+    "meanpool": "mean-pooled RootSIFT",
+    "vlad": "VLAD",
+}
+
+
+def _label(name: str) -> str:
+    return METHOD_LABELS.get(name, name)
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.1f}"
+
+
+def markdown_report(results: dict) -> str:
+    """Tables: per matching dataset AP / F1@threshold per gap; relocalization recall@1/@5."""
+    cfg = results.get("config", {})
+    lines = ["# aircode-db evaluation", ""]
+    lines.append(f"- weights: `{cfg.get('weights_id')}` (trained: {cfg.get('trained')})")
+    lines.append(f"- key-points: `{cfg.get('keypoints')}`; gaps d = {cfg.get('gaps')} (frame t vs frame t+d)")
+    for name, thr in cfg.get("thresholds", {}).items():
+        shown = "-" if thr["threshold"] is None else f"{thr['threshold']:.4f}"
+        lines.append(f"- threshold {_label(name)}: {shown} ({thr['source']})")
+    for note in results.get("notes", []):
+        lines.append(f"- {note}")
+    lines.append("")
+    lines.append(
+        "Numbers are percentages. AP = area under the precision-recall curve (step sum). "
+        "F1@thr = F1 of `cosine > threshold` at the method's operating threshold (chosen on validation data, "
+        "never on these sets). best F1 = the maximum over thresholds on the test pairs themselves (an oracle upper bound)."
+    )
+    lines.append("")
+    for ds, res in results.get("matching", {}).items():
+        gaps = list(res["gaps"])
+        methods = list(next(iter(res["gaps"].values()))["methods"]) if gaps else []
+        lines.append(f"## {ds}: object matching")
+        lines.append("")
+        lines.append(
+            f"{res['objects_encoded']} objects encoded, {res['objects_skipped']} skipped "
+            f"({', '.join(f'{k}: {v}' for k, v in res['skip_reasons'].items()) or 'none'}); {res['frames_used']} frames used."
+        )
+        lines.append("")
+        header = "| method | " + " | ".join(f"AP d={d} | F1@thr d={d} | best F1 d={d}" for d in gaps) + " |"
+        lines.append(header)
+        lines.append("|" + "---|" * (1 + 3 * len(gaps)))
+        for m in methods:
+            cells = []
+            for d in gaps:
+                r = res["gaps"][d]["methods"][m]
+                cells += [_pct(r["ap"]), _pct(r.get("at_threshold", {}).get("f1")), _pct(r["best_f1"]["f1"])]
+            lines.append(f"| {_label(m)} | " + " | ".join(cells) + " |")
+        pairs = ", ".join(
+            f"d={d}: {g['num_frame_pairs']} frame pairs, {g['num_pairs']} object pairs, {g['num_positives']} positive"
+            for d, g in res["gaps"].items()
+        )
+        lines.append("")
+        lines.append(pairs)
+        lines.append("")
+    if results.get("relocalization"):
+        lines.append("## Relocalization (whole-frame descriptor, no geometric verification)")
+        lines.append("")
+        dsets = list(results["relocalization"])
+        lines.append("| method | " + " | ".join(f"{ds} R@1 | {ds} R@5" for ds in dsets) + " |")
+        lines.append("|" + "---|" * (1 + 2 * len(dsets)))
+        methods = list(next(iter(results["relocalization"].values()))["methods"])
+        for m in methods:
+            cells = []
+            for ds in dsets:
+                r = results["relocalization"][ds]["methods"][m]
+                cells += [_pct(r["recall@1"]), _pct(r["recall@5"])]
+            lines.append(f"| {_label(m)} | " + " | ".join(cells) + " |")
+        lines.append("")
+        for ds, r in results["relocalization"].items():
+            lines.append(f"- {ds}: {r['num_queries']} queries, {r['num_database']} database images. " + " ".join(r["notes"]))
+        lines.append("")
+    if results.get("calibration"):
+        lines.append("## Threshold calibration (validation data)")
+        lines.append("")
+        lines.append("| method | threshold | F1 | AP | pairs | positives |")
+        lines.append("|---|---|---|---|---|---|")
+        for m, c in results["calibration"].items():
+            lines.append(
+                f"| {_label(m)} | {c['threshold']:.4f} | {_pct(c['f1'])} | {_pct(c['ap'])} | {c['num_pairs']} | {c['num_positives']} |"
+            )
+        lines.append("")
+    if results.get("timing_s"):
+        lines.append("Run time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in results["timing_s"].items()))
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_pr_curves(results: dict, path: Path, gaps_to_plot: tuple[int, ...] | None = None) -> Path:
+    """One subplot per matching dataset; per method the PR curve at the smallest and largest gap."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    matching = results.get("matching", {})
+    n = max(1, len(matching))
+    fig, axes = plt.subplots(1, n, figsize=(5 * n, 4.4), squeeze=False)
+    colors = {}
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, (ds, res) in zip(axes[0], matching.items()):
+        gaps = [int(d) for d in res["gaps"]]
+        chosen = gaps_to_plot or tuple(sorted({min(gaps), max(gaps)})) if gaps else ()
+        styles = ["-", "--", ":", "-."]
+        for gi, d in enumerate(g for g in chosen if str(g) in res["gaps"]):
+            for m, r in res["gaps"][str(d)]["methods"].items():
+                color = colors.setdefault(m, palette[len(colors) % len(palette)])
+                curve = r["curve"]
+                ax.plot(
+                    curve["recall"], curve["precision"], styles[gi % len(styles)], color=color,
+                    label=f"{_label(m)} d={d} (AP {100 * r['ap']:.1f})", linewidth=1.4,
+                )
+        ax.set_title(ds)
+        ax.set_xlabel("recall")
+        ax.set_ylabel("precision")
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower left")
+    if not matching:
+        axes[0][0].text(0.5, 0.5, "no matching datasets evaluated", ha="center", va="center")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

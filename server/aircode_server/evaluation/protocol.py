@@ -1,0 +1,233 @@
+"""The paper's two protocols, over the datasets of datasets.py and the methods of harness.py.
+
+Object matching ("frame pairs d-1 frames apart", AIRCODE.md): we read it as d-1 frames
+*between* the two, i.e. frame t is paired with frame t+d; d = 1 means consecutive
+frames. Every object of frame t is paired with every object of frame t+d; the pair is
+positive iff both carry the same track identity. Objects with fewer than min_keypoints
+key-points are not encoded (as in the paper) and drop out of all pairs; their count is
+reported.
+
+Relocalization: every query image's whole-frame descriptor is ranked against the
+database images' whole-frame descriptors; recall@k = share of queries with a correct
+database image among the top k.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from tqdm import tqdm
+
+from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
+from .harness import FeatureCache, Method, ObjectSet, encode_all, object_set
+from .metrics import average_precision, best_f1_threshold, downsample_curve, precision_recall_curve, precision_recall_f1, recall_at_k
+
+
+def select_frames(
+    sequence: MatchingSequence,
+    gaps: list[int],
+    max_frames: int | None,
+    max_pairs: int | None,
+    seed: int,
+) -> tuple[list[int], dict[int, list[int]]]:
+    """Choose which frames to encode and which anchors t to pair with t+d, per gap.
+
+    With no bound every annotated frame is used. ``max_frames`` bounds the frames encoded:
+    we take one contiguous window of that many frames (anchors inside it pair with
+    frames inside it), because a window of W frames gives about W - d pairs for every
+    gap d from W encodings, where scattered anchors would need ~len(gaps)+1 frames each.
+    The window start is drawn with ``seed`` among the starts whose window holds at least
+    90% of the most objects any window holds (so a pooled set is not cut to the few
+    long sequences). ``max_pairs`` then keeps a seeded random subset of anchors per gap.
+    Returns (frames to encode, {gap: anchors}).
+    """
+    rng = np.random.default_rng(seed)
+    annotated = sorted(t for t, objs in sequence.frames.items() if objs)
+    if max_frames is not None and max_frames < 2:
+        raise ValueError(f"max_frames must be >= 2 to form a pair, got {max_frames}")
+    if max_frames is not None and annotated and annotated[-1] - annotated[0] + 1 > max_frames:
+        counts = np.zeros(annotated[-1] + 1, np.int64)
+        for t in annotated:
+            counts[t] = len(sequence.frames[t])
+        window = np.convolve(counts, np.ones(max_frames, np.int64), mode="valid")  # window starting at s
+        good = np.flatnonzero(window >= 0.9 * window.max())
+        start = int(rng.choice(good))
+        frames = [t for t in annotated if start <= t < start + max_frames]
+    else:
+        frames = annotated
+    present = set(frames)
+    anchors: dict[int, list[int]] = {}
+    for d in gaps:
+        cand = [t for t in frames if t + d in present]
+        if max_pairs is not None and len(cand) > max_pairs:
+            cand = sorted(rng.choice(cand, max_pairs, replace=False).tolist())
+        anchors[d] = cand
+    used = sorted({t for a in anchors.values() for t in a} | {t + d for d, a in anchors.items() for t in a})
+    return used, anchors
+
+
+def region_of(obj: ObjectAnnotation) -> dict:
+    """The region dict prepare_regions takes for an annotation (mask when there is one)."""
+    if obj.mask_path is not None:
+        from PIL import Image
+
+        with Image.open(obj.mask_path) as m:
+            mask = np.asarray(m.convert("L")) > 0
+        return {"mask": mask, "label": obj.label}
+    return {"bbox": list(obj.bbox), "label": obj.label}
+
+
+def _method_metrics(scores: np.ndarray, labels: np.ndarray, method: Method) -> dict:
+    precision, recall, _ = precision_recall_curve(scores, labels)
+    out = {
+        "ap": average_precision(scores, labels),
+        "best_f1": best_f1_threshold(scores, labels).as_dict(),  # oracle: threshold picked on the test pairs
+        "curve": downsample_curve(precision, recall),
+        "mean_score_positive": float(scores[labels].mean()) if labels.any() else None,
+        "mean_score_negative": float(scores[~labels].mean()) if (~labels).any() else None,
+    }
+    if method.threshold is not None:
+        out["at_threshold"] = precision_recall_f1(scores, labels, method.threshold).as_dict()
+    return out
+
+
+def evaluate_matching(
+    dataset: MatchingDataset,
+    methods: list[Method],
+    features: FeatureCache,
+    gaps: list[int],
+    *,
+    max_frames: int | None = None,
+    max_pairs: int | None = None,
+    seed: int = 0,
+    min_keypoints: int = 5,
+    max_keypoints: int = 512,
+    progress: bool = True,
+) -> dict:
+    """Object matching over frame pairs (t, t+d); see the module docstring.
+
+    Returns {"gaps": {str(d): {"num_frame_pairs", "num_pairs", "num_positives",
+    "methods": {name: {"ap", "at_threshold"?, "best_f1", "curve", ...}}}},
+    "objects_encoded", "objects_skipped", "skip_reasons", "frames_used", "sampling"}.
+    """
+    entries: list[tuple[int, int, str]] = []  # (sequence index, frame, identity) per encoded object
+    sets: list[ObjectSet] = []
+    index: dict[tuple[int, int], list[int]] = {}  # (sequence, frame) -> rows of entries
+    anchors_per_seq: list[dict[int, list[int]]] = []
+    skip_reasons: dict[str, int] = {}
+    frames_used = 0
+    skipped = 0
+    sampling = []
+    for si, seq in enumerate(dataset.sequences):
+        frames, anchors = select_frames(seq, gaps, max_frames, max_pairs, seed + si)
+        anchors_per_seq.append(anchors)
+        frames_used += len(frames)
+        sampling.append(
+            {
+                "sequence": seq.name,
+                "annotated_frames": sum(1 for o in seq.frames.values() if o),
+                "frames_used": len(frames),
+                "first_frame": frames[0] if frames else None,
+                "last_frame": frames[-1] if frames else None,
+            }
+        )
+        for t in tqdm(frames, desc=f"{dataset.name}/{seq.name[:20]} key-points", disable=not progress, leave=False):
+            rows = []
+            for obj in seq.frames[t]:
+                feats = features(obj.image_path)
+                cut = object_set(feats, region_of(obj), min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+                if isinstance(cut, str):
+                    skipped += 1
+                    reason = f"fewer than {min_keypoints} key-points" if cut.startswith("only") else cut
+                    skip_reasons[reason] = skip_reasons.get(reason, 0) + 1
+                    continue
+                rows.append(len(sets))
+                entries.append((si, t, obj.identity))
+                sets.append(cut)
+            index[(si, t)] = rows
+
+    descriptors = {}
+    for method in methods:
+        if progress:
+            print(f"  {dataset.name}: encoding {len(sets)} objects with {method.name}", flush=True)
+        descriptors[method.name] = encode_all(method, sets)
+
+    identities = np.array([e[2] for e in entries], dtype=object)
+    result_gaps = {}
+    for d in gaps:
+        blocks = {m.name: [] for m in methods}
+        labels = []
+        frame_pairs = 0
+        for si, anchors in enumerate(anchors_per_seq):
+            for t in anchors[d]:
+                a, b = index.get((si, t), []), index.get((si, t + d), [])
+                if not a or not b:
+                    continue
+                frame_pairs += 1
+                labels.append((identities[a][:, None] == identities[b][None, :]).reshape(-1))
+                for m in methods:
+                    desc = descriptors[m.name]
+                    blocks[m.name].append((desc[a] @ desc[b].T).reshape(-1))
+        lab = np.concatenate(labels) if labels else np.zeros(0, bool)
+        per_method = {}
+        for m in methods:
+            scores = np.concatenate(blocks[m.name]) if blocks[m.name] else np.zeros(0)
+            per_method[m.name] = _method_metrics(scores, lab, m)
+        result_gaps[str(d)] = {
+            "num_frame_pairs": frame_pairs,
+            "num_pairs": int(lab.size),
+            "num_positives": int(lab.sum()),
+            "methods": per_method,
+        }
+    return {
+        "kind": "matching",
+        "gaps": result_gaps,
+        "objects_encoded": len(sets),
+        "objects_skipped": skipped,
+        "skip_reasons": skip_reasons,
+        "frames_used": frames_used,
+        "sampling": sampling,
+        "notes": list(dataset.notes),
+    }
+
+
+def evaluate_retrieval(
+    dataset: RetrievalDataset,
+    methods: list[Method],
+    features: FeatureCache,
+    *,
+    ks: tuple[int, ...] = (1, 5),
+    min_keypoints: int = 5,
+    max_keypoints: int = 512,
+    progress: bool = True,
+) -> dict:
+    """Whole-frame relocalization recall@k; images with too few key-points never match."""
+    paths = list(dict.fromkeys([*dataset.database, *dataset.queries]))
+    row = {p: i for i, p in enumerate(paths)}
+    sets: list[ObjectSet] = []
+    valid: list[int] = []
+    for i, p in enumerate(tqdm(paths, desc=f"{dataset.name} key-points", disable=not progress, leave=False)):
+        cut = object_set(features(p), None, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+        if not isinstance(cut, str):
+            valid.append(i)
+            sets.append(cut)
+    db_rows = np.array([row[p] for p in dataset.database])
+    q_rows = np.array([row[p] for p in dataset.queries])
+    positives = np.zeros((len(q_rows), len(db_rows)), bool)
+    for qi, pos in enumerate(dataset.positives):
+        positives[qi, sorted(pos)] = True
+    exclude = np.eye(len(q_rows), len(db_rows), dtype=bool) if dataset.exclude_self else None
+    out = {"kind": "retrieval", "num_database": len(db_rows), "num_queries": len(q_rows),
+           "images_without_descriptor": len(paths) - len(valid), "notes": list(dataset.notes), "methods": {}}
+    for m in methods:
+        enc = encode_all(m, sets)
+        full = np.zeros((len(paths), enc.shape[1] if enc.size else 1), np.float32)
+        full[valid] = enc
+        # An image without a descriptor scores -2 against everything: below any cosine.
+        scores = full[q_rows] @ full[db_rows].T
+        missing = np.ones(len(paths), bool)
+        missing[valid] = False
+        scores[missing[q_rows], :] = -2.0
+        scores[:, missing[db_rows]] = -2.0
+        res = recall_at_k(scores, positives, ks, exclude)
+        out["methods"][m.name] = res
+    return out

@@ -1,0 +1,387 @@
+"""``aircode-db eval``: AirCode vs baselines on the paper's protocols, on local datasets.
+
+    aircode-db eval --out eval-results            # shipped weights, the four shared sets
+    aircode-db eval --weights my.pt --datasets mot,otb:/data/OTB2013 --gaps 1,10
+
+Writes ``results.json`` (everything, including PR curves), ``results.md`` (tables) and
+``pr_curves.png`` into ``--out``. Protocols: see protocol.py; thresholds: calibration.py.
+The VLAD codebook is learned on ``--vlad-train`` (COCO train images), thresholds on
+``--calibrate`` (COCO val images); both are checked to share no image with the
+evaluation sets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .baselines import VladCodebook
+from .calibration import build_validation_set, calibrate_threshold
+from .datasets import DatasetError, MatchingDataset, RetrievalDataset, list_images, resolve_dataset
+from .harness import (
+    FeatureCache,
+    Method,
+    aircode_encoder,
+    default_cache_dir,
+    meanpool_encoder,
+    random_init_pipeline,
+    vlad_encoder,
+)
+from .plots import markdown_report, plot_pr_curves
+from .protocol import evaluate_matching, evaluate_retrieval
+
+ALL_METHODS = ("aircode", "aircode_random", "meanpool", "vlad")
+METHOD_ALIASES = {"random": "aircode_random", "mean": "meanpool", "meanpool_rootsift": "meanpool"}
+FALLBACK_THRESHOLD = 0.8
+# Model-card keys, in order of preference, that may hold the trained operating threshold.
+THRESHOLD_KEYS = ("threshold", "operating_threshold", "match_threshold", "min_score")
+
+
+class EvalError(RuntimeError):
+    """The evaluation cannot run as asked (bad arguments, missing data, leaked eval data)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="aircode-db eval",
+        description="Evaluate AirCode object descriptors against mean-pooled RootSIFT and VLAD "
+        "(object matching AP/F1 over frame gaps, relocalization recall@k).",
+    )
+    p.add_argument("--weights", type=Path, default=None, help="AirCode weights file (default: the shipped one)")
+    p.add_argument("--keypoints", default="sift", help="key-points backend (sift | superpoint)")
+    p.add_argument("--superpoint-weights", type=Path, default=None, help="superpoint_v1.pth for --keypoints superpoint")
+    p.add_argument(
+        "--datasets",
+        default="mot,davis,scannet,phototourism",
+        help="comma list of mot, davis, scannet, phototourism (under --data-root), kind:path "
+        "(kinds: mot, davis, otb, kitti, scannet, phototourism) or plain paths",
+    )
+    p.add_argument("--data-root", type=Path, default=Path("../shared/datasets"), help="root of the named datasets")
+    p.add_argument("--gaps", default="1,3,5,10", help="frame gaps d: frame t is paired with t+d (d-1 frames between)")
+    p.add_argument("--out", type=Path, default=Path("eval-results"), help="output folder")
+    p.add_argument("--methods", default=",".join(ALL_METHODS), help=f"comma list from {', '.join(ALL_METHODS)}")
+    p.add_argument(
+        "--vlad-train", type=Path, default=None,
+        help="training images for the VLAD codebook (default: <data-root>/coco128/images/train2017); never an eval set",
+    )
+    p.add_argument("--vlad-words", type=int, default=64, help="VLAD codebook size")
+    p.add_argument("--vlad-max-images", type=int, default=128, help="training images used for the codebook")
+    p.add_argument("--threshold", type=float, default=None, help="AirCode operating threshold (overrides all else)")
+    p.add_argument(
+        "--calibrate", default=None,
+        help="validation data for F1-maximising thresholds (coco128 root, coco_tiny root, an images/val2017 "
+        "folder or instances_*.json); default <data-root>/coco128 val2017 for the baselines; 'none' to skip",
+    )
+    p.add_argument("--calibrate-max-images", type=int, default=40, help="validation images used")
+    p.add_argument("--calibrate-max-objects", type=int, default=200, help="validation objects used")
+    p.add_argument("--max-frames", type=int, default=24, help="frames encoded per sequence (0 = all)")
+    p.add_argument("--max-pairs", type=int, default=0, help="frame pairs per gap per sequence (0 = all in the window)")
+    p.add_argument("--max-keypoints-per-object", type=int, default=512, help="strongest key-points kept per object")
+    p.add_argument("--min-keypoints", type=int, default=5, help="objects with fewer key-points are not encoded")
+    p.add_argument("--seed", type=int, default=0, help="seed of every subsampling and warp")
+    p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default ~/.cache/aircode-db/eval)")
+    p.add_argument("--no-cache", action="store_true", help="do not read or write the disk cache")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--batch-size", type=int, default=16, help="objects per AirCode forward pass")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def _parse_methods(text: str) -> list[str]:
+    out = []
+    for raw in text.split(","):
+        name = METHOD_ALIASES.get(raw.strip(), raw.strip())
+        if not name:
+            continue
+        if name not in ALL_METHODS:
+            raise EvalError(f"unknown method {raw!r}; known: {', '.join(ALL_METHODS)}")
+        out.append(name)
+    if not out:
+        raise EvalError("--methods is empty")
+    return list(dict.fromkeys(out))
+
+
+def _parse_gaps(text: str) -> list[int]:
+    try:
+        gaps = sorted({int(g) for g in text.split(",") if g.strip()})
+    except ValueError as exc:
+        raise EvalError(f"--gaps must be comma-separated integers, got {text!r}") from exc
+    if not gaps or gaps[0] < 1:
+        raise EvalError(f"--gaps must be integers >= 1, got {text!r}")
+    return gaps
+
+
+def model_card_threshold(card: dict | None) -> float | None:
+    """The operating threshold a model card states, looked up at the top and one level down."""
+    if not card:
+        return None
+    scopes = [card] + [v for v in card.values() if isinstance(v, dict)]
+    for scope in scopes:
+        for key in THRESHOLD_KEYS:
+            v = scope.get(key)
+            if isinstance(v, (int, float)) and -1.0 <= float(v) <= 1.0:
+                return float(v)
+    return None
+
+
+def _dataset_images(ds: MatchingDataset | RetrievalDataset) -> set[Path]:
+    if isinstance(ds, RetrievalDataset):
+        return {p.resolve() for p in [*ds.database, *ds.queries]}
+    return {o.image_path.resolve() for s in ds.sequences for objs in s.frames.values() for o in objs}
+
+
+def _check_disjoint(what: str, paths: list[Path], eval_images: set[Path]) -> None:
+    leaked = sorted({p.resolve() for p in paths} & eval_images)
+    if leaked:
+        raise EvalError(f"{what} shares {len(leaked)} images with the evaluation sets (e.g. {leaked[0]}); use other data")
+
+
+def train_vlad(
+    images: list[Path], features: FeatureCache, num_words: int, seed: int, cache_dir: Path | None,
+    per_image: int = 500, progress: bool = True,
+) -> VladCodebook:
+    """k-means codebook over key-point descriptors of training images (cached on disk)."""
+    import hashlib
+
+    from tqdm import tqdm
+
+    key = hashlib.sha1(
+        json.dumps([[str(p) for p in images], num_words, seed, per_image, features._tag]).encode()
+    ).hexdigest()[:16]
+    cached = cache_dir / f"vlad-{key}.npz" if cache_dir is not None else None
+    if cached is not None and cached.is_file():
+        return VladCodebook.load(cached)
+    rng = np.random.default_rng(seed)
+    chunks = []
+    for p in tqdm(images, desc="VLAD training key-points", disable=not progress, leave=False):
+        d = features(p)["descriptors"]
+        if d.shape[0] > per_image:
+            d = d[rng.choice(d.shape[0], per_image, replace=False)]
+        chunks.append(d)
+    data = np.concatenate(chunks) if chunks else np.zeros((0, 1), np.float32)
+    source = f"{len(images)} images from {images[0].parent if images else '?'}, {data.shape[0]} descriptors"
+    codebook = VladCodebook.train(data, source=source, num_words=num_words, seed=seed)
+    if cached is not None:
+        codebook.save(cached)
+    return codebook
+
+
+def run_evaluation(args: argparse.Namespace) -> dict:
+    """Everything behind eval_main except printing; returns the results dict it wrote."""
+    t_start = time.perf_counter()
+    timing: dict[str, float] = {}
+    progress = not args.no_progress
+    gaps = _parse_gaps(args.gaps)
+    methods_wanted = _parse_methods(args.methods)
+    max_frames = args.max_frames or None
+    max_pairs = args.max_pairs or None
+    data_root = Path(args.data_root)
+    notes: list[str] = []
+
+    # Datasets first: a typo should fail in a second, not after the model loads.
+    datasets = []
+    for spec in [s for s in args.datasets.split(",") if s.strip()]:
+        try:
+            datasets.append(resolve_dataset(spec, data_root))
+        except DatasetError as exc:
+            raise EvalError(f"dataset {spec!r}: {exc}") from exc
+    if not datasets:
+        raise EvalError("--datasets is empty")
+    eval_images: set[Path] = set()
+    for ds in datasets:
+        eval_images |= _dataset_images(ds)
+
+    from aircode_server.encoder import EncoderPipeline, WeightsError
+
+    t0 = time.perf_counter()
+    pipeline = None
+    try:
+        pipeline = EncoderPipeline(
+            keypoints=args.keypoints,
+            weights_path=args.weights,
+            superpoint_weights=args.superpoint_weights,
+            max_keypoints_per_object=args.max_keypoints_per_object,
+            min_keypoints=args.min_keypoints,
+            num_threads=args.threads,
+        )
+        if not pipeline.trained:
+            notes.append(f"weights {pipeline.weights_id} are marked untrained")
+    except WeightsError as exc:
+        if args.weights is not None:
+            raise EvalError(str(exc)) from exc
+        notes.append(f"no trained weights available ({exc}); the 'AirCode (trained)' row is left out")
+        methods_wanted = [m for m in methods_wanted if m != "aircode"]
+        if not methods_wanted:
+            raise EvalError(str(exc)) from exc
+    if pipeline is not None:
+        random_pipeline = random_init_pipeline(pipeline) if "aircode_random" in methods_wanted else None
+        base = pipeline
+    else:
+        random_pipeline = EncoderPipeline(
+            keypoints=args.keypoints,
+            superpoint_weights=args.superpoint_weights,
+            max_keypoints_per_object=args.max_keypoints_per_object,
+            min_keypoints=args.min_keypoints,
+            num_threads=args.threads,
+            allow_untrained=True,
+        )
+        base = random_pipeline
+    timing["load_model"] = time.perf_counter() - t0
+
+    cache_dir = None if args.no_cache else Path(args.cache_dir or default_cache_dir())
+    features = FeatureCache(base.extractor, cache_dir)
+
+    methods: list[Method] = []
+    if "aircode" in methods_wanted:
+        methods.append(Method("aircode", aircode_encoder(pipeline, args.batch_size), info={"weights_id": pipeline.weights_id}))
+    if "aircode_random" in methods_wanted:
+        methods.append(
+            Method("aircode_random", aircode_encoder(random_pipeline, args.batch_size), info={"weights_id": random_pipeline.weights_id})
+        )
+    if "meanpool" in methods_wanted:
+        methods.append(Method("meanpool", meanpool_encoder))
+    if "vlad" in methods_wanted:
+        t0 = time.perf_counter()
+        train_dir = Path(args.vlad_train) if args.vlad_train else data_root / "coco128" / "images" / "train2017"
+        if not train_dir.is_dir():
+            raise EvalError(f"VLAD training folder {train_dir} does not exist (set --vlad-train)")
+        train_images = list_images(train_dir)[: args.vlad_max_images]
+        _check_disjoint("--vlad-train", train_images, eval_images)
+        codebook = train_vlad(train_images, features, args.vlad_words, args.seed, cache_dir, progress=progress)
+        methods.append(Method("vlad", vlad_encoder(codebook), info={"codebook": codebook.source, "words": codebook.num_words}))
+        timing["vlad_codebook"] = time.perf_counter() - t0
+
+    # Thresholds: --threshold > explicit --calibrate > model card > default calibration > fallback.
+    calibrate_spec = args.calibrate
+    explicit_calibration = calibrate_spec is not None and calibrate_spec.lower() != "none"
+    if calibrate_spec is None:
+        default_val = data_root / "coco128"
+        calibrate_path = default_val if default_val.is_dir() else None
+    else:
+        calibrate_path = Path(calibrate_spec) if explicit_calibration else None
+    card_thr = model_card_threshold(pipeline.model_card) if pipeline is not None else None
+    to_calibrate = []
+    for m in methods:
+        if m.name == "aircode" and args.threshold is not None:
+            m.threshold, m.threshold_source = float(args.threshold), "--threshold"
+        elif m.name == "aircode" and not explicit_calibration and card_thr is not None:
+            m.threshold, m.threshold_source = card_thr, "weights model card"
+        elif calibrate_path is not None:
+            to_calibrate.append(m)
+        elif m.name == "aircode":
+            m.threshold, m.threshold_source = FALLBACK_THRESHOLD, "fallback default (no calibration data)"
+    calibration = {}
+    if to_calibrate:
+        t0 = time.perf_counter()
+        from .calibration import load_validation_images
+
+        _check_disjoint("--calibrate", [v.path for v in load_validation_images(calibrate_path)], eval_images)
+        val = build_validation_set(
+            calibrate_path, features, max_images=args.calibrate_max_images, max_objects=args.calibrate_max_objects,
+            seed=args.seed, min_keypoints=args.min_keypoints, max_keypoints=args.max_keypoints_per_object,
+            progress=progress,
+        )
+        for m in to_calibrate:
+            if progress:
+                print(f"calibrating {m.name} on {len(val.view_a)} validation objects", flush=True)
+            c = calibrate_threshold(m, val)
+            calibration[m.name] = c
+            m.threshold = c["threshold"]
+            m.threshold_source = f"F1-max on validation {calibrate_path} ({val.num_images} images, {len(val.view_a)} objects, warped views)"
+        timing["calibration"] = time.perf_counter() - t0
+
+    results: dict = {
+        "config": {
+            "weights_id": pipeline.weights_id if pipeline is not None else None,
+            "weights_path": str(getattr(pipeline, "weights_path", None)) if pipeline is not None else None,
+            "trained": bool(pipeline.trained) if pipeline is not None else None,
+            "model_card": pipeline.model_card if pipeline is not None else None,
+            "random_init_weights_id": random_pipeline.weights_id if random_pipeline is not None else None,
+            "keypoints": args.keypoints,
+            "extractor_conf": getattr(base.extractor, "conf", {}),
+            "gaps": gaps,
+            "gap_meaning": "frame t paired with frame t+d (d-1 frames between them; d=1 = consecutive frames)",
+            "datasets": [d.name for d in datasets],
+            "max_frames": max_frames,
+            "max_pairs": max_pairs,
+            "max_keypoints_per_object": args.max_keypoints_per_object,
+            "min_keypoints": args.min_keypoints,
+            "seed": args.seed,
+            "thresholds": {m.name: {"threshold": m.threshold, "source": m.threshold_source} for m in methods},
+            "methods": {m.name: m.info for m in methods},
+            "python": platform.python_version(),
+        },
+        "calibration": calibration,
+        "matching": {},
+        "relocalization": {},
+        "notes": notes,
+    }
+
+    for ds in datasets:
+        t0 = time.perf_counter()
+        if progress:
+            print(f"evaluating {ds.name}", flush=True)
+        if isinstance(ds, MatchingDataset):
+            res = evaluate_matching(
+                ds, methods, features, gaps, max_frames=max_frames, max_pairs=max_pairs, seed=args.seed,
+                min_keypoints=args.min_keypoints, max_keypoints=args.max_keypoints_per_object, progress=progress,
+            )
+            results["matching"][ds.name] = res
+            cut = [s for s in res["sampling"] if s["frames_used"] < s["annotated_frames"]]
+            if cut:
+                notes.append(
+                    f"{ds.name}: subsampled (seed {args.seed}) to one window of <= {max_frames} frames per sequence"
+                    + (f" and <= {max_pairs} frame pairs per gap" if max_pairs else "")
+                    + ": " + "; ".join(f"{s['sequence']} frames {s['first_frame']}-{s['last_frame']} of "
+                                       f"{s['annotated_frames']}" for s in cut)
+                )
+        else:
+            results["relocalization"][ds.name] = evaluate_retrieval(
+                ds, methods, features, min_keypoints=args.min_keypoints,
+                max_keypoints=args.max_keypoints_per_object, progress=progress,
+            )
+        timing[f"eval {ds.name}"] = time.perf_counter() - t0
+    timing["total"] = time.perf_counter() - t_start
+    results["timing_s"] = timing
+    results["keypoint_cache"] = {"dir": str(cache_dir) if cache_dir else None, "hits": features.hits, "misses": features.misses}
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
+    (out / "results.md").write_text(markdown_report(results))
+    plot_pr_curves(results, out / "pr_curves.png")
+    return results
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    return str(o)
+
+
+def eval_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``aircode-db eval``; returns the process exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        results = run_evaluation(args)
+    except (EvalError, DatasetError) as exc:
+        print(f"aircode-db eval: error: {exc}", file=sys.stderr)
+        return 2
+    print((Path(args.out) / "results.md").read_text())
+    print(f"wrote {Path(args.out) / 'results.json'}, results.md, pr_curves.png in {results['timing_s']['total']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(eval_main())
