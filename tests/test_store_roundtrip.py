@@ -209,6 +209,8 @@ def _filter_fixture(store, rng):
         (SearchFilters(time_min=3.0, time_max=7.0), lambda fid, f: 3.0 <= f.timestamp <= 7.0),
         (SearchFilters(time_max=2.0), lambda fid, f: f.timestamp <= 2.0),
         (SearchFilters(exclude_frame_ids=[1, 2, 3, 4, 5, 6]), lambda fid, f: fid > 6),
+        (SearchFilters(map_ids=("m1", "nowhere")), lambda fid, f: f.map_id == "m1"),
+        (SearchFilters(map_id="m0", map_ids=("m0", "m1"), time_min=4.0), lambda fid, f: f.map_id == "m0" and f.timestamp >= 4.0),
         (SearchFilters(map_id="m0", robot_id="r1", exclude_frame_ids=[2]),
          lambda fid, f: f.map_id == "m0" and f.robot_id == "r1" and fid != 2),
     ],
@@ -239,6 +241,8 @@ def test_filter_matching_nothing(store):
     _filter_fixture(store, rng)
     assert store.search(unit(rng, 2), 3, SearchFilters(map_id="nowhere")) == [[], []]
     assert store.search(unit(rng, 1), 3, SearchFilters(time_min=100.0)) == [[]]
+    assert store.search(unit(rng, 1), 3, SearchFilters(map_ids=())) == [[]]
+    assert store.search(unit(rng, 1), 3, SearchFilters(map_id="m0", map_ids=("m1",))) == [[]]
 
 
 def test_search_bad_input(store):
