@@ -79,7 +79,7 @@ def test_unknown_backend_and_conf_key():
         build_keypoint_extractor("orb")
     with pytest.raises(ValueError, match="unknown sift conf keys"):
         build_keypoint_extractor("sift", nms=3)
-    with pytest.raises(ValueError, match="weights_path"):
+    with pytest.raises(WeightsError, match="weights_path"):
         build_keypoint_extractor("superpoint")
 
 

@@ -155,3 +155,27 @@ def test_mismatched_weights_refused_by_pipeline(tmp_path):
     save_weights(path, AirCode(descriptor_dim=256, head_dim=16, output_dim=32), keypoints="superpoint", trained=True)
     with pytest.raises(WeightsError, match="made for key-points 'superpoint'"):
         EncoderPipeline(weights_path=path)
+
+
+def test_superpoint_backend_end_to_end(tmp_path, rgb):
+    from aircode_server.encoder.superpoint import SuperPoint
+
+    torch.manual_seed(0)
+    superpoint_path = tmp_path / "superpoint_v1.pth"
+    torch.save(SuperPoint().state_dict(), superpoint_path)
+    weights = tmp_path / "aircode_superpoint.pt"
+    save_weights(weights, AirCode(descriptor_dim=256, head_dim=32), keypoints="superpoint", trained=True)
+    pipeline = EncoderPipeline(
+        keypoints="superpoint", weights_path=weights, superpoint_weights=superpoint_path,
+        keypoint_conf={"max_keypoints": 500},
+    )
+    assert pipeline.keypoints_name == "superpoint" and pipeline.extractor.descriptor_dim == 256
+    frame = pipeline.encode(rgb, [{"bbox": [0, 0, 320, 240]}, {"bbox": [320, 240, 640, 480]}])
+    assert 0 < frame.num_keypoints <= 500
+    assert [o.region_index for o in frame.objects] == [0, 1]
+    assert all(o.descriptor.shape == (2048,) for o in frame.objects)
+    # SuperPoint weights for the wrong backend are refused before any frame is encoded.
+    with pytest.raises(WeightsError, match="made for key-points 'superpoint'"):
+        EncoderPipeline(keypoints="sift", weights_path=weights)
+    with pytest.raises(WeightsError, match="weights_path"):
+        EncoderPipeline(keypoints="superpoint", weights_path=weights)

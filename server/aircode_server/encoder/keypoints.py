@@ -14,6 +14,8 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
+from .errors import WeightsError
+
 # Descriptor size of each backend; AirCode's N_p and the weights' compatibility check use it.
 KEYPOINT_DIMS: dict[str, int] = {"sift": 128, "superpoint": 256}
 
@@ -127,7 +129,7 @@ class SuperPointExtractor:
 
         self.conf = _merge_conf(self.default_conf, conf, "superpoint")
         if self.conf["weights_path"] is None:
-            raise ValueError(
+            raise WeightsError(
                 "the 'superpoint' key-points need conf weights_path (a superpoint_v1.pth-layout state dict); "
                 "none ships with aircode-db"
             )
