@@ -133,6 +133,8 @@ class SuperPointExtractor:
                 "the 'superpoint' key-points need conf weights_path (a superpoint_v1.pth-layout state dict); "
                 "none ships with aircode-db"
             )
+        # A str (not Path) keeps conf JSON-serialisable for model cards and feature-cache keys.
+        self.conf["weights_path"] = str(self.conf["weights_path"])
         self._torch = torch
         self.device = torch.device(self.conf["device"])
         self.model = load_superpoint(
