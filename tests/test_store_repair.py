@@ -180,3 +180,14 @@ def test_periodic_save(tmp_path):
     assert json.loads(store.index_meta_path.read_text())["count"] == 6
     assert path.exists()
     store.close()
+
+
+def test_rebuild_on_request_keeps_answers(populated, kind):
+    data_dir, queries, before = populated
+    store = Store(data_dir, dim=DIM, index_kind=kind, index_threads=1)
+    old = store.index
+    status = store.rebuild_index()
+    assert status["action"] == "rebuilt" and status["added"] == 24
+    assert store.index is not old
+    assert answers(store, queries) == before[0]
+    store.close()

@@ -63,6 +63,7 @@ default_conf = {
     "busy_timeout_s": 30.0,  # how long SQLite waits for a lock held by another connection
     "verify_sample": 16,  # at open, compare this many vectors of a loaded index with SQLite
     "rebuild_batch": 8192,  # descriptor BLOBs read per step when (re)building the index
+    "index_threads": None,  # OpenMP threads for faiss (process-wide); None = leave faiss' default
 }
 
 _OBJECT_COLUMNS = (
@@ -133,6 +134,11 @@ class Store:
         self._closed = False
         self._writes_since_save = 0
 
+        if self.conf["index_threads"] is not None and self.index_kind != "numpy":
+            import faiss
+
+            faiss.omp_set_num_threads(int(self.conf["index_threads"]))
+
         self._writer = self._connect()
         try:
             self._writer.execute("PRAGMA journal_mode=WAL")
@@ -188,7 +194,10 @@ class Store:
         try:
             yield conn
         finally:
-            conn.execute("COMMIT")
+            # SQLite may already have rolled back after an error; COMMIT would then
+            # raise and hide the original exception.
+            if conn.in_transaction:
+                conn.execute("COMMIT")
 
     @contextmanager
     def _write_txn(self):
@@ -197,7 +206,8 @@ class Store:
         try:
             yield conn
         except BaseException:
-            conn.execute("ROLLBACK")
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
             raise
         conn.execute("COMMIT")
 
@@ -433,6 +443,24 @@ class Store:
         }
         atomic_write_bytes(self.index_meta_path, json.dumps(side).encode())
         self._writes_since_save = 0
+
+    def rebuild_index(self) -> dict:
+        """Rebuild the index from the SQLite descriptors, swap it in, save it.
+
+        Searches keep using the old index while the new one is built; writes wait.
+        Returns ``index_status`` of the rebuild.
+        """
+        with self._write_lock:
+            self._check_open()
+            ids = self._all_object_ids(self._writer)
+            fresh = make_index(self.index_kind, self.dim)
+            self._add_from_sqlite(fresh, self._writer, ids)
+            with self._index_lock.write():
+                self.index = fresh
+            self.index_status = {"action": "rebuilt", "reason": "requested", "added": int(ids.size), "removed": 0}
+            logger.info("index %s rebuilt on request: %d vectors", self.index_path, ids.size)
+            self._save_index_locked()
+            return dict(self.index_status)
 
     def save_index(self) -> None:
         with self._write_lock:
