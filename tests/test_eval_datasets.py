@@ -1,0 +1,204 @@
+"""Dataset readers on small files written here, and on the real shared data when present."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from aircode_server.evaluation.datasets import (
+    DatasetError,
+    detect_kind,
+    landmark_of,
+    load_kitti_tracking,
+    load_mot_sequence,
+    load_otb,
+    read_kitti_tracking_labels,
+    read_mot_gt,
+    read_otb_rect,
+    resolve_dataset,
+)
+from aircode_server.evaluation.protocol import select_frames
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason="shared datasets not present")
+
+
+def _write_images(folder: Path, names: list[str], size=(64, 48)) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    for n in names:
+        Image.new("RGB", size, (90, 90, 90)).save(folder / n)
+
+
+# ---------------------------------------------------------------- MOT
+
+
+def test_read_mot_gt_clips_and_drops_invalid(tmp_path):
+    gt = tmp_path / "gt.txt"
+    gt.write_text(
+        "1,1,10,10,20,30,-1\n"  # kept as is
+        "1,2,-5,40,20,30,-1\n"  # clipped on the left and bottom
+        "2,1,12,11,20,30,1,1,1\n"  # MOT16 row with flag 1: kept
+        "2,3,5,5,10,10,0,1,1\n"  # MOT16 flag 0 = ignore
+        "2,4,5,5,0,10,-1\n"  # zero width
+        "3,5,100,100,10,10,-1\n"  # fully outside a 64x48 image
+        "\n"
+    )
+    rows = read_mot_gt(gt, width=64, height=48)
+    assert sorted(rows) == [0, 1]
+    assert rows[0] == [(1, (10.0, 10.0, 30.0, 40.0)), (2, (0.0, 40.0, 15.0, 48.0))]
+    assert rows[1] == [(1, (12.0, 11.0, 32.0, 41.0))]
+
+
+def test_read_mot_gt_rejects_short_rows(tmp_path):
+    gt = tmp_path / "gt.txt"
+    gt.write_text("1,2,3\n")
+    with pytest.raises(DatasetError, match="gt.txt:1"):
+        read_mot_gt(gt, 64, 48)
+
+
+def test_load_mot_sequence_maps_frames_to_images(tmp_path):
+    seq = tmp_path / "Seq-1"
+    _write_images(seq / "img1", ["000001.jpg", "000002.jpg", "000003.jpg"])
+    (seq / "gt").mkdir()
+    (seq / "gt" / "gt.txt").write_text("1,7,1,1,10,10,-1\n3,7,2,2,10,10,-1\n3,8,20,20,10,10,-1\n")
+    s = load_mot_sequence(seq)
+    assert s.num_frames == 3
+    assert sorted(s.frames) == [0, 2]
+    assert s.frames[2][1].image_path.name == "000003.jpg"
+    assert s.identities == {"Seq-1/7", "Seq-1/8"}
+    assert detect_kind(tmp_path) == "mot"
+
+
+# ---------------------------------------------------------------- OTB
+
+
+@pytest.mark.parametrize("sep", [",", "\t", " "])
+def test_read_otb_rect_separators(tmp_path, sep):
+    f = tmp_path / "groundtruth_rect.txt"
+    f.write_text(sep.join(["1", "2", "30", "40"]) + "\n" + sep.join(["3", "4", "5", "6"]) + "\n")
+    np.testing.assert_allclose(read_otb_rect(f), [[1, 2, 30, 40], [3, 4, 5, 6]])
+
+
+def test_load_otb_pools_sequences_as_negatives(tmp_path):
+    for name, rects in [("Car", "1,1,20,20\n0,0,0,0\n2,2,20,20\n"), ("Boy", "5 5 10 10\n5 5 10 10\nNaN,NaN,NaN,NaN\n")]:
+        _write_images(tmp_path / name / "img", ["0001.jpg", "0002.jpg", "0003.jpg"])
+        (tmp_path / name / "groundtruth_rect.txt").write_text(rects)
+    ds = load_otb(tmp_path)
+    assert len(ds.sequences) == 1  # pooled
+    frames = ds.sequences[0].frames
+    assert {o.identity for o in frames[0]} == {"Car/0", "Boy/0"}
+    assert [o.identity for o in frames[1]] == ["Boy/0"]  # Car's zero box = target absent
+    assert [o.identity for o in frames[2]] == ["Car/0"]  # Boy's NaN row = target absent
+    assert frames[0][0].image_path.parent.name == "img"
+    assert detect_kind(tmp_path) == "otb"
+
+
+# ---------------------------------------------------------------- KITTI
+
+
+KITTI_LINES = (
+    "0 0 Car 0 0 -1.79 296.74 161.75 455.23 292.5 2.0 1.8 4.3 -4.5 1.6 13.4 -2.1\n"
+    "0 -1 DontCare -1 -1 -10 500 150 520 170 -1 -1 -1 -1000 -1000 -1000 -10\n"
+    "0 1 Pedestrian 0 0 0.1 -10 100 50 200 1.7 0.6 0.8 1 1 10 0\n"
+    "2 0 Car 0 1 -1.7 300 160 460 295 2.0 1.8 4.3 -4.4 1.6 13.0 -2.1\n"
+)
+
+
+def test_read_kitti_tracking_labels(tmp_path):
+    f = tmp_path / "0000.txt"
+    f.write_text(KITTI_LINES)
+    rows = read_kitti_tracking_labels(f, width=400, height=300)
+    assert sorted(rows) == [0, 2]
+    assert rows[0][0] == (0, "Car", (296.74, 161.75, 400.0, 292.5))  # clipped to the width
+    assert rows[0][1] == (1, "Pedestrian", (0.0, 100.0, 50.0, 200.0))
+    assert len(rows[0]) == 2  # DontCare dropped
+    cars = read_kitti_tracking_labels(f, types={"Car"})
+    assert [r[1] for r in cars[0]] == ["Car"]
+
+
+def test_load_kitti_tracking_layout(tmp_path):
+    root = tmp_path / "training"
+    (root / "label_02").mkdir(parents=True)
+    (root / "label_02" / "0000.txt").write_text(KITTI_LINES)
+    _write_images(root / "image_02" / "0000", ["000000.png", "000001.png", "000002.png"], size=(400, 300))
+    ds = load_kitti_tracking(tmp_path)  # the parent of training/ works too
+    seq = ds.sequences[0]
+    assert seq.num_frames == 3
+    assert seq.identities == {"0000/0", "0000/1"}
+    assert seq.frames[2][0].image_path.name == "000002.png"
+    assert detect_kind(tmp_path) == "kitti"
+
+
+def test_kitti_missing_images_is_an_error(tmp_path):
+    (tmp_path / "label_02").mkdir()
+    (tmp_path / "image_02").mkdir()
+    (tmp_path / "label_02" / "0003.txt").write_text(KITTI_LINES)
+    with pytest.raises(DatasetError, match="no image folder"):
+        load_kitti_tracking(tmp_path)
+
+
+# ---------------------------------------------------------------- frame selection
+
+
+def _seq_with(n_frames: int):
+    from aircode_server.evaluation.datasets import MatchingSequence, ObjectAnnotation
+
+    frames = {t: [ObjectAnnotation(Path(f"{t}.jpg"), "s/1", (0, 0, 10, 10))] for t in range(n_frames)}
+    return MatchingSequence("s", n_frames, frames)
+
+
+def test_select_frames_all_when_unbounded():
+    frames, anchors = select_frames(_seq_with(12), [1, 10], None, None, seed=0)
+    assert frames == list(range(12))
+    assert anchors[1] == list(range(11)) and anchors[10] == [0, 1]
+
+
+def test_select_frames_window_and_pair_cap():
+    frames, anchors = select_frames(_seq_with(100), [1, 3, 5], max_frames=20, max_pairs=None, seed=4)
+    assert len(frames) <= 20 and frames == list(range(frames[0], frames[0] + len(frames)))
+    assert len(anchors[1]) == 19 and len(anchors[5]) == 15
+    again = select_frames(_seq_with(100), [1, 3, 5], max_frames=20, max_pairs=None, seed=4)
+    assert again[0] == frames  # seeded
+    _, capped = select_frames(_seq_with(100), [1, 3], max_frames=20, max_pairs=4, seed=0)
+    assert all(len(a) == 4 for a in capped.values())
+
+
+# ---------------------------------------------------------------- real shared data
+
+
+@needs_shared
+def test_real_tud_campus_71_frames_8_identities():
+    s = load_mot_sequence(SHARED / "mot_tud_pets" / "data" / "TUD-Campus")
+    assert s.num_frames == 71
+    assert len(s.frames) == 71
+    assert len(s.identities) == 8
+    assert sum(len(v) for v in s.frames.values()) == 359
+    for objs in s.frames.values():
+        for o in objs:
+            x0, y0, x1, y1 = o.bbox
+            assert 0 <= x0 < x1 <= 640 and 0 <= y0 < y1 <= 480
+
+
+@needs_shared
+def test_real_named_datasets():
+    mot = resolve_dataset("mot", SHARED)
+    assert {s.name for s in mot.sequences} == {"TUD-Campus", "S3-MF1"}
+    davis = resolve_dataset("davis", SHARED)
+    assert len(davis.sequences) == 1 and len(davis.sequences[0].identities) == 12
+    assert all(o.mask_path is not None for o in davis.sequences[0].frames[0])
+    scannet = resolve_dataset("scannet", SHARED)
+    assert len(scannet.queries) == 15 and scannet.positives[3] == {3}
+    photo = resolve_dataset("phototourism", SHARED)
+    assert len(photo.database) == 13 and photo.exclude_self
+    assert {landmark_of(p) for p in photo.database} == {
+        "london_bridge", "piazza_san_marco", "st_pauls_cathedral", "united_states_capitol"
+    }
+    assert all(i not in pos and pos for i, pos in enumerate(photo.positives))
+
+
+def test_unknown_layout_is_a_clear_error(tmp_path):
+    with pytest.raises(DatasetError, match="kind:path"):
+        resolve_dataset(str(tmp_path), tmp_path)

@@ -1,0 +1,128 @@
+"""The evaluation harness: object sets equal the server's, and a tiny end-to-end run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from aircode_server.encoder import AirCode, EncoderPipeline, save_weights
+from aircode_server.evaluation.harness import FeatureCache, aircode_encoder, object_set, random_init_pipeline
+from aircode_server.evaluation.run import eval_main, model_card_threshold
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason="shared datasets not present")
+TUD_FRAME = SHARED / "mot_tud_pets" / "data" / "TUD-Campus" / "img1" / "000001.jpg"
+
+
+@pytest.fixture(scope="module")
+def untrained():
+    torch.set_num_threads(1)
+    return EncoderPipeline(allow_untrained=True)
+
+
+@needs_shared
+def test_object_sets_match_pipeline_encode(untrained, tmp_path):
+    """Eval descriptors are the ones the server would store for the same region."""
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(TUD_FRAME).convert("RGB"))
+    regions = [{"bbox": [399, 182, 520, 411]}, {"bbox": [282, 201, 374, 385]}]
+    served = untrained.encode(rgb, regions)
+    features = FeatureCache(untrained.extractor, tmp_path / "cache")
+    sets = [object_set(features(TUD_FRAME), r) for r in regions]
+    ours = aircode_encoder(untrained)(sets)
+    np.testing.assert_allclose(ours, np.stack([o.descriptor for o in served.objects]), atol=1e-5)
+    # Second call reads the disk cache and gives identical key-points.
+    again = FeatureCache(untrained.extractor, tmp_path / "cache")(TUD_FRAME)
+    np.testing.assert_array_equal(again["keypoints"], features(TUD_FRAME)["keypoints"])
+
+
+def test_object_set_skips_like_the_server():
+    feats = {"keypoints": np.array([[5.0, 5.0], [6.0, 6.0]], np.float32),
+             "descriptors": np.ones((2, 128), np.float32) / np.sqrt(128),
+             "scores": np.ones(2, np.float32), "width": 64, "height": 64}
+    assert "key-points" in object_set(feats, {"bbox": [0, 0, 20, 20]})
+    assert "outside" in object_set(feats, {"bbox": [100, 100, 120, 120]})
+
+
+def test_object_set_caps_to_strongest():
+    rng = np.random.default_rng(0)
+    n = 40
+    feats = {"keypoints": rng.uniform(0, 50, (n, 2)).astype(np.float32),
+             "descriptors": rng.random((n, 128)).astype(np.float32),
+             "scores": np.arange(n, 0, -1).astype(np.float32), "width": 50, "height": 50}
+    cut = object_set(feats, None, max_keypoints=10)
+    np.testing.assert_array_equal(cut.descriptors, feats["descriptors"][:10])
+
+
+def test_random_init_clone_is_seeded_and_untrained(untrained):
+    clone = random_init_pipeline(untrained, seed=0)
+    assert clone.trained is False and clone.extractor is untrained.extractor
+    # Seed 0 is the pipeline's own untrained seed, so the two models agree exactly.
+    assert clone.weights_id == untrained.weights_id
+    other = random_init_pipeline(untrained, seed=1)
+    assert other.weights_id != untrained.weights_id
+
+
+def test_model_card_threshold_lookup():
+    assert model_card_threshold({"threshold": 0.7}) == 0.7
+    assert model_card_threshold({"validation": {"operating_threshold": 0.65}}) == 0.65
+    assert model_card_threshold({"lr": 1e-4, "steps": 10}) is None
+    assert model_card_threshold(None) is None
+
+
+@needs_shared
+def test_end_to_end_tiny_run(tmp_path):
+    torch.manual_seed(0)
+    weights = tmp_path / "w.pt"
+    save_weights(weights, AirCode(descriptor_dim=128).eval(), keypoints="sift",
+                 model_card={"threshold": 0.5}, trained=True)
+    out = tmp_path / "out"
+    argv = [
+        "--weights", str(weights), "--datasets", "mot,phototourism", "--data-root", str(SHARED),
+        "--gaps", "1,3", "--max-frames", "5", "--out", str(out), "--methods", "aircode,meanpool,vlad",
+        "--vlad-max-images", "3", "--vlad-words", "8", "--calibrate-max-images", "2",
+        "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--threads", "1",
+    ]
+    assert eval_main(argv) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert (out / "pr_curves.png").read_bytes()[:4] == b"\x89PNG"
+    md = (out / "results.md").read_text()
+    assert "## mot: object matching" in md and "VLAD" in md
+    thresholds = results["config"]["thresholds"]
+    assert thresholds["aircode"] == {"threshold": 0.5, "source": "weights model card"}
+    assert "validation" in thresholds["vlad"]["source"]  # calibrated, not on the eval sets
+    mot = results["matching"]["mot"]
+    assert set(mot["gaps"]) == {"1", "3"}
+    g1 = mot["gaps"]["1"]
+    # 5-frame windows in two sequences: 4 frame pairs each at d=1.
+    assert g1["num_frame_pairs"] == 8 and 0 < g1["num_positives"] < g1["num_pairs"]
+    for m in ("aircode", "meanpool", "vlad"):
+        r = g1["methods"][m]
+        assert 0.0 <= r["ap"] <= 1.0 and "at_threshold" in r
+    photo = results["relocalization"]["phototourism"]
+    assert photo["num_queries"] == 13
+    assert set(photo["methods"]["meanpool"]) >= {"recall@1", "recall@5"}
+    assert any("subsampled" in n for n in results["notes"])
+
+
+@needs_shared
+def test_vlad_training_on_eval_images_is_refused(tmp_path, capsys):
+    argv = [
+        "--datasets", "mot", "--data-root", str(SHARED), "--methods", "vlad", "--out", str(tmp_path / "o"),
+        "--vlad-train", str(SHARED / "mot_tud_pets" / "data" / "TUD-Campus" / "img1"),
+        "--no-progress", "--no-cache", "--calibrate", "none",
+    ]
+    assert eval_main(argv) == 2
+    assert "shares" in capsys.readouterr().err
+
+
+def test_bad_arguments_exit_2(tmp_path, capsys):
+    assert eval_main(["--gaps", "0,1", "--out", str(tmp_path)]) == 2
+    assert "--gaps" in capsys.readouterr().err
+    assert eval_main(["--methods", "netvlad", "--datasets", str(tmp_path), "--out", str(tmp_path)]) == 2
+    assert "netvlad" in capsys.readouterr().err
