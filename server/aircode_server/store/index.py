@@ -283,13 +283,30 @@ class NumpyIndex(BaseIndex):
         if kk == 0:
             return np.zeros((m, 0), np.float32), np.zeros((m, 0), np.int64)
         cand_ids = self._ids[cand]
-        sims = queries @ self._vectors[cand].T  # (m, n_cand)
-        # Sort key: score descending, then id ascending, so ties are deterministic.
-        order = np.lexsort((np.broadcast_to(cand_ids, sims.shape), -sims), axis=1)[:, :kk]
-        return (
-            np.take_along_axis(sims, order, axis=1).astype(np.float32),
-            cand_ids[order],
-        )
+        # Score against everything and pick columns: copying (m, n) scores is far cheaper
+        # than gathering (n, dim) vectors when most of the index is allowed.
+        if cand.size == len(self):
+            sims = queries @ self._vectors.T
+        elif cand.size * 4 > len(self):
+            sims = (queries @ self._vectors.T)[:, cand]
+        else:
+            sims = queries @ self._vectors[cand].T  # (m, n_cand)
+        out_s = np.empty((m, kk), np.float32)
+        out_i = np.empty((m, kk), np.int64)
+        for r in range(m):
+            row = sims[r]
+            if kk < row.size:
+                # Partition first (O(n)), but keep every candidate tied with the k-th
+                # score so the id tie-break below sees all of them.
+                kth = np.partition(row, row.size - kk)[row.size - kk]
+                sel = np.flatnonzero(row >= kth)
+            else:
+                sel = np.arange(row.size)
+            # Score descending, then id ascending: ties are deterministic.
+            order = sel[np.lexsort((cand_ids[sel], -row[sel]))][:kk]
+            out_s[r] = row[order]
+            out_i[r] = cand_ids[order]
+        return out_s, out_i
 
     def _reconstruct(self, ids):
         return self._vectors[[self._pos[int(i)] for i in ids]].copy()
