@@ -89,3 +89,29 @@ def server_factory(tmp_path):
     yield make
     for srv in started:
         srv.stop()
+
+
+# ---- ops fixtures (tests/test_auth.py, test_ops.py, test_limits.py) -----------------------
+SHIPPED_WEIGHTS = ROOT / "server" / "aircode_server" / "weights" / "aircode_sift.pt"
+
+
+def ops_server_env(**extra: str) -> dict:
+    """Environment for ops tests whose checks do not depend on descriptor quality.
+
+    They run on the shipped weights; only while those are not in the tree yet do they fall
+    back to untrained ones (identical images still give identical descriptors).
+    """
+    env = {} if SHIPPED_WEIGHTS.exists() else {"AIRCODE_ALLOW_UNTRAINED": "1"}
+    env.update(extra)
+    return env
+
+
+def run_cli(*args: str, timeout: float = 120.0, env: dict | None = None) -> subprocess.CompletedProcess:
+    """Run ``aircode-db ARGS`` in a child interpreter (text output captured)."""
+    full_env = dict(os.environ)
+    full_env["PYTHONPATH"] = os.pathsep.join(
+        [str(ROOT / "schemas"), str(ROOT / "server"), str(ROOT / "client"), full_env.get("PYTHONPATH", "")]
+    )
+    full_env.update(env or {})
+    return subprocess.run([sys.executable, "-m", "aircode_server.cli", *args], env=full_env,
+                          capture_output=True, text=True, timeout=timeout)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 
 from aircode_server import __version__
 from aircode_server.config import Settings, get_settings
@@ -27,6 +27,12 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
 
         svc = service or AirCodeService.open(settings)
         app.state.service = svc
+        # ops (auth.py / observability.py): API keys live in the store's SQLite file.
+        from aircode_server.auth import KeyStore
+        from aircode_server.observability import mark_ready, mark_stopping
+
+        app.state.keys = KeyStore(settings.data_dir)
+        mark_ready(app, svc)
         log.info(
             "aircode-db ready: weights=%s keypoints=%s objects=%d data_dir=%s",
             svc.weights_id, svc.keypoints_name, svc.object_count(), settings.data_dir,
@@ -34,6 +40,8 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
         try:
             yield
         finally:
+            mark_stopping(app)
+            app.state.keys.close()
             if service is None:
                 svc.close()
             log.info("aircode-db stopped; index saved")
@@ -53,9 +61,14 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
     install_error_handlers(app)
 
     from aircode_server.api import descriptors, frames, health, query
+    from aircode_server.auth import get_principal
+    from aircode_server.observability import install_observability
 
+    install_observability(app)  # request ids, JSON access log, /metrics, /readyz
+    # Every /v1 route needs a valid key once keys exist (handlers check maps and rights).
+    v1_auth = [Depends(get_principal)]
     app.include_router(health.router)
-    app.include_router(frames.router)
-    app.include_router(query.router)
-    app.include_router(descriptors.router)
+    app.include_router(frames.router, dependencies=v1_auth)
+    app.include_router(query.router, dependencies=v1_auth)
+    app.include_router(descriptors.router, dependencies=v1_auth)
     return app

@@ -1,4 +1,4 @@
-"""The ``aircode-db`` command line: serve, demo, train, eval."""
+"""The ``aircode-db`` command line: serve, demo, train, eval, keys, backup, restore."""
 
 from __future__ import annotations
 
@@ -22,9 +22,16 @@ def _serve(args: argparse.Namespace) -> int:
     if args.allow_untrained:
         overrides["allow_untrained"] = True
     settings = Settings(**overrides)
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from aircode_server.ops_cli import check_bind_allowed
+    from aircode_server.observability import configure_logging
+
+    configure_logging(settings.log_level, json_logs=settings.json_logs)
+    if not check_bind_allowed(args.host, settings.data_dir, insecure=args.insecure):
+        return 2
     app = create_app(settings)
-    uvicorn.run(app, host=args.host, port=args.port, log_level=settings.log_level, timeout_graceful_shutdown=30)
+    # access_log=False: the request middleware writes one JSON line per request instead.
+    uvicorn.run(app, host=args.host, port=args.port, log_level=settings.log_level, timeout_graceful_shutdown=30,
+                access_log=False, log_config=None)
     return 0
 
 
@@ -57,7 +64,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--keypoints", choices=["sift", "superpoint"], default=None)
     s.add_argument("--weights", default=None, help="AirCode weights file (default: the shipped one)")
     s.add_argument("--allow-untrained", action="store_true", help="development only: random encoder weights")
+    s.add_argument("--insecure", action="store_true",
+                   help="allow a non-loopback --host with no API keys (open to anyone who can reach it)")
     s.set_defaults(func=_serve)
+
+    from aircode_server.ops_cli import add_ops_commands
+
+    add_ops_commands(sub)  # keys, backup, restore
 
     d = sub.add_parser("demo", help="start a server, ingest sample frames, query changed views, draw matches")
     d.add_argument("--out", default="aircode-demo", help="folder for the demo's PNG and data")

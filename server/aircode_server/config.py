@@ -40,6 +40,7 @@ class Settings(BaseSettings):
     max_descriptors_per_request: int = Field(100_000)
 
     log_level: str = "info"
+    json_logs: bool = Field(True, description="log JSON lines (one per request, with its request id); False = plain text")
 
 
 FALLBACK_MIN_SCORE = 0.8

@@ -46,6 +46,8 @@ class AirCodeService:
     settings: Settings
     pipeline: Any
     store: Any
+    # Called with the seconds each encoder pass took (observability wires a histogram).
+    on_encode: Any = None
 
     @classmethod
     def open(cls, settings: Settings) -> AirCodeService:
@@ -108,12 +110,19 @@ class AirCodeService:
 
     def _encode(self, image: np.ndarray, regions):
         self._check_regions(regions)
-        return self.pipeline.encode(image, regions)
+        started = time.perf_counter()
+        encoded = self.pipeline.encode(image, regions)
+        if self.on_encode is not None:
+            self.on_encode(time.perf_counter() - started)
+        return encoded
 
-    def _filters(self, req):
+    def _filters(self, req, allowed_maps: tuple[str, ...] | None = None):
         from aircode_server.store.records import SearchFilters
 
+        # allowed_maps: the maps the caller's API key may read (None = all); applied
+        # inside the index search so a restricted key still gets k results.
         return SearchFilters(
+            map_ids=None if allowed_maps is None else tuple(allowed_maps),
             map_id=req.map_id,
             robot_id=req.robot_id,
             exclude_frame_ids=tuple(req.exclude_frame_ids or ()),
@@ -301,14 +310,16 @@ class AirCodeService:
         rows = self.store.objects_by_id(ids) if ids else {}
         return [[self._match(rows[h.object_id], h.score) for h in hs if h.object_id in rows] for hs in ranked]
 
-    def query_objects(self, image: np.ndarray, req: QueryObjectsRequest) -> QueryObjectsResult:
+    def query_objects(
+        self, image: np.ndarray, req: QueryObjectsRequest, allowed_maps: tuple[str, ...] | None = None
+    ) -> QueryObjectsResult:
         self._check_k(req.k, self.settings.max_k, "k")
         encoded = self._encode(image, req.regions)
         min_score = req.min_score if req.min_score is not None else self.default_min_score
         results: list[ObjectQueryResult] = []
         if encoded.objects:
             queries = np.stack([o.descriptor for o in encoded.objects]).astype(np.float32)
-            hits = self.store.search(queries, req.k, self._filters(req))
+            hits = self.store.search(queries, req.k, self._filters(req, allowed_maps))
             for obj, matches in zip(encoded.objects, self._matches(hits, req.k, min_score)):
                 results.append(
                     ObjectQueryResult(
@@ -317,15 +328,19 @@ class AirCodeService:
                 )
         return QueryObjectsResult(objects=results, skipped=self._skipped(encoded))
 
-    def search_descriptors(self, descriptors: np.ndarray, req: DescriptorSearchRequest) -> DescriptorSearchResult:
+    def search_descriptors(
+        self, descriptors: np.ndarray, req: DescriptorSearchRequest, allowed_maps: tuple[str, ...] | None = None
+    ) -> DescriptorSearchResult:
         self._check_k(req.k, self.settings.max_k, "k")
         min_score = req.min_score if req.min_score is not None else self.default_min_score
         norms = np.linalg.norm(descriptors, axis=1, keepdims=True)
         queries = (descriptors / np.maximum(norms, 1e-12)).astype(np.float32)
-        hits = self.store.search(queries, req.k, self._filters(req))
+        hits = self.store.search(queries, req.k, self._filters(req, allowed_maps))
         return DescriptorSearchResult(results=self._matches(hits, req.k, min_score))
 
-    def relocalize(self, image: np.ndarray, req: RelocalizeRequest) -> RelocalizeResult:
+    def relocalize(
+        self, image: np.ndarray, req: RelocalizeRequest, allowed_maps: tuple[str, ...] | None = None
+    ) -> RelocalizeResult:
         from aircode_server.query.relocalize import relocalize_frames
 
         self._check_k(req.top_n, self.settings.max_top_n, "top_n")
@@ -334,7 +349,7 @@ class AirCodeService:
         if not encoded.objects:
             return RelocalizeResult(candidates=[], skipped=self._skipped(encoded))
         queries = np.stack([o.descriptor for o in encoded.objects]).astype(np.float32)
-        hits = self.store.search(queries, max(self.settings.relocalize_shortlist, req.top_n), self._filters(req))
+        hits = self.store.search(queries, max(self.settings.relocalize_shortlist, req.top_n), self._filters(req, allowed_maps))
         ids = sorted({h.object_id for hs in hits for h in hs})
         rows = self.store.objects_by_id(ids) if ids else {}
         hits = [[h for h in hs if h.object_id in rows] for hs in hits]

@@ -14,6 +14,7 @@ from aircode_schemas import (
     ErrorBody,
 )
 from aircode_server.api.deps import Service, multipart_openapi, parse_metadata, parse_npy, read_multipart, require_part
+from aircode_server.auth import CurrentPrincipal, WritePrincipal
 
 router = APIRouter(prefix="/v1/descriptors", tags=["descriptors"])
 
@@ -32,9 +33,11 @@ _NPY = f".npy file, float32, shape (n, {DESCRIPTOR_DIM}), rows L2-normalised Air
     ),
     summary="Store precomputed descriptors, frame by frame, in one transaction",
 )
-async def add_descriptors(request: Request, service: Service) -> DescriptorsAdded:
+async def add_descriptors(request: Request, service: Service, principal: WritePrincipal) -> DescriptorsAdded:
     body = await read_multipart(request)
     meta = parse_metadata(body, DescriptorBatchMeta)
+    for frame in meta.frames:
+        principal.require_write(frame.map_id)
     settings = request.app.state.settings
     array = parse_npy(require_part(body, "descriptors"), dim=DESCRIPTOR_DIM, max_rows=settings.max_descriptors_per_request)
     return await run_in_threadpool(service.add_descriptors, array, meta)
@@ -50,9 +53,11 @@ async def add_descriptors(request: Request, service: Service) -> DescriptorsAdde
     ),
     summary="Search precomputed descriptors; returns the same match records as revisit queries",
 )
-async def search_descriptors(request: Request, service: Service) -> DescriptorSearchResult:
+async def search_descriptors(request: Request, service: Service, principal: CurrentPrincipal) -> DescriptorSearchResult:
     body = await read_multipart(request)
     meta = parse_metadata(body, DescriptorSearchRequest, required=False)
+    if meta.map_id is not None:
+        principal.require_read(meta.map_id)
     settings = request.app.state.settings
     array = parse_npy(require_part(body, "descriptors"), dim=DESCRIPTOR_DIM, max_rows=settings.max_descriptors_per_request)
-    return await run_in_threadpool(service.search_descriptors, array, meta)
+    return await run_in_threadpool(service.search_descriptors, array, meta, principal.allowed_maps())

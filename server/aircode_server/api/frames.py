@@ -7,6 +7,8 @@ from starlette.concurrency import run_in_threadpool
 
 from aircode_schemas import ErrorBody, FrameCreate, FrameCreated, FramePublic
 from aircode_server.api.deps import Service, multipart_openapi, parse_metadata, read_multipart, require_part
+from aircode_server.auth import CurrentPrincipal, WritePrincipal
+from aircode_server.errors import NotFound
 
 router = APIRouter(prefix="/v1/frames", tags=["frames"])
 
@@ -26,19 +28,28 @@ FRAME_PARTS = {
     openapi_extra=multipart_openapi(FRAME_PARTS),
     summary="Ingest a frame: encode its objects and store them",
 )
-async def add_frame(request: Request, service: Service) -> FrameCreated:
+async def add_frame(request: Request, service: Service, principal: WritePrincipal) -> FrameCreated:
     body = await read_multipart(request)
     meta = parse_metadata(body, FrameCreate)
+    principal.require_write(meta.map_id)
     image = service.decode_image(require_part(body, "image"))
     return await run_in_threadpool(service.add_frame, image, meta)
 
 
 @router.get("/{frame_id}", response_model=FramePublic, responses={404: {"model": ErrorBody}})
-def get_frame(frame_id: int, service: Service) -> FramePublic:
-    return service.get_frame(frame_id)
+def get_frame(frame_id: int, service: Service, principal: CurrentPrincipal) -> FramePublic:
+    frame = service.get_frame(frame_id)
+    if not principal.can_read(frame.map_id):
+        # As if it did not exist: frame ids of maps the key cannot read stay hidden.
+        raise NotFound(f"frame {frame_id} does not exist")
+    return frame
 
 
 @router.delete("/{frame_id}", status_code=204, responses={404: {"model": ErrorBody}})
-def delete_frame(frame_id: int, service: Service) -> Response:
+def delete_frame(frame_id: int, service: Service, principal: WritePrincipal) -> Response:
+    frame = service.get_frame(frame_id)
+    if not principal.can_read(frame.map_id):
+        raise NotFound(f"frame {frame_id} does not exist")
+    principal.require_write(frame.map_id)
     service.delete_frame(frame_id)
     return Response(status_code=204)

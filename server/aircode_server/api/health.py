@@ -6,6 +6,7 @@ from fastapi import APIRouter
 
 from aircode_schemas import Health, Stats
 from aircode_server.api.deps import Service
+from aircode_server.auth import CurrentPrincipal
 
 router = APIRouter(tags=["health"])
 
@@ -22,5 +23,16 @@ def healthz(service: Service) -> Health:
 
 
 @router.get("/v1/stats", response_model=Stats)
-def stats(service: Service) -> Stats:
-    return Stats(**service.stats())
+def stats(service: Service, principal: CurrentPrincipal) -> Stats:
+    raw = service.stats()
+    if principal.restricted:
+        # A restricted key sees only its own maps' counts; the index size stays global.
+        per_map = {m: c for m, c in raw.get("per_map", {}).items() if principal.can_read(m)}
+        raw = {
+            **raw,
+            "per_map": per_map,
+            "maps": len(per_map),
+            "frames": sum(c["frames"] for c in per_map.values()),
+            "objects": sum(c["objects"] for c in per_map.values()),
+        }
+    return Stats(**raw)

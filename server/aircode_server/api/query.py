@@ -7,6 +7,7 @@ from starlette.concurrency import run_in_threadpool
 
 from aircode_schemas import ErrorBody, QueryObjectsRequest, QueryObjectsResult, RelocalizeRequest, RelocalizeResult
 from aircode_server.api.deps import Service, multipart_openapi, parse_metadata, read_multipart, require_part
+from aircode_server.auth import CurrentPrincipal
 
 router = APIRouter(prefix="/v1", tags=["query"])
 
@@ -25,11 +26,13 @@ _ERRORS = {413: {"model": ErrorBody}, 415: {"model": ErrorBody}, 422: {"model": 
     ),
     summary="Revisit: the best stored matches for each object in the image",
 )
-async def query_objects(request: Request, service: Service) -> QueryObjectsResult:
+async def query_objects(request: Request, service: Service, principal: CurrentPrincipal) -> QueryObjectsResult:
     body = await read_multipart(request)
     meta = parse_metadata(body, QueryObjectsRequest, required=False)
+    if meta.map_id is not None:
+        principal.require_read(meta.map_id)
     image = service.decode_image(require_part(body, "image"))
-    return await run_in_threadpool(service.query_objects, image, meta)
+    return await run_in_threadpool(service.query_objects, image, meta, principal.allowed_maps())
 
 
 @router.post(
@@ -44,8 +47,10 @@ async def query_objects(request: Request, service: Service) -> QueryObjectsResul
     ),
     summary="Relocalize: stored frames that show what the image shows, with their poses",
 )
-async def relocalize(request: Request, service: Service) -> RelocalizeResult:
+async def relocalize(request: Request, service: Service, principal: CurrentPrincipal) -> RelocalizeResult:
     body = await read_multipart(request)
     meta = parse_metadata(body, RelocalizeRequest, required=False)
+    if meta.map_id is not None:
+        principal.require_read(meta.map_id)
     image = service.decode_image(require_part(body, "image"))
-    return await run_in_threadpool(service.relocalize, image, meta)
+    return await run_in_threadpool(service.relocalize, image, meta, principal.allowed_maps())
