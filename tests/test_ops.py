@@ -285,3 +285,58 @@ def test_restore_rejects_a_corrupt_backup(tmp_path):
     conn = sqlite3.connect(tmp_path / "src" / "aircode.sqlite3")
     assert conn.execute("SELECT COUNT(*) FROM objects").fetchone()[0] == 1
     conn.close()
+
+
+def test_graceful_shutdown_finishes_in_flight_requests_and_saves_the_index(tmp_path, scenes):
+    """SIGTERM while an upload is still arriving: the request completes, then the index is saved."""
+    import time
+
+    from aircode_server.samples import encode_png
+
+    srv = ServerProcess(tmp_path / "data", extra_env=ops_server_env()).start()
+    sc = scenes[0]
+    files_meta = json.dumps({"robot_id": "r", "map_id": "lab", "regions": [{"bbox": b} for b in sc.boxes]})
+    boundary = "gracefulboundary"
+    body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"metadata\"\r\n\r\n{files_meta}\r\n"
+            f"--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"f.png\"\r\n"
+            "Content-Type: image/png\r\n\r\n").encode() + encode_png(sc.image) + f"\r\n--{boundary}--\r\n".encode()
+    started = threading.Event()
+
+    def slow_body():
+        step = len(body) // 10 + 1
+        for i in range(0, len(body), step):
+            yield body[i:i + step]
+            started.set()
+            time.sleep(0.15)
+
+    result = {}
+
+    def send():
+        try:
+            result["r"] = httpx.post(srv.url + "/v1/frames", content=slow_body(), timeout=60,
+                                     headers={"Content-Type": f"multipart/form-data; boundary={boundary}"})
+        except httpx.HTTPError as exc:  # reported below
+            result["exc"] = exc
+
+    t = threading.Thread(target=send)
+    t.start()
+    started.wait(10)
+    time.sleep(0.2)
+    srv.proc.terminate()  # SIGTERM, as docker stop / systemd send it
+    t.join(60)
+    rc = srv.proc.wait(60)
+    assert "exc" not in result, result.get("exc")
+    assert result["r"].status_code == 201, result["r"].text
+    # uvicorn re-raises the captured SIGTERM after its graceful shutdown has run.
+    assert rc in (0, -15), rc
+    side = json.loads((tmp_path / "data" / "index.faiss.json").read_text())
+    import sqlite3 as _sq
+
+    conn = _sq.connect(tmp_path / "data" / "aircode.sqlite3")
+    n_objects = conn.execute("SELECT COUNT(*) FROM objects").fetchone()[0]
+    conn.close()
+    assert n_objects == len(result["r"].json()["objects"]) == 3
+    assert side["count"] == n_objects, "index not saved at shutdown"
+    log = srv.log.read_text()
+    assert "index saved" in log
+    srv.stop()

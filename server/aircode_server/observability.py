@@ -182,6 +182,8 @@ def configure_logging(level: str = "info", *, json_logs: bool = True) -> None:
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(level.upper())
+    # faiss logs each CPU-variant probe at INFO; one line per start-up is noise, not news.
+    logging.getLogger("faiss.loader").setLevel(logging.WARNING)
 
 
 router = APIRouter(tags=["health"])
