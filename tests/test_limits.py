@@ -101,6 +101,11 @@ def test_max_k_and_max_top_n(limited, unchanged):
     assert r.status_code == 200 and len(r.json()["objects"][0]["matches"]) == 3
     assert _post(srv, "/v1/relocalize", {"top_n": 2, "min_score": -1.0}, image=png).status_code == 200
     assert _post(srv, "/v1/descriptors/search", {"k": 4}, descriptors=_unit(1)).status_code == 200
+    # Left out, the schema defaults (k=5, top_n=5) are clamped to the lower limits, not refused.
+    r = _post(srv, "/v1/query/objects", {"min_score": -1.0}, image=png)
+    assert r.status_code == 200, r.text
+    assert _post(srv, "/v1/relocalize", {"min_score": -1.0}, image=png).status_code == 200
+    assert _post(srv, "/v1/descriptors/search", {}, descriptors=_unit(1)).status_code == 200
     # Zero and negative values are schema errors, not limit errors.
     for meta in ({"k": 0}, {"k": -3}):
         r = _post(srv, "/v1/query/objects", meta, image=png)

@@ -298,6 +298,14 @@ class AirCodeService:
             raise NotFound(f"frame {frame_id} does not exist")
 
     # ---- queries ----------------------------------------------------------------------------
+    @staticmethod
+    def _default_within(req, name: str, limit: int):
+        # A field the client left out takes the schema default, which must not trip a
+        # lower limit the operator configured: clamp it instead of answering 422.
+        if name not in req.model_fields_set and getattr(req, name) > limit:
+            return req.model_copy(update={name: limit})
+        return req
+
     def _check_k(self, value: int, limit: int, name: str) -> None:
         if value > limit:
             raise LimitExceeded(f"{name}={value} is above the limit max_{name}={limit}", details={"limit": f"max_{name}", "value": limit})
@@ -313,6 +321,7 @@ class AirCodeService:
     def query_objects(
         self, image: np.ndarray, req: QueryObjectsRequest, allowed_maps: tuple[str, ...] | None = None
     ) -> QueryObjectsResult:
+        req = self._default_within(req, "k", self.settings.max_k)
         self._check_k(req.k, self.settings.max_k, "k")
         encoded = self._encode(image, req.regions)
         min_score = req.min_score if req.min_score is not None else self.default_min_score
@@ -331,6 +340,7 @@ class AirCodeService:
     def search_descriptors(
         self, descriptors: np.ndarray, req: DescriptorSearchRequest, allowed_maps: tuple[str, ...] | None = None
     ) -> DescriptorSearchResult:
+        req = self._default_within(req, "k", self.settings.max_k)
         self._check_k(req.k, self.settings.max_k, "k")
         min_score = req.min_score if req.min_score is not None else self.default_min_score
         norms = np.linalg.norm(descriptors, axis=1, keepdims=True)
@@ -343,6 +353,7 @@ class AirCodeService:
     ) -> RelocalizeResult:
         from aircode_server.query.relocalize import relocalize_frames
 
+        req = self._default_within(req, "top_n", self.settings.max_top_n)
         self._check_k(req.top_n, self.settings.max_top_n, "top_n")
         encoded = self._encode(image, req.regions)
         min_score = req.min_score if req.min_score is not None else self.default_min_score
