@@ -1,0 +1,619 @@
+"""``aircode-db train``: train the AirCode graph + sparsity modules on instance-segmentation data.
+
+Recipe (Xu et al. 2022, /work/shared/AIRCODE.md): every batch image is seen twice, as is and
+warped by a random homography with photometric noise (key-points re-detected on the warped
+pixels, warped + noisy masks); the same object in both views is a positive, every other
+object of the batch a negative. Loss = 0.5 positive + 1.0 hardest negative + 0.1 sparse +
+10 dense (all configurable), RMSprop. All objects of a step (both views) go through one
+padded forward pass.
+
+Outputs in ``--out``: ``checkpoint_last.pt`` (every ``--checkpoint-every`` steps, resumable
+with ``--resume``), ``checkpoint_best.pt`` (best validation AP), ``history.jsonl`` (one line
+per step and per validation). ``--export`` writes the best (or, without validation, the
+last) weights with ``save_weights`` plus a JSON model card next to it.
+
+Example::
+
+    aircode-db train --data ../shared/datasets/coco128 --val-data ../shared/datasets/coco128::val2017 \
+        --steps 300 --max-minutes 15 --threads 1 --out runs/coco128 \
+        --export server/aircode_server/weights/aircode_sift.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import platform
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+import torch
+
+from ..encoder.aircode import AirCode
+from ..encoder.keypoints import build_keypoint_extractor
+from ..encoder.weights import save_weights
+from .data import ImageRecord, load_datasets
+from .losses import aircode_loss
+from .losses import default_conf as loss_defaults
+from .validate import build_validation_pairs, evaluate_model, mean_descriptor_baseline, validation_conf
+from .views import FeatureCache, ImageObjects, ObjectPair, WarpPool, object_pairs, usable_objects
+
+logger = logging.getLogger("aircode_server.training")
+
+CHECKPOINT_FORMAT = "aircode-db-train-checkpoint/1"
+
+train_conf: dict[str, Any] = {
+    "steps": 300,  # total optimisation steps (a resumed run continues up to this number)
+    "batch_images": 8,  # images per step; each gives its objects in two views
+    "lr": 1e-4,  # RMSprop learning rate (authors' config; the paper says 1e-5)
+    "weight_decay": 1e-5,  # RMSprop weight decay
+    "grad_clip": 10.0,  # max gradient L2 norm (0 = off); guards against RMSprop blow-ups early on
+    "seed": 0,  # seeds the model init, batch order, warps and mask noise
+    "views_per_image": 3,  # warped views kept per image in the pool
+    "warp_worker": True,  # refresh warped views in a background thread (else synchronously)
+    "refresh_per_step": 4,  # new warped views computed per step (beyond the first fill)
+    "val_every": 50,  # steps between validations (0 = only at the start and the end)
+    "checkpoint_every": 25,  # steps between checkpoint_last.pt writes
+    "max_minutes": None,  # wall-clock budget; stops cleanly (validate, checkpoint, export) before it
+    "bn_batches": 8,  # forward-only batches that re-estimate BatchNorm statistics before validation / export
+    "min_objects": 2,  # a step needs at least this many object pairs (negatives need 2)
+    "model": {},  # AirCode conf overrides (descriptor_dim is set from the key-point backend)
+    "loss": {},  # losses.default_conf overrides
+    "view": {},  # views.view_conf overrides
+    "validation": {},  # validate.validation_conf overrides
+    "homography": None,  # augment.homography_conf overrides
+    "photometric": None,  # augment.photometric_conf overrides
+}
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, (Path, str)):
+        # str() also turns str subclasses (torch.__version__ is a TorchVersion) into plain
+        # strings: torch.load(weights_only=True) refuses any other class in the weights file.
+        return str(value)
+    return value
+
+
+class Trainer:
+    """Owns the model, optimiser, data views and the step / validation / checkpoint logic."""
+
+    def __init__(
+        self,
+        records: list[ImageRecord],
+        *,
+        extractor: Callable[[np.ndarray], dict[str, np.ndarray]],
+        keypoints: str = "sift",
+        val_records: list[ImageRecord] | None = None,
+        conf: dict[str, Any] | None = None,
+        out_dir: str | Path | None = None,
+        cache_dir: str | Path | None = None,
+        data_specs: dict[str, list[str]] | None = None,
+    ):
+        conf = {**train_conf, **(conf or {})}
+        unknown = set(conf) - set(train_conf)
+        if unknown:
+            raise ValueError(f"unknown training conf keys {sorted(unknown)}; known: {sorted(train_conf)}")
+        self.conf = conf
+        self.keypoints = keypoints
+        self.extractor = extractor
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self.data_specs = data_specs or {}
+        self.loss_conf = {**loss_defaults, **conf["loss"]}
+
+        torch.manual_seed(int(conf["seed"]))
+        self.rng = np.random.default_rng(int(conf["seed"]))
+        descriptor_dim = int(getattr(extractor, "descriptor_dim", 128))
+        self.model = AirCode({**conf["model"], "descriptor_dim": descriptor_dim})
+        self.model.train()
+        self.optimizer = torch.optim.RMSprop(
+            self.model.parameters(), lr=float(conf["lr"]), weight_decay=float(conf["weight_decay"])
+        )
+
+        started = time.perf_counter()
+        features = FeatureCache(extractor, self.cache_dir)
+        images = [usable_objects(r, features(r), conf["view"]) for r in records]
+        keep = [i for i, image in enumerate(images) if image.object_indices]
+        if not keep:
+            raise ValueError(f"none of the {len(records)} training images has an object with enough key-points")
+        self.images: list[ImageObjects] = [images[i] for i in keep]
+        self.num_train_images = len(records)
+        self.pool = WarpPool(
+            [image.record for image in self.images],
+            extractor,
+            views_per_image=int(conf["views_per_image"]),
+            seed=int(conf["seed"]),
+            cache_dir=self.cache_dir,
+            homography_conf=conf["homography"],
+            photometric_conf=conf["photometric"],
+        )
+        self.setup_seconds = time.perf_counter() - started
+
+        self.val_pairs: list[ObjectPair] = []
+        self.num_val_images = 0
+        if val_records:
+            self.num_val_images = len(val_records)
+            self.val_pairs = build_validation_pairs(
+                val_records, extractor, cache_dir=self.cache_dir, view_conf=conf["view"], conf=conf["validation"]
+            )
+            if len(self.val_pairs) < 2:
+                logger.warning("validation set gave only %d object pairs; validation is off", len(self.val_pairs))
+                self.val_pairs = []
+
+        self.step = 0
+        self.epoch = 0
+        self._order: list[int] = []
+        self._cursor = 0
+        self.history: list[dict[str, Any]] = []
+        self.validations: list[dict[str, Any]] = []
+        self.best: dict[str, Any] | None = None
+        self.baseline: dict[str, Any] | None = None
+        self.step_seconds: list[float] = []
+        self._refresh_cursor = 0
+
+    # ------------------------------------------------------------------ batches
+    def _next_image(self) -> int:
+        if self._cursor >= len(self._order):
+            self._order = [int(i) for i in self.rng.permutation(len(self.images))]
+            self._cursor = 0
+            self.epoch += 1
+        index = self._order[self._cursor]
+        self._cursor += 1
+        return index
+
+    def sample_batch(self) -> list[ObjectPair]:
+        """Object pairs of ``batch_images`` images (more images if too few objects survive)."""
+        pairs: list[ObjectPair] = []
+        drawn = 0
+        limit = 4 * int(self.conf["batch_images"]) + len(self.images)
+        while (drawn < int(self.conf["batch_images"]) or len(pairs) < int(self.conf["min_objects"])) and drawn < limit:
+            index = self._next_image()
+            drawn += 1
+            view = self.pool.get(index, self.rng)
+            pairs.extend(object_pairs(index, self.images[index], view, self.rng, self.conf["view"]))
+        return pairs
+
+    # ------------------------------------------------------------------ one step
+    def train_step(self) -> dict[str, float]:
+        """One optimisation step; returns the loss parts (floats) and the step time."""
+        started = time.perf_counter()
+        pairs = self.sample_batch()
+        if len(pairs) < int(self.conf["min_objects"]):
+            raise RuntimeError(
+                f"a batch gave {len(pairs)} object pairs, need {self.conf['min_objects']}; "
+                "the data has too few objects with enough key-points in both views"
+            )
+        sets = [(torch.from_numpy(p.positions_a), torch.from_numpy(p.descriptors_a)) for p in pairs]
+        sets += [(torch.from_numpy(p.positions_b), torch.from_numpy(p.descriptors_b)) for p in pairs]
+        batch = AirCode.pad(sets)
+        data_seconds = time.perf_counter() - started
+
+        self.model.train()
+        out = self.model(batch)
+        n = len(pairs)
+        parts = aircode_loss(out["descriptor"][:n], out["descriptor"][n:], out["location"], batch["mask"], self.loss_conf)
+        self.optimizer.zero_grad(set_to_none=True)
+        parts["total"].backward()
+        grad_norm = None
+        if float(self.conf["grad_clip"]) > 0:
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), float(self.conf["grad_clip"])))
+        self.optimizer.step()
+        self.step += 1
+
+        if self.conf["warp_worker"]:
+            self.pool.grant(int(self.conf["refresh_per_step"]))
+        else:
+            for _ in range(int(self.conf["refresh_per_step"])):
+                self.pool.refresh(self._refresh_cursor % len(self.images))
+                self._refresh_cursor += 1
+
+        seconds = time.perf_counter() - started
+        self.step_seconds.append(seconds)
+        record = {k: float(v.detach()) for k, v in parts.items()}
+        record.update(
+            step=self.step,
+            objects=n,
+            keypoints=int(batch["mask"].sum()),
+            padded_length=int(batch["mask"].shape[1]),
+            seconds=seconds,
+            data_seconds=data_seconds,
+        )
+        if grad_norm is not None:
+            record["grad_norm"] = grad_norm
+        self.history.append(record)
+        self._append_log({"type": "step", **record})
+        return record
+
+    # ------------------------------------------------------------------ validation
+    def recalibrate_batchnorm(self, num_batches: int | None = None) -> None:
+        """Re-estimate BatchNorm running statistics for the current weights ("precise BN").
+
+        The running statistics are an exponential average over past steps, taken while the
+        weights moved; eval mode (validation, the server) then normalises with stale numbers,
+        which drives the ReLU chains back into the collapsed state (measured: perfect
+        separation in train mode, all similarities > 0.7 in eval mode after 30 steps). A
+        plain average over a few forward-only batches with the final weights fixes that.
+        """
+        num_batches = int(self.conf["bn_batches"] if num_batches is None else num_batches)
+        norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+        if num_batches <= 0 or not norms or self.step == 0:
+            return
+        # Own generator: calibration must not shift the training batch order (resume == straight run).
+        rng = np.random.default_rng([int(self.conf["seed"]), 7919, self.step])
+        momenta = [m.momentum for m in norms]
+        for m in norms:
+            m.reset_running_stats()
+            m.momentum = None  # cumulative average over the calibration batches
+        was_training = self.model.training
+        self.model.train()
+        try:
+            with torch.no_grad():
+                for _ in range(num_batches):
+                    size = min(int(self.conf["batch_images"]), len(self.images))
+                    pairs: list[ObjectPair] = []
+                    for index in rng.choice(len(self.images), size=size, replace=False):
+                        view = self.pool.get(int(index), rng)
+                        pairs.extend(object_pairs(int(index), self.images[int(index)], view, rng, self.conf["view"]))
+                    if not pairs:
+                        continue
+                    sets = [(torch.from_numpy(p.positions_a), torch.from_numpy(p.descriptors_a)) for p in pairs]
+                    sets += [(torch.from_numpy(p.positions_b), torch.from_numpy(p.descriptors_b)) for p in pairs]
+                    self.model(AirCode.pad(sets))
+        finally:
+            for m, momentum in zip(norms, momenta):
+                m.momentum = momentum
+            self.model.train(was_training)
+
+    def validate(self) -> dict[str, Any] | None:
+        """Revisit AP etc. on the validation pairs; keeps checkpoint_best.pt on a new best AP."""
+        if not self.val_pairs:
+            return None
+        started = time.perf_counter()
+        self.recalibrate_batchnorm()
+        batch_objects = int({**validation_conf, **self.conf["validation"]}["batch_objects"])
+        metrics = evaluate_model(self.model, self.val_pairs, batch_objects)
+        metrics = {"step": self.step, **metrics, "seconds": time.perf_counter() - started}
+        if self.baseline is None:
+            self.baseline = mean_descriptor_baseline(self.val_pairs)
+        self.validations.append(metrics)
+        self._append_log({"type": "validation", **metrics})
+        if self.best is None or metrics["ap"] > self.best["ap"]:
+            self.best = dict(metrics)
+            self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+            if self.out_dir is not None and self.step > 0:
+                self.save_checkpoint(self.out_dir / "checkpoint_best.pt")
+        return metrics
+
+    # ------------------------------------------------------------------ checkpoints
+    def _append_log(self, record: dict[str, Any]) -> None:
+        if self.out_dir is None:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        with (self.out_dir / "history.jsonl").open("a") as handle:
+            handle.write(json.dumps(_jsonable(record)) + "\n")
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "model": self.model.state_dict(),
+            "model_conf": dict(self.model.conf),
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.step,
+            "epoch": self.epoch,
+            "order": list(self._order),
+            "cursor": self._cursor,
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "pool_generations": self.pool.generations(),
+            "history": self.history,
+            "validations": self.validations,
+            "best": self.best,
+            "baseline": self.baseline,
+            "step_seconds": self.step_seconds,
+            "keypoints": self.keypoints,
+            "image_keys": [image.record.key for image in self.images],
+        }
+
+    def save_checkpoint(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(self.state(), tmp)
+        tmp.replace(path)
+        return path
+
+    def load_checkpoint(self, path: str | Path) -> None:
+        state = torch.load(Path(path), map_location="cpu", weights_only=False)
+        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{path} is not an aircode-db training checkpoint")
+        if state["keypoints"] != self.keypoints:
+            raise ValueError(f"{path} was trained with key-points {state['keypoints']!r}, this run uses {self.keypoints!r}")
+        if state["model_conf"] != dict(self.model.conf):
+            raise ValueError(f"{path} has model conf {state['model_conf']}, this run builds {dict(self.model.conf)}")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = int(state["step"])
+        self.epoch = int(state["epoch"])
+        self.history = list(state["history"])
+        self.validations = list(state["validations"])
+        self.best = state["best"]
+        self.baseline = state["baseline"]
+        self.step_seconds = list(state["step_seconds"])
+        torch.set_rng_state(state["torch_rng"])
+        if state["image_keys"] == [image.record.key for image in self.images]:
+            # Same data: continue the batch order and the warp generations exactly.
+            self._order = list(state["order"])
+            self._cursor = int(state["cursor"])
+            self.rng.bit_generator.state = state["rng"]
+            self.pool.restore(state["pool_generations"])
+        best_path = Path(path).with_name("checkpoint_best.pt")
+        if self.best is not None and best_path.is_file():
+            self.best_state = torch.load(best_path, map_location="cpu", weights_only=False)["model"]
+
+    # ------------------------------------------------------------------ run
+    def fit(self, *, progress: bool = True) -> dict[str, Any]:
+        """Train up to conf['steps'] (or the time budget); returns a summary."""
+        from tqdm import tqdm
+
+        started = time.perf_counter()
+        budget = float(self.conf["max_minutes"]) * 60.0 if self.conf["max_minutes"] else None
+        if self.conf["warp_worker"]:
+            self.pool.start(order_seed=int(self.conf["seed"]))
+        stopped_by = "steps"
+        try:
+            if self.val_pairs and not self.validations:
+                self.validate()  # step 0 = the random initialisation
+            total = int(self.conf["steps"])
+            bar = tqdm(total=total, initial=self.step, disable=not progress, dynamic_ncols=True, desc="train")
+            val_every = int(self.conf["val_every"])
+            checkpoint_every = int(self.conf["checkpoint_every"])
+            while self.step < total:
+                if budget is not None:
+                    elapsed = time.perf_counter() - started
+                    recent = self.step_seconds[-10:]
+                    step_estimate = float(np.mean(recent)) if recent else 0.0
+                    val_estimate = self.validations[-1]["seconds"] if self.validations else 0.0
+                    if elapsed + step_estimate + val_estimate + 5.0 > budget:
+                        stopped_by = "time"
+                        break
+                record = self.train_step()
+                bar.update(1)
+                bar.set_postfix(
+                    loss=f"{record['total']:.3f}",
+                    pos=f"{record['positive']:.3f}",
+                    neg=f"{record['negative']:.3f}",
+                    sp=f"{record['sparse']:.4f}",
+                    dn=f"{record['dense']:.4f}",
+                    s_pos=f"{record['positive_score']:.2f}",
+                    s_neg=f"{record['hardest_negative_score']:.2f}",
+                    obj=record["objects"],
+                    s=f"{record['seconds']:.1f}",
+                )
+                if val_every > 0 and self.step % val_every == 0 and self.step < total:
+                    metrics = self.validate()
+                    if metrics is not None:
+                        bar.write(
+                            f"step {self.step}: val AP {metrics['ap']:.4f} S+ {metrics['positive_mean']:.3f} "
+                            f"S- {metrics['negative_mean']:.3f} R@1 {metrics['recall_at_1']:.3f}"
+                        )
+                if self.out_dir is not None and checkpoint_every > 0 and self.step % checkpoint_every == 0:
+                    self.save_checkpoint(self.out_dir / "checkpoint_last.pt")
+            bar.close()
+            if self.val_pairs and (not self.validations or self.validations[-1]["step"] != self.step):
+                self.validate()
+            if self.out_dir is not None:
+                self.save_checkpoint(self.out_dir / "checkpoint_last.pt")
+        finally:
+            self.pool.stop()
+        return self.summary(stopped_by=stopped_by, seconds=time.perf_counter() - started)
+
+    def summary(self, *, stopped_by: str = "steps", seconds: float | None = None) -> dict[str, Any]:
+        recent = self.history[-20:]
+        keys = ("total", "positive", "negative", "sparse", "dense", "positive_score", "negative_score", "hardest_negative_score")
+        first = self.history[:20]
+        steady = self.step_seconds[5:] or self.step_seconds
+        return {
+            "steps": self.step,
+            "epochs": self.epoch,
+            "stopped_by": stopped_by,
+            "run_seconds": seconds,
+            "setup_seconds": self.setup_seconds,
+            "step_seconds_mean": float(np.mean(steady)) if steady else None,
+            "objects_per_step_mean": float(np.mean([h["objects"] for h in self.history])) if self.history else None,
+            "losses_first_20": {k: float(np.mean([h[k] for h in first])) for k in keys} if first else None,
+            "losses_last_20": {k: float(np.mean([h[k] for h in recent])) for k in keys} if recent else None,
+            "validation_initial": self.validations[0] if self.validations else None,
+            "validation_final": self.validations[-1] if self.validations else None,
+            "validation_best": self.best,
+            "validation_baseline_mean_descriptor": self.baseline,
+            "warp_pool": {"computed": self.pool.computed, "loaded_from_cache": self.pool.loaded},
+        }
+
+    def export(self, path: str | Path, *, summary: dict[str, Any], use_best: bool = True) -> tuple[str, Path]:
+        """save_weights + ``<path>.json`` model card; exports the best-validation weights when known."""
+        path = Path(path)
+        exported = "last"
+        if not (self.validations and self.validations[-1]["step"] == self.step):
+            self.recalibrate_batchnorm()  # validation already did it for these weights
+        model = self.model
+        if use_best and self.best is not None and getattr(self, "best_state", None) is not None:
+            model = AirCode(dict(self.model.conf))
+            model.load_state_dict(self.best_state)
+            exported = f"best validation AP (step {self.best['step']})"
+        model.eval()
+        card = self.model_card(summary, exported=exported)
+        trained = self.step > 0 and not (exported.startswith("best") and self.best["step"] == 0)
+        weights_id = save_weights(path, model, keypoints=self.keypoints, model_card=card, trained=trained)
+        card = {"weights_id": weights_id, **card}
+        card_path = path.with_suffix(".json")
+        card_path.write_text(json.dumps(_jsonable(card), indent=2) + "\n")
+        return weights_id, card_path
+
+    def model_card(self, summary: dict[str, Any], *, exported: str) -> dict[str, Any]:
+        return _jsonable(
+            {
+                "model": "AirCode (Xu et al., RA-L 2022), graph + sparsity modules",
+                "keypoints": self.keypoints,
+                "keypoint_conf": getattr(self.extractor, "conf", {}),
+                "model_conf": dict(self.model.conf),
+                "exported": exported,
+                "data": self.data_specs.get("train", []),
+                "val_data": self.data_specs.get("val", []),
+                "num_train_images": self.num_train_images,
+                "num_train_images_with_objects": len(self.images),
+                "num_val_images": self.num_val_images,
+                "num_val_objects": len(self.val_pairs),
+                "seed": self.conf["seed"],
+                "batch_images": self.conf["batch_images"],
+                "lr": self.conf["lr"],
+                "weight_decay": self.conf["weight_decay"],
+                "optimizer": "RMSprop",
+                "grad_clip": self.conf["grad_clip"],
+                "loss": self.loss_conf,
+                "view": self.conf["view"],
+                "views_per_image": self.conf["views_per_image"],
+                "validation_protocol": (
+                    "revisit AP over all object pairs between each validation image and a fixed seeded "
+                    "warped view (homography + photometric + mask noise); positive = same object"
+                ),
+                "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "host": {"python": platform.python_version(), "torch": str(torch.__version__), "threads": torch.get_num_threads()},
+                **summary,
+            }
+        )
+
+
+# ---------------------------------------------------------------------- CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="aircode-db train",
+        description="Train AirCode on instance-segmentation images (COCO JSON or YOLO-seg).",
+    )
+    parser.add_argument("--data", action="append", required=True, metavar="PATH[::SPLIT]",
+                        help="training set (repeatable): COCO root / JSON or YOLO-seg label folder; default split 'train'")
+    parser.add_argument("--val-data", action="append", default=[], metavar="PATH[::SPLIT]",
+                        help="validation set (repeatable); default split 'val'")
+    parser.add_argument("--keypoints", default="sift", choices=["sift", "superpoint"])
+    parser.add_argument("--superpoint-weights", default=None, help="superpoint_v1.pth-layout state dict (for --keypoints superpoint)")
+    parser.add_argument("--steps", type=int, default=train_conf["steps"])
+    parser.add_argument("--batch-images", type=int, default=train_conf["batch_images"])
+    parser.add_argument("--lr", type=float, default=train_conf["lr"])
+    parser.add_argument("--weight-decay", type=float, default=train_conf["weight_decay"])
+    parser.add_argument("--grad-clip", type=float, default=train_conf["grad_clip"])
+    parser.add_argument("--seed", type=int, default=train_conf["seed"])
+    parser.add_argument("--out", default=None, help="run folder for checkpoints and history (e.g. runs/NAME)")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_last.pt")
+    parser.add_argument("--export", default=None, help="write the final weights (+ .json model card) here")
+    parser.add_argument("--export-last", action="store_true", help="export the last weights instead of the best-validation ones")
+    parser.add_argument("--val-every", type=int, default=train_conf["val_every"])
+    parser.add_argument("--val-max-images", type=int, default=None)
+    parser.add_argument("--checkpoint-every", type=int, default=train_conf["checkpoint_every"])
+    parser.add_argument("--cache-dir", default=None, help="key-point cache (default OUT/../.cache/keypoints or none)")
+    parser.add_argument("--max-minutes", type=float, default=None, help="stop cleanly (validate, save, export) within this budget")
+    parser.add_argument("--threads", type=int, default=None, help="torch / OpenCV CPU threads")
+    parser.add_argument("--views-per-image", type=int, default=train_conf["views_per_image"])
+    parser.add_argument("--refresh-per-step", type=int, default=train_conf["refresh_per_step"])
+    parser.add_argument("--no-warp-worker", action="store_true", help="refresh warped views in the main thread (reproducible)")
+    parser.add_argument("--max-keypoints-per-object", type=int, default=None)
+    parser.add_argument("--max-objects-per-image", type=int, default=None)
+    for name in ("positive", "negative", "sparse", "dense"):
+        parser.add_argument(f"--{name}-weight", type=float, default=None, help=f"loss weight (default {loss_defaults[name + '_weight']})")
+    parser.add_argument("--model-conf", default=None, help="JSON AirCode conf overrides, e.g. '{\"head_dim\": 64}'")
+    parser.add_argument("--no-progress", action="store_true")
+    return parser
+
+
+def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    loss = {f"{n}_weight": getattr(args, f"{n}_weight") for n in ("positive", "negative", "sparse", "dense")}
+    view = {"max_keypoints_per_object": args.max_keypoints_per_object, "max_objects_per_image": args.max_objects_per_image}
+    return {
+        "steps": args.steps,
+        "batch_images": args.batch_images,
+        "lr": args.lr,
+        "weight_decay": args.weight_decay,
+        "grad_clip": args.grad_clip,
+        "seed": args.seed,
+        "views_per_image": args.views_per_image,
+        "warp_worker": not args.no_warp_worker,
+        "refresh_per_step": args.refresh_per_step,
+        "val_every": args.val_every,
+        "checkpoint_every": args.checkpoint_every,
+        "max_minutes": args.max_minutes,
+        "model": json.loads(args.model_conf) if args.model_conf else {},
+        "loss": {k: v for k, v in loss.items() if v is not None},
+        "view": {k: v for k, v in view.items() if v is not None},
+        "validation": {"max_images": args.val_max_images} if args.val_max_images else {},
+    }
+
+
+def train_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``aircode-db train``; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+        cv2.setNumThreads(args.threads)
+    out_dir = Path(args.out) if args.out else None
+    if args.resume and (out_dir is None or not (out_dir / "checkpoint_last.pt").is_file()):
+        logger.error("--resume needs --out with a checkpoint_last.pt in it")
+        return 2
+    cache_dir = Path(args.cache_dir) if args.cache_dir else (out_dir.parent / ".cache" / "keypoints" if out_dir else None)
+
+    records = load_datasets(args.data, split="train")
+    val_records = load_datasets(args.val_data, split="val") if args.val_data else []
+    train_names = {r.path.name for r in records}
+    overlap = [r for r in val_records if r.path.name in train_names]
+    if overlap:
+        # Evaluating on training images would overstate the AP.
+        logger.info("dropping %d validation images that are also training images", len(overlap))
+        val_records = [r for r in val_records if r.path.name not in train_names]
+    logger.info("training images: %d, validation images: %d", len(records), len(val_records))
+
+    extractor_conf = {"weights_path": args.superpoint_weights} if args.keypoints == "superpoint" else {}
+    extractor = build_keypoint_extractor(args.keypoints, **extractor_conf)
+    trainer = Trainer(
+        records,
+        extractor=extractor,
+        keypoints=args.keypoints,
+        val_records=val_records,
+        conf=conf_from_args(args),
+        out_dir=out_dir,
+        cache_dir=cache_dir,
+        data_specs={"train": args.data, "val": args.val_data},
+    )
+    logger.info(
+        "%d training images with objects, %d validation object pairs, setup %.1f s",
+        len(trainer.images), len(trainer.val_pairs), trainer.setup_seconds,
+    )
+    if args.resume:
+        trainer.load_checkpoint(out_dir / "checkpoint_last.pt")
+        logger.info("resumed at step %d", trainer.step)
+    summary = trainer.fit(progress=not args.no_progress)
+    logger.info("summary: %s", json.dumps(_jsonable({k: summary[k] for k in ("steps", "stopped_by", "step_seconds_mean")})))
+    for name in ("validation_initial", "validation_best", "validation_final", "validation_baseline_mean_descriptor"):
+        if summary.get(name):
+            logger.info("%s: %s", name, json.dumps(_jsonable(summary[name])))
+    if args.export:
+        weights_id, card_path = trainer.export(args.export, summary=summary, use_best=not args.export_last)
+        logger.info("exported %s to %s (model card %s)", weights_id, args.export, card_path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(train_main())

@@ -1,0 +1,125 @@
+"""Held-out validation for training: revisit average precision between original and warped views.
+
+Each validation image gets fixed, seeded warped views (same homography, photometric and
+mask noise every time), so the numbers of two checkpoints are comparable. All objects of
+all validation images are compared: S = A B^T with A the original-view descriptors and B
+the warped-view ones; the pair (i, j) is positive when i == j (the same object).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from ..encoder.aircode import AirCode
+from .data import ImageRecord
+from .views import FeatureCache, ObjectPair, WarpPool, object_pairs, usable_objects
+
+validation_conf: dict[str, Any] = {
+    "seed": 1234,  # fixes the validation warps; keep it apart from the training seed
+    "views_per_image": 1,  # warped views per validation image
+    "max_images": None,  # cap on validation images (None = all), first ones in file order
+    "batch_objects": 64,  # key-point sets per forward pass when encoding
+    "mask_augment": True,  # noisy warped-view masks, as a detector would give
+}
+
+
+def build_validation_pairs(
+    records: list[ImageRecord],
+    extractor: Callable[[np.ndarray], dict[str, np.ndarray]],
+    *,
+    cache_dir: str | Path | None = None,
+    view_conf: dict[str, Any] | None = None,
+    conf: dict[str, Any] | None = None,
+) -> list[ObjectPair]:
+    """Object pairs (original view, fixed warped view) of every usable validation object."""
+    conf = {**validation_conf, **(conf or {})}
+    if conf["max_images"] is not None:
+        records = records[: int(conf["max_images"])]
+    view_conf = {**(view_conf or {}), "max_objects_per_image": None, "mask_augment": bool(conf["mask_augment"])}
+    features = FeatureCache(extractor, cache_dir)
+    pool = WarpPool(records, extractor, views_per_image=int(conf["views_per_image"]), seed=int(conf["seed"]), cache_dir=cache_dir)
+    pairs: list[ObjectPair] = []
+    for index, record in enumerate(records):
+        image = usable_objects(record, features(record), view_conf)
+        if not image.object_indices:
+            continue
+        for slot in range(int(conf["views_per_image"])):
+            view = pool.refresh(index, slot)
+            rng = np.random.default_rng([int(conf["seed"]), index, slot])
+            pairs.extend(object_pairs(index, image, view, rng, view_conf))
+    return pairs
+
+
+def encode_sets(
+    model: AirCode, sets: list[tuple[np.ndarray, np.ndarray]], batch_objects: int = 64
+) -> np.ndarray:
+    """[(positions (n,2), descriptors (n,Dp))] -> (M, output_dim) float32, in eval mode, no grad."""
+    was_training = model.training
+    model.eval()
+    device = next(model.parameters()).device
+    out = []
+    try:
+        with torch.no_grad():
+            for start in range(0, len(sets), batch_objects):
+                chunk = [(torch.from_numpy(p), torch.from_numpy(d)) for p, d in sets[start : start + batch_objects]]
+                batch = {k: v.to(device) for k, v in AirCode.pad(chunk).items()}
+                out.append(model(batch)["descriptor"].float().cpu().numpy())
+    finally:
+        model.train(was_training)
+    return np.concatenate(out, axis=0) if out else np.zeros((0, model.output_dim), np.float32)
+
+
+def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the precision-recall curve as mean precision at each positive (ranked by score)."""
+    scores = np.asarray(scores, dtype=np.float64).ravel()
+    labels = np.asarray(labels, dtype=bool).ravel()
+    if scores.shape != labels.shape:
+        raise ValueError(f"labels have shape {labels.shape}, expected {scores.shape}")
+    positives = int(labels.sum())
+    if positives == 0:
+        return float("nan")
+    order = np.argsort(-scores, kind="stable")
+    hits = labels[order]
+    precision = np.cumsum(hits) / np.arange(1, len(hits) + 1)
+    return float(precision[hits].sum() / positives)
+
+
+def revisit_metrics(descriptors_a: np.ndarray, descriptors_b: np.ndarray) -> dict[str, float]:
+    """Metrics over all object pairs between view A (rows) and view B (columns); row i == column i."""
+    if descriptors_a.shape != descriptors_b.shape or descriptors_a.ndim != 2:
+        raise ValueError(f"descriptors_b has shape {descriptors_b.shape}, expected {descriptors_a.shape} (n, D)")
+    n = descriptors_a.shape[0]
+    if n < 2:
+        raise ValueError(f"revisit metrics need at least 2 objects, got {n}")
+    scores = descriptors_a @ descriptors_b.T
+    labels = np.eye(n, dtype=bool)
+    negatives = scores[~labels]
+    return {
+        "ap": average_precision(scores, labels),
+        "positive_mean": float(np.diag(scores).mean()),
+        "negative_mean": float(negatives.mean()),
+        "negative_p99": float(np.quantile(negatives, 0.99)),
+        "recall_at_1": float((scores.argmax(axis=1) == np.arange(n)).mean()),
+        "num_objects": int(n),
+    }
+
+
+def evaluate_model(model: AirCode, pairs: list[ObjectPair], batch_objects: int = 64) -> dict[str, float]:
+    """Revisit metrics of a model over validation pairs."""
+    a = encode_sets(model, [(p.positions_a, p.descriptors_a) for p in pairs], batch_objects)
+    b = encode_sets(model, [(p.positions_b, p.descriptors_b) for p in pairs], batch_objects)
+    return revisit_metrics(a, b)
+
+
+def mean_descriptor_baseline(pairs: list[ObjectPair]) -> dict[str, float]:
+    """Same metrics for the L2-normalised mean key-point descriptor (a training-free reference)."""
+
+    def pool(descriptors: list[np.ndarray]) -> np.ndarray:
+        means = np.stack([d.mean(axis=0) for d in descriptors])
+        return means / np.maximum(np.linalg.norm(means, axis=1, keepdims=True), 1e-12)
+
+    return revisit_metrics(pool([p.descriptors_a for p in pairs]), pool([p.descriptors_b for p in pairs]))

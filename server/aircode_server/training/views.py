@@ -1,0 +1,425 @@
+"""Training views: cached key-points of the original images, a pool of warped views, object pairs.
+
+* ``FeatureCache`` keeps the key-point output of every original image in ``cache_dir`` as
+  one npz per (file, extractor conf), so a rerun skips the detection.
+* ``WarpPool`` holds ``views_per_image`` warped views per image: the image is warped by a
+  random homography with photometric noise and the key-points are re-detected on the warped
+  pixels (not warped from the original, which would hide the detector's repeatability
+  errors from the model). Views are refreshed generation by generation, either by a
+  background thread (OpenCV releases the GIL, so SIFT overlaps the torch step) or
+  synchronously via ``refresh``; each (image, slot, generation) view is seeded and cached
+  on disk, so reruns see the same sequence.
+* ``object_pairs`` turns one image + one warped view into per-object key-point sets for
+  both views, using the warped (and noise-augmented) instance masks for the warped view.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import threading
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ..encoder.regions import keypoints_in_region, normalize_positions, prepare_regions
+from .augment import augment_mask, photometric, sample_homography, warp_image, warp_mask
+from .data import ImageRecord, object_mask, read_gray
+
+Features = dict[str, np.ndarray]
+
+view_conf: dict[str, Any] = {
+    "min_keypoints": 5,  # objects with fewer key-points in either view are dropped (paper: 5)
+    "max_keypoints_per_object": 256,  # strongest key-points kept per object (attention is O(n^2))
+    "min_area": 1024.0,  # instances below this pixel area are ignored (COCO "small": 32 x 32)
+    "skip_crowd": True,  # COCO crowd regions are groups of objects, not one object
+    "max_objects_per_image": 8,  # random subset per step; bounds the cost of crowded images
+    "mask_augment": True,  # erode / dilate / drop blocks on the warped-view masks
+}
+
+
+def _merge(defaults: dict[str, Any], conf: dict[str, Any] | None) -> dict[str, Any]:
+    conf = conf or {}
+    unknown = set(conf) - set(defaults)
+    if unknown:
+        raise ValueError(f"unknown conf keys {sorted(unknown)}; known: {sorted(defaults)}")
+    return {**defaults, **conf}
+
+
+def _stable_hash(*parts: Any) -> str:
+    text = json.dumps(parts, sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+def _file_stamp(path: Path) -> list:
+    stat = path.stat()
+    return [str(path.resolve()), stat.st_size, stat.st_mtime_ns]
+
+
+def extractor_signature(extractor: Any) -> list:
+    """What makes two extractors give the same key-points: name + conf."""
+    return [getattr(extractor, "name", type(extractor).__name__), getattr(extractor, "conf", {})]
+
+
+def _save_features(path: Path, features: Features, **extra: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".{threading.get_ident()}.tmp.npz")
+    np.savez(
+        tmp,
+        keypoints=features["keypoints"].astype(np.float32),
+        # float16 halves the cache; RootSIFT entries lie in [0, 1] where it keeps ~3 digits.
+        descriptors=features["descriptors"].astype(np.float16),
+        scores=features["scores"].astype(np.float32),
+        **extra,
+    )
+    tmp.replace(path)
+
+
+def _load_features(path: Path) -> dict[str, np.ndarray] | None:
+    try:
+        with np.load(path) as data:
+            out = {k: data[k] for k in data.files}
+    except (OSError, ValueError, KeyError, EOFError, zlib.error):
+        return None  # a partial or corrupt cache file: recompute it
+    out["descriptors"] = out["descriptors"].astype(np.float32)
+    return out
+
+
+class FeatureCache:
+    """Key-points of original images, memoised in memory and (when cache_dir is set) on disk."""
+
+    def __init__(self, extractor: Callable[[np.ndarray], Features], cache_dir: str | Path | None = None):
+        self.extractor = extractor
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self._memory: dict[str, Features] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def __call__(self, record: ImageRecord) -> Features:
+        if record.key in self._memory:
+            return self._memory[record.key]
+        path = None
+        features = None
+        if self.cache_dir is not None:
+            name = _stable_hash("original", _file_stamp(record.path), extractor_signature(self.extractor))
+            path = self.cache_dir / "original" / f"{record.path.stem}-{name}.npz"
+            if path.is_file():
+                features = _load_features(path)
+        if features is None:
+            self.misses += 1
+            features = self.extractor(read_gray(record.path))
+            if path is not None:
+                _save_features(path, features)
+            # Same precision whether or not it came from disk, so runs do not depend on the cache.
+            features = {**features, "descriptors": features["descriptors"].astype(np.float16).astype(np.float32)}
+        else:
+            self.hits += 1
+        features = {k: features[k] for k in ("keypoints", "descriptors", "scores")}
+        self._memory[record.key] = features
+        return features
+
+
+@dataclass
+class WarpedView:
+    """One warped view of an image: homography original -> warped and the re-detected key-points."""
+
+    homography: np.ndarray  # (3, 3) float64
+    features: Features
+    generation: int = 0
+    slot: int = 0
+
+
+def make_warped_view(
+    gray: np.ndarray,
+    extractor: Callable[[np.ndarray], Features],
+    rng: np.random.Generator,
+    homography_conf: dict[str, Any] | None = None,
+    photometric_conf: dict[str, Any] | None = None,
+) -> tuple[np.ndarray, Features, np.ndarray]:
+    """Warp + photometric noise, then detect key-points on the new pixels -> (H, features, image)."""
+    height, width = gray.shape
+    homography = sample_homography(height, width, rng, homography_conf)
+    warped = photometric(warp_image(gray, homography), rng, photometric_conf)
+    return homography, extractor(warped), warped
+
+
+class WarpPool:
+    """Pool of ``views_per_image`` warped views per image, refreshed generation by generation."""
+
+    def __init__(
+        self,
+        records: list[ImageRecord],
+        extractor: Callable[[np.ndarray], Features],
+        *,
+        views_per_image: int = 4,
+        seed: int = 0,
+        cache_dir: str | Path | None = None,
+        homography_conf: dict[str, Any] | None = None,
+        photometric_conf: dict[str, Any] | None = None,
+    ):
+        if views_per_image < 1:
+            raise ValueError(f"views_per_image must be >= 1, got {views_per_image}")
+        self.records = records
+        self.extractor = extractor
+        self.views_per_image = int(views_per_image)
+        self.seed = int(seed)
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self.homography_conf = homography_conf
+        self.photometric_conf = photometric_conf
+        self._slots: list[list[WarpedView | None]] = [[None] * self.views_per_image for _ in records]
+        self._next_generation: list[list[int]] = [[0] * self.views_per_image for _ in records]
+        self._lock = threading.Lock()
+        self._credits = threading.Semaphore(0)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.computed = 0
+        self.loaded = 0
+
+    # -- one view
+    def _view_seed(self, index: int, slot: int, generation: int) -> np.random.SeedSequence:
+        image_hash = int(_stable_hash(self.records[index].key), 16) % (2**32)
+        return np.random.SeedSequence([self.seed, image_hash, slot, generation])
+
+    def _compute(self, index: int, slot: int, generation: int) -> WarpedView:
+        record = self.records[index]
+        path = None
+        if self.cache_dir is not None:
+            name = _stable_hash(
+                "warped",
+                _file_stamp(record.path),
+                extractor_signature(self.extractor),
+                self.homography_conf,
+                self.photometric_conf,
+                self.seed,
+                slot,
+                generation,
+            )
+            path = self.cache_dir / "warped" / f"{record.path.stem}-{name}.npz"
+            if path.is_file():
+                cached = _load_features(path)
+                if cached is not None and "homography" in cached:
+                    self.loaded += 1
+                    features = {k: cached[k] for k in ("keypoints", "descriptors", "scores")}
+                    return WarpedView(cached["homography"].astype(np.float64), features, generation, slot)
+        rng = np.random.default_rng(self._view_seed(index, slot, generation))
+        homography, features, _ = make_warped_view(
+            read_gray(record.path), self.extractor, rng, self.homography_conf, self.photometric_conf
+        )
+        if path is not None:
+            _save_features(path, features, homography=homography)
+        features = {**features, "descriptors": features["descriptors"].astype(np.float16).astype(np.float32)}
+        self.computed += 1
+        return WarpedView(homography, features, generation, slot)
+
+    def refresh(self, index: int, slot: int | None = None) -> WarpedView:
+        """Compute the next generation of one slot (the least recently refreshed one by default)."""
+        with self._lock:
+            generations = self._next_generation[index]
+            if slot is None:
+                slot = int(np.argmin(generations))
+            generation = generations[slot]
+            generations[slot] += 1
+        view = self._compute(index, slot, generation)
+        with self._lock:
+            current = self._slots[index][slot]
+            if current is None or current.generation < view.generation:
+                self._slots[index][slot] = view
+        return view
+
+    def restore(self, generations: list[list[int]]) -> None:
+        """Continue a saved pool: slots hold generation g - 1 again (reloaded lazily by ``get``)."""
+        if len(generations) != len(self.records) or any(len(g) != self.views_per_image for g in generations):
+            raise ValueError(
+                f"saved pool has {len(generations)} images x {len(generations[0]) if generations else 0} views, "
+                f"expected {len(self.records)} x {self.views_per_image}"
+            )
+        with self._lock:
+            self._next_generation = [list(map(int, g)) for g in generations]
+            self._slots = [[None] * self.views_per_image for _ in self.records]
+
+    def _reload_current(self, index: int) -> None:
+        with self._lock:
+            missing = [
+                (slot, generation - 1)
+                for slot, generation in enumerate(self._next_generation[index])
+                if generation > 0 and self._slots[index][slot] is None
+            ]
+        for slot, generation in missing:
+            view = self._compute(index, slot, generation)
+            with self._lock:
+                if self._slots[index][slot] is None:
+                    self._slots[index][slot] = view
+
+    def get(self, index: int, rng: np.random.Generator) -> WarpedView:
+        """A random ready view of image ``index``; computes the first one if none is ready."""
+        self._reload_current(index)
+        with self._lock:
+            ready = [v for v in self._slots[index] if v is not None]
+        if not ready:
+            return self.refresh(index)
+        return ready[int(rng.integers(len(ready)))]
+
+    def generations(self) -> list[list[int]]:
+        """Next generation per (image, slot): what ``restore`` needs to continue the pool."""
+        with self._lock:
+            return [list(g) for g in self._next_generation]
+
+    def ready_count(self) -> int:
+        with self._lock:
+            return sum(v is not None for slots in self._slots for v in slots)
+
+    # -- background refresh
+    def fill(self, indices: list[int] | None = None) -> None:
+        """Synchronously compute every empty slot (generation 0)."""
+        for index in indices if indices is not None else range(len(self.records)):
+            for slot in range(self.views_per_image):
+                if self._slots[index][slot] is None:
+                    self.refresh(index, slot)
+
+    def grant(self, count: int) -> None:
+        """Allow the background worker ``count`` more refreshes beyond the initial fill.
+
+        Rate-limiting keeps the worker from taking a whole core away from the training step
+        (and from other users of the machine) once the pool is full.
+        """
+        for _ in range(max(int(count), 0)):
+            self._credits.release()
+
+    def start(self, order_seed: int = 0) -> None:
+        """Start the worker: fill all empty slots, then refresh one view per granted credit."""
+        if self._thread is not None:
+            return
+
+        def work() -> None:
+            order = np.random.default_rng(order_seed).permutation(len(self.records))
+            for index in order:
+                for slot in range(self.views_per_image):
+                    if self._stop.is_set():
+                        return
+                    with self._lock:
+                        empty = self._slots[index][slot] is None and self._next_generation[index][slot] == 0
+                    if empty:
+                        self.refresh(int(index), slot)
+            cursor = 0
+            while not self._stop.is_set():
+                if not self._credits.acquire(timeout=0.2):
+                    continue
+                self.refresh(int(order[cursor % len(order)]))
+                cursor += 1
+
+        self._thread = threading.Thread(target=work, name="aircode-warp-pool", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=30)
+            self._thread = None
+
+
+# ----------------------------------------------------------------------------- objects
+
+
+@dataclass
+class ImageObjects:
+    """Usable objects of one training image in its original view."""
+
+    record: ImageRecord
+    features: Features
+    object_indices: list[int] = field(default_factory=list)  # into record.objects
+    keypoint_indices: list[np.ndarray] = field(default_factory=list)  # per usable object, into features
+    boxes: list[list[float]] = field(default_factory=list)
+
+
+@dataclass
+class ObjectPair:
+    """One object in both views: key-point sets ready for AirCode (positions normalised)."""
+
+    image_index: int
+    object_index: int
+    positions_a: np.ndarray  # (n_a, 2) original view
+    descriptors_a: np.ndarray  # (n_a, N_p)
+    positions_b: np.ndarray  # (n_b, 2) warped view
+    descriptors_b: np.ndarray  # (n_b, N_p)
+
+
+def _mask_region(mask: np.ndarray):
+    height, width = mask.shape
+    return prepare_regions([{"mask": mask}], height, width)[0]
+
+
+def _strongest(indices: np.ndarray, scores: np.ndarray, limit: int) -> np.ndarray:
+    if indices.size <= limit:
+        return indices
+    order = np.argsort(-scores[indices], kind="stable")[:limit]
+    return np.sort(indices[order])
+
+
+def usable_objects(record: ImageRecord, features: Features, conf: dict[str, Any] | None = None) -> ImageObjects:
+    """Objects of an image that can be encoded in the original view (not crowd, not tiny, >= min key-points)."""
+    conf = _merge(view_conf, conf)
+    out = ImageObjects(record=record, features=features)
+    for index, obj in enumerate(record.objects):
+        if obj.iscrowd and conf["skip_crowd"]:
+            continue
+        mask = object_mask(obj, record.height, record.width)
+        area = float(mask.sum())
+        if area < conf["min_area"]:
+            continue
+        spec = _mask_region(mask)
+        if spec.skip_reason is not None:
+            continue
+        inside = keypoints_in_region(features["keypoints"], spec)
+        if inside.size < conf["min_keypoints"]:
+            continue
+        out.object_indices.append(index)
+        out.keypoint_indices.append(_strongest(inside, features["scores"], int(conf["max_keypoints_per_object"])))
+        out.boxes.append(list(spec.bbox))
+    return out
+
+
+def object_pairs(
+    image_index: int,
+    image: ImageObjects,
+    view: WarpedView,
+    rng: np.random.Generator,
+    conf: dict[str, Any] | None = None,
+    mask_conf: dict[str, Any] | None = None,
+) -> list[ObjectPair]:
+    """Pairs for the usable objects of ``image`` that keep >= min_keypoints in the warped view."""
+    conf = _merge(view_conf, conf)
+    record = image.record
+    count = len(image.object_indices)
+    chosen = np.arange(count)
+    limit = conf["max_objects_per_image"]
+    if limit is not None and count > limit:
+        chosen = np.sort(rng.choice(count, size=int(limit), replace=False))
+    pairs = []
+    features_a, features_b = image.features, view.features
+    for k in chosen:
+        obj = record.objects[image.object_indices[k]]
+        warped = warp_mask(object_mask(obj, record.height, record.width), view.homography)
+        if conf["mask_augment"]:
+            warped = augment_mask(warped, rng, mask_conf)
+        spec = _mask_region(warped)
+        if spec.skip_reason is not None:
+            continue
+        inside_b = keypoints_in_region(features_b["keypoints"], spec)
+        if inside_b.size < conf["min_keypoints"]:
+            continue
+        inside_b = _strongest(inside_b, features_b["scores"], int(conf["max_keypoints_per_object"]))
+        inside_a = image.keypoint_indices[k]
+        pairs.append(
+            ObjectPair(
+                image_index=image_index,
+                object_index=int(image.object_indices[k]),
+                positions_a=normalize_positions(features_a["keypoints"][inside_a], image.boxes[k]),
+                descriptors_a=features_a["descriptors"][inside_a],
+                positions_b=normalize_positions(features_b["keypoints"][inside_b], spec.bbox),
+                descriptors_b=features_b["descriptors"][inside_b],
+            )
+        )
+    return pairs

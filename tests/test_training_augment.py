@@ -1,0 +1,115 @@
+"""Training augmentations: homography warps keep masks and points consistent; noise keeps shapes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aircode_server.training.augment import (
+    apply_homography,
+    augment_mask,
+    mask_bbox,
+    photometric,
+    sample_homography,
+    warp_image,
+    warp_mask,
+)
+
+
+def _blob_mask(height: int = 120, width: int = 160) -> np.ndarray:
+    yy, xx = np.mgrid[:height, :width]
+    return ((xx - 70) ** 2 / 30**2 + (yy - 60) ** 2 / 22**2) <= 1.0
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_points_inside_a_mask_map_inside_the_warped_mask(seed):
+    rng = np.random.default_rng(seed)
+    mask = _blob_mask()
+    homography = sample_homography(*mask.shape, rng)
+    warped = warp_mask(mask, homography)
+    # Interior points (3 px away from the border) so nearest-neighbour rounding cannot flip them.
+    import cv2
+
+    interior = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    ys, xs = np.nonzero(interior)
+    points = np.stack([xs, ys], axis=1).astype(np.float64)
+    mapped, valid = apply_homography(homography, points)
+    h, w = mask.shape
+    inside_image = valid & (mapped[:, 0] >= 0) & (mapped[:, 0] <= w - 1) & (mapped[:, 1] >= 0) & (mapped[:, 1] <= h - 1)
+    cols = np.round(mapped[inside_image, 0]).astype(int)
+    rows = np.round(mapped[inside_image, 1]).astype(int)
+    assert inside_image.mean() > 0.3
+    assert warped[rows, cols].mean() > 0.99
+    # And the other way: the warped mask is (almost) all images of original mask pixels.
+    wy, wx = np.nonzero(warped)
+    back, _ = apply_homography(np.linalg.inv(homography), np.stack([wx, wy], axis=1))
+    back_r = np.clip(np.round(back[:, 1]).astype(int), 0, h - 1)
+    back_c = np.clip(np.round(back[:, 0]).astype(int), 0, w - 1)
+    assert mask[back_r, back_c].mean() > 0.97
+
+
+def test_image_and_mask_warps_agree():
+    rng = np.random.default_rng(5)
+    mask = _blob_mask()
+    image = np.where(mask, 200, 20).astype(np.uint8)
+    homography = sample_homography(*mask.shape, rng)
+    warped_image = warp_image(image, homography)
+    warped = warp_mask(mask, homography)
+    assert warped_image[warped].mean() > 150  # the bright object lands where its mask lands
+    assert warped.sum() > 0
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_homography_keeps_most_of_the_image_in_view(seed):
+    rng = np.random.default_rng(seed)
+    height, width = 240, 320
+    homography = sample_homography(height, width, rng, {"min_visible": 0.6})
+    ones = np.ones((height, width), bool)
+    warped = warp_mask(ones, homography)
+    # The visible fraction of the original image ~ the covered fraction of the output divided by
+    # the area scale; check a generous lower bound on the covered part of the output.
+    assert warped.mean() > 0.4
+    assert not np.allclose(homography, np.eye(3))
+
+
+def test_homography_fallback_is_identity_when_nothing_fits():
+    rng = np.random.default_rng(0)
+    homography = sample_homography(100, 100, rng, {"min_visible": 1.01, "max_tries": 3})
+    assert np.allclose(homography, np.eye(3))
+    with pytest.raises(ValueError, match="unknown augmentation conf"):
+        sample_homography(100, 100, rng, {"bogus": 1})
+
+
+def test_photometric_changes_pixels_but_keeps_shape_and_dtype():
+    rng = np.random.default_rng(0)
+    image = np.tile(np.linspace(0, 255, 160, dtype=np.uint8), (120, 1))
+    out = photometric(image, rng, {"probability": 1.0})
+    assert out.shape == image.shape and out.dtype == np.uint8
+    assert np.abs(out.astype(int) - image.astype(int)).mean() > 2
+    untouched = photometric(image, rng, {"probability": 0.0})
+    assert np.array_equal(untouched, image)
+    with pytest.raises(ValueError, match=r"\(120, 160, 3\)"):
+        photometric(np.zeros((120, 160, 3), np.uint8), rng)
+
+
+def test_augment_mask_stays_near_the_object():
+    rng = np.random.default_rng(0)
+    mask = _blob_mask()
+    changed = 0
+    for _ in range(20):
+        out = augment_mask(mask, rng, {"morph_probability": 1.0, "drop_probability": 1.0})
+        assert out.shape == mask.shape and out.dtype == bool
+        overlap = (out & mask).sum() / mask.sum()
+        assert overlap > 0.4
+        changed += int(not np.array_equal(out, mask))
+    assert changed == 20
+    assert np.array_equal(augment_mask(np.zeros((10, 10), bool), rng), np.zeros((10, 10), bool))
+
+
+def test_mask_bbox():
+    mask = np.zeros((10, 12), bool)
+    mask[2:5, 3:9] = True
+    assert mask_bbox(mask).tolist() == [3, 2, 8, 4]
+    assert mask_bbox(np.zeros((4, 4), bool)) is None
+    with pytest.raises(ValueError, match=r"\(2, 3, 4\)"):
+        warp_mask(np.zeros((2, 3, 4), bool), np.eye(3))

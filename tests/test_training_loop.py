@@ -1,0 +1,175 @@
+"""Training loop: a tiny run lowers the loss, resume continues exactly, the CLI exports weights."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from aircode_server.encoder.aircode import AirCode
+from aircode_server.encoder.keypoints import build_keypoint_extractor
+from aircode_server.encoder.weights import load_weights
+from aircode_server.training.data import load_dataset
+from aircode_server.training.losses import aircode_loss
+from aircode_server.training.train import Trainer, train_main
+from aircode_server.training.validate import average_precision, revisit_metrics
+
+DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+COCO128 = DATASETS / "coco128"
+
+pytestmark = pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+
+TINY_MODEL = {"head_dim": 16, "num_heads": 2, "output_dim": 64}
+# Images of coco128 train with several large objects, so a 3-image batch has negatives.
+TINY_IMAGES = ["000000000009.jpg", "000000000025.jpg", "000000000030.jpg", "000000000034.jpg"]
+
+
+@pytest.fixture(scope="module")
+def records():
+    by_name = {r.path.name: r for r in load_dataset(COCO128, split="train")}
+    return [by_name[name] for name in TINY_IMAGES]
+
+
+@pytest.fixture(scope="module")
+def extractor():
+    return build_keypoint_extractor("sift", max_keypoints=400)
+
+
+def _conf(**overrides):
+    conf = {
+        "batch_images": 3,
+        "steps": 20,
+        "lr": 1e-4,
+        "warp_worker": False,  # synchronous views: the run is reproducible
+        "refresh_per_step": 0,
+        "views_per_image": 1,
+        "val_every": 0,
+        "checkpoint_every": 0,
+        "model": TINY_MODEL,
+        "view": {"max_keypoints_per_object": 32, "max_objects_per_image": 4},
+    }
+    conf.update(overrides)
+    return conf
+
+
+def _batch_loss(trainer: Trainer, pairs) -> float:
+    sets = [(torch.from_numpy(p.positions_a), torch.from_numpy(p.descriptors_a)) for p in pairs]
+    sets += [(torch.from_numpy(p.positions_b), torch.from_numpy(p.descriptors_b)) for p in pairs]
+    batch = AirCode.pad(sets)
+    trainer.model.eval()
+    with torch.no_grad():
+        out = trainer.model(batch)
+        n = len(pairs)
+        parts = aircode_loss(out["descriptor"][:n], out["descriptor"][n:], out["location"], batch["mask"], trainer.loss_conf)
+    return float(parts["positive"] * 0.5 + parts["negative"])
+
+
+def test_tiny_training_run_lowers_the_loss(records, extractor, tmp_path):
+    torch.set_num_threads(1)
+    trainer = Trainer(records, extractor=extractor, conf=_conf(), cache_dir=tmp_path / "cache")
+    fixed = trainer.sample_batch()
+    assert len(fixed) >= 4
+    before = _batch_loss(trainer, fixed)
+    summary = trainer.fit(progress=False)
+    stale = _batch_loss(trainer, fixed)
+    trainer.recalibrate_batchnorm()  # what validation and export do before eval-mode use
+    after = _batch_loss(trainer, fixed)
+    assert summary["steps"] == 20
+    assert after < 0.5 * before, (before, after)
+    # Eval mode with the running averages of training lags the weights; re-estimated
+    # statistics must not be worse.
+    assert after <= stale + 1e-6
+    first = np.mean([h["total"] for h in trainer.history[:5]])
+    last = np.mean([h["total"] for h in trainer.history[-5:]])
+    assert last < first
+    # One padded forward pass per step: both views of every object are rows of one batch.
+    assert all(h["objects"] >= 2 for h in trainer.history)
+
+
+def test_resume_continues_like_an_uninterrupted_run(records, extractor, tmp_path):
+    torch.set_num_threads(1)
+    cache = tmp_path / "cache"
+    straight = Trainer(records, extractor=extractor, conf=_conf(steps=4), cache_dir=cache)
+    straight.fit(progress=False)
+
+    first = Trainer(records, extractor=extractor, conf=_conf(steps=2), cache_dir=cache, out_dir=tmp_path / "run")
+    first.fit(progress=False)
+    assert (tmp_path / "run" / "checkpoint_last.pt").is_file()
+    resumed = Trainer(records, extractor=extractor, conf=_conf(steps=4), cache_dir=cache, out_dir=tmp_path / "run")
+    resumed.load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")
+    assert resumed.step == 2
+    resumed.fit(progress=False)
+    assert resumed.step == 4
+    for (name, a), b in zip(straight.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.allclose(a.float(), b.float(), atol=1e-5), name
+    assert [h["total"] for h in resumed.history] == pytest.approx([h["total"] for h in straight.history], rel=1e-4)
+
+
+def test_resume_refuses_another_model_conf(records, extractor, tmp_path):
+    trainer = Trainer(records[:2], extractor=extractor, conf=_conf(steps=1), cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
+    trainer.fit(progress=False)
+    other = Trainer(records[:2], extractor=extractor, conf=_conf(model={**TINY_MODEL, "head_dim": 8}), cache_dir=tmp_path / "c")
+    with pytest.raises(ValueError, match="model conf"):
+        other.load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")
+
+
+def _tiny_coco(root: Path, split: str, names: list[str]) -> Path:
+    """A COCO-layout folder (annotations/instances_<split>.json + images/<split>/) over real coco128 files."""
+    raw = json.loads((COCO128 / "coco_json" / "instances_train2017.json").read_text())
+    images = [i for i in raw["images"] if i["file_name"] in names]
+    ids = {i["id"] for i in images}
+    subset = {**raw, "images": images, "annotations": [a for a in raw["annotations"] if a["image_id"] in ids]}
+    (root / "annotations").mkdir(parents=True, exist_ok=True)
+    (root / "annotations" / f"instances_{split}.json").write_text(json.dumps(subset))
+    (root / "images" / split).mkdir(parents=True, exist_ok=True)
+    for name in names:
+        (root / "images" / split / name).symlink_to(COCO128 / "images" / "train2017" / name)
+    return root
+
+
+def test_cli_trains_validates_and_exports(tmp_path):
+    torch.set_num_threads(1)
+    data = _tiny_coco(tmp_path / "tiny", "train2017", TINY_IMAGES[:3])
+    _tiny_coco(tmp_path / "tiny", "val2017", [TINY_IMAGES[3], "000000000036.jpg"])
+    export = tmp_path / "weights" / "aircode_sift.pt"
+    code = train_main(
+        [
+            "--data", str(data), "--val-data", str(data), "--steps", "3", "--batch-images", "3",
+            "--out", str(tmp_path / "runs" / "cli"), "--export", str(export), "--no-warp-worker",
+            "--refresh-per-step", "1", "--views-per-image", "1", "--val-every", "2", "--threads", "1",
+            "--model-conf", json.dumps(TINY_MODEL), "--max-keypoints-per-object", "32", "--no-progress", "--export-last",
+        ]
+    )
+    assert code == 0
+    model, info = load_weights(export, keypoints="sift")
+    assert info.trained and model.conf["head_dim"] == 16
+    card = json.loads(export.with_suffix(".json").read_text())
+    assert card["weights_id"] == info.id and card["exported"] == "last"
+    assert info.model_card["steps"] == 3  # the card also travels inside the weights file
+    assert card["steps"] == 3 and card["keypoints"] == "sift" and card["seed"] == 0
+    assert card["data"] == [str(data)]
+    assert card["validation_initial"]["step"] == 0 and card["validation_final"]["step"] == 3
+    assert 0.0 <= card["validation_best"]["ap"] <= 1.0
+    assert card["losses_last_20"]["total"] > 0
+    history = [json.loads(line) for line in (tmp_path / "runs" / "cli" / "history.jsonl").read_text().splitlines()]
+    assert [h["step"] for h in history if h["type"] == "step"] == [1, 2, 3]
+    assert [h["step"] for h in history if h["type"] == "validation"] == [0, 2, 3]
+    # --resume with nothing to resume from is a usage error, not a crash.
+    assert train_main(["--data", str(data), "--resume", "--out", str(tmp_path / "empty")]) == 2
+
+
+def test_average_precision_and_revisit_metrics():
+    assert average_precision(np.array([0.9, 0.8, 0.1]), np.array([1, 1, 0])) == pytest.approx(1.0)
+    # Ranking: neg, pos, neg, pos -> precision 1/2 and 2/4.
+    assert average_precision(np.array([0.9, 0.8, 0.7, 0.6]), np.array([0, 1, 0, 1])) == pytest.approx(0.5)
+    a = np.eye(3, 8, dtype=np.float32)
+    metrics = revisit_metrics(a, a.copy())
+    assert metrics["ap"] == pytest.approx(1.0) and metrics["recall_at_1"] == 1.0
+    assert metrics["positive_mean"] == pytest.approx(1.0) and metrics["negative_mean"] == pytest.approx(0.0)
+    collapsed = np.ones((3, 8), np.float32) / np.sqrt(8)
+    assert revisit_metrics(collapsed, collapsed)["negative_mean"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match=r"\(3, 8\)"):
+        revisit_metrics(a, a[:2])
