@@ -32,7 +32,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Iterable, Literal
+from typing import Annotated, Literal
 
 from fastapi import Depends, Request
 from starlette.exceptions import HTTPException
@@ -286,8 +286,3 @@ def require_any_write(principal: CurrentPrincipal) -> Principal:
 
 
 WritePrincipal = Annotated[Principal, Depends(require_any_write)]
-
-
-def check_maps_readable(principal: Principal, map_ids: Iterable[str]) -> None:
-    for m in map_ids:
-        principal.require_read(m)
