@@ -25,7 +25,10 @@ def markdown_report(results: dict) -> str:
     cfg = results.get("config", {})
     lines = ["# aircode-db evaluation", ""]
     lines.append(f"- weights: `{cfg.get('weights_id')}` (trained: {cfg.get('trained')})")
-    lines.append(f"- key-points: `{cfg.get('keypoints')}`; gaps d = {cfg.get('gaps')} (frame t vs frame t+d)")
+    lines.append(
+        f"- key-points: `{cfg.get('keypoints')}`; gaps d = {cfg.get('gaps')}: frame t is paired with frame t+d "
+        "(the paper's 'd-1 frames apart' read as d-1 frames between them; d=1 = consecutive frames)"
+    )
     for name, thr in cfg.get("thresholds", {}).items():
         shown = "-" if thr["threshold"] is None else f"{thr['threshold']:.4f}"
         lines.append(f"- threshold {_label(name)}: {shown} ({thr['source']})")
@@ -57,6 +60,16 @@ def markdown_report(results: dict) -> str:
                 r = res["gaps"][d]["methods"][m]
                 cells += [_pct(r["ap"]), _pct(r.get("at_threshold", {}).get("f1")), _pct(r["best_f1"]["f1"])]
             lines.append(f"| {_label(m)} | " + " | ".join(cells) + " |")
+        per_seq = next(iter(res["gaps"].values())).get("per_sequence") if gaps else None
+        if per_seq:
+            lines.append("")
+            lines.append("Per sequence, AP: " + "; ".join(
+                f"{name}: " + ", ".join(
+                    f"{_label(m)} " + "/".join(_pct(res["gaps"][d]["per_sequence"][name]["ap"][m]) for d in gaps)
+                    for m in methods
+                )
+                for name in per_seq
+            ) + f" (d = {'/'.join(gaps)})")
         pairs = ", ".join(
             f"d={d}: {g['num_frame_pairs']} frame pairs, {g['num_pairs']} object pairs, {g['num_positives']} positive"
             for d, g in res["gaps"].items()
@@ -111,7 +124,7 @@ def plot_pr_curves(results: dict, path: Path, gaps_to_plot: tuple[int, ...] | No
     palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, (ds, res) in zip(axes[0], matching.items()):
         gaps = [int(d) for d in res["gaps"]]
-        chosen = gaps_to_plot or tuple(sorted({min(gaps), max(gaps)})) if gaps else ()
+        chosen = (gaps_to_plot or tuple(sorted({min(gaps), max(gaps)}))) if gaps else ()
         styles = ["-", "--", ":", "-."]
         for gi, d in enumerate(g for g in chosen if str(g) in res["gaps"]):
             for m, r in res["gaps"][str(d)]["methods"].items():

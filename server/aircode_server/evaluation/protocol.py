@@ -156,6 +156,7 @@ def evaluate_matching(
     for d in gaps:
         blocks = {m.name: [] for m in methods}
         labels = []
+        block_sequence = []
         frame_pairs = 0
         for si, anchors in enumerate(anchors_per_seq):
             for t in anchors[d]:
@@ -164,6 +165,7 @@ def evaluate_matching(
                     continue
                 frame_pairs += 1
                 labels.append((identities[a][:, None] == identities[b][None, :]).reshape(-1))
+                block_sequence.append(np.full(len(a) * len(b), si))
                 for m in methods:
                     desc = descriptors[m.name]
                     blocks[m.name].append((desc[a] @ desc[b].T).reshape(-1))
@@ -178,6 +180,18 @@ def evaluate_matching(
             "num_positives": int(lab.sum()),
             "methods": per_method,
         }
+        if len(dataset.sequences) > 1:
+            # Pooled numbers hide a sequence where a method fails; keep per-sequence AP too.
+            seq_of = np.concatenate(block_sequence) if block_sequence else np.zeros(0, int)
+            all_scores = {m.name: np.concatenate(blocks[m.name]) if blocks[m.name] else np.zeros(0) for m in methods}
+            result_gaps[str(d)]["per_sequence"] = {
+                seq.name: {
+                    "num_pairs": int((seq_of == si).sum()),
+                    "num_positives": int(lab[seq_of == si].sum()),
+                    "ap": {m.name: average_precision(all_scores[m.name][seq_of == si], lab[seq_of == si]) for m in methods},
+                }
+                for si, seq in enumerate(dataset.sequences)
+            }
     return {
         "kind": "matching",
         "gaps": result_gaps,
