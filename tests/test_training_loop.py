@@ -173,3 +173,13 @@ def test_average_precision_and_revisit_metrics():
     assert revisit_metrics(collapsed, collapsed)["negative_mean"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match=r"\(3, 8\)"):
         revisit_metrics(a, a[:2])
+
+
+def test_best_f1_threshold_separates_scores():
+    from aircode_server.training.validate import best_f1
+
+    f1, threshold = best_f1(np.array([0.9, 0.8, 0.3, 0.2]), np.array([1, 1, 0, 0]))
+    assert f1 == pytest.approx(1.0) and 0.3 < threshold < 0.8
+    f1, threshold = best_f1(np.array([0.9, 0.8, 0.7]), np.array([1, 0, 1]))
+    # Either cut below 0.9 (P=1, R=1/2, F1=2/3) or below 0.7 (P=2/3, R=1, F1=0.8).
+    assert f1 == pytest.approx(0.8) and threshold < 0.7

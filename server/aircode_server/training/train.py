@@ -486,6 +486,8 @@ class Trainer:
                 "loss": self.loss_conf,
                 "view": self.conf["view"],
                 "views_per_image": self.conf["views_per_image"],
+                # Operating point for revisit matching, read by evaluation/ and the server docs.
+                "threshold": (self.best or {}).get("threshold"),
                 "validation_protocol": (
                     "revisit AP over all object pairs between each validation image and a fixed seeded "
                     "warped view (homography + photometric + mask noise); positive = same object"

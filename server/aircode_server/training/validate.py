@@ -88,6 +88,25 @@ def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
     return float(precision[hits].sum() / positives)
 
 
+def best_f1(scores: np.ndarray, labels: np.ndarray) -> tuple[float, float]:
+    """(best F1, its threshold) for the rule "match when score > threshold"."""
+    scores = np.asarray(scores, dtype=np.float64).ravel()
+    labels = np.asarray(labels, dtype=bool).ravel()
+    positives = int(labels.sum())
+    if positives == 0:
+        return float("nan"), float("nan")
+    order = np.argsort(-scores, kind="stable")
+    sorted_scores, hits = scores[order], labels[order]
+    tp = np.cumsum(hits)
+    predicted = np.arange(1, len(hits) + 1)
+    # Only cut between distinct scores: a threshold cannot split tied pairs.
+    last_of_tie = np.append(sorted_scores[1:] != sorted_scores[:-1], True)
+    f1 = np.where(last_of_tie, 2 * tp / (predicted + positives), -1.0)
+    best = int(np.argmax(f1))
+    following = sorted_scores[best + 1] if best + 1 < len(sorted_scores) else sorted_scores[best] - 1e-3
+    return float(f1[best]), float((sorted_scores[best] + following) / 2)
+
+
 def revisit_metrics(descriptors_a: np.ndarray, descriptors_b: np.ndarray) -> dict[str, float]:
     """Metrics over all object pairs between view A (rows) and view B (columns); row i == column i."""
     if descriptors_a.shape != descriptors_b.shape or descriptors_a.ndim != 2:
@@ -98,8 +117,11 @@ def revisit_metrics(descriptors_a: np.ndarray, descriptors_b: np.ndarray) -> dic
     scores = descriptors_a @ descriptors_b.T
     labels = np.eye(n, dtype=bool)
     negatives = scores[~labels]
+    f1, threshold = best_f1(scores, labels)
     return {
         "ap": average_precision(scores, labels),
+        "best_f1": f1,
+        "threshold": threshold,  # best-F1 operating point on this set (match = score > threshold)
         "positive_mean": float(np.diag(scores).mean()),
         "negative_mean": float(negatives.mean()),
         "negative_p99": float(np.quantile(negatives, 0.99)),
