@@ -32,7 +32,7 @@ async def add_frame(request: Request, service: Service, principal: WritePrincipa
     body = await read_multipart(request)
     meta = parse_metadata(body, FrameCreate)
     principal.require_write(meta.map_id)
-    image = service.decode_image(require_part(body, "image"))
+    image = await run_in_threadpool(service.decode_image, require_part(body, "image"))
     return await run_in_threadpool(service.add_frame, image, meta)
 
 

@@ -31,7 +31,7 @@ async def query_objects(request: Request, service: Service, principal: CurrentPr
     meta = parse_metadata(body, QueryObjectsRequest, required=False)
     if meta.map_id is not None:
         principal.require_read(meta.map_id)
-    image = service.decode_image(require_part(body, "image"))
+    image = await run_in_threadpool(service.decode_image, require_part(body, "image"))
     return await run_in_threadpool(service.query_objects, image, meta, principal.allowed_maps())
 
 
@@ -52,5 +52,5 @@ async def relocalize(request: Request, service: Service, principal: CurrentPrinc
     meta = parse_metadata(body, RelocalizeRequest, required=False)
     if meta.map_id is not None:
         principal.require_read(meta.map_id)
-    image = service.decode_image(require_part(body, "image"))
+    image = await run_in_threadpool(service.decode_image, require_part(body, "image"))
     return await run_in_threadpool(service.relocalize, image, meta, principal.allowed_maps())
