@@ -267,7 +267,8 @@ class AirCodeService:
 
     # ---- read / delete ----------------------------------------------------------------------
     def get_frame(self, frame_id: int) -> FramePublic:
-        row = self.store.get_frame(frame_id)
+        # Ids beyond SQLite's 64-bit INTEGER cannot exist (and would overflow the driver).
+        row = self.store.get_frame(frame_id) if _is_row_id(frame_id) else None
         if row is None:
             raise NotFound(f"frame {frame_id} does not exist")
         return FramePublic(
@@ -294,7 +295,7 @@ class AirCodeService:
         )
 
     def delete_frame(self, frame_id: int) -> None:
-        if not self.store.delete_frame(frame_id):
+        if not _is_row_id(frame_id) or not self.store.delete_frame(frame_id):
             raise NotFound(f"frame {frame_id} does not exist")
 
     # ---- queries ----------------------------------------------------------------------------
@@ -384,6 +385,13 @@ class AirCodeService:
                 )
             )
         return RelocalizeResult(candidates=candidates, skipped=self._skipped(encoded))
+
+
+_SQLITE_MAX_INT = 2**63 - 1
+
+
+def _is_row_id(value: int) -> bool:
+    return 0 < int(value) <= _SQLITE_MAX_INT
 
 
 def _polygon_bbox(polygon) -> list[float]:
