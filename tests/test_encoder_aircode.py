@@ -216,3 +216,114 @@ def test_adding_one_keypoint_changes_trained_descriptor_little():
     assert info.trained, f"{path} is marked untrained ({info.id})"
     cosines = _one_more_keypoint_cosines(model)
     assert min(cosines) > 0.9, cosines
+
+
+def _model_with_bn_statistics(conf=None, seed=2):
+    """An eval-mode model whose BatchNorms hold non-trivial running statistics and affine params."""
+    torch.manual_seed(seed)
+    model = AirCode(conf or {}).train()
+    with torch.no_grad():
+        model(AirCode.pad(_sets([40, 25], model.descriptor_dim, seed=9)))
+        for module in model.modules():
+            if isinstance(module, torch.nn.BatchNorm1d):
+                module.weight.uniform_(0.5, 1.5)
+                module.bias.uniform_(-0.2, 0.2)
+    return model.eval()
+
+
+@pytest.mark.parametrize("sizes", [[5, 37, 120, 64], [50, 50, 50], [1], [33]], ids=["mixed", "equal", "one-kp", "one-obj"])
+def test_fused_inference_copy_equals_eval_model(sizes):
+    model = _model_with_bn_statistics()
+    state_before = {k: v.clone() for k, v in model.state_dict().items()}
+    fused = model.optimize_for_inference("fp32")
+    batch = AirCode.pad(_sets(sizes, 128, seed=7))
+    with torch.inference_mode():
+        reference = model(batch)["descriptor"]
+        out = fused(batch)["descriptor"]
+        mask = batch["mask"]
+        packed = fused.encode_packed(batch["positions"][mask], batch["descriptors"][mask], mask.sum(1).tolist())
+    assert (out - reference).abs().max() < 1e-5
+    assert torch.equal(out, packed)
+    # Building the copy must not touch the model the trainer keeps training.
+    assert model.state_dict().keys() == state_before.keys()
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, state_before[key]), key
+
+
+def test_fused_copy_folds_batchnorm_not_ignores_it():
+    """Changing BN statistics after the snapshot changes the model but not the copy."""
+    model = _model_with_bn_statistics()
+    fused = model.optimize_for_inference()
+    batch = AirCode.pad(_sets([30, 12], 128, seed=4))
+    with torch.inference_mode():
+        before = fused(batch)["descriptor"]
+        model.layers[0].update[1].running_mean.add_(3.0)
+        changed = model(batch)["descriptor"]
+        refused = model.optimize_for_inference()(batch)["descriptor"]
+    assert (changed - before).abs().max() > 1e-4, "the BN statistics must matter to this test"
+    assert (refused - changed).abs().max() < 1e-5
+    assert torch.equal(fused(batch)["descriptor"], before)
+
+
+@pytest.mark.parametrize("precision", ["bf16", "int8"])
+def test_low_precision_copy_stays_close_to_float32(precision):
+    model = _model_with_bn_statistics(seed=6)
+    sets = _sets([200, 150, 90, 200, 60], 128, seed=13)
+    with torch.inference_mode():
+        reference = model(AirCode.pad(sets))["descriptor"]
+        out = model.optimize_for_inference(precision)(AirCode.pad(sets))["descriptor"]
+    assert out.dtype == torch.float32 and out.shape == reference.shape
+    torch.testing.assert_close(out.norm(dim=-1), torch.ones(5))
+    assert (out * reference).sum(-1).min() > 0.99
+    # Random-init descriptors are nearly parallel, so the cosine alone is lenient: the pairwise
+    # similarities (what ranking uses) must also move far less than their spread.
+    off_diagonal = ~torch.eye(len(sets), dtype=torch.bool)
+    similarity, expected = (out @ out.T)[off_diagonal], (reference @ reference.T)[off_diagonal]
+    spread = expected.max() - expected.min()
+    assert spread > 1e-3, "objects must differ for this check to mean anything"
+    assert (similarity - expected).abs().max() < 0.05 * spread
+
+
+def test_inference_copy_rejects_bad_input_and_training():
+    model = AirCode(SMALL).eval()
+    with pytest.raises(ValueError, match="unknown precision 'fp16'"):
+        model.optimize_for_inference("fp16")
+    fused = model.optimize_for_inference()
+    with pytest.raises(ValueError, match=r"descriptors has shape \(9, 31\), expected \(9, 32\)"):
+        fused.encode_packed(torch.zeros(9, 2), torch.zeros(9, 31), [4, 5])
+    with pytest.raises(ValueError, match=r"positions has shape \(9, 2\), expected \(8, 2\)"):
+        fused.encode_packed(torch.zeros(9, 2), torch.zeros(9, 32), [4, 4])
+    with pytest.raises(ValueError, match=r"objects \[1\] have no key-points"):
+        fused.encode_packed(torch.zeros(4, 2), torch.zeros(4, 32), [4, 0])
+    with pytest.raises(RuntimeError, match="inference-only"):
+        fused.train()
+    assert not any(p.requires_grad for p in fused.parameters())
+
+
+def test_pipeline_serves_the_fused_copy_and_follows_model_changes():
+    import numpy as np
+
+    from aircode_server.encoder.pipeline import EncoderPipeline
+
+    pipeline = EncoderPipeline(allow_untrained=True)
+    assert pipeline.precision == "fp32"
+    sets = [(p.numpy(), d.numpy()) for p, d in _sets([7, 50, 50], 128, seed=21)]
+    encoded = pipeline.encode_sets(sets)
+    with torch.inference_mode():
+        reference = pipeline.model(AirCode.pad([(torch.from_numpy(p), torch.from_numpy(d)) for p, d in sets]))
+    assert np.abs(encoded - reference["descriptor"].numpy()).max() < 1e-5
+    # In-place weight changes (load_state_dict, a training step) and swapped models are never
+    # served from a stale inference snapshot.
+    with torch.no_grad():
+        pipeline.model.output.bias.add_(1.0)
+    assert np.abs(pipeline.encode_sets(sets) - encoded).max() > 1e-3
+    torch.manual_seed(8)
+    pipeline.model = AirCode().eval()
+    with torch.inference_mode():
+        swapped = pipeline.model(AirCode.pad([(torch.from_numpy(p), torch.from_numpy(d)) for p, d in sets]))
+    assert np.abs(pipeline.encode_sets(sets) - swapped["descriptor"].numpy()).max() < 1e-5
+    with pytest.raises(ValueError, match="unknown precision 'fp8'"):
+        EncoderPipeline(allow_untrained=True, precision="fp8")
+    bf16 = EncoderPipeline(allow_untrained=True, precision="bf16")
+    assert bf16.inference_model.precision == "bf16"
+    assert (bf16.encode_sets(sets) * encoded).sum(-1).min() > 0.99

@@ -182,6 +182,14 @@ class AirCode(nn.Module):
         location_padded[mask] = location
         return {"descriptor": descriptor, "location": location_padded}
 
+    def optimize_for_inference(self, precision: str = "fp32") -> "AirCodeInference":
+        """A frozen, fused, descriptor-only copy of this model in eval mode (see AirCodeInference).
+
+        The copy is a snapshot: rebuild it after the weights change. This model is untouched
+        (its state dict and training behaviour stay as they are).
+        """
+        return AirCodeInference(self, precision=precision)
+
     @staticmethod
     def pad(
         sets: list[tuple[torch.Tensor, torch.Tensor]],
@@ -204,3 +212,200 @@ class AirCode(nn.Module):
             descriptors[i, :n] = desc
             mask[i, :n] = True
         return {"positions": positions, "descriptors": descriptors, "mask": mask}
+
+
+PRECISIONS = ("fp32", "bf16", "int8")
+
+
+def _folded_linear(linear: nn.Linear, norm: nn.BatchNorm1d | None = None) -> nn.Linear:
+    """Copy of ``linear`` with an eval-mode BatchNorm that follows it folded into weight and bias."""
+    weight = linear.weight.detach().double()
+    bias = linear.bias.detach().double() if linear.bias is not None else weight.new_zeros(weight.shape[0])
+    if norm is not None:
+        # BN(z) = (z - mean) * gamma / sqrt(var + eps) + beta is affine in z, so it folds exactly
+        # (float64 here, so the only rounding is the final cast).
+        scale = norm.weight.detach().double() / torch.sqrt(norm.running_var.detach().double() + norm.eps)
+        weight = weight * scale[:, None]
+        bias = (bias - norm.running_mean.detach().double()) * scale + norm.bias.detach().double()
+    out = nn.Linear(weight.shape[1], weight.shape[0])
+    with torch.no_grad():
+        out.weight.copy_(weight.float())
+        out.bias.copy_(bias.float())
+    return out.to(linear.weight.device)
+
+
+def _fold_mlp(mlp: nn.Sequential) -> list[tuple[nn.Linear, bool]]:
+    """[(Linear with BN folded in, ReLU after it?), ...] for an ``_mlp`` Sequential."""
+    mods = list(mlp)
+    out = []
+    i = 0
+    while i < len(mods):
+        linear = mods[i]
+        if not isinstance(linear, nn.Linear):
+            raise TypeError(f"unexpected {type(linear).__name__} in MLP at {i}")
+        norm = mods[i + 1] if i + 1 < len(mods) and isinstance(mods[i + 1], nn.BatchNorm1d) else None
+        i += 2 if norm is not None else 1
+        relu = i < len(mods) and isinstance(mods[i], nn.ReLU)
+        i += 1 if relu else 0
+        out.append((_folded_linear(linear, norm), relu))
+    return out
+
+
+class _InferenceAttention(nn.Module):
+    """Eval-mode GraphAttentionLayer: same maths, BatchNorm folded, no [x || m] concatenation."""
+
+    def __init__(self, layer: GraphAttentionLayer):
+        super().__init__()
+        self.num_heads = layer.num_heads
+        self.head_dim = layer.head_dim
+        self.qkv = _folded_linear(layer.qkv)
+        self.merge = _folded_linear(layer.merge)
+        (update_1, relu_1), (update_2, relu_2) = _fold_mlp(layer.update)
+        if not (relu_1 and relu_2):
+            raise TypeError("GraphAttentionLayer.update must end each Linear with BN + ReLU")
+        node_dim = update_2.out_features
+        # Linear([x || m]) = x W_x^T + m W_m^T + b: two matmuls into one output, and the
+        # (M, N_n + Dh) concatenation is never built.
+        self.update_nodes = nn.Linear(node_dim, update_1.out_features)
+        self.update_message = nn.Linear(update_1.in_features - node_dim, update_1.out_features, bias=False)
+        with torch.no_grad():
+            self.update_nodes.weight.copy_(update_1.weight[:, :node_dim])
+            self.update_nodes.bias.copy_(update_1.bias)
+            self.update_message.weight.copy_(update_1.weight[:, node_dim:])
+        self.update_out = update_2
+
+    def _attend(self, qkv: torch.Tensor) -> torch.Tensor:
+        """qkv: (B, n, 3*H*Dh) of B objects with n key-points each -> messages (B*n, H*Dh)."""
+        batch, length = qkv.shape[:2]
+        q, k, v = qkv.view(batch, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, H, n, Dh)
+        scores = torch.matmul(q, k.transpose(-1, -2))  # (B, H, n, n)
+        attention = torch.softmax(F.leaky_relu_(scores, negative_slope=0.2), dim=-1)
+        message = torch.matmul(attention, v)  # (B, H, n, Dh)
+        return message.transpose(1, 2).reshape(batch * length, self.num_heads * self.head_dim)
+
+    def forward(self, nodes: torch.Tensor, counts: list[int]) -> torch.Tensor:
+        """nodes: (M, N_n) key-points of all objects, object by object; counts: key-points per object."""
+        qkv = torch.relu_(self.qkv(nodes))  # (M, 3*H*Dh)
+        if len(set(counts)) == 1:
+            # Equal-size objects (always the case for one object) need no padding and no mask:
+            # one batched product for the whole frame.
+            message = self._attend(qkv.view(len(counts), counts[0], -1))
+        else:
+            message = torch.cat([self._attend(chunk[None]) for chunk in torch.split(qkv, counts)], dim=0)
+        message = torch.relu_(self.merge(message))
+        if isinstance(self.update_message, nn.Linear):
+            hidden = torch.addmm(self.update_nodes(nodes), message, self.update_message.weight.t())
+        else:  # int8: quantised Linear modules have no float weight to hand to addmm
+            hidden = self.update_nodes(nodes).add_(self.update_message(message))
+        hidden = torch.relu_(hidden)
+        return torch.relu_(self.update_out(hidden))
+
+
+class AirCodeInference(nn.Module):
+    """Eval-mode AirCode for serving: descriptors only, BatchNorm folded, sparsity branches fused.
+
+    Built by ``AirCode.optimize_for_inference(precision)`` from a snapshot of the weights.
+    precision:
+        "fp32": the same maths as ``AirCode.eval()`` (descriptor within float32 rounding).
+        "bf16": per-node layers and attention in bfloat16 (fast on CPUs with AMX/AVX512-BF16);
+                the sum over key-points, W_o and the normalisation stay float32.
+        "int8": dynamically quantised int8 Linear layers (torch.ao), attention in float32.
+    forward(data) takes the same keys as AirCode.forward and returns {"descriptor": (B, N_o)};
+    encode_packed(positions, descriptors, counts) skips the padding altogether.
+    """
+
+    def __init__(self, model: AirCode, precision: str = "fp32"):
+        super().__init__()
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}; known: {list(PRECISIONS)}")
+        self.precision = precision
+        self.descriptor_dim = model.descriptor_dim
+        self.node_dim = model.node_dim
+        self.output_dim = model.output_dim
+        self.conf = dict(model.conf)
+        self.position_encoder = nn.ModuleList(linear for linear, _ in _fold_mlp(model.position_encoder))
+        self._position_relu = [relu for _, relu in _fold_mlp(model.position_encoder)]
+        self.layers = nn.ModuleList(_InferenceAttention(layer) for layer in model.layers)
+        self.graph_out = _folded_linear(model.graph_out)
+        # W_L1 and W_C1 read the same input: one (2*N_n, N_n) matmul.
+        self.branch_1 = nn.Linear(model.node_dim, 2 * model.node_dim)
+        with torch.no_grad():
+            self.branch_1.weight.copy_(torch.cat([model.location_1.weight, model.content_1.weight]))
+            self.branch_1.bias.copy_(torch.cat([model.location_1.bias, model.content_1.bias]))
+        self.location_2 = _folded_linear(model.location_2)
+        self.content_2 = _folded_linear(model.content_2)
+        self.output = _folded_linear(model.output)
+        self.to(model.output.weight.device)
+        self.eval()
+        self.requires_grad_(False)
+        # The compute dtype of the graph and sparsity layers; the position MLP (2 -> 16, a few
+        # hundred FLOPs per key-point) and the once-per-object W_o stay float32 in every mode.
+        self.compute_dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        if precision == "bf16":
+            self.layers.to(torch.bfloat16)
+            for module in (self.graph_out, self.branch_1, self.location_2, self.content_2):
+                module.to(torch.bfloat16)
+        elif precision == "int8":
+            import warnings
+
+            with warnings.catch_warnings():
+                # torch 2.13 flags torch.ao quantisation as deprecated; it still works, and int8
+                # is an opt-in mode whose accuracy the tests and bench/encoder.py check.
+                warnings.simplefilter("ignore", UserWarning)
+                warnings.simplefilter("ignore", DeprecationWarning)
+                from torch.ao.quantization import quantize_dynamic
+
+                for name in ("layers", "graph_out", "branch_1", "location_2", "content_2"):
+                    setattr(self, name, quantize_dynamic(getattr(self, name), {nn.Linear}, dtype=torch.qint8))
+
+    def train(self, mode: bool = True) -> "AirCodeInference":
+        if mode:
+            raise RuntimeError("AirCodeInference is inference-only; train the AirCode it was built from")
+        return super().train(False)
+
+    def encode_packed(self, positions: torch.Tensor, descriptors: torch.Tensor, counts: list[int]) -> torch.Tensor:
+        """positions (M, 2), descriptors (M, N_p) of all objects back to back; counts (B,) -> (B, N_o)."""
+        total = sum(counts)
+        _check_shape("positions", positions, (total, 2))
+        _check_shape("descriptors", descriptors, (total, self.descriptor_dim))
+        if not counts:
+            raise ValueError("AirCode needs at least one object, got a batch of size 0")
+        if min(counts) < 1:
+            empty = [i for i, c in enumerate(counts) if c < 1]
+            raise ValueError(f"objects {empty} have no key-points; AirCode needs at least one per object")
+        pos = positions.float()
+        for linear, relu in zip(self.position_encoder, self._position_relu):
+            pos = linear(pos)
+            if relu:
+                pos = torch.relu_(pos)
+        pos = F.normalize(pos, p=2, dim=-1)
+        nodes = torch.cat([descriptors.float(), pos], dim=-1).to(self.compute_dtype)  # (M, N_n)
+        for layer in self.layers:
+            nodes = layer(nodes, counts)
+        nodes = torch.relu_(self.graph_out(nodes))
+        hidden = torch.relu_(self.branch_1(nodes))
+        location = torch.relu_(self.location_2(hidden[:, : self.node_dim]))  # x^L (M, N_o)
+        content = torch.relu_(self.content_2(hidden[:, self.node_dim :]))  # x^C
+        products = location.mul_(content)
+        if len(set(counts)) == 1:
+            pooled = products.view(len(counts), counts[0], -1).sum(dim=1, dtype=torch.float32)
+        else:
+            pooled = torch.stack([chunk.sum(dim=0, dtype=torch.float32) for chunk in torch.split(products, counts)])
+        # The sum runs before W_o, so the 2048 x 2048 matmul happens once per object, not per key-point.
+        return F.normalize(self.output(pooled), p=2, dim=-1)
+
+    def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        descriptors = data["descriptors"]
+        positions = data["positions"]
+        if descriptors.dim() != 3:
+            _check_shape("descriptors", descriptors, (None, None, self.descriptor_dim))
+        batch, length = descriptors.shape[:2]
+        _check_shape("descriptors", descriptors, (batch, length, self.descriptor_dim))
+        _check_shape("positions", positions, (batch, length, 2))
+        mask = data.get("mask")
+        if mask is None:
+            mask = torch.ones(batch, length, dtype=torch.bool, device=descriptors.device)
+        _check_shape("mask", mask, (batch, length))
+        mask = mask.bool()
+        counts = mask.sum(dim=1).tolist()
+        return {"descriptor": self.encode_packed(positions[mask], descriptors[mask], counts)}

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import torch
 
-from .aircode import AirCode
+from .aircode import PRECISIONS, AirCode, AirCodeInference
 from .errors import WeightsError
 from .keypoints import KEYPOINT_DIMS, build_keypoint_extractor
 from .regions import keypoints_in_region, normalize_positions, prepare_regions
@@ -79,6 +79,13 @@ class EncoderPipeline:
             instead of raising. Its descriptors are nearly parallel: for tests and demos only.
         keypoint_conf: overrides of the extractor's default_conf (e.g. max_keypoints per frame).
         device: torch device for AirCode.
+        precision: "fp32" (default; the exact maths of the trained model), "bf16" (per-node
+            layers and attention in bfloat16: fastest on CPUs with AMX / AVX512-BF16) or "int8"
+            (dynamically quantised Linear layers). Serving runs a fused inference copy of the
+            model (``inference_model``, BatchNorm folded); ``model`` stays the plain AirCode.
+        flush_denormal: flush float32 denormals to zero on the CPU (tiny attention weights
+            otherwise hit the slow denormal path; values below 1e-38 change nothing we keep).
+            A process-wide torch setting.
     """
 
     def __init__(
@@ -93,6 +100,8 @@ class EncoderPipeline:
         allow_untrained: bool = False,
         keypoint_conf: dict[str, Any] | None = None,
         device: str = "cpu",
+        precision: str = "fp32",
+        flush_denormal: bool = True,
     ):
         if keypoints not in KEYPOINT_DIMS:
             raise ValueError(f"unknown key-points backend {keypoints!r}; known: {sorted(KEYPOINT_DIMS)}")
@@ -102,8 +111,13 @@ class EncoderPipeline:
             raise ValueError(
                 f"max_keypoints_per_object ({max_keypoints_per_object}) must be >= min_keypoints ({min_keypoints})"
             )
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}; known: {list(PRECISIONS)}")
         if num_threads is not None:
             torch.set_num_threads(int(num_threads))
+        if flush_denormal:
+            torch.set_flush_denormal(True)
+        self.precision = precision
         self.keypoints_name = keypoints
         self.max_keypoints_per_object = int(max_keypoints_per_object)
         self.min_keypoints = int(min_keypoints)
@@ -136,6 +150,29 @@ class EncoderPipeline:
         self.model = model.to(self.device).eval()
         self.descriptor_dim = int(self.model.output_dim)
 
+    @property
+    def model(self) -> AirCode:
+        return self._model
+
+    @model.setter
+    def model(self, value: AirCode) -> None:
+        # Callers swap models (the evaluation harness's random-init baseline does); the
+        # inference copy must follow, so it is rebuilt on the next encode.
+        self._model = value
+        self._inference_model: AirCodeInference | None = None
+        self._inference_key: tuple[int, ...] = ()
+
+    @property
+    def inference_model(self) -> AirCodeInference:
+        """The fused copy of ``model`` that encodes; rebuilt whenever ``model``'s tensors change."""
+        # Tensor version counters move on every in-place write (load_state_dict, optimizer steps),
+        # so a stale snapshot is never served. Reading them costs microseconds.
+        key = tuple(t._version for t in self._model.state_dict(keep_vars=True).values())
+        if self._inference_model is None or key != self._inference_key:
+            self._inference_model = self._model.optimize_for_inference(self.precision)
+            self._inference_key = key
+        return self._inference_model
+
     def encode_sets(self, sets: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
         """[(positions (n_i, 2) normalised to [-1, 1], descriptors (n_i, N_p)), ...] -> (M, 2048) float32.
 
@@ -143,7 +180,7 @@ class EncoderPipeline:
         """
         if len(sets) == 0:
             return np.zeros((0, self.descriptor_dim), np.float32)
-        tensors = []
+        positions_list, descriptors_list, counts = [], [], []
         for i, (positions, descriptors) in enumerate(sets):
             positions = np.asarray(positions, np.float32)
             descriptors = np.asarray(descriptors, np.float32)
@@ -156,10 +193,14 @@ class EncoderPipeline:
                 )
             if n == 0:
                 raise ValueError(f"set {i} has no key-points; AirCode needs at least one per object")
-            tensors.append((torch.from_numpy(positions), torch.from_numpy(descriptors)))
+            positions_list.append(positions)
+            descriptors_list.append(descriptors)
+            counts.append(n)
         with torch.inference_mode():
-            batch = {k: v.to(self.device) for k, v in AirCode.pad(tensors).items()}
-            descriptor = self.model(batch)["descriptor"]
+            # Packed (objects back to back), never padded: the inference model splits by counts.
+            positions_all = torch.from_numpy(np.concatenate(positions_list)).to(self.device)
+            descriptors_all = torch.from_numpy(np.concatenate(descriptors_list)).to(self.device)
+            descriptor = self.inference_model.encode_packed(positions_all, descriptors_all, counts)
         return descriptor.float().cpu().numpy()
 
     def encode(self, image: np.ndarray, regions: list[Any] | None = None) -> EncodedFrame:
