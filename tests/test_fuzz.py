@@ -514,3 +514,16 @@ def test_fuzz_every_endpoint_no_5xx_and_counts_unchanged(server_factory):
 def test_fuzz_every_endpoint_thousands(server_factory):
     tally = run_fuzz(fuzz_server(server_factory), n_examples=3000, derandomize=False)
     assert tally.sent >= 3000
+
+
+def test_png_headers_claiming_billions_of_pixels_get_413_naming_the_limit(server_factory):
+    # Found by this fuzzer: Pillow's own bomb check fired first and the answer was a 422
+    # "corrupt image" that did not name the limit.
+    srv = fuzz_server(server_factory)
+    with httpx.Client(base_url=srv.url, timeout=60) as http:
+        for width, height in [(60_000, 60_000), (2**31 - 1, 1), (8_000, 8_000)]:
+            r = http.post("/v1/frames", files={"image": ("b.png", png_bomb(width, height), "image/png"),
+                                               "metadata": (None, json.dumps({"robot_id": "r"}))})
+            assert r.status_code == 413, r.text
+            assert r.json()["error"]["details"]["limit"] == "max_image_pixels"
+        assert http.get("/v1/stats").json()["frames"] == 0

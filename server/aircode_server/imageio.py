@@ -37,9 +37,15 @@ def decode_image(data: bytes, *, max_pixels: int) -> np.ndarray:
             rgb = np.asarray(img.convert("RGB"))
     except (BadImage, PayloadTooLarge):
         raise
+    except Image.DecompressionBombError as exc:
+        # Pillow refuses headers above ~179 M pixels in Image.open, before we see the size.
+        raise PayloadTooLarge(
+            f"image header claims more pixels than the limit max_image_pixels={max_pixels} ({exc})",
+            details={"limit": "max_image_pixels", "value": max_pixels},
+        ) from exc
     except UnidentifiedImageError as exc:
         raise BadImage("the 'image' part is not a JPEG or PNG image") from exc
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+    except (OSError, SyntaxError, ValueError) as exc:
         raise BadImage(f"the image could not be decoded (truncated or corrupt): {exc}") from exc
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise BadImage(f"decoded image has unsupported layout {rgb.shape} {rgb.dtype}")
