@@ -184,8 +184,11 @@ def test_stats(store):
     store.add_frame(FrameRecord("r", "a"), objects(unit(rng, 1)))
     fid, _ = store.add_frame(FrameRecord("r", "b"), objects(unit(rng, 3)))
     store.delete_frame(fid)
-    assert store.stats() == {
-        "maps": 2, "frames": 2, "objects": 3, "index_size": 3, "index_type": "flat",
+    st = store.stats()
+    assert st.pop("index_memory_bytes") >= 3 * DIM * 4
+    assert st.pop("filter_memory_bytes") > 0
+    assert st == {
+        "maps": 2, "frames": 2, "objects": 3, "index_size": 3, "index_type": "flat", "index_active": "flat",
         "per_map": {"a": {"frames": 2, "objects": 3}, "b": {"frames": 0, "objects": 0}},
     }
 

@@ -79,8 +79,12 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview) -> Non
         except FileNotFoundError:
             pass
         raise
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(directory: Path) -> None:
     try:
-        dir_fd = os.open(path.parent, os.O_RDONLY)
+        dir_fd = os.open(directory, os.O_RDONLY)
     except OSError:  # pragma: no cover - platforms without directory fds
         return
     try:
@@ -95,6 +99,13 @@ class BaseIndex:
     kind: ClassVar[str] = "base"
     # The store saves an index as data_dir / ("index" + file_suffix).
     file_suffix: ClassVar[str] = ".idx"
+    # exact: scores are the float32 inner products (the store re-ranks otherwise).
+    exact: ClassVar[bool] = True
+    # _search takes allowed_mask itself (else BaseIndex turns the mask into ids).
+    supports_mask: ClassVar[bool] = False
+    # None: reconstruct() returns the stored float32 vector; a float: only a code whose
+    # cosine to the stored vector is at least this (the store's spot check uses it).
+    reconstruct_min_cos: ClassVar[float | None] = None
 
     def __init__(self, dim: int):
         if int(dim) <= 0:
@@ -127,11 +138,13 @@ class BaseIndex:
         return int(self._remove(np.unique(ids)))
 
     # -- queries --------------------------------------------------------------------
-    def search(self, queries, k: int, allowed_ids=None, excluded_ids=None):
+    def search(self, queries, k: int, allowed_ids=None, excluded_ids=None, allowed_mask=None):
         """Top-``k`` by inner product among the allowed vectors.
 
         ``allowed_ids``: only these ids may be returned (None = all); ``excluded_ids``:
-        these may not (applied after ``allowed_ids``). Returns ``(scores, ids)`` both of
+        these may not (applied after ``allowed_ids``); ``allowed_mask``: bool array over
+        ids, id i may be returned only if ``i < len(mask) and mask[i]`` (cheap for large
+        allowed sets: no sorting or hashing of ids). Returns ``(scores, ids)`` both of
         shape (m, k); unused slots hold ``-inf`` / ``-1``. Rows are best first, equal
         scores in ascending id order where the backend allows it (numpy does; faiss
         flat does for exact ties in practice).
@@ -156,9 +169,30 @@ class BaseIndex:
                     return scores, out_ids
             elif excluded_ids.size == 0:
                 excluded_ids = None
+        if allowed_mask is not None:
+            allowed_mask = np.asarray(allowed_mask)
+            if allowed_mask.ndim != 1 or allowed_mask.dtype != bool:
+                raise ValueError(f"allowed_mask must be a bool array of shape (n,), got {allowed_mask.dtype} {allowed_mask.shape}")
+            if not self.supports_mask:
+                mask_ids = np.flatnonzero(allowed_mask).astype(np.int64)
+                if allowed_ids is not None:
+                    allowed_ids = np.intersect1d(allowed_ids, mask_ids, assume_unique=True)
+                else:
+                    allowed_ids = mask_ids
+                    if excluded_ids is not None:
+                        allowed_ids = np.setdiff1d(allowed_ids, excluded_ids, assume_unique=True)
+                        excluded_ids = None
+                allowed_mask = None
+                if allowed_ids.size == 0:
+                    return scores, out_ids
+            elif not allowed_mask.any():
+                return scores, out_ids
         if m == 0 or len(self) == 0:
             return scores, out_ids
-        s, i = self._search(queries, k, allowed_ids, excluded_ids)
+        if allowed_mask is not None:
+            s, i = self._search(queries, k, allowed_ids, excluded_ids, allowed_mask=allowed_mask)
+        else:
+            s, i = self._search(queries, k, allowed_ids, excluded_ids)
         kk = s.shape[1]
         scores[:, :kk] = s
         out_ids[:, :kk] = i
@@ -270,11 +304,17 @@ class NumpyIndex(BaseIndex):
             self._reindex()
         return n
 
-    def _search(self, queries, k, allowed_ids, excluded_ids):
+    supports_mask = True
+
+    def _search(self, queries, k, allowed_ids, excluded_ids, allowed_mask=None):
         if allowed_ids is not None:
             mask = np.isin(self._ids, allowed_ids)
         else:
             mask = np.ones(len(self), dtype=bool)
+        if allowed_mask is not None:
+            inside = self._ids < allowed_mask.size
+            mask &= inside
+            mask[inside] &= allowed_mask[self._ids[inside]]
         if excluded_ids is not None:
             mask &= ~np.isin(self._ids, excluded_ids)
         cand = np.flatnonzero(mask)
@@ -379,9 +419,32 @@ class FaissFlatIndex(BaseIndex):
         self._idset.difference_update(present.tolist())
         return n
 
-    def _search(self, queries, k, allowed_ids, excluded_ids):
+    supports_mask = True
+
+    def _search(self, queries, k, allowed_ids, excluded_ids, allowed_mask=None):
         faiss = _faiss()
         params = None
+        if allowed_mask is not None:
+            mask = allowed_mask
+            if allowed_ids is not None or excluded_ids is not None:
+                mask = allowed_mask.copy()
+            if allowed_ids is not None:
+                keep = np.zeros_like(mask)
+                keep[allowed_ids[allowed_ids < mask.size]] = True
+                mask &= keep
+            if excluded_ids is not None:
+                mask[excluded_ids[excluded_ids < mask.size]] = False
+            n_allowed = int(np.count_nonzero(mask))
+            if n_allowed == 0:
+                m = queries.shape[0]
+                return np.zeros((m, 0), np.float32), np.zeros((m, 0), np.int64)
+            packed = np.packbits(mask, bitorder="little")
+            sel = faiss.IDSelectorBitmap(int(mask.size), faiss.swig_ptr(packed))
+            params = faiss.SearchParameters(sel=sel)
+            k = min(k, n_allowed)
+            scores, ids = self._index.search(queries, min(k, len(self)), params=params)
+            del packed  # kept alive until the search returned (the selector points at it)
+            return scores, ids
         if allowed_ids is not None:
             # IDSelectorBatch copies the ids into a hash set, so the array may go away.
             params = faiss.SearchParameters(sel=faiss.IDSelectorBatch(allowed_ids))
@@ -420,23 +483,35 @@ INDEX_KINDS: dict[str, type[BaseIndex]] = {
     FaissFlatIndex.kind: FaissFlatIndex,
 }
 
+# The approximate kinds subclass BaseIndex, so they are imported after it exists.
+from .ann import AutoIndex, IVFIndex  # noqa: E402
 
-def make_index(kind: str, dim: int) -> BaseIndex:
-    """An empty index of ``kind`` (one of ``INDEX_KINDS``) for ``dim``-d vectors."""
+INDEX_KINDS[IVFIndex.kind] = IVFIndex
+INDEX_KINDS[AutoIndex.kind] = AutoIndex
+
+
+def make_index(kind: str, dim: int, **options) -> BaseIndex:
+    """An empty index of ``kind`` (one of ``INDEX_KINDS``) for ``dim``-d vectors.
+
+    ``options``: the kind's ``default_conf`` keys (only kinds that have one take any).
+    """
     try:
         cls = INDEX_KINDS[kind]
     except KeyError:
         raise ValueError(f"unknown index kind {kind!r}; known: {sorted(INDEX_KINDS)}") from None
-    return cls(dim)
+    return cls(dim, **options) if options else cls(dim)
 
 
-def load_index(kind: str, path, dim: int) -> BaseIndex:
-    """Load an index file written by ``save``; raises ValueError when kind or dim differ."""
+def load_index(kind: str, path, dim: int, **options) -> BaseIndex:
+    """Load an index file written by ``save``; raises ValueError when kind or dim differ.
+
+    ``options`` override the saved search-time settings of kinds that have a conf.
+    """
     try:
         cls = INDEX_KINDS[kind]
     except KeyError:
         raise ValueError(f"unknown index kind {kind!r}; known: {sorted(INDEX_KINDS)}") from None
-    index = cls.load(path)
+    index = cls.load(path, **options) if options else cls.load(path)
     if index.dim != dim:
         raise ValueError(f"index file {path} has dim {index.dim}, expected {dim}")
     return index

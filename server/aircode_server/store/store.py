@@ -33,6 +33,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from .columns import FilterColumns
 from .index import INDEX_KINDS, BaseIndex, atomic_write_bytes, load_index, make_index
 from .locks import RWLock
 from .records import (
@@ -57,7 +58,9 @@ DB_FILENAME = "aircode.sqlite3"
 
 default_conf = {
     "dim": 2048,  # descriptor length; fixed for the life of a database (checked at open)
-    "index_kind": "flat",  # a key of index.INDEX_KINDS ("flat" = exact faiss, "numpy")
+    "index_kind": "flat",  # a key of index.INDEX_KINDS: "flat" (exact faiss), "numpy", "ivf" (IVF-SQ8), "auto" (flat, IVF past a threshold)
+    "index_options": None,  # dict for the kind's default_conf (ivf: nlist, nprobe, ...; auto: threshold, ivf)
+    "rerank": 3,  # approximate kinds: fetch k * this candidates, re-score them with the float32 BLOBs (0 = off)
     "save_every": 1000,  # save the index file after this many write calls (0 = only on close/save_index)
     "unit_norm_tol": 1e-3,  # reject descriptors with |norm - 1| above this; None = no check
     "busy_timeout_s": 30.0,  # how long SQLite waits for a lock held by another connection
@@ -154,6 +157,8 @@ class Store:
             #: What happened to the index file at open: {"action": "created" | "loaded" |
             #: "repaired" | "rebuilt", "reason": str | None, "added": n, "removed": n}.
             self.index_status: dict = {}
+            self._columns = FilterColumns()
+            self._columns.load(self._writer)
             self._open_index()
         except BaseException:
             self._writer.close()
@@ -242,8 +247,22 @@ class Store:
                 out[pos[oid]] = self._decode(oid, blob)
         return out
 
+    def _index_options(self) -> dict:
+        return dict(self.conf["index_options"] or {})
+
+    def _new_index(self) -> BaseIndex:
+        return make_index(self.index_kind, self.dim, **self._index_options())
+
     def _add_from_sqlite(self, index: BaseIndex, conn: sqlite3.Connection, ids: np.ndarray) -> None:
         step = int(self.conf["rebuild_batch"])
+        wants = getattr(index, "wants_training", None)
+        if wants is not None and wants(int(ids.size)):
+            # Train an approximate index on a sample of everything it will hold, before
+            # adding (training on the first batch would fit the lists to that batch).
+            rng = np.random.default_rng(0)
+            n_sample = min(int(ids.size), 131072)
+            sample_ids = np.sort(rng.choice(ids, n_sample, replace=False))
+            index.train(self._load_descriptors(conn, sample_ids), n_expected=int(ids.size))
         for start in range(0, ids.size, step):
             chunk = ids[start : start + step]
             index.add(chunk, self._load_descriptors(conn, chunk))
@@ -260,7 +279,7 @@ class Store:
         if side.get("kind") != self.index_kind or side.get("dim") != self.dim:
             return None, f"index file is {side.get('kind')}/{side.get('dim')}, want {self.index_kind}/{self.dim}"
         try:
-            return load_index(self.index_kind, self.index_path, self.dim), None
+            return load_index(self.index_kind, self.index_path, self.dim, **self._index_options()), None
         except Exception as exc:  # faiss raises RuntimeError on a truncated file
             return None, f"index file unreadable ({type(exc).__name__}: {exc})"
 
@@ -277,7 +296,17 @@ class Store:
             n_check = min(int(self.conf["verify_sample"]), common.size)
             if n_check:
                 sample = np.random.default_rng().choice(common, size=n_check, replace=False)
-                if not np.allclose(index.reconstruct(sample), self._load_descriptors(conn, sample), atol=1e-6):
+                got, want = index.reconstruct(sample), self._load_descriptors(conn, sample)
+                min_cos = getattr(index, "reconstruct_min_cos", None)
+                if min_cos is None:
+                    same = np.allclose(got, want, atol=1e-6)
+                else:
+                    # Quantised codes: the code must still point where the vector does.
+                    cos = (got * want).sum(1) / np.maximum(
+                        np.linalg.norm(got, axis=1) * np.linalg.norm(want, axis=1), 1e-12
+                    )
+                    same = bool((cos >= min_cos).all())
+                if not same:
                     index, reason = None, "index vectors differ from SQLite descriptors"
             if index is not None and (extra.size or missing.size):
                 index.remove(extra)
@@ -293,7 +322,7 @@ class Store:
                     self.index_path, missing.size, extra.size,
                 )
         if index is None:
-            index = make_index(self.index_kind, self.dim)
+            index = self._new_index()
             self._add_from_sqlite(index, conn, sqlite_ids)
             if sqlite_ids.size == 0 and not self.index_path.exists():
                 status = {"action": "created", "reason": None, "added": 0, "removed": 0}
@@ -309,6 +338,9 @@ class Store:
         self.index_status = status
         if status["action"] != "loaded":
             self._save_index_locked()
+        maybe_switch = getattr(index, "maybe_switch", None)
+        if maybe_switch is not None:
+            maybe_switch()  # auto: a flat loaded above the threshold starts its switch
 
     # ------------------------------------------------------------------ writes
     def add_frame(self, frame: FrameRecord, objects: Sequence[ObjectRecord]) -> tuple[int, list[int]]:
@@ -342,14 +374,18 @@ class Store:
             with self._write_txn() as conn:
                 for frame, objects, descs in prepared:
                     results.append(self._insert_frame(conn, frame, objects, descs, now))
+            timestamps = [float(f.timestamp) if f.timestamp is not None else now for f, _, _ in prepared]
             all_ids = np.asarray([i for _, ids in results for i in ids], dtype=np.int64)
             if all_ids.size:
                 vectors = np.stack([d for _, _, descs in prepared for d in descs])
                 try:
                     with self._index_lock.write():
                         self.index.add(all_ids, vectors)
+                        for (frame_id, ids), (frame, _, _), ts in zip(results, prepared, timestamps):
+                            self._columns.add(ids, frame_id, frame.map_id, frame.robot_id, ts)
                 except BaseException:
                     logger.exception("index add failed; removing the frames just committed")
+                    self._columns.remove(all_ids)
                     with self._write_txn() as conn:
                         conn.execute(
                             "DELETE FROM frames WHERE frame_id IN (SELECT value FROM json_each(?))",
@@ -412,6 +448,7 @@ class Store:
                 ).rowcount
             if object_ids.size:
                 with self._index_lock.write():
+                    self._columns.remove(object_ids)
                     self.index.remove(object_ids)
             if n:
                 self._after_write()
@@ -453,7 +490,7 @@ class Store:
         with self._write_lock:
             self._check_open()
             ids = self._all_object_ids(self._writer)
-            fresh = make_index(self.index_kind, self.dim)
+            fresh = self._new_index()
             self._add_from_sqlite(fresh, self._writer, ids)
             with self._index_lock.write():
                 self.index = fresh
@@ -540,61 +577,57 @@ class Store:
         ).fetchall()
         return {oid: self._decode(oid, blob).copy() for oid, blob in rows}
 
-    def _filter_ids(self, filters: SearchFilters | None) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """(allowed_ids, excluded_ids) for the index search; None = no restriction."""
+    def _excluded_objects(self, frame_ids) -> np.ndarray:
+        # The objects of a few frames: one indexed lookup (objects_frame_id).
+        cur = self._reader().execute(
+            "SELECT object_id FROM objects WHERE frame_id IN (SELECT value FROM json_each(?))",
+            (_json_ids(frame_ids),),
+        )
+        return np.fromiter((r[0] for r in cur), dtype=np.int64)
+
+    def _filter_mask(self, filters: SearchFilters | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(allowed_mask over object ids, excluded_ids) for the index search; None = no restriction.
+
+        Map / robot / time conditions come from the in-memory columns (no SQL, no id
+        lists); excluded frames are looked up through SQLite's frame_id index.
+        """
         if filters is None or filters.is_empty():
             return None, None
-        conn = self._reader()
-        where, params = [], []
-        if filters.map_id is not None:
-            where.append("f.map_id = ?")
-            params.append(filters.map_id)
-        if filters.map_ids is not None:
-            where.append("f.map_id IN (SELECT value FROM json_each(?))")
-            params.append(json.dumps([str(m) for m in filters.map_ids]))
-        if filters.robot_id is not None:
-            where.append("f.robot_id = ?")
-            params.append(filters.robot_id)
-        if filters.time_min is not None:
-            where.append("f.timestamp >= ?")
-            params.append(float(filters.time_min))
-        if filters.time_max is not None:
-            where.append("f.timestamp <= ?")
-            params.append(float(filters.time_max))
-        excluded_frames = _json_ids(filters.exclude_frame_ids or [])
-        if not where:
-            # Only exclusions: the few excluded objects are cheaper to list than all others.
-            cur = conn.execute(
-                "SELECT object_id FROM objects WHERE frame_id IN (SELECT value FROM json_each(?))",
-                (excluded_frames,),
-            )
-            return None, np.fromiter((r[0] for r in cur), dtype=np.int64)
-        if filters.exclude_frame_ids:
-            where.append("f.frame_id NOT IN (SELECT value FROM json_each(?))")
-            params.append(excluded_frames)
-        cur = conn.execute(
-            "SELECT o.object_id FROM objects o JOIN frames f ON f.frame_id = o.frame_id WHERE "
-            + " AND ".join(where),
-            params,
+        excluded = self._excluded_objects(filters.exclude_frame_ids) if filters.exclude_frame_ids else None
+        only_exclusions = (
+            filters.map_id is None and filters.map_ids is None and filters.robot_id is None
+            and filters.time_min is None and filters.time_max is None
         )
-        return np.fromiter((r[0] for r in cur), dtype=np.int64), None
+        if only_exclusions:
+            return None, excluded
+        return self._columns.mask(filters, excluded), None
 
     def search(self, queries, k: int, filters: SearchFilters | None = None) -> list[list[Hit]]:
         """Top-``k`` stored objects per query row, best first, filters applied in the index.
 
         ``queries``: (m, dim) float32. Returns m lists of ``Hit(object_id, score)``; a list
         is shorter than k only when fewer than k stored objects pass the filters.
+
+        With an approximate index the index proposes ``k * rerank`` candidates from its
+        codes and they are re-scored here with the float32 descriptors from SQLite, so
+        scores are exact cosines and the final order is exact within the candidates.
         """
         q = np.asarray(queries)
         if q.ndim != 2 or q.shape[1] != self.dim:
             raise StoreValidationError(f"queries must have shape (m, {self.dim}), got {q.shape}")
         if int(k) < 1:
             raise StoreValidationError(f"k must be >= 1, got {k}")
+        k = int(k)
         self._check_open()
-        allowed, excluded = self._filter_ids(filters)
+        allowed_mask, excluded = self._filter_mask(filters)
         with self._index_lock.read():
-            scores, ids = self.index.search(q, int(k), allowed_ids=allowed, excluded_ids=excluded)
+            index = self.index
+            rerank = int(self.conf["rerank"]) if not index.exact else 0
+            k_fetch = k * rerank if rerank > 1 else k
+            scores, ids = index.search(q, k_fetch, excluded_ids=excluded, allowed_mask=allowed_mask)
         found = np.unique(ids[ids >= 0])
+        if rerank:
+            return self._rerank(np.ascontiguousarray(q, dtype=np.float32), ids, found, k)
         if found.size:
             cur = self._reader().execute(
                 "SELECT object_id FROM objects WHERE object_id IN (SELECT value FROM json_each(?))",
@@ -607,6 +640,21 @@ class Store:
             [Hit(int(i), float(s)) for s, i in zip(srow, irow) if i >= 0 and int(i) in alive]
             for srow, irow in zip(scores, ids)
         ]
+
+    def _rerank(self, q: np.ndarray, ids: np.ndarray, found: np.ndarray, k: int) -> list[list[Hit]]:
+        vectors = self.descriptors_by_id(found) if found.size else {}  # absent = deleted meanwhile
+        out = []
+        for r in range(q.shape[0]):
+            cand = [int(i) for i in ids[r] if i >= 0 and int(i) in vectors]
+            if not cand:
+                out.append([])
+                continue
+            mat = np.stack([vectors[i] for i in cand])
+            exact = mat @ q[r]
+            cand_ids = np.asarray(cand, dtype=np.int64)
+            order = np.lexsort((cand_ids, -exact))[:k]  # score desc, then id asc
+            out.append([Hit(int(cand_ids[j]), float(exact[j])) for j in order])
+        return out
 
     def stats(self) -> dict:
         with self._read_txn() as conn:
@@ -622,12 +670,19 @@ class Store:
                 per_map.setdefault(m, {"frames": 0, "objects": 0})["objects"] = no
         with self._index_lock.read():
             index_size = len(self.index)
+            active = getattr(self.index, "active_kind", self.index.kind)
+            memory = getattr(self.index, "memory_bytes", None)
+            memory = int(memory()) if memory is not None else index_size * (self.dim * 4 + 8)
         return {
             "maps": n_maps,
             "frames": n_frames,
             "objects": n_objects,
             "index_size": index_size,
-            "index_type": self.index_kind,
+            # auto shows which index answers now: "auto/flat", then "auto/ivf"
+            "index_type": self.index_kind if active == self.index_kind else f"{self.index_kind}/{active}",
+            "index_active": active,
+            "index_memory_bytes": memory,
+            "filter_memory_bytes": self._columns.nbytes,
             "per_map": per_map,
         }
 
