@@ -1,0 +1,43 @@
+"""Smoke run of bench/encoder.py (the full benchmark is not run in CI)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+IMAGES = Path("/work/shared/datasets/coco128/images/val2017")
+
+
+def test_bench_encoder_quick_json():
+    if not any(IMAGES.glob("*.jpg")):
+        pytest.skip(f"no dataset images in {IMAGES}")
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "encoder.py"), "--quick", "--json", "--threads", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(proc.stdout)
+    assert set(result) >= {"machine", "weights", "config", "encoder", "keypoints", "targets"}
+    assert set(result["machine"]) >= {"cpu", "cores", "torch", "threads"}
+    assert result["machine"]["threads"] == 1 and result["config"]["quick"] is True
+    variants = {row["variant"] for row in result["encoder"]}
+    assert variants == {"baseline", "fp32", "bf16", "int8"}
+    for row in result["encoder"]:
+        assert row["keypoints"] == 16 and row["objects"] == 2 and row["reps"] == 2
+        for key in ("one_by_one_ms_per_object", "batched_ms_per_object", "batched_ms_per_frame", "batch_speedup"):
+            assert row[key] > 0, (row["variant"], key)
+        # The benchmark's own accuracy column must show the fused fp32 path is the same model.
+        if row["variant"] in ("baseline", "fp32"):
+            assert row["cosine_min"] > 0.99999
+        assert 0.9 < row["cosine_min"] <= 1.0 + 1e-5
+    assert set(result["keypoints"]) == {"sift", "superpoint (random weights)"}
+    for timing in result["keypoints"].values():
+        assert timing["ms_per_frame"] > 0 and timing["keypoints_per_frame"] > 0
