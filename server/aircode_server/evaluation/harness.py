@@ -44,10 +44,12 @@ class FeatureCache:
     image (e.g. a warped validation view), cached in memory under ``key`` only.
     """
 
-    def __init__(self, extractor: Any, cache_dir: Path | None = None, memory_limit: int = 4000):
+    def __init__(self, extractor: Any, cache_dir: Path | None = None, memory_limit: int = 256):
         self.extractor = extractor
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.memory: dict[str, dict] = {}
+        # An image is ~1 MB of key-points (2048 x 128 float32) and the protocols visit each
+        # image in one stretch, so a small FIFO suffices and bounds memory to ~limit MB.
         self.memory_limit = memory_limit
         conf = getattr(extractor, "conf", {})
         self._tag = hashlib.sha1(
