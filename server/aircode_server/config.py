@@ -22,7 +22,13 @@ class Settings(BaseSettings):
     weights_path: Path | None = Field(None, description="AirCode weights; default: the file shipped for the backend")
     superpoint_weights: Path | None = Field(None, description="superpoint_v1.pth-style state dict (superpoint only)")
     allow_untrained: bool = Field(False, description="run with random weights (development only; reported as untrained)")
-    index_kind: str = Field("flat", description="vector index: flat (FAISS exact), numpy, or an approximate kind")
+    index_kind: str = Field(
+        "auto", description="vector index: auto (exact flat while small, IVF-SQ8 above index_auto_threshold), flat, ivf, numpy"
+    )
+    index_auto_threshold: int = Field(100_000, ge=1, description="auto: objects at which the index switches from flat to IVF")
+    index_nlist: int = Field(0, ge=0, description="IVF inverted lists; 0 = sized from the store (about sqrt(n))")
+    index_nprobe: int = Field(16, ge=1, description="IVF lists scanned per query (recall vs latency)")
+    index_rerank: int = Field(3, ge=0, description="approximate index: re-score k * this candidates with the float32 descriptors")
     min_score: float | None = Field(
         None, description="default match threshold; None = the threshold recorded in the weights' model card"
     )
@@ -41,6 +47,17 @@ class Settings(BaseSettings):
 
     log_level: str = "info"
     json_logs: bool = Field(True, description="log JSON lines (one per request, with its request id); False = plain text")
+
+
+    def store_options(self) -> dict:
+        """Keyword arguments for ``Store`` from the index settings."""
+        ivf = {"nlist": self.index_nlist, "nprobe": self.index_nprobe}
+        options: dict | None = None
+        if self.index_kind == "ivf":
+            options = ivf
+        elif self.index_kind == "auto":
+            options = {"threshold": self.index_auto_threshold, "ivf": ivf}
+        return {"index_kind": self.index_kind, "index_options": options, "rerank": self.index_rerank}
 
 
 FALLBACK_MIN_SCORE = 0.8

@@ -64,7 +64,7 @@ class AirCodeService:
             allow_untrained=settings.allow_untrained,
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)
-        store = Store(settings.data_dir, dim=2048, index_kind=settings.index_kind)
+        store = Store(settings.data_dir, dim=2048, **settings.store_options())
         return cls(settings, pipeline, store)
 
     # ---- properties reported by /healthz -------------------------------------------------

@@ -59,14 +59,15 @@ def _bitmap_selector(mask: np.ndarray):
 
 
 def auto_nlist(n: int) -> int:
-    """Lists for ``n`` vectors: ~2 sqrt(n) rounded to a power of two, in [1, 4096].
+    """Lists for ``n`` vectors: ~sqrt(n) rounded to a power of two, in [1, 4096].
 
-    Fewer lists than the textbook 4 sqrt(n) because training and adding cost grow with
-    nlist * dim on 2 cores; at 1M objects 2048 lists keep ~500 codes per list.
+    Fewer lists than the textbook 4 sqrt(n): assigning a vector costs nlist * dim
+    multiply-adds on every insert, and k-means training grows with nlist^2 * dim; at
+    1M objects 1024 lists keep ~1000 codes per list.
     """
     if n < 64:
         return 1
-    return int(min(4096, max(8, 2 ** round(math.log2(2 * math.sqrt(n))))))
+    return int(min(4096, max(8, 2 ** round(math.log2(math.sqrt(n))))))
 
 
 class IVFIndex(BaseIndex):
@@ -86,10 +87,10 @@ class IVFIndex(BaseIndex):
 
     default_conf = {
         "nlist": 0,  # inverted lists; 0 = auto_nlist(expected size) at training time
-        "nprobe": 24,  # lists scanned per query without filters (recall vs latency)
+        "nprobe": 16,  # lists scanned per query without filters (recall vs latency)
         "codes": "SQ8",  # faiss scalar quantiser: SQ8 (2 KB/object at 2048-d), SQ6, SQ4, SQfp16
-        "train_points_per_list": 40,  # k-means sample size = nlist * this (capped by the data)
-        "kmeans_niter": 12,  # k-means iterations for the coarse quantiser
+        "train_points_per_list": 32,  # k-means sample size = nlist * this (capped by the data)
+        "kmeans_niter": 10,  # k-means iterations for the coarse quantiser
         "compact_fraction": 0.05,  # compact when tombstones exceed this fraction of the codes
         "compact_min": 256,  # ...and at least this many (small indexes compact rarely)
         "seed": 1234,  # k-means seed, so a rebuild on the same data gives the same lists
@@ -368,10 +369,10 @@ class AutoIndex(BaseIndex):
     """Exact flat search while small; IVF-SQ8 once the index holds ``threshold`` vectors.
 
     Crossing the threshold starts a background thread that trains the IVF on a sample of
-    the flat's (exact) vectors and copies them in; the flat keeps answering meanwhile and
-    adds / removes made during the copy are replayed before the switch, which happens
-    under the caller's write lock-free swap of one reference. ``background=False`` does the
-    switch inside the ``add`` that crosses the threshold (tests, bulk rebuilds).
+    the flat's (exact) vectors, then copies the flat into it while every new add / remove
+    goes to both; the flat keeps answering until the copy is complete and the reference
+    is swapped (a search holds whichever index it started on). ``background=False`` does
+    the switch inside the ``add`` that crosses the threshold (tests, bulk rebuilds).
     """
 
     kind = "auto"
@@ -393,7 +394,8 @@ class AutoIndex(BaseIndex):
         self.conf = {**self.default_conf, **conf}
         self._active: BaseIndex = FaissFlatIndex(dim)
         self._mu = threading.Lock()  # add/remove vs the switch thread's reads and swap
-        self._journal: list | None = None  # ("add", ids) / ("remove", ids) during a switch
+        self._shadow: IVFIndex | None = None  # IVF being filled during a switch
+        self._switching = False  # a synchronous switch is running (no re-entry)
         self._thread: threading.Thread | None = None
         self.switch_error: BaseException | None = None
 
@@ -444,106 +446,93 @@ class AutoIndex(BaseIndex):
     def _add(self, ids, vectors):
         with self._mu:
             self._active._add(ids, vectors)
-            if self._journal is not None:
-                self._journal.append(("add", ids.copy()))
-            crossing = (
-                isinstance(self._active, FaissFlatIndex)
-                and len(self._active) >= int(self.conf["threshold"])
-                and self._thread is None
-            )
-            if crossing and self.conf["background"]:
-                self._journal = []
-                self._thread = threading.Thread(target=self._switch_in_background, name="aircode-ivf-switch", daemon=True)
-                self._thread.start()
-        if crossing and not self.conf["background"]:
-            self._switch_now()
+            if self._shadow is not None:
+                self._shadow._add(ids, vectors)  # the IVF being filled stays in step
+        self.maybe_switch()
 
     def _remove(self, ids):
         with self._mu:
             n = self._active._remove(ids)
-            if self._journal is not None:
-                self._journal.append(("remove", ids.copy()))
+            if self._shadow is not None:
+                self._shadow._remove(ids[self._shadow._contains(ids)])
             return n
 
     # -- the switch ------------------------------------------------------------------------------
-    def _sample_for_training(self, flat: FaissFlatIndex, ivf: IVFIndex) -> tuple[np.ndarray, np.ndarray]:
+    def _training_sample(self, flat: FaissFlatIndex, ivf: IVFIndex, n_expected: int) -> np.ndarray:
         with self._mu:
             ids = np.sort(flat.ids())
-        nlist = int(ivf.conf["nlist"]) or auto_nlist(max(ids.size, 10 * ids.size))
+        nlist = int(ivf.conf["nlist"]) or auto_nlist(n_expected)
         cap = nlist * int(ivf.conf["train_points_per_list"])
         rng = np.random.default_rng(int(ivf.conf["seed"]))
         pick = ids if ids.size <= cap else np.sort(rng.choice(ids, cap, replace=False))
         with self._mu:
             pick = pick[flat._contains(pick)]
-            sample = flat._reconstruct(pick)
-        return ids, sample
+            return flat._reconstruct(pick)
 
-    def _build_ivf(self, flat: FaissFlatIndex) -> tuple[IVFIndex, np.ndarray]:
+    def _switch(self) -> None:
+        """Train an IVF on the flat's vectors, fill it, swap it in (flat answers until then).
+
+        Once trained, the IVF becomes a shadow that every add / remove also reaches, so
+        the copy of the older vectors converges however fast writes arrive.
+        """
+        flat = self._active
         ivf = IVFIndex(self.dim, **self.conf["ivf"])
-        ids, sample = self._sample_for_training(flat, ivf)
         # Size the lists for growth: the store is expected to keep growing past the
         # threshold (10x), and retraining later means copying everything again.
-        ivf.train(sample, n_expected=10 * ids.size)
+        n_expected = 10 * len(flat)
+        sample = self._training_sample(flat, ivf, n_expected)
+        ivf.train(sample, n_expected=n_expected)
         del sample
-        step = int(self.conf["copy_batch"])
-        for start in range(0, ids.size, step):
-            chunk = ids[start : start + step]
-            with self._mu:
-                chunk = chunk[flat._contains(chunk)]
-                vecs = flat._reconstruct(chunk) if chunk.size else None
-            if vecs is not None:
-                ivf._add(chunk, vecs)
-        return ivf, ids
-
-    def _replay_and_swap(self, flat: FaissFlatIndex, ivf: IVFIndex, copied: np.ndarray) -> None:
-        """Under ``_mu``: bring ``ivf`` to the flat's current content, then swap."""
-        copied_set = np.zeros(0, dtype=bool)
-        if copied.size:
-            copied_set = np.zeros(int(copied.max()) + 1, dtype=bool)
-            copied_set[copied] = True
-        current = flat.ids()
-        inside = current < copied_set.size
-        missing = current[~inside]
-        if inside.any():
-            cur_in = current[inside]
-            missing = np.concatenate([missing, cur_in[~copied_set[cur_in]]])
-        # Ids copied but since removed from the flat (journaled removes):
-        present = np.zeros(max(copied_set.size, 1), dtype=bool)
-        cur_in = current[current < present.size]
-        present[cur_in] = True
-        gone = copied[~present[copied]] if copied.size else copied
-        gone = gone[ivf._contains(gone)]
-        if gone.size:
-            ivf._remove(gone)
-        missing = np.sort(missing)
-        missing = missing[~ivf._contains(missing)]
-        if missing.size:
-            ivf._add(missing, flat._reconstruct(missing))
-        self._active = ivf
-        self._journal = None
-
-    def _switch_now(self) -> None:
-        flat = self._active
-        ivf, copied = self._build_ivf(flat)
         with self._mu:
-            self._replay_and_swap(flat, ivf, copied)
-            self._thread = None
+            todo = np.sort(flat.ids())
+            self._shadow = ivf
+        step = int(self.conf["copy_batch"])
+        for start in range(0, todo.size, step):
+            with self._mu:
+                chunk = todo[start : start + step]
+                chunk = chunk[flat._contains(chunk) & ~ivf._contains(chunk)]
+                if chunk.size:
+                    # add under the lock: a remove of these ids must not slip in between
+                    ivf._add(chunk, flat._reconstruct(chunk))
+        with self._mu:
+            if len(ivf) != len(flat):  # pragma: no cover - would be a bug in the bookkeeping
+                raise RuntimeError(f"IVF copy out of step: {len(ivf)} vs {len(flat)} vectors")
+            self._active = ivf
+            self._shadow = None
         logger.info("auto index switched to IVF: %d vectors, %d lists", len(ivf), ivf.nlist)
 
     def _switch_in_background(self) -> None:
-        flat = self._active
         try:
-            ivf, copied = self._build_ivf(flat)
-            with self._mu:
-                self._replay_and_swap(flat, ivf, copied)
-            logger.info("auto index switched to IVF in the background: %d vectors, %d lists", len(ivf), ivf.nlist)
+            self._switch()
         except BaseException as exc:  # keep serving from the flat; retried on the next add
             logger.exception("auto index: switch to IVF failed; staying on flat")
             self.switch_error = exc
             with self._mu:
-                self._journal = None
+                self._shadow = None
         finally:
             self._thread = None
+            self._switching = False
+
+    def maybe_switch(self) -> None:
+        """Start the switch when a flat holds ``threshold`` vectors (after add, after load)."""
+        with self._mu:
+            due = (
+                isinstance(self._active, FaissFlatIndex)
+                and len(self._active) >= int(self.conf["threshold"])
+                and self._thread is None
+                and not self._switching
+            )
+            if not due:
+                return
+            self._switching = True
+            if self.conf["background"]:
+                self._thread = threading.Thread(target=self._switch_in_background, name="aircode-ivf-switch", daemon=True)
+                self._thread.start()
+                return
+        try:
+            self._switch()
+        finally:
+            self._switching = False
 
     def wait_for_switch(self, timeout: float | None = None) -> bool:
         """Block until a running background switch ends; True when none is running."""
@@ -602,21 +591,6 @@ class AutoIndex(BaseIndex):
         if index._active.dim != index.dim:
             raise ValueError(f"auto index file: inner dim {index._active.dim} != {index.dim}")
         return index
-
-    def maybe_switch(self) -> None:
-        """Start the switch if a loaded flat is already over the threshold."""
-        with self._mu:
-            due = (
-                isinstance(self._active, FaissFlatIndex)
-                and len(self._active) >= int(self.conf["threshold"])
-                and self._thread is None
-            )
-            if due and self.conf["background"]:
-                self._journal = []
-                self._thread = threading.Thread(target=self._switch_in_background, name="aircode-ivf-switch", daemon=True)
-                self._thread.start()
-        if due and not self.conf["background"]:
-            self._switch_now()
 
     def __repr__(self) -> str:
         return f"AutoIndex(dim={self.dim}, size={len(self)}, active={self._active!r})"
