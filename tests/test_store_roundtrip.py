@@ -133,19 +133,19 @@ def test_failure_mid_transaction_rolls_back(store, monkeypatch):
     """A failure after the frame row was inserted must roll the whole frame back."""
     rng = np.random.default_rng(4)
     store.add_frame(FrameRecord("r", "m"), objects(unit(rng, 1)))
-    real = Store._insert_object
+    real = Store._insert_objects
     calls = []
 
-    def flaky(self, conn, frame_id, obj, desc):
+    def flaky(self, conn, frame_id, objs, descs):
         calls.append(frame_id)
-        if len(calls) == 2:
+        if len(calls) == 2:  # the second frame's objects, after both frame rows exist
             raise sqlite3.OperationalError("disk I/O error (simulated)")
-        return real(self, conn, frame_id, obj, desc)
+        return real(self, conn, frame_id, objs, descs)
 
-    monkeypatch.setattr(Store, "_insert_object", flaky)
+    monkeypatch.setattr(Store, "_insert_objects", flaky)
     with pytest.raises(sqlite3.OperationalError):
-        store.add_frame(FrameRecord("r", "m"), objects(unit(rng, 3)))
-    monkeypatch.setattr(Store, "_insert_object", real)
+        store.add_frames([(FrameRecord("r", "m"), objects(unit(rng, 3))), (FrameRecord("r", "m"), objects(unit(rng, 2)))])
+    monkeypatch.setattr(Store, "_insert_objects", real)
     st = store.stats()
     assert (st["frames"], st["objects"], st["index_size"]) == (1, 1, 1)
     # The store keeps working and ids continue after the rolled-back ones.

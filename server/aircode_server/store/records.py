@@ -162,18 +162,7 @@ def validate_frame(frame: FrameRecord) -> None:
         _finite(pose.orientation, "pose.orientation")
 
 
-def validate_object(obj: ObjectRecord, dim: int, unit_norm_tol: float | None) -> np.ndarray:
-    """Check ``obj`` and return its descriptor as contiguous float32 (dim,)."""
-    if not isinstance(obj, ObjectRecord):
-        raise StoreValidationError(f"expected ObjectRecord, got {type(obj).__name__}")
-    desc = np.asarray(obj.descriptor)
-    if desc.shape != (dim,):
-        raise StoreValidationError(
-            f"object (region {obj.region_index}) descriptor has shape {desc.shape}, expected ({dim},)"
-        )
-    if not (np.issubdtype(desc.dtype, np.floating) or np.issubdtype(desc.dtype, np.integer)):
-        raise StoreValidationError(f"descriptor dtype must be numeric, got {desc.dtype}")
-    desc = np.ascontiguousarray(desc, dtype=np.float32)
+def _check_values(obj: ObjectRecord, desc: np.ndarray, unit_norm_tol: float | None) -> None:
     if not np.isfinite(desc).all():
         raise StoreValidationError(f"object (region {obj.region_index}) descriptor has NaN/inf values")
     if unit_norm_tol is not None:
@@ -184,6 +173,46 @@ def validate_object(obj: ObjectRecord, dim: int, unit_norm_tol: float | None) ->
             raise StoreValidationError(
                 f"object (region {obj.region_index}) descriptor must be L2-normalised, its norm is {norm:.4g}"
             )
+
+
+def validate_descriptors(objects: Sequence[ObjectRecord], descs: np.ndarray, unit_norm_tol: float | None) -> None:
+    """The finite / unit-norm checks of ``validate_object`` for a stacked (n, dim) batch.
+
+    One vectorised pass; on a failure the first bad object is re-checked alone so the
+    error names it exactly as ``validate_object`` would.
+    """
+    if descs.shape[0] == 0:
+        return
+    bad = ~np.isfinite(descs).all(axis=1)
+    if unit_norm_tol is not None:
+        with np.errstate(invalid="ignore", over="ignore"):
+            norms = np.sqrt(np.einsum("ij,ij->i", descs, descs, dtype=np.float64))
+        bad |= ~(np.abs(norms - 1.0) <= unit_norm_tol)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        _check_values(objects[first], descs[first], unit_norm_tol)
+
+
+def validate_object(
+    obj: ObjectRecord, dim: int, unit_norm_tol: float | None, check_values: bool = True
+) -> np.ndarray:
+    """Check ``obj`` and return its descriptor as contiguous float32 (dim,).
+
+    ``check_values=False`` skips the finite / unit-norm checks of the descriptor, for
+    callers that run them on a whole batch at once (``validate_descriptors``).
+    """
+    if not isinstance(obj, ObjectRecord):
+        raise StoreValidationError(f"expected ObjectRecord, got {type(obj).__name__}")
+    desc = np.asarray(obj.descriptor)
+    if desc.shape != (dim,):
+        raise StoreValidationError(
+            f"object (region {obj.region_index}) descriptor has shape {desc.shape}, expected ({dim},)"
+        )
+    if not (np.issubdtype(desc.dtype, np.floating) or np.issubdtype(desc.dtype, np.integer)):
+        raise StoreValidationError(f"descriptor dtype must be numeric, got {desc.dtype}")
+    desc = np.ascontiguousarray(desc, dtype=np.float32)
+    if check_values:
+        _check_values(obj, desc, unit_norm_tol)
     bbox = _finite(obj.bbox, "object.bbox")
     if len(bbox) != 4:
         raise StoreValidationError(f"object.bbox must have 4 values [x0, y0, x1, y1], got {len(bbox)}")

@@ -47,6 +47,7 @@ from .records import (
     StoreError,
     StoreSchemaError,
     StoreValidationError,
+    validate_descriptors,
     validate_frame,
     validate_object,
 )
@@ -362,10 +363,17 @@ class Store:
             except (TypeError, ValueError):
                 raise StoreValidationError(f"item {n} must be a (FrameRecord, [ObjectRecord]) pair") from None
             validate_frame(frame)
-            descs = [validate_object(o, self.dim, tol) for o in objects]
-            prepared.append((frame, list(objects), descs))
+            objects = list(objects)
+            descs = [validate_object(o, self.dim, tol, check_values=False) for o in objects]
+            prepared.append((frame, objects, descs))
         if not prepared:
             return []
+        all_objects = [o for _, objects, _ in prepared for o in objects]
+        vectors = (
+            np.stack([d for _, _, descs in prepared for d in descs])
+            if all_objects else np.zeros((0, self.dim), np.float32)
+        )
+        validate_descriptors(all_objects, vectors, tol)
 
         with self._write_lock:
             self._check_open()
@@ -377,7 +385,6 @@ class Store:
             timestamps = [float(f.timestamp) if f.timestamp is not None else now for f, _, _ in prepared]
             all_ids = np.asarray([i for _, ids in results for i in ids], dtype=np.int64)
             if all_ids.size:
-                vectors = np.stack([d for _, _, descs in prepared for d in descs])
                 try:
                     with self._index_lock.write():
                         self.index.add(all_ids, vectors)
@@ -405,15 +412,15 @@ class Store:
             (frame.robot_id, frame.map_id, ts, *pose, int(frame.width), int(frame.height), now),
         )
         frame_id = int(cur.lastrowid)
-        object_ids = [self._insert_object(conn, frame_id, o, d) for o, d in zip(objects, descs)]
-        return frame_id, object_ids
+        return frame_id, self._insert_objects(conn, frame_id, objects, descs)
 
-    def _insert_object(self, conn, frame_id: int, obj: ObjectRecord, desc: np.ndarray) -> int:
-        x0, y0, x1, y1 = (float(v) for v in obj.bbox)
-        cur = conn.execute(
-            "INSERT INTO objects(frame_id, region_index, x0, y0, x1, y1, label, track_id, num_keypoints,"
-            " descriptor, encoder_version) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (
+    def _insert_objects(self, conn, frame_id: int, objects, descs) -> list[int]:
+        if not objects:
+            return []
+        rows = []
+        for obj, desc in zip(objects, descs):
+            x0, y0, x1, y1 = (float(v) for v in obj.bbox)
+            rows.append((
                 frame_id,
                 int(obj.region_index),
                 x0, y0, x1, y1,
@@ -422,9 +429,16 @@ class Store:
                 int(obj.num_keypoints),
                 desc.astype("<f4", copy=False).tobytes(),
                 obj.encoder_version,
-            ),
+            ))
+        conn.executemany(
+            "INSERT INTO objects(frame_id, region_index, x0, y0, x1, y1, label, track_id, num_keypoints,"
+            " descriptor, encoder_version) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            rows,
         )
-        return int(cur.lastrowid)
+        # One writer inside an IMMEDIATE transaction: AUTOINCREMENT hands out consecutive
+        # ids, so the frame's objects are the last len(rows) ids.
+        last = int(conn.execute("SELECT last_insert_rowid()").fetchone()[0])
+        return list(range(last - len(rows) + 1, last + 1))
 
     def delete_frame(self, frame_id: int) -> bool:
         """Delete a frame and its objects; False when no such frame."""
