@@ -138,6 +138,7 @@ def check_store(srv: ServerProcess, ledger: Ledger, rng: random.Random, n_image_
     """All the post-restart checks; returns the number of frames whose ack was lost but that landed."""
     frames, objects, descriptors = read_sqlite(srv.data_dir)
     with Client(srv.url, timeout=60) as db:
+        trained = "untrained" not in db.health().weights
         # Acknowledged frames are all there, each with exactly the acknowledged objects.
         for fid, (seq, by_region) in ledger.acked.items():
             if fid in ledger.maybe_deleted:
@@ -183,23 +184,36 @@ def check_store(srv: ServerProcess, ledger: Ledger, rng: random.Random, n_image_
         stats = db.stats()
         assert stats.objects == len(descriptors) == stats.index_size, (stats, len(descriptors))
         assert stats.frames == len(frames)
-        # Each stored descriptor finds its own object first (the index holds the right vector).
-        if descriptors:
+        # Each stored descriptor finds its own object in the index. The search is narrowed
+        # to the object's frame (timestamp == seq, a filter applied inside the index
+        # search): untrained weights give nearly parallel descriptors, so across the whole
+        # store "itself first" only holds for trained ones (checked below when shipped).
+        for fid, oids in objects.items():
+            if not oids:
+                continue
+            ts = frames[fid]
+            found = db.search_descriptors(np.stack([descriptors[o] for o in oids]), k=5, min_score=-1.0,
+                                          time_min=ts, time_max=ts)
+            for oid, matches in zip(oids, found.results):
+                own = [m for m in matches if m.object_id == oid]
+                assert own and own[0].score > 0.999, (
+                    f"object {oid} of frame {fid} is not in the index: {[(m.object_id, m.score) for m in matches]}"
+                )
+        if trained and descriptors:
             ids = np.fromiter(descriptors, dtype=np.int64)
             found = db.search_descriptors(np.stack([descriptors[i] for i in ids]), k=3, min_score=-1.0)
             for oid, matches in zip(ids, found.results):
-                assert matches, f"object {oid}: no match at all"
-                top = matches[0].score
                 own = [m for m in matches if m.object_id == oid]
-                assert own and own[0].score > 0.999 and own[0].score >= top - 1e-5, (
+                assert own and own[0].score >= matches[0].score - 1e-5, (
                     f"object {oid} does not find itself first: {[(m.object_id, round(m.score, 6)) for m in matches]}"
                 )
-        # Revisit queries with a stored frame's own image find its objects.
+        # Revisit queries with a stored frame's own image find its objects (in that frame).
         sample = rng.sample(sorted(ledger.acked), min(n_image_queries, len(ledger.acked)))
         for fid in sample:
             seq, by_region = ledger.acked[fid]
             jpeg, regions, _ = scene(seq)
-            result = db.query_objects(jpeg, regions=regions, k=5, min_score=-1.0)
+            window = {} if trained else {"time_min": float(seq), "time_max": float(seq)}
+            result = db.query_objects(jpeg, regions=regions, k=5, min_score=-1.0, **window)
             got = {o.region_index: o.matches for o in result.objects}
             for region_index, oid in by_region.items():
                 hit = [m for m in got.get(region_index, []) if m.object_id == oid]
