@@ -183,3 +183,28 @@ def test_best_f1_threshold_separates_scores():
     f1, threshold = best_f1(np.array([0.9, 0.8, 0.7]), np.array([1, 0, 1]))
     # Either cut below 0.9 (P=1, R=1/2, F1=2/3) or below 0.7 (P=2/3, R=1, F1=0.8).
     assert f1 == pytest.approx(0.8) and threshold < 0.7
+
+
+def test_best_validation_weights_are_kept_and_exported(records, extractor, tmp_path, monkeypatch):
+    import aircode_server.training.train as train_module
+
+    aps = iter([0.1, 0.5, 0.3])  # step 0, step 2, step 4: the best is step 2
+    snapshots = {}
+
+    def fake_evaluate(model, pairs, batch_objects=64):
+        snapshots[trainer.step] = {k: v.clone() for k, v in model.state_dict().items()}
+        return {"ap": next(aps), "threshold": 0.5, "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
+
+    monkeypatch.setattr(train_module, "evaluate_model", fake_evaluate)
+    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2),
+                      cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
+    summary = trainer.fit(progress=False)
+    assert [v["step"] for v in trainer.validations] == [0, 2, 4]
+    assert summary["validation_best"]["step"] == 2
+    assert (tmp_path / "run" / "checkpoint_best.pt").is_file()
+    weights_id, card_path = trainer.export(tmp_path / "w.pt", summary=summary)
+    model, info = load_weights(tmp_path / "w.pt", keypoints="sift")
+    assert info.model_card["exported"].startswith("best") and info.model_card["threshold"] == 0.5
+    for name, tensor in model.state_dict().items():
+        if tensor.is_floating_point() and "running" not in name:
+            assert torch.allclose(tensor, snapshots[2][name].half().float(), atol=1e-3), name

@@ -65,7 +65,7 @@ def test_matching_loss_gradient_separates_objects():
         loss.backward()
         optimizer.step()
     assert first > 0.7
-    assert float(matching_loss(_unit(a), _unit(a))["negative"]) < 0.1
+    assert float(matching_loss(_unit(a.detach()), _unit(a.detach()))["negative"]) < 0.1
 
 
 def test_sparse_loss_falls_when_location_features_get_sparser():

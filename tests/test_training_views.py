@@ -1,0 +1,90 @@
+"""Training views: cached key-points, re-detected warped views, object pairs from warped masks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aircode_server.encoder.keypoints import build_keypoint_extractor
+from aircode_server.training.augment import apply_homography
+from aircode_server.training.data import ImageRecord, ObjectAnnotation, load_dataset
+from aircode_server.training.views import FeatureCache, WarpPool, object_pairs, usable_objects
+
+DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+COCO128 = DATASETS / "coco128"
+
+pytestmark = pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+
+
+@pytest.fixture(scope="module")
+def record():
+    return next(r for r in load_dataset(COCO128, split="train") if r.path.name == "000000000009.jpg")
+
+
+@pytest.fixture(scope="module")
+def extractor():
+    return build_keypoint_extractor("sift", max_keypoints=600)
+
+
+class CountingExtractor:
+    def __init__(self, inner):
+        self.inner, self.calls = inner, 0
+        self.name, self.conf, self.descriptor_dim = inner.name, inner.conf, inner.descriptor_dim
+
+    def __call__(self, gray):
+        self.calls += 1
+        return self.inner(gray)
+
+
+def test_feature_cache_reuses_disk_files(record, extractor, tmp_path):
+    counting = CountingExtractor(extractor)
+    first = FeatureCache(counting, tmp_path)(record)
+    again = FeatureCache(counting, tmp_path)(record)  # a new process would see the same files
+    assert counting.calls == 1
+    for key in ("keypoints", "descriptors", "scores"):
+        assert np.array_equal(first[key], again[key])
+    assert first["descriptors"].shape == (len(first["keypoints"]), 128)
+
+
+def test_warped_views_are_redetected_and_seeded(record, extractor, tmp_path):
+    pool = WarpPool([record], extractor, views_per_image=2, seed=3, cache_dir=tmp_path)
+    view = pool.refresh(0, 0)
+    original = FeatureCache(extractor)(record)
+    mapped, _ = apply_homography(view.homography, original["keypoints"])
+    distances = np.linalg.norm(mapped[:, None, :] - view.features["keypoints"][None, :, :], axis=-1).min(axis=0)
+    # Real detection on warped pixels: many points are repeated near the mapped originals,
+    # but the set is not the mapped original set.
+    assert (distances < 3.0).mean() > 0.2
+    assert (distances > 0.5).mean() > 0.2
+    same = WarpPool([record], extractor, views_per_image=2, seed=3).refresh(0, 0)
+    assert np.allclose(same.homography, view.homography)
+    other = pool.refresh(0, 0)  # next generation of the slot: a new warp
+    assert other.generation == 1 and not np.allclose(other.homography, view.homography)
+    assert pool.get(0, np.random.default_rng(0)).generation in (0, 1)
+
+
+def test_object_pairs_follow_the_warped_masks(record, extractor):
+    features = FeatureCache(extractor)(record)
+    image = usable_objects(record, features, {"max_keypoints_per_object": 64})
+    assert image.object_indices, "image 9 has large objects"
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    pairs = object_pairs(0, image, view, np.random.default_rng(0), {"max_keypoints_per_object": 64, "mask_augment": False})
+    assert pairs
+    for pair in pairs:
+        assert 5 <= len(pair.positions_a) <= 64 and 5 <= len(pair.positions_b) <= 64
+        assert pair.descriptors_a.shape == (len(pair.positions_a), 128)
+        assert np.abs(pair.positions_a).max() <= 1.0 and np.abs(pair.positions_b).max() <= 1.0
+
+
+def test_crowd_and_tiny_objects_are_ignored(record, extractor):
+    features = FeatureCache(extractor)(record)
+    square = np.array([[100, 100], [300, 100], [300, 300], [100, 300]], np.float32)
+    tiny = np.array([[10, 10], [14, 10], [14, 14]], np.float32)
+    synthetic = ImageRecord(
+        path=record.path, width=record.width, height=record.height,
+        objects=[ObjectAnnotation([square], 1), ObjectAnnotation([square], 1, iscrowd=True), ObjectAnnotation([tiny], 1)],
+    )
+    image = usable_objects(synthetic, features)
+    assert image.object_indices == [0]
