@@ -208,3 +208,15 @@ def test_best_validation_weights_are_kept_and_exported(records, extractor, tmp_p
     for name, tensor in model.state_dict().items():
         if tensor.is_floating_point() and "running" not in name:
             assert torch.allclose(tensor, snapshots[2][name].half().float(), atol=1e-3), name
+
+
+def test_time_budget_stops_cleanly_and_exports_untrained(records, extractor, tmp_path):
+    trainer = Trainer(records[:2], extractor=extractor, conf=_conf(steps=50, max_minutes=0.001), cache_dir=tmp_path / "c",
+                      out_dir=tmp_path / "run")
+    summary = trainer.fit(progress=False)
+    assert summary["stopped_by"] == "time" and summary["steps"] < 50
+    assert (tmp_path / "run" / "checkpoint_last.pt").is_file()
+    _, card_path = trainer.export(tmp_path / "w.pt", summary=summary)
+    _, info = load_weights(tmp_path / "w.pt")
+    assert info.trained == (summary["steps"] > 0)
+    assert json.loads(card_path.read_text())["stopped_by"] == "time"

@@ -527,8 +527,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--val-max-images", type=int, default=None)
     parser.add_argument("--checkpoint-every", type=int, default=train_conf["checkpoint_every"])
     parser.add_argument("--cache-dir", default=None, help="key-point cache (default OUT/../.cache/keypoints or none)")
-    parser.add_argument("--max-minutes", type=float, default=None, help="stop cleanly (validate, save, export) within this budget")
-    parser.add_argument("--threads", type=int, default=None, help="torch / OpenCV CPU threads")
+    parser.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget from start-up; stops cleanly (validate, save, export) within it")
+    parser.add_argument("--threads", type=int, default=None, help="torch / OpenCV CPU threads (the warp-view worker is one more thread)")
     parser.add_argument("--views-per-image", type=int, default=train_conf["views_per_image"])
     parser.add_argument("--refresh-per-step", type=int, default=train_conf["refresh_per_step"])
     parser.add_argument("--no-warp-worker", action="store_true", help="refresh warped views in the main thread (reproducible)")
@@ -567,6 +567,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
 def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``aircode-db train``; returns the process exit code."""
     args = build_parser().parse_args(argv)
+    started = time.perf_counter()  # --max-minutes covers data setup too, not only the steps
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -606,6 +607,8 @@ def train_main(argv: list[str] | None = None) -> int:
     if args.resume:
         trainer.load_checkpoint(out_dir / "checkpoint_last.pt")
         logger.info("resumed at step %d", trainer.step)
+    if args.max_minutes is not None:
+        trainer.conf["max_minutes"] = max(args.max_minutes - (time.perf_counter() - started) / 60.0, 1e-3)
     summary = trainer.fit(progress=not args.no_progress)
     logger.info("summary: %s", json.dumps(_jsonable({k: summary[k] for k in ("steps", "stopped_by", "step_seconds_mean")})))
     for name in ("validation_initial", "validation_best", "validation_final", "validation_baseline_mean_descriptor"):
