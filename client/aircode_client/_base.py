@@ -87,6 +87,12 @@ def _png_bytes(array: np.ndarray) -> bytes:
 
 
 def _dump(value: Any) -> Any:
+    # Plain values and dicts first: bulk uploads dump thousands of region dicts, and an
+    # isinstance check against typing.Mapping is ~20x slower than against dict.
+    if value is None or isinstance(value, (str, int, float)):
+        return value
+    if isinstance(value, dict):
+        return {k: _dump(v) for k, v in value.items() if v is not None}
     if isinstance(value, BaseModel):
         return value.model_dump(mode="json", exclude_none=True)
     if isinstance(value, Mapping):
