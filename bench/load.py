@@ -8,7 +8,10 @@ Each client thread loops for ``--seconds``, picking an operation by the ``--mix`
 ``ingest`` (a rendered frame with its object boxes), ``revisit`` and ``relocalize`` (a
 changed view of a stored scene: homography, brightness, noise), ``search`` (a stored
 descriptor through ``/v1/descriptors/search``: a read with no encoder work, so its latency
-shows lock waits rather than CPU), and ``delete`` (one of this client's own frames). It
+shows lock waits rather than CPU), ``delete`` (one of this client's own frames) and, when
+given a weight, ``bulk`` (``--bulk-frames`` frames of precomputed descriptors through
+``/v1/descriptors``: one long write transaction with no encoder work; ``--mix
+bulk=1,search=3`` shows whether reads wait behind long writes). It
 prints, per operation, count, throughput and latency p50/p95/p99/max, then the checks the
 run must pass (the exit status is 1 when one fails):
 
@@ -68,7 +71,7 @@ for _p in ("schemas", "server", "client"):
 from aircode_client import Client  # noqa: E402
 from aircode_client.errors import AirCodeAPIError, AirCodeConnectionError  # noqa: E402
 
-OPERATIONS = ("ingest", "revisit", "relocalize", "search", "delete")
+OPERATIONS = ("ingest", "revisit", "relocalize", "search", "delete", "bulk")
 DEFAULT_MIX = "ingest=3,revisit=3,relocalize=2,search=1,delete=1"
 SHIPPED_WEIGHTS = ROOT / "server" / "aircode_server" / "weights" / "aircode_sift.pt"
 
@@ -192,8 +195,24 @@ def ingest(db: Client, scene: Scene, client_id: int, shared: Shared) -> None:
         shared.object_ids.extend(ids)
 
 
+def bulk_ingest(db: Client, n_frames: int, client_id: int, shared: Shared, rng: random.Random) -> None:
+    """One /v1/descriptors call with ``n_frames`` frames of 3 random unit descriptors each."""
+    gen = np.random.default_rng(rng.randrange(2**32))
+    desc = gen.normal(size=(3 * n_frames, 2048)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    boxes = [{"bbox": [0, 0, 40, 40]}, {"bbox": [40, 0, 80, 40]}, {"bbox": [0, 40, 40, 80]}]
+    frames = [{"robot_id": f"bulk-{client_id}", "width": 80, "height": 80, "regions": boxes} for _ in range(n_frames)]
+    added = db.add_descriptors(desc, frames)
+    with shared.lock:
+        for f in added.frames:
+            ids = {o.object_id for o in f.objects}
+            shared.acked[f.frame_id] = ids
+            shared.owner[f.frame_id] = client_id
+            shared.object_ids.extend(ids)
+
+
 def client_loop(url: str, api_key: str | None, client_id: int, scenes: list[Scene], mix: dict[str, float],
-                shared: Shared, stop_at: float, seed: int, db_descriptors) -> None:
+                shared: Shared, stop_at: float, seed: int, db_descriptors, bulk_frames: int) -> None:
     rng = random.Random(seed)
     ops, weights = zip(*mix.items())
     with Client(url, api_key=api_key, timeout=120) as db:
@@ -220,6 +239,8 @@ def client_loop(url: str, api_key: str | None, client_id: int, scenes: list[Scen
                     db.relocalize(jpeg, regions=regions, top_n=5)
                 elif op == "search":
                     db.search_descriptors(db_descriptors(rng), k=5)
+                elif op == "bulk":
+                    bulk_ingest(db, bulk_frames, client_id, shared, rng)
                 else:
                     db.delete_frame(target)
                     with shared.lock:
@@ -310,7 +331,8 @@ def run(args: argparse.Namespace) -> dict:
             threads = [
                 threading.Thread(
                     target=client_loop,
-                    args=(url, args.api_key, c, scenes, mix, shared, stop_at, args.seed * 7919 + c, draw_descriptor),
+                    args=(url, args.api_key, c, scenes, mix, shared, stop_at, args.seed * 7919 + c, draw_descriptor,
+                          args.bulk_frames),
                     daemon=True,
                 )
                 for c in range(args.clients)
@@ -321,7 +343,7 @@ def run(args: argparse.Namespace) -> dict:
                 t.join()
             duration = time.monotonic() - started
             checks = verify(db, shared)
-        n_ingest = len(shared.latencies["ingest"])
+        n_ingest = len(shared.latencies["ingest"]) + args.bulk_frames * len(shared.latencies["bulk"])
         n_delete = len(shared.latencies["delete"])
         after = checks["stats"]
         counts_ok = None
@@ -338,6 +360,7 @@ def run(args: argparse.Namespace) -> dict:
         report = {
             "config": {"seconds": args.seconds, "clients": args.clients, "mix": mix, "image": [args.width, args.height],
                        "objects_per_frame": args.objects, "seed_frames": args.seed_frames, "quick": args.quick,
+                       "bulk_frames": args.bulk_frames,
                        "url": url, "server_started_here": server is not None, "weights": health.weights,
                        "torch_threads": args.torch_threads if server is not None else None,
                        "cpu_count": os.cpu_count()},
@@ -383,7 +406,7 @@ def print_report(r: dict) -> None:
     print(f"aircode-db load: {cfg['clients']} clients, {r['duration_s']} s, {cfg['image'][0]}x{cfg['image'][1]} frames "
           f"with {cfg['objects_per_frame']} objects, weights {cfg['weights']}, {cfg['cpu_count']} CPUs, {cfg['url']}")
     print(f"{'operation':<11} {'count':>7} {'err':>5} {'ops/s':>8} {'p50 ms':>9} {'p95 ms':>9} {'p99 ms':>9} {'max ms':>9}")
-    rows = [*r["operations"].items(), ("total", {**r["total"], "errors": sum(o["errors"] for o in r["operations"].values())})]
+    rows = [*((op, o) for op, o in r["operations"].items() if op in cfg["mix"]), ("total", {**r["total"], "errors": sum(o["errors"] for o in r["operations"].values())})]
     for op, o in rows:
         def f(v):
             return "-" if v is None else f"{v:.1f}"
@@ -410,6 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", type=int, default=None, help="objects per frame (default 3, --quick 2)")
     p.add_argument("--scenes", type=int, default=None, help="distinct scenes to cycle through (default 24, --quick 6)")
     p.add_argument("--seed-frames", type=int, default=None, help="frames stored before the timed phase (default 32, --quick 6)")
+    p.add_argument("--bulk-frames", type=int, default=200, help="frames per 'bulk' descriptor upload (3 rows each)")
     p.add_argument("--torch-threads", type=int, default=1, help="server encoder threads per request (started server)")
     p.add_argument("--allow-untrained", action="store_true", help="start the server with random weights")
     p.add_argument("--data-dir", default=None, help="data dir for the started server (default: a temporary one)")

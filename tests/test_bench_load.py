@@ -44,7 +44,9 @@ def test_quick_load_run_has_no_5xx_and_loses_nothing():
     assert report["lost_writes"] == 0 and report["resurrected_deletes"] == 0
     assert report["index_matches_sqlite"] and report["counts_match_acks"], report["store_after"]
     assert report["ok"] and proc.returncode == 0
-    for op, o in report["operations"].items():
+    assert set(report["config"]["mix"]) == {"ingest", "revisit", "relocalize", "search", "delete"}
+    for op in report["config"]["mix"]:
+        o = report["operations"][op]
         assert o["count"] > 0, f"{op} never ran: {report['operations']}"
         assert o["p50_ms"] <= o["p95_ms"] <= o["p99_ms"] <= o["max_ms"]
     assert report["store_after"]["objects"] == report["store_after"]["index_size"] > 0

@@ -226,12 +226,14 @@ def run_trials(tmp_path: Path, n_trials: int, seed: int, n_image_queries: int = 
     data_dir = tmp_path / "data"
     env = ops_server_env()
     ledger = Ledger()
-    summary = {"trials": 0, "acked": 0, "deleted": 0, "lost_ack_landed": 0, "kill_after_s": []}
+    # cut_off: requests in flight at a kill (no answer); lost_ack_landed: those of them that
+    # had committed (complete) before the kill; the rest left nothing behind.
+    summary = {"trials": 0, "acked": 0, "deleted": 0, "cut_off": 0, "lost_ack_landed": 0, "kill_after_s": []}
     for trial in range(n_trials):
         srv = ServerProcess(data_dir, extra_env=env).start()
         try:
-            if trial:
-                check_store(srv, ledger, rng, n_image_queries)  # the previous kill's aftermath
+            if trial:  # the previous kill's aftermath
+                summary["lost_ack_landed"] += check_store(srv, ledger, rng, n_image_queries)
             stop = threading.Event()
             threads = [
                 threading.Thread(target=stream, args=(srv.url, ledger, stop, random.Random(rng.random())), daemon=True)
@@ -250,12 +252,13 @@ def run_trials(tmp_path: Path, n_trials: int, seed: int, n_image_queries: int = 
                 assert not t.is_alive(), "a client thread hung after the kill"
             assert not ledger.errors, ledger.errors
             summary["kill_after_s"].append(round(delay, 3))
+            summary["cut_off"] += len(ledger.unknown_seqs) + len(ledger.maybe_deleted)
         finally:
             srv.stop()
         summary["trials"] += 1
     srv = ServerProcess(data_dir, extra_env=env).start()
     try:
-        summary["lost_ack_landed"] = check_store(srv, ledger, rng, n_image_queries)
+        summary["lost_ack_landed"] += check_store(srv, ledger, rng, n_image_queries)
     finally:
         srv.stop()
     summary["acked"] = len(ledger.acked)
