@@ -44,6 +44,7 @@ import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from aircode_server.encoder.aircode import PRECISIONS, AirCode  # noqa: E402
+from aircode_server.encoder.errors import WeightsError  # noqa: E402
 from aircode_server.encoder.keypoints import build_keypoint_extractor  # noqa: E402
 from aircode_server.encoder.regions import normalize_positions  # noqa: E402
 from aircode_server.encoder.weights import default_weights_path, load_weights  # noqa: E402
@@ -82,10 +83,22 @@ def machine_info(threads: int) -> dict[str, Any]:
 
 
 def load_model(weights: str | None) -> tuple[AirCode, dict[str, Any]]:
+    """A weights file (save_weights format), a training checkpoint, or a seeded random init."""
     path = Path(weights) if weights else default_weights_path("sift")
     if path.is_file():
-        model, info = load_weights(path, keypoints="sift")
-        return model.eval(), {"weights_id": info.id, "trained": info.trained, "path": str(path)}
+        try:
+            model, info = load_weights(path, keypoints="sift")
+            return model.eval(), {"weights_id": info.id, "trained": info.trained, "path": str(path)}
+        except WeightsError:
+            checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+            if not (isinstance(checkpoint, dict) and "model" in checkpoint and "model_conf" in checkpoint):
+                raise
+            # A training run's checkpoint (aircode_server.training): measure precision on the
+            # weights being trained before they are exported.
+            model = AirCode(checkpoint["model_conf"])
+            model.load_state_dict(checkpoint["model"])
+            step = checkpoint.get("step")
+            return model.eval(), {"weights_id": f"checkpoint-step-{step}", "trained": bool(step), "path": str(path)}
     if weights:
         raise SystemExit(f"no weights file at {path}")
     torch.manual_seed(0)
@@ -239,11 +252,12 @@ def format_table(result: dict[str, Any]) -> str:
     ]
     for r in result["encoder"]:
         spread = r["similarity_spread"]
-        rel = r["similarity_error_max"] / spread if spread > 0 else 0.0
+        # A collapsed (random-init) model has all objects at similarity ~1: the ratio is noise.
+        rel = f"{r['similarity_error_max'] / spread:.4f}" if spread > 1e-3 else "n/a (collapsed)"
         lines.append(
             f"| {r['keypoints']} | {r['variant']} | {r['one_by_one_ms_per_object']:.1f} | {r['batched_ms_per_object']:.1f} | "
             f"{r['batched_ms_per_frame']:.1f} | {r['batch_speedup']:.2f}x | {r['batched_vs_baseline_one_by_one']:.2f}x | "
-            f"{r['cosine_min']:.5f} | {rel:.4f} |"
+            f"{r['cosine_min']:.5f} | {rel} |"
         )
     lines.append("")
     lines.append("| key-points per VGA frame | extractor | ms/frame | key-points found (median) |")
@@ -289,7 +303,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--warmup", type=int, default=2, help="untimed repetitions first")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--images", type=Path, default=DEFAULT_IMAGES, help="folder of .jpg frames")
-    parser.add_argument("--weights", default=None, help="AirCode weights file (default: the shipped one, else random init)")
+    parser.add_argument("--weights", default=None, help="AirCode weights file or training checkpoint (default: the shipped file, else random init)")
     parser.add_argument("--no-superpoint", action="store_true", help="skip the SuperPoint extraction timing")
     args = parser.parse_args(argv)
     if args.quick:

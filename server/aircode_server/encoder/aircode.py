@@ -251,14 +251,49 @@ def _fold_mlp(mlp: nn.Sequential) -> list[tuple[nn.Linear, bool]]:
     return out
 
 
+def _fused_relu_linear_works(dtype: torch.dtype) -> bool:
+    """Whether oneDNN's Linear + bias + ReLU op runs here and agrees with F.linear + ReLU."""
+    try:
+        gen = torch.Generator().manual_seed(0)
+        x = torch.randn(7, 5, generator=gen).to(dtype)
+        w = torch.randn(3, 5, generator=gen).to(dtype)
+        b = torch.randn(3, generator=gen).to(dtype)
+        out = torch.ops.mkldnn._linear_pointwise(x, w, b, "relu", [], "")
+        return bool(torch.allclose(out.float(), F.relu(F.linear(x, w, b)).float(), atol=1e-2))
+    except (AttributeError, RuntimeError, NotImplementedError):
+        return False
+
+
+def _relu_linear(x: torch.Tensor, linear: nn.Module, fused: bool) -> torch.Tensor:
+    """ReLU(linear(x)); with ``fused`` one oneDNN call writes the output once (bias + ReLU as
+    post-ops) instead of bias copy, GEMM and a separate ReLU pass over a large activation."""
+    if fused and isinstance(linear, nn.Linear):
+        return torch.ops.mkldnn._linear_pointwise(x, linear.weight, linear.bias, "relu", [], "")
+    return torch.relu_(linear(x))
+
+
 class _InferenceAttention(nn.Module):
-    """Eval-mode GraphAttentionLayer: same maths, BatchNorm folded, no [x || m] concatenation."""
+    """Eval-mode GraphAttentionLayer: same maths, BatchNorm folded, no [x || m] concatenation.
+
+    q, k and v of each head come from their own (N_n -> Dh) Linear: the outputs are then
+    contiguous (M, Dh) blocks that the attention products read directly, where slicing heads
+    out of one fused (M, 3*H*Dh) output made batched matmul copy q, k^T and v first.
+    """
 
     def __init__(self, layer: GraphAttentionLayer):
         super().__init__()
         self.num_heads = layer.num_heads
         self.head_dim = layer.head_dim
-        self.qkv = _folded_linear(layer.qkv)
+        qkv = _folded_linear(layer.qkv)
+        heads = []
+        for block in range(3 * layer.num_heads):  # rows of qkv: [q | k | v], each [head 0 .. H-1]
+            rows = slice(block * layer.head_dim, (block + 1) * layer.head_dim)
+            head = nn.Linear(qkv.in_features, layer.head_dim)
+            with torch.no_grad():
+                head.weight.copy_(qkv.weight[rows])
+                head.bias.copy_(qkv.bias[rows])
+            heads.append(head)
+        self.heads = nn.ModuleList(heads)
         self.merge = _folded_linear(layer.merge)
         (update_1, relu_1), (update_2, relu_2) = _fold_mlp(layer.update)
         if not (relu_1 and relu_2):
@@ -273,32 +308,38 @@ class _InferenceAttention(nn.Module):
             self.update_nodes.bias.copy_(update_1.bias)
             self.update_message.weight.copy_(update_1.weight[:, node_dim:])
         self.update_out = update_2
+        self.fused_relu = False  # set by AirCodeInference once it knows the compute dtype
 
-    def _attend(self, qkv: torch.Tensor) -> torch.Tensor:
-        """qkv: (B, n, 3*H*Dh) of B objects with n key-points each -> messages (B*n, H*Dh)."""
-        batch, length = qkv.shape[:2]
-        q, k, v = qkv.view(batch, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, H, n, Dh)
-        scores = torch.matmul(q, k.transpose(-1, -2))  # (B, H, n, n)
-        attention = torch.softmax(F.leaky_relu_(scores, negative_slope=0.2), dim=-1)
-        message = torch.matmul(attention, v)  # (B, H, n, Dh)
-        return message.transpose(1, 2).reshape(batch * length, self.num_heads * self.head_dim)
+    @staticmethod
+    def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """q, k, v: (B, n, Dh) of B objects with n key-points each -> messages (B, n, Dh)."""
+        scores = torch.bmm(q, k.transpose(1, 2))  # (B, n, n)
+        return torch.bmm(torch.softmax(F.leaky_relu_(scores, negative_slope=0.2), dim=-1), v)
 
     def forward(self, nodes: torch.Tensor, counts: list[int]) -> torch.Tensor:
         """nodes: (M, N_n) key-points of all objects, object by object; counts: key-points per object."""
-        qkv = torch.relu_(self.qkv(nodes))  # (M, 3*H*Dh)
-        if len(set(counts)) == 1:
-            # Equal-size objects (always the case for one object) need no padding and no mask:
-            # one batched product for the whole frame.
-            message = self._attend(qkv.view(len(counts), counts[0], -1))
-        else:
-            message = torch.cat([self._attend(chunk[None]) for chunk in torch.split(qkv, counts)], dim=0)
-        message = torch.relu_(self.merge(message))
+        total, heads = nodes.shape[0], self.num_heads
+        projections = [_relu_linear(nodes, head, self.fused_relu) for head in self.heads]  # 3H x (M, Dh)
+        messages = []
+        for h in range(heads):
+            q, k, v = projections[h], projections[heads + h], projections[2 * heads + h]
+            if len(set(counts)) == 1:
+                # Equal-size objects (always the case for one object): no padding, no mask,
+                # one batched product for the whole frame.
+                shape = (len(counts), counts[0], self.head_dim)
+                messages.append(self._attend(q.view(shape), k.view(shape), v.view(shape)).view(total, -1))
+            else:
+                parts = [
+                    self._attend(qo[None], ko[None], vo[None])[0]
+                    for qo, ko, vo in zip(torch.split(q, counts), torch.split(k, counts), torch.split(v, counts))
+                ]
+                messages.append(torch.cat(parts))
+        message = _relu_linear(torch.cat(messages, dim=1), self.merge, self.fused_relu)  # (M, Dh)
         if isinstance(self.update_message, nn.Linear):
             hidden = torch.addmm(self.update_nodes(nodes), message, self.update_message.weight.t())
         else:  # int8: quantised Linear modules have no float weight to hand to addmm
             hidden = self.update_nodes(nodes).add_(self.update_message(message))
-        hidden = torch.relu_(hidden)
-        return torch.relu_(self.update_out(hidden))
+        return _relu_linear(torch.relu_(hidden), self.update_out, self.fused_relu)
 
 
 class AirCodeInference(nn.Module):
@@ -357,6 +398,10 @@ class AirCodeInference(nn.Module):
 
                 for name in ("layers", "graph_out", "branch_1", "location_2", "content_2"):
                     setattr(self, name, quantize_dynamic(getattr(self, name), {nn.Linear}, dtype=torch.qint8))
+        # oneDNN Linear + ReLU for the float modes when this torch build has it (checked, not assumed).
+        self.fused_relu = precision != "int8" and _fused_relu_linear_works(self.compute_dtype)
+        for layer in self.layers:
+            layer.fused_relu = self.fused_relu
 
     def train(self, mode: bool = True) -> "AirCodeInference":
         if mode:
@@ -382,15 +427,19 @@ class AirCodeInference(nn.Module):
         nodes = torch.cat([descriptors.float(), pos], dim=-1).to(self.compute_dtype)  # (M, N_n)
         for layer in self.layers:
             nodes = layer(nodes, counts)
-        nodes = torch.relu_(self.graph_out(nodes))
-        hidden = torch.relu_(self.branch_1(nodes))
-        location = torch.relu_(self.location_2(hidden[:, : self.node_dim]))  # x^L (M, N_o)
-        content = torch.relu_(self.content_2(hidden[:, self.node_dim :]))  # x^C
-        products = location.mul_(content)
-        if len(set(counts)) == 1:
-            pooled = products.view(len(counts), counts[0], -1).sum(dim=1, dtype=torch.float32)
+        nodes = _relu_linear(nodes, self.graph_out, self.fused_relu)
+        hidden = _relu_linear(nodes, self.branch_1, self.fused_relu)
+        location = _relu_linear(hidden[:, : self.node_dim].contiguous(), self.location_2, self.fused_relu)  # x^L (M, N_o)
+        content = _relu_linear(hidden[:, self.node_dim :].contiguous(), self.content_2, self.fused_relu)  # x^C
+        if location.dtype == torch.float32:
+            products = location.mul_(content)
         else:
-            pooled = torch.stack([chunk.sum(dim=0, dtype=torch.float32) for chunk in torch.split(products, counts)])
+            # Widen while multiplying (one pass), so the sum over key-points accumulates in float32.
+            products = torch.mul(location, content, out=torch.empty(location.shape, dtype=torch.float32, device=location.device))
+        if len(set(counts)) == 1:
+            pooled = products.view(len(counts), counts[0], -1).sum(dim=1)
+        else:
+            pooled = torch.stack([chunk.sum(dim=0) for chunk in torch.split(products, counts)])
         # The sum runs before W_o, so the 2048 x 2048 matmul happens once per object, not per key-point.
         return F.normalize(self.output(pooled), p=2, dim=-1)
 
