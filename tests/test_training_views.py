@@ -88,3 +88,20 @@ def test_crowd_and_tiny_objects_are_ignored(record, extractor):
     )
     image = usable_objects(synthetic, features)
     assert image.object_indices == [0]
+
+
+def test_background_worker_fills_and_refreshes_the_pool(record, extractor):
+    import time
+
+    pool = WarpPool([record], extractor, views_per_image=2, seed=0)
+    pool.start()
+    deadline = time.monotonic() + 60
+    while pool.ready_count() < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert pool.ready_count() == 2
+    pool.grant(1)  # one refresh beyond the fill
+    while sum(pool.generations()[0]) < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    pool.stop()
+    assert sum(pool.generations()[0]) == 3
+    assert pool._thread is None

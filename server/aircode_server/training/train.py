@@ -179,10 +179,14 @@ class Trainer:
         """Object pairs of ``batch_images`` images (more images if too few objects survive)."""
         pairs: list[ObjectPair] = []
         drawn = 0
+        used: set[int] = set()
         limit = 4 * int(self.conf["batch_images"]) + len(self.images)
         while (drawn < int(self.conf["batch_images"]) or len(pairs) < int(self.conf["min_objects"])) and drawn < limit:
             index = self._next_image()
             drawn += 1
+            if index in used:
+                continue  # across an epoch boundary: the same objects twice would be false negatives
+            used.add(index)
             view = self.pool.get(index, self.rng)
             pairs.extend(object_pairs(index, self.images[index], view, self.rng, self.conf["view"]))
         return pairs

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import threading
 import zlib
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ from .augment import augment_mask, photometric, sample_homography, warp_image, w
 from .data import ImageRecord, object_mask, read_gray
 
 Features = dict[str, np.ndarray]
+logger = logging.getLogger("aircode_server.training")
 
 view_conf: dict[str, Any] = {
     "min_keypoints": 5,  # objects with fewer key-points in either view are dropped (paper: 5)
@@ -294,6 +296,12 @@ class WarpPool:
             return
 
         def work() -> None:
+            try:
+                fill_then_refresh()
+            except Exception:  # the main thread computes missing views itself; say why it has to
+                logger.exception("warped-view worker stopped")
+
+        def fill_then_refresh() -> None:
             order = np.random.default_rng(order_seed).permutation(len(self.records))
             for index in order:
                 for slot in range(self.views_per_image):
