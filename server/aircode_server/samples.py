@@ -20,25 +20,56 @@ class SampleFrame:
     pose: dict                             # world-from-camera pose
 
 
-def _object_patch(rng: np.random.Generator, size: int) -> np.ndarray:
-    patch = np.full((size, size, 3), rng.integers(40, 215, 3), np.uint8)
-    for _ in range(int(rng.integers(14, 24))):
+def _shapes(rng, patch, size, kinds, count):
+    for _ in range(count):
         color = tuple(int(c) for c in rng.integers(0, 255, 3))
-        kind = rng.integers(0, 4)
-        p = rng.integers(0, size, 2)
-        if kind == 0:
-            cv2.circle(patch, tuple(int(v) for v in p), int(rng.integers(4, size // 5)), color, -1)
-        elif kind == 1:
-            q = rng.integers(0, size, 2)
-            cv2.rectangle(patch, tuple(int(v) for v in p), tuple(int(v) for v in q), color, -1)
-        elif kind == 2:
-            q = rng.integers(0, size, 2)
-            cv2.line(patch, tuple(int(v) for v in p), tuple(int(v) for v in q), color, int(rng.integers(1, 5)))
-        else:
+        kind = kinds[int(rng.integers(0, len(kinds)))]
+        p = tuple(int(v) for v in rng.integers(0, size, 2))
+        q = tuple(int(v) for v in rng.integers(0, size, 2))
+        if kind == "circle":
+            cv2.circle(patch, p, int(rng.integers(4, size // 5)), color, -1)
+        elif kind == "rect":
+            cv2.rectangle(patch, p, q, color, -1)
+        elif kind == "line":
+            cv2.line(patch, p, q, color, int(rng.integers(1, 5)))
+        elif kind == "text":
             text = "".join(chr(int(c)) for c in rng.integers(65, 90, 3))
-            cv2.putText(patch, text, tuple(int(v) for v in p), cv2.FONT_HERSHEY_SIMPLEX, 0.8, color, 2)
+            cv2.putText(patch, text, p, cv2.FONT_HERSHEY_SIMPLEX, float(rng.uniform(0.5, 1.2)), color, 2)
+        elif kind == "poly":
+            pts = rng.integers(0, size, (int(rng.integers(3, 6)), 2)).astype(np.int32)
+            cv2.fillPoly(patch, [pts], color)
+
+
+def _object_patch(rng: np.random.Generator, size: int, style: int) -> np.ndarray:
+    """One object; ``style`` picks its kind of texture, like a poster differs from a crate."""
+    patch = np.full((size, size, 3), rng.integers(40, 215, 3), np.uint8)
+    if style == 0:  # poster: shapes and letters
+        _shapes(rng, patch, size, ["circle", "rect", "line", "text"], int(rng.integers(14, 24)))
+    elif style == 1:  # checkerboard crate with stickers
+        cell = int(rng.integers(10, 26))
+        a, b = rng.integers(0, 255, 3), rng.integers(0, 255, 3)
+        yy, xx = np.mgrid[0:size, 0:size]
+        board = ((yy // cell + xx // cell) % 2).astype(bool)
+        patch[board], patch[~board] = a, b
+        _shapes(rng, patch, size, ["circle", "text"], int(rng.integers(4, 8)))
+    elif style == 2:  # sign: lines of text
+        for row in range(int(rng.integers(4, 7))):
+            y = int((row + 1) * size / 7)
+            text = "".join(chr(int(c)) for c in rng.integers(65, 90, int(rng.integers(3, 7))))
+            color = tuple(int(c) for c in rng.integers(0, 120, 3))
+            cv2.putText(patch, text, (int(rng.integers(2, 20)), y), cv2.FONT_HERSHEY_SIMPLEX, 0.7, color, 2)
+    elif style == 3:  # stone / wood: smoothed noise with cracks
+        noise = rng.normal(0, 1, (size // 4 + 1, size // 4 + 1, 3))
+        noise = cv2.resize(noise, (size, size), interpolation=cv2.INTER_CUBIC)[:size, :size]
+        patch = (patch.astype(np.float32) + 45 * noise).clip(0, 255).astype(np.uint8)
+        _shapes(rng, patch, size, ["line"], int(rng.integers(6, 14)))
+    else:  # panel: polygons and circles
+        _shapes(rng, patch, size, ["poly", "circle"], int(rng.integers(10, 18)))
     cv2.rectangle(patch, (0, 0), (size - 1, size - 1), (20, 20, 20), 3)
     return patch
+
+
+N_STYLES = 5
 
 
 LABELS = ["crate", "sign", "poster", "cabinet", "box", "panel", "door", "shelf"]
@@ -54,11 +85,12 @@ def render_scene(seed: int, width: int = 640, height: int = 480, n_objects: int 
     )
     boxes, labels = [], []
     cols = np.linspace(20, width - 20, n_objects + 1)
+    styles = rng.permutation(N_STYLES)
     for i in range(n_objects):
         size = int(rng.integers(130, 170))
         x0 = int(rng.integers(int(cols[i]), max(int(cols[i]) + 1, int(cols[i + 1]) - size)))
         y0 = int(rng.integers(30, height - size - 30))
-        floor[y0 : y0 + size, x0 : x0 + size] = _object_patch(rng, size)
+        floor[y0 : y0 + size, x0 : x0 + size] = _object_patch(rng, size, int(styles[i % N_STYLES]))
         boxes.append([float(x0), float(y0), float(x0 + size), float(y0 + size)])
         labels.append(LABELS[int(rng.integers(0, len(LABELS)))])
     yaw = float(rng.uniform(-np.pi, np.pi))
