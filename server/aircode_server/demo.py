@@ -80,7 +80,7 @@ def run_demo(out: Path, keep: bool = False) -> int:
 
     from aircode_client import Client
 
-    console = Console()
+    console = Console(width=max(110, Console().width))
     t0 = time.monotonic()
     out.mkdir(parents=True, exist_ok=True)
     data_dir = Path(tempfile.mkdtemp(prefix="aircode-demo-"))
