@@ -423,6 +423,24 @@ def run_size(n: int, args, workdir: Path) -> dict:
                 got.append([h.object_id for h in hits[0]])
         out["inproc"] = {"p50_ms": pct(times, 50), "p99_ms": pct(times, 99), "recall": recall_at_k(truth.ids, got, args.k),
                          "index_only_p50_ms": pct(times_idx, 50)}
+        ivf = getattr(store.index, "_active", store.index)
+        if getattr(ivf, "kind", None) == "ivf":
+            # nprobe sweep on the loaded index: the recall / latency trade-off.
+            saved = ivf.conf["nprobe"]
+            sweep = []
+            for nprobe in args.sweep:
+                ivf.conf["nprobe"] = nprobe
+                ts, gs = [], []
+                for i in range(m):
+                    t1 = time.perf_counter()
+                    hits = store.search(queries[i][None], args.k)
+                    ts.append(time.perf_counter() - t1)
+                    gs.append([h.object_id for h in hits[0]])
+                sweep.append({"nprobe": nprobe, "p50_ms": pct(ts, 50), "p99_ms": pct(ts, 99),
+                              "recall": recall_at_k(truth.ids, gs, args.k)})
+            ivf.conf["nprobe"] = saved
+            out["nprobe_sweep"] = sweep
+            out["nlist"] = ivf.nlist
         f = SearchFilters(**filt)
         times, got = [], []
         for i in range(m):
@@ -542,6 +560,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--nprobe", type=int, default=16)
     p.add_argument("--nlist", type=int, default=0, help="0 = auto (~sqrt of 10x the size at the switch)")
     p.add_argument("--rerank", type=int, default=3)
+    p.add_argument("--sweep", default="4,8,16,32", help="nprobe values timed in-process on the loaded IVF")
     p.add_argument("--batch", type=int, default=2048, help="descriptors per POST /v1/descriptors (2,048 x 8 KB fits max_upload_bytes)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--switch-timeout", type=float, default=900.0, help="longest wait for the auto switch (s)")
@@ -551,6 +570,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.sizes, args.threshold, args.queries, args.flat_queries, args.batch = "2000", 1000, 10, 10, 500
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+    args.sweep = [int(s) for s in args.sweep.split(",") if s.strip()]
 
     import shutil
 
@@ -587,6 +607,10 @@ def main(argv: list[str] | None = None) -> int:
         if "calibration" in report:
             print(f"calibration: {report['calibration']}")
         print(table(report["results"]))
+        for r in report["results"]:
+            if r.get("nprobe_sweep"):
+                cells = ", ".join(f"nprobe {e['nprobe']}: p50 {e['p50_ms']:.2f} ms, recall {e['recall']:.3f}" for e in r["nprobe_sweep"])
+                print(f"{r['size']:,} objects, {r.get('nlist')} lists, in-process: {cells}")
         print("latencies in ms (one-object queries, k=10); speedup = flat p50 / in-process p50")
     return 0
 

@@ -100,6 +100,7 @@ class IVFIndex(BaseIndex):
         "codes": "SQ8",  # scalar codes: SQ8 (1 byte/dim, 2 KB/object at 2048-d, one range), SQ4, SQfp16
         "train_points_per_list": 32,  # k-means sample size = nlist * this (capped by the data)
         "kmeans_niter": 10,  # k-means iterations for the coarse quantiser
+        "exact_max": 20_000,  # a filter allowing at most this many objects scans all lists (exact over them)
         "compact_fraction": 0.05,  # compact when tombstones exceed this fraction of the codes
         "compact_min": 256,  # ...and at least this many (small indexes compact rarely)
         "seed": 1234,  # k-means seed, so a rebuild on the same data gives the same lists
@@ -287,7 +288,14 @@ class IVFIndex(BaseIndex):
         # is an exact search over the allowed objects' codes).
         nprobe = int(self.conf["nprobe"])
         fraction = n_allowed / max(1, self._ivf.ntotal)
-        nprobe = int(min(self.nlist, max(1, math.ceil(nprobe / max(fraction, 1e-12)))))
+        if fraction < 1.0:
+            if n_allowed <= int(self.conf["exact_max"]):
+                nprobe = self.nlist  # few allowed: exhaustive over just their codes
+            else:
+                # The allowed neighbours of a query are farther than its unfiltered ones
+                # (its near duplicates are often filtered out), so scan twice as many.
+                nprobe = math.ceil(2 * nprobe / max(fraction, 1e-12))
+        nprobe = int(min(self.nlist, max(1, nprobe)))
         params = faiss.SearchParametersIVF()
         params.nprobe = nprobe
         if sel is not None:
