@@ -527,3 +527,20 @@ def test_png_headers_claiming_billions_of_pixels_get_413_naming_the_limit(server
             assert r.status_code == 413, r.text
             assert r.json()["error"]["details"]["limit"] == "max_image_pixels"
         assert http.get("/v1/stats").json()["frames"] == 0
+
+
+def test_images_below_the_encoder_minimum_get_422(server_factory):
+    # Found by this fuzzer: a 1x1 PNG reached the key-point extractor, whose ValueError was a 500.
+    srv = fuzz_server(server_factory)
+    with httpx.Client(base_url=srv.url, timeout=60) as http:
+        for size in [(1, 1), (7, 64), (64, 7)]:
+            image = _pil_bytes("RGB", size, "PNG")
+            for path, meta in [("/v1/frames", {"robot_id": "r"}), ("/v1/query/objects", {}), ("/v1/relocalize", {})]:
+                r = http.post(path, files={"image": ("i.png", image, "image/png"), "metadata": (None, json.dumps(meta))})
+                assert r.status_code == 422, (size, path, r.text)
+                assert r.json()["error"]["code"] == "invalid_image"
+                assert r.json()["error"]["details"] == {"limit": "min_image_side", "value": 8}
+        ok = http.post("/v1/frames", files={"image": ("i.png", _pil_bytes("RGB", (8, 8), "PNG"), "image/png"),
+                                            "metadata": (None, json.dumps({"robot_id": "r"}))})
+        assert ok.status_code == 201, ok.text
+        assert http.get("/v1/stats").json()["frames"] == 1

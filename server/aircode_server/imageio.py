@@ -11,6 +11,9 @@ from PIL import Image, UnidentifiedImageError
 from aircode_server.errors import BadImage, PayloadTooLarge
 
 ALLOWED_FORMATS = {"JPEG", "PNG"}
+# The key-point extractors refuse smaller images (encoder/keypoints.py check_gray); saying
+# so here makes a 1x1 upload a 422 instead of an encoder ValueError (a 500).
+MIN_IMAGE_SIDE = 8
 
 
 def decode_image(data: bytes, *, max_pixels: int) -> np.ndarray:
@@ -28,6 +31,11 @@ def decode_image(data: bytes, *, max_pixels: int) -> np.ndarray:
             w, h = img.size
             if w <= 0 or h <= 0:
                 raise BadImage(f"image has no pixels ({w}x{h})")
+            if w < MIN_IMAGE_SIDE or h < MIN_IMAGE_SIDE:
+                raise BadImage(
+                    f"image is {w}x{h}; the encoder needs at least {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE} pixels",
+                    details={"limit": "min_image_side", "value": MIN_IMAGE_SIDE},
+                )
             if w * h > max_pixels:
                 raise PayloadTooLarge(
                     f"image is {w}x{h} = {w * h} pixels, above the limit max_image_pixels={max_pixels}",
