@@ -34,6 +34,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 ROOT = Path(__file__).resolve().parents[1]
+# Read once, when torch loads its OpenMP runtime, so it is set before the import. With the
+# default (active) policy, GNU OpenMP threads spin at every barrier; on a shared 2-core machine
+# they burn the time slices the other thread needs, and a 2-thread forward ran 5-10x slower than
+# with PASSIVE (measured here at load ~7). Set OMP_WAIT_POLICY=ACTIVE to measure the default.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 for sub in ("server", "schemas"):
     if str(ROOT / sub) not in sys.path:
         sys.path.insert(0, str(ROOT / sub))
@@ -77,6 +82,7 @@ def machine_info(threads: int) -> dict[str, Any]:
         "isa": sorted(f for f in flags if f in {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_int8", "avx512_vnni"}),
         "torch": torch.__version__,
         "threads": threads,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default (active)"),
         "python": platform.python_version(),
         "load_average": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None,
     }
@@ -145,12 +151,12 @@ def superpoint_random_extractor() -> Any:
         os.unlink(handle.name)
 
 
-def object_sets(features: list[dict[str, np.ndarray]], size: int, count: int, seed: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """``count`` real objects of exactly ``size`` key-points (one VGA frame each)."""
+def object_sets(features: list[dict[str, np.ndarray]], sizes: list[int], seed: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """One real object per entry of ``sizes``, with exactly that many key-points (one VGA frame each)."""
     rng = np.random.default_rng(seed)
     width, height = VGA
     sets = []
-    for j in range(count):
+    for j, size in enumerate(sizes):
         feat = features[j % len(features)]
         total = feat["keypoints"].shape[0]
         pick = rng.choice(total, size, replace=total < size)
@@ -180,6 +186,7 @@ def bench_size(
     warmup: int,
     seed: int,
     progress: bool,
+    label: int | str,
 ) -> list[dict[str, Any]]:
     """Time every (variant, mode) on one frame of objects; returns one row per variant."""
     batch = AirCode.pad(sets)
@@ -206,7 +213,7 @@ def bench_size(
         for _ in range(warmup):
             for key in keys:
                 calls[key]()
-        for _ in tqdm(range(reps), desc=f"{counts[0]} key-points", disable=not progress, leave=False):
+        for _ in tqdm(range(reps), desc=f"{label} key-points", disable=not progress, leave=False):
             for index in rng.permutation(len(keys)):
                 key = keys[index]
                 start = time.perf_counter()
@@ -219,7 +226,7 @@ def bench_size(
     for name in ["baseline", *fused]:
         one, bat = times[(name, "one_by_one")], times[(name, "batched")]
         row = {
-            "keypoints": counts[0],
+            "keypoints": label,
             "objects": objects,
             "variant": name,
             "one_by_one_ms_per_object": 1000 * statistics.median(one) / objects,
@@ -242,7 +249,7 @@ def format_table(result: dict[str, Any]) -> str:
     m = result["machine"]
     lines = [
         f"machine: {m['cpu']}, {m['cores']} cores ({', '.join(m['isa'])}), torch {m['torch']}, "
-        f"{m['threads']} threads, load average at start {m['load_average']}",
+        f"{m['threads']} threads, OMP_WAIT_POLICY={m['omp_wait_policy']}, load average at start {m['load_average']}",
         f"weights: {result['weights']['weights_id']} (trained={result['weights']['trained']}); "
         f"objects: real RootSIFT key-points of {result['config']['images']} VGA frames",
         "",
@@ -252,8 +259,8 @@ def format_table(result: dict[str, Any]) -> str:
     ]
     for r in result["encoder"]:
         spread = r["similarity_spread"]
-        # A collapsed (random-init) model has all objects at similarity ~1: the ratio is noise.
-        rel = f"{r['similarity_error_max'] / spread:.4f}" if spread > 1e-3 else "n/a (collapsed)"
+        # With objects all at one similarity (a collapsed random init, or only 2 objects) the ratio is noise.
+        rel = f"{r['similarity_error_max'] / spread:.4f}" if spread > 1e-3 else "n/a"
         lines.append(
             f"| {r['keypoints']} | {r['variant']} | {r['one_by_one_ms_per_object']:.1f} | {r['batched_ms_per_object']:.1f} | "
             f"{r['batched_ms_per_frame']:.1f} | {r['batch_speedup']:.2f}x | {r['batched_vs_baseline_one_by_one']:.2f}x | "
@@ -304,6 +311,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--images", type=Path, default=DEFAULT_IMAGES, help="folder of .jpg frames")
     parser.add_argument("--weights", default=None, help="AirCode weights file or training checkpoint (default: the shipped file, else random init)")
+    parser.add_argument("--no-mixed", dest="mixed", action="store_false", help="skip the frame of mixed object sizes")
     parser.add_argument("--no-superpoint", action="store_true", help="skip the SuperPoint extraction timing")
     args = parser.parse_args(argv)
     if args.quick:
@@ -323,8 +331,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     rows = []
     for seed, size in enumerate(args.sizes):
-        sets = object_sets(features, size, args.objects, seed)
-        rows.extend(bench_size(model, fused, sets, args.reps, args.warmup, seed, progress))
+        sets = object_sets(features, [size] * args.objects, seed)
+        rows.extend(bench_size(model, fused, sets, args.reps, args.warmup, seed, progress, size))
+    if args.mixed:
+        # Real frames hold objects of different sizes: this runs the ragged (per-object) attention.
+        low = min(args.sizes) if min(args.sizes) < max(args.sizes) else max(1, max(args.sizes) // 2)
+        sizes = [int(v) for v in np.linspace(low, max(args.sizes), args.objects).round()]
+        label = f"mixed {sizes[0]}-{sizes[-1]}"
+        sets = object_sets(features, sizes, len(args.sizes))
+        rows.extend(bench_size(model, fused, sets, args.reps, args.warmup, len(args.sizes), progress, label))
     result = {
         "machine": machine_info(args.threads),
         "weights": weights,

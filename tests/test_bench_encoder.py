@@ -30,8 +30,10 @@ def test_bench_encoder_quick_json():
     assert result["machine"]["threads"] == 1 and result["config"]["quick"] is True
     variants = {row["variant"] for row in result["encoder"]}
     assert variants == {"baseline", "fp32", "bf16", "int8"}
+    # One frame of equal-size objects and one of mixed sizes (the ragged attention path).
+    assert [row["keypoints"] for row in result["encoder"]] == [16] * 4 + ["mixed 8-16"] * 4
     for row in result["encoder"]:
-        assert row["keypoints"] == 16 and row["objects"] == 2 and row["reps"] == 2
+        assert row["objects"] == 2 and row["reps"] == 2
         for key in ("one_by_one_ms_per_object", "batched_ms_per_object", "batched_ms_per_frame", "batch_speedup"):
             assert row[key] > 0, (row["variant"], key)
         # The benchmark's own accuracy column must show the fused fp32 path is the same model.
