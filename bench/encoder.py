@@ -206,6 +206,9 @@ def bench_size(
         ]
     keys = list(calls)
     times: dict[tuple[str, str], list[float]] = {k: [] for k in keys}
+    # CPU time of this process (all its threads): the work itself, which other processes on a
+    # shared machine inflate far less than the wall time (PASSIVE OpenMP threads sleep, not spin).
+    cpu_times: dict[tuple[str, str], list[float]] = {k: [] for k in keys}
     rng = np.random.default_rng(seed)
     with torch.inference_mode():
         reference = model(batch)["descriptor"]
@@ -216,9 +219,10 @@ def bench_size(
         for _ in tqdm(range(reps), desc=f"{label} key-points", disable=not progress, leave=False):
             for index in rng.permutation(len(keys)):
                 key = keys[index]
-                start = time.perf_counter()
+                start, cpu_start = time.perf_counter(), time.process_time()
                 calls[key]()
                 times[key].append(time.perf_counter() - start)
+                cpu_times[key].append(time.process_time() - cpu_start)
 
     objects = len(sets)
     rows = []
@@ -234,6 +238,8 @@ def bench_size(
             "batched_ms_per_frame": 1000 * statistics.median(bat),
             "one_by_one_ms_per_frame": 1000 * statistics.median(one),
             "batched_min_ms_per_object": 1000 * min(bat) / objects,
+            "batched_cpu_ms_per_object": 1000 * statistics.median(cpu_times[(name, "batched")]) / objects,
+            "one_by_one_cpu_ms_per_object": 1000 * statistics.median(cpu_times[(name, "one_by_one")]) / objects,
             # Paired within a repetition: both ran back to back under the same load.
             "batch_speedup": statistics.median(o / b for o, b in zip(one, bat)),
             "batched_vs_baseline_one_by_one": statistics.median(o / b for o, b in zip(base_one, bat)),
@@ -254,8 +260,9 @@ def format_table(result: dict[str, Any]) -> str:
         f"objects: real RootSIFT key-points of {result['config']['images']} VGA frames",
         "",
         "| key-points | variant | one-by-one ms/object | batched ms/object | batched ms/frame "
-        f"({result['config']['objects']} obj) | batch speedup | vs baseline one-by-one | cosine vs fp32 (min) | max sim. error / spread |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+        f"({result['config']['objects']} obj) | batch speedup | vs baseline one-by-one | batched CPU ms/object | "
+        "cosine vs fp32 (min) | max sim. error / spread |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["encoder"]:
         spread = r["similarity_spread"]
@@ -264,6 +271,7 @@ def format_table(result: dict[str, Any]) -> str:
         lines.append(
             f"| {r['keypoints']} | {r['variant']} | {r['one_by_one_ms_per_object']:.1f} | {r['batched_ms_per_object']:.1f} | "
             f"{r['batched_ms_per_frame']:.1f} | {r['batch_speedup']:.2f}x | {r['batched_vs_baseline_one_by_one']:.2f}x | "
+            f"{r['batched_cpu_ms_per_object']:.1f} | "
             f"{r['cosine_min']:.5f} | {rel} |"
         )
     lines.append("")

@@ -34,7 +34,7 @@ def test_bench_encoder_quick_json():
     assert [row["keypoints"] for row in result["encoder"]] == [16] * 4 + ["mixed 8-16"] * 4
     for row in result["encoder"]:
         assert row["objects"] == 2 and row["reps"] == 2
-        for key in ("one_by_one_ms_per_object", "batched_ms_per_object", "batched_ms_per_frame", "batch_speedup"):
+        for key in ("one_by_one_ms_per_object", "batched_ms_per_object", "batched_ms_per_frame", "batch_speedup", "batched_cpu_ms_per_object"):
             assert row[key] > 0, (row["variant"], key)
         # The benchmark's own accuracy column must show the fused fp32 path is the same model.
         if row["variant"] in ("baseline", "fp32"):
