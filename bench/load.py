@@ -349,7 +349,8 @@ def run(args: argparse.Namespace) -> dict:
         counts_ok = None
         if server is not None:
             expected_frames = before.frames + seeded_frames + n_ingest - n_delete
-            counts_ok = after["frames"] == expected_frames and after["objects"] == sum(len(v) for v in shared.acked.values())
+            expected_objects = before.objects + sum(len(v) for v in shared.acked.values())
+            counts_ok = after["frames"] == expected_frames and after["objects"] == expected_objects
         per_op = {}
         for op in OPERATIONS:
             lat = shared.latencies[op]
