@@ -74,7 +74,7 @@ def test_sigterm_finishes_in_flight_requests_and_saves_the_index(tmp_path):
     def revisit():
         with Client(srv.url, timeout=120) as db:
             try:
-                results["revisit"] = db.query_objects(jpeg, regions=regions[:60], k=3)
+                results["revisit"] = db.query_objects(jpeg, regions=regions, k=3)
             except Exception as exc:  # noqa: BLE001
                 results["revisit"] = exc
 
@@ -87,7 +87,7 @@ def test_sigterm_finishes_in_flight_requests_and_saves_the_index(tmp_path):
         while _in_progress(srv.url) < 3:
             assert time.monotonic() - started < 30, "the requests never reached the server"
             time.sleep(0.02)
-        time.sleep(0.3)
+        time.sleep(0.1)
         assert all(t.is_alive() for t in threads), "the requests finished before SIGTERM; make them slower"
         srv.proc.send_signal(signal.SIGTERM)
         sent_at = time.monotonic()
@@ -100,7 +100,7 @@ def test_sigterm_finishes_in_flight_requests_and_saves_the_index(tmp_path):
     assert not isinstance(ingest_result, Exception) and ingest_result is not None, ingest_result
     assert not isinstance(revisit_result, Exception) and revisit_result is not None, revisit_result
     assert len(ingest_result.objects) == 120, ingest_result.skipped
-    assert len(revisit_result.objects) == 60
+    assert len(revisit_result.objects) == 120
     # uvicorn >= 0.29 re-raises the captured SIGTERM once its graceful shutdown is done, so
     # "terminated by SIGTERM" is the normal end; the log lines say the shutdown was clean.
     assert code in (0, -signal.SIGTERM), f"server exited with {code} after SIGTERM"
