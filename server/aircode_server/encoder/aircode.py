@@ -368,13 +368,16 @@ class AirCodeInference(nn.Module):
         super().__init__()
         if precision not in PRECISIONS:
             raise ValueError(f"unknown precision {precision!r}; known: {list(PRECISIONS)}")
+        if precision == "int8" and model.output.weight.device.type != "cpu":
+            raise ValueError(f"precision 'int8' (dynamic quantisation) runs on the CPU only, model is on {model.output.weight.device}")
         self.precision = precision
         self.descriptor_dim = model.descriptor_dim
         self.node_dim = model.node_dim
         self.output_dim = model.output_dim
         self.conf = dict(model.conf)
-        self.position_encoder = nn.ModuleList(linear for linear, _ in _fold_mlp(model.position_encoder))
-        self._position_relu = [relu for _, relu in _fold_mlp(model.position_encoder)]
+        position = _fold_mlp(model.position_encoder)
+        self.position_encoder = nn.ModuleList(linear for linear, _ in position)
+        self._position_relu = [relu for _, relu in position]
         self.layers = nn.ModuleList(_InferenceAttention(layer) for layer in model.layers)
         self.graph_out = _folded_linear(model.graph_out)
         # W_L1 and W_C1 read the same input: one (2*N_n, N_n) matmul.
@@ -408,7 +411,8 @@ class AirCodeInference(nn.Module):
                 for name in ("layers", "graph_out", "branch_1", "location_2", "content_2"):
                     setattr(self, name, quantize_dynamic(getattr(self, name), {nn.Linear}, dtype=torch.qint8))
         # oneDNN Linear + ReLU for the float modes when this torch build has it (checked, not assumed).
-        self.fused_relu = precision != "int8" and _fused_relu_linear_works(self.compute_dtype)
+        on_cpu = model.output.weight.device.type == "cpu"  # oneDNN ops are CPU kernels
+        self.fused_relu = precision != "int8" and on_cpu and _fused_relu_linear_works(self.compute_dtype)
         for layer in self.layers:
             layer.fused_relu = self.fused_relu
 
