@@ -62,8 +62,11 @@ def test_object_set_caps_to_strongest():
 def test_random_init_clone_is_seeded_and_untrained(untrained):
     clone = random_init_pipeline(untrained, seed=0)
     assert clone.trained is False and clone.extractor is untrained.extractor
-    # Seed 0 is the pipeline's own untrained seed, so the two models agree exactly.
-    assert clone.weights_id == untrained.weights_id
+    # Seeded: the same seed gives the same model, whatever weights the pipeline loaded.
+    assert clone.weights_id == random_init_pipeline(untrained, seed=0).weights_id
+    assert clone.weights_id.endswith("-untrained")
+    if not untrained.trained:  # no shipped weights: seed 0 is the pipeline's own untrained seed
+        assert clone.weights_id == untrained.weights_id
     other = random_init_pipeline(untrained, seed=1)
     assert other.weights_id != untrained.weights_id
 
