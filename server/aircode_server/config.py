@@ -37,6 +37,11 @@ class Settings(BaseSettings):
     max_keypoints_per_object: int = Field(512, ge=5)
     min_keypoints: int = Field(5, ge=1)
     torch_threads: int | None = Field(None, description="torch intra-op threads; None = torch default")
+    encoder_precision: Literal["auto", "fp32", "bf16", "int8"] = Field(
+        "auto",
+        description="graph-encoder arithmetic: auto = bf16 where the CPU has native bf16 (AVX512-BF16/AMX; "
+        "descriptor cosine vs fp32 >= 0.999 measured), else fp32",
+    )
     relocalize_shortlist: int = Field(64, ge=1, description="neighbours fetched per query object for relocalization")
 
     # Limits on client input (each answered with 413/422 naming the limit).

@@ -61,6 +61,7 @@ class AirCodeService:
             max_keypoints_per_object=settings.max_keypoints_per_object,
             min_keypoints=settings.min_keypoints,
             num_threads=settings.torch_threads,
+            precision=resolve_precision(settings.encoder_precision),
             allow_untrained=settings.allow_untrained,
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)
@@ -392,6 +393,20 @@ _SQLITE_MAX_INT = 2**63 - 1
 
 def _is_row_id(value: int) -> bool:
     return 0 < int(value) <= _SQLITE_MAX_INT
+
+
+def resolve_precision(setting: str) -> str:
+    """``auto`` picks bf16 only where the CPU computes it natively; emulated bf16 is slower than fp32."""
+    if setting != "auto":
+        return setting
+    import torch
+
+    try:
+        flags = open("/proc/cpuinfo").read()
+    except OSError:
+        flags = ""
+    native = ("avx512_bf16" in flags or "amx_bf16" in flags) and torch.backends.mkldnn.is_available()
+    return "bf16" if native else "fp32"
 
 
 def _polygon_bbox(polygon) -> list[float]:
