@@ -229,7 +229,7 @@ def fill(store, x, n_frames=100, per_frame=None):
 @pytest.fixture
 def stores(tmp_path, data):
     _, x, _ = data
-    opts = {"threshold": 1500, "background": False, "ivf": {"nlist": 16, "nprobe": 6}}
+    opts = {"threshold": 1500, "background": False, "ivf": {"nlist": 16, "nprobe": 8}}
     approx = Store(tmp_path / "auto", dim=DIM, index_kind="auto", index_options=opts)
     exact = Store(tmp_path / "flat", dim=DIM, index_kind="flat")
     for s in (approx, exact):

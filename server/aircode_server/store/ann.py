@@ -103,6 +103,7 @@ class IVFIndex(BaseIndex):
         "exact_max": 20_000,  # a filter allowing at most this many objects scans all lists (exact over them)
         "compact_fraction": 0.05,  # compact when tombstones exceed this fraction of the codes
         "compact_min": 256,  # ...and at least this many (small indexes compact rarely)
+        "centre": True,  # choose lists on mean-centred vectors (balanced lists for non-negative descriptors)
         "seed": 1234,  # k-means seed, so a rebuild on the same data gives the same lists
     }
 
@@ -153,20 +154,45 @@ class IVFIndex(BaseIndex):
         codes = str(self.conf["codes"])
         if codes not in _QTYPES:
             raise ValueError(f"unknown codes {codes!r}; known: {sorted(_QTYPES)}")
-        ivf = faiss.index_factory(self.dim, f"IVF{nlist},SQ8", faiss.METRIC_INNER_PRODUCT)
+        # Coarse quantiser: spherical k-means on mean-centred vectors; lists are chosen by
+        # the cosine of the centred vector to the unit centroids (data and queries alike).
+        # On raw non-negative descriptors every vector shares the mean direction, so a
+        # few "mean" centroids attracted the weakly clustered vectors and were probed by
+        # nearly every query (list imbalance 4.4; a query scanned 20x the expected
+        # codes); L2 k-means on centred data made one junk list near 0 instead (34x).
+        # Centring only changes which lists are probed: codes hold the raw vectors and
+        # scores stay raw inner products.
+        if self.conf["centre"]:
+            mean = sample.mean(axis=0, dtype=np.float64).astype(np.float32)
+        else:
+            mean = np.zeros(self.dim, np.float32)
+        kmeans = faiss.Kmeans(
+            self.dim, nlist, niter=int(self.conf["kmeans_niter"]), seed=int(self.conf["seed"]),
+            max_points_per_centroid=int(self.conf["train_points_per_list"]), min_points_per_centroid=1,
+            verbose=False, spherical=True,
+        )
+        kmeans.train(np.ascontiguousarray(sample - mean))
+        centring = faiss.CenteringTransform(self.dim)
+        faiss.copy_array_to_vector(mean, centring.mean)
+        centring.is_trained = True
+        coarse = faiss.IndexFlatIP(self.dim)
+        coarse.add(kmeans.centroids)
+        quantizer = faiss.IndexPreTransform(centring, coarse)
+        quantizer.own_fields = True
+        centring.this.disown()
+        coarse.this.disown()
+        ivf = faiss.IndexIVFScalarQuantizer(
+            quantizer, self.dim, nlist, _QTYPES[codes](), faiss.METRIC_INNER_PRODUCT, False
+        )
+        ivf.own_fields = True
+        quantizer.this.disown()
         # Encode the vectors themselves, not residuals to the list centroid, with ONE
         # range for all dimensions: per-dimension ranges fitted on a sample clip the
         # rarer large values of sparse features (cosine to the float32 vector dropped to
         # 0.96 on a 1k sample); one shared range keeps it >= 0.999 and also suits signed
         # descriptors.
         ivf.by_residual = False
-        ivf.sq.qtype = _QTYPES[codes]()
-        ivf.cp.niter = int(self.conf["kmeans_niter"])
-        ivf.cp.seed = int(self.conf["seed"])
-        ivf.cp.max_points_per_centroid = int(self.conf["train_points_per_list"])
-        ivf.cp.min_points_per_centroid = 1
-        ivf.cp.verbose = False
-        ivf.train(sample)
+        ivf.train(sample)  # the quantiser is trained, so this fits the 8-bit range only
         # Hashtable direct map: reconstruct(id) for the store's spot check, and removal
         # by id list, without an array the size of the id range.
         ivf.set_direct_map_type(faiss.DirectMap.Hashtable)
@@ -349,7 +375,7 @@ class IVFIndex(BaseIndex):
             reader = faiss.PyCallbackIOReader(fh.read)
             ivf = faiss.read_index(reader)
             del reader
-            if not isinstance(ivf, faiss.IndexIVFScalarQuantizer) or ivf.d != index.dim:
+            if not isinstance(ivf, faiss.IndexIVFScalarQuantizer) or ivf.d != index.dim:  # noqa: SIM114
                 raise ValueError(f"IVF file holds {type(ivf).__name__} of dim {ivf.d}, expected dim {index.dim}")
             if ivf.ntotal != index._n_live + index._n_dead:
                 raise ValueError(
