@@ -201,7 +201,9 @@ def test_backup_while_serving_then_restore_gives_same_answers(live, scenes, tmp_
     assert out.returncode == 0, out.stderr
     assert out_tar.returncode == 0, out_tar.stderr
     manifest = json.loads((out_dir / "manifest.json").read_text())
-    assert {"aircode.sqlite3", "index.faiss", "index.faiss.json"} <= set(manifest["files"])
+    index_files = {f.name for f in srv.data_dir.glob("index.*")}
+    assert index_files, "the server saved no index file"
+    assert {"aircode.sqlite3"} | index_files <= set(manifest["files"])
     assert manifest["database"]["objects"] == 9 + 2 * (manifest["database"]["frames"] - 3)
     with tarfile.open(tar) as tf:
         assert "manifest.json" in tf.getnames()
@@ -329,7 +331,8 @@ def test_graceful_shutdown_finishes_in_flight_requests_and_saves_the_index(tmp_p
     assert result["r"].status_code == 201, result["r"].text
     # uvicorn re-raises the captured SIGTERM after its graceful shutdown has run.
     assert rc in (0, -15), rc
-    side = json.loads((tmp_path / "data" / "index.faiss.json").read_text())
+    (side_path,) = (tmp_path / "data").glob("index.*.json")  # the store's index side file, whatever its kind
+    side = json.loads(side_path.read_text())
     import sqlite3 as _sq
 
     conn = _sq.connect(tmp_path / "data" / "aircode.sqlite3")

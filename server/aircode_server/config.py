@@ -22,10 +22,8 @@ class Settings(BaseSettings):
     weights_path: Path | None = Field(None, description="AirCode weights; default: the file shipped for the backend")
     superpoint_weights: Path | None = Field(None, description="superpoint_v1.pth-style state dict (superpoint only)")
     allow_untrained: bool = Field(False, description="run with random weights (development only; reported as untrained)")
-    # "auto" is the intended default (tested, benchmarked); it stays "flat" until the ops
-    # tests that name the file index.faiss look up the store's index_path instead.
     index_kind: str = Field(
-        "flat", description="vector index: auto (exact flat while small, IVF-SQ8 above index_auto_threshold), flat, ivf, numpy"
+        "auto", description="vector index: auto (exact flat while small, IVF-SQ8 above index_auto_threshold), flat, ivf, numpy"
     )
     index_auto_threshold: int = Field(100_000, ge=1, description="auto: objects at which the index switches from flat to IVF")
     index_nlist: int = Field(0, ge=0, description="IVF inverted lists; 0 = sized from the store (about sqrt(n))")
