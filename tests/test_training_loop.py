@@ -196,7 +196,7 @@ def test_best_validation_weights_are_kept_and_exported(records, extractor, tmp_p
         return {"ap": next(aps), "threshold": 0.5, "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
 
     monkeypatch.setattr(train_module, "evaluate_model", fake_evaluate)
-    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2),
+    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False}),
                       cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     summary = trainer.fit(progress=False)
     assert [v["step"] for v in trainer.validations] == [0, 2, 4]

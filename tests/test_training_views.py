@@ -105,3 +105,18 @@ def test_background_worker_fills_and_refreshes_the_pool(record, extractor):
     pool.stop()
     assert sum(pool.generations()[0]) == 3
     assert pool._thread is None
+
+
+def test_box_regions_take_the_background_keypoints_too(record, extractor):
+    features = FeatureCache(extractor)(record)
+    image = usable_objects(record, features, {"max_keypoints_per_object": 10_000})
+    for mask_kp, box_kp in zip(image.keypoint_indices, image.box_keypoint_indices):
+        assert set(mask_kp) <= set(box_kp)  # a box holds every key-point of its mask
+    assert any(len(b) > len(m) for m, b in zip(image.keypoint_indices, image.box_keypoint_indices))
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    conf = {"max_keypoints_per_object": 10_000, "mask_augment": False}
+    masks = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "box_probability": 0.0})
+    boxes = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "box_probability": 1.0})
+    assert [p.object_index for p in masks] == [p.object_index for p in boxes]
+    assert sum(len(p.positions_a) for p in boxes) > sum(len(p.positions_a) for p in masks)
+    assert sum(len(p.positions_b) for p in boxes) > sum(len(p.positions_b) for p in masks)

@@ -144,6 +144,7 @@ class Trainer:
         self.setup_seconds = time.perf_counter() - started
 
         self.val_pairs: list[ObjectPair] = []
+        self.val_box_pairs: list[ObjectPair] = []
         self.num_val_images = 0
         if val_records:
             self.num_val_images = len(val_records)
@@ -153,6 +154,11 @@ class Trainer:
             if len(self.val_pairs) < 2:
                 logger.warning("validation set gave only %d object pairs; validation is off", len(self.val_pairs))
                 self.val_pairs = []
+            elif {**validation_conf, **conf["validation"]}["box_regions"]:
+                self.val_box_pairs = build_validation_pairs(
+                    val_records, extractor, cache_dir=self.cache_dir, view_conf=conf["view"], conf=conf["validation"],
+                    boxes=True,
+                )
 
         self.step = 0
         self.epoch = 0
@@ -290,12 +296,18 @@ class Trainer:
         self.recalibrate_batchnorm()
         batch_objects = int({**validation_conf, **self.conf["validation"]}["batch_objects"])
         metrics = evaluate_model(self.model, self.val_pairs, batch_objects)
+        metrics["selection"] = metrics["ap"]
+        if len(self.val_box_pairs) >= 2:
+            boxes = evaluate_model(self.model, self.val_box_pairs, batch_objects)
+            metrics.update({f"box_{k}": v for k, v in boxes.items() if k in ("ap", "best_f1", "threshold", "recall_at_1", "num_objects")})
+            # Pick checkpoints good for both kinds of region the server receives.
+            metrics["selection"] = (metrics["ap"] + metrics["box_ap"]) / 2
         metrics = {"step": self.step, **metrics, "seconds": time.perf_counter() - started}
         if self.baseline is None:
             self.baseline = mean_descriptor_baseline(self.val_pairs)
         self.validations.append(metrics)
         self._append_log({"type": "validation", **metrics})
-        if self.best is None or metrics["ap"] > self.best["ap"]:
+        if self.best is None or metrics["selection"] > self.best.get("selection", float("-inf")):
             self.best = dict(metrics)
             self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
             if self.out_dir is not None and self.step > 0:
@@ -355,6 +367,10 @@ class Trainer:
         self.history = list(state["history"])
         self.validations = list(state["validations"])
         self.best = state["best"]
+        if self.best is not None and "selection" not in self.best:
+            # A checkpoint from before box validation: its best is not comparable, start over.
+            logger.info("checkpoint's best validation has no selection score; keeping the best from here on")
+            self.best = None
         self.baseline = state["baseline"]
         self.step_seconds = list(state["step_seconds"])
         torch.set_rng_state(state["torch_rng"])
@@ -410,8 +426,9 @@ class Trainer:
                 if val_every > 0 and self.step % val_every == 0 and self.step < total:
                     metrics = self.validate()
                     if metrics is not None:
+                        box = f" box AP {metrics['box_ap']:.4f}" if "box_ap" in metrics else ""
                         bar.write(
-                            f"step {self.step}: val AP {metrics['ap']:.4f} S+ {metrics['positive_mean']:.3f} "
+                            f"step {self.step}: val AP {metrics['ap']:.4f}{box} S+ {metrics['positive_mean']:.3f} "
                             f"S- {metrics['negative_mean']:.3f} R@1 {metrics['recall_at_1']:.3f}"
                         )
                 if self.out_dir is not None and checkpoint_every > 0 and self.step % checkpoint_every == 0:
@@ -492,6 +509,7 @@ class Trainer:
                 "views_per_image": self.conf["views_per_image"],
                 # Operating point for revisit matching, read by evaluation/ and the server docs.
                 "threshold": (self.best or {}).get("threshold"),
+                "box_threshold": (self.best or {}).get("box_threshold"),
                 "validation_protocol": (
                     "revisit AP over all object pairs between each validation image and a fixed seeded "
                     "warped view (homography + photometric + mask noise); positive = same object"
@@ -538,6 +556,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-warp-worker", action="store_true", help="refresh warped views in the main thread (reproducible)")
     parser.add_argument("--max-keypoints-per-object", type=int, default=None)
     parser.add_argument("--max-objects-per-image", type=int, default=None)
+    parser.add_argument("--box-probability", type=float, default=None,
+                        help="chance an object is given by its box instead of its mask (default 0.3)")
     for name in ("positive", "negative", "sparse", "dense"):
         parser.add_argument(f"--{name}-weight", type=float, default=None, help=f"loss weight (default {loss_defaults[name + '_weight']})")
     parser.add_argument("--model-conf", default=None, help="JSON AirCode conf overrides, e.g. '{\"head_dim\": 64}'")
@@ -547,7 +567,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
     loss = {f"{n}_weight": getattr(args, f"{n}_weight") for n in ("positive", "negative", "sparse", "dense")}
-    view = {"max_keypoints_per_object": args.max_keypoints_per_object, "max_objects_per_image": args.max_objects_per_image}
+    view = {
+        "max_keypoints_per_object": args.max_keypoints_per_object,
+        "max_objects_per_image": args.max_objects_per_image,
+        "box_probability": 0.3 if args.box_probability is None else args.box_probability,
+    }
     return {
         "steps": args.steps,
         "batch_images": args.batch_images,

@@ -24,6 +24,7 @@ validation_conf: dict[str, Any] = {
     "max_images": None,  # cap on validation images (None = all), first ones in file order
     "batch_objects": 64,  # key-point sets per forward pass when encoding
     "mask_augment": True,  # noisy warped-view masks, as a detector would give
+    "box_regions": True,  # also measure with every object given by its box (box_ap), as detectors send
 }
 
 
@@ -34,12 +35,22 @@ def build_validation_pairs(
     cache_dir: str | Path | None = None,
     view_conf: dict[str, Any] | None = None,
     conf: dict[str, Any] | None = None,
+    boxes: bool = False,
 ) -> list[ObjectPair]:
-    """Object pairs (original view, fixed warped view) of every usable validation object."""
+    """Object pairs (original view, fixed warped view) of every usable validation object.
+
+    boxes=True gives every object by its box (in both views) instead of its mask; the warps
+    and noise are the same, so the two sets differ only in the region type.
+    """
     conf = {**validation_conf, **(conf or {})}
     if conf["max_images"] is not None:
         records = records[: int(conf["max_images"])]
-    view_conf = {**(view_conf or {}), "max_objects_per_image": None, "mask_augment": bool(conf["mask_augment"])}
+    view_conf = {
+        **(view_conf or {}),
+        "max_objects_per_image": None,
+        "mask_augment": bool(conf["mask_augment"]),
+        "box_probability": 1.0 if boxes else 0.0,
+    }
     features = FeatureCache(extractor, cache_dir)
     pool = WarpPool(records, extractor, views_per_image=int(conf["views_per_image"]), seed=int(conf["seed"]), cache_dir=cache_dir)
     pairs: list[ObjectPair] = []

@@ -40,6 +40,9 @@ view_conf: dict[str, Any] = {
     "skip_crowd": True,  # COCO crowd regions are groups of objects, not one object
     "max_objects_per_image": 8,  # random subset per step; bounds the cost of crowded images
     "mask_augment": True,  # erode / dilate / drop blocks on the warped-view masks
+    # Chance that an object is given by its box in both views instead of its mask, as when a
+    # robot sends detector boxes: the box adds background key-points the model must tolerate.
+    "box_probability": 0.0,
 }
 
 
@@ -340,6 +343,7 @@ class ImageObjects:
     object_indices: list[int] = field(default_factory=list)  # into record.objects
     keypoint_indices: list[np.ndarray] = field(default_factory=list)  # per usable object, into features
     boxes: list[list[float]] = field(default_factory=list)
+    box_keypoint_indices: list[np.ndarray] = field(default_factory=list)  # inside the object's box
 
 
 @dataclass
@@ -357,6 +361,10 @@ class ObjectPair:
 def _mask_region(mask: np.ndarray):
     height, width = mask.shape
     return prepare_regions([{"mask": mask}], height, width)[0]
+
+
+def _box_region(bbox: list[float], height: int, width: int):
+    return prepare_regions([{"bbox": list(bbox)}], height, width)[0]
 
 
 def _strongest(indices: np.ndarray, scores: np.ndarray, limit: int) -> np.ndarray:
@@ -386,6 +394,8 @@ def usable_objects(record: ImageRecord, features: Features, conf: dict[str, Any]
         out.object_indices.append(index)
         out.keypoint_indices.append(_strongest(inside, features["scores"], int(conf["max_keypoints_per_object"])))
         out.boxes.append(list(spec.bbox))
+        in_box = keypoints_in_region(features["keypoints"], _box_region(spec.bbox, record.height, record.width))
+        out.box_keypoint_indices.append(_strongest(in_box, features["scores"], int(conf["max_keypoints_per_object"])))
     return out
 
 
@@ -415,11 +425,16 @@ def object_pairs(
         spec = _mask_region(warped)
         if spec.skip_reason is not None:
             continue
+        use_box = conf["box_probability"] > 0 and rng.random() < conf["box_probability"]
+        if use_box:
+            spec = _box_region(spec.bbox, *warped.shape)
+            if spec.skip_reason is not None:
+                continue
         inside_b = keypoints_in_region(features_b["keypoints"], spec)
         if inside_b.size < conf["min_keypoints"]:
             continue
         inside_b = _strongest(inside_b, features_b["scores"], int(conf["max_keypoints_per_object"]))
-        inside_a = image.keypoint_indices[k]
+        inside_a = image.box_keypoint_indices[k] if use_box else image.keypoint_indices[k]
         pairs.append(
             ObjectPair(
                 image_index=image_index,
