@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from aircode_client import AirCodeAPIError, Client
-from aircode_server.samples import changed_view, encode_jpeg, encode_png, render_scene
+from aircode_server.samples import changed_view, encode_jpeg, encode_png, load_photo_scenes, render_scene
+from conftest import SHARED
 
 pytestmark = pytest.mark.integration
 
@@ -17,6 +18,13 @@ N_SCENES = 4
 
 @pytest.fixture(scope="module")
 def scenes():
+    """Real photos (coco128 val2017, never trained on) when the shared data is there, else
+    rendered scenes; either way 3 objects per frame."""
+    coco = SHARED / "coco128"
+    if coco.is_dir():
+        photos = load_photo_scenes(coco, N_SCENES)
+        if len(photos) == N_SCENES:
+            return photos
     return [render_scene(seed) for seed in range(N_SCENES)]
 
 
@@ -49,7 +57,7 @@ def test_health_reports_trained_weights(live):
     assert h.objects == sum(len(c.objects) for c in created)
 
 
-def test_ingest_reports_objects_and_skips(live):
+def test_ingest_reports_objects_and_skips(live, scenes):
     srv, db, created = live
     for c in created:
         assert len(c.objects) == 3
@@ -57,7 +65,7 @@ def test_ingest_reports_objects_and_skips(live):
     frame = db.get_frame(created[0].frame_id)
     assert frame.map_id == "lab" and frame.robot_id == "robot-0"
     assert frame.pose is not None and len(frame.objects) == 3
-    assert frame.width == 640 and frame.height == 480
+    assert (frame.height, frame.width) == scenes[0].image.shape[:2]
 
 
 def test_tiny_and_outside_regions_are_skipped_with_reason(live, scenes):
@@ -120,7 +128,8 @@ def test_whole_frame_region_when_none_given(live, scenes):
     srv, db, _ = live
     res = db.query_objects(scenes[2].image, k=1, min_score=-1.0)
     assert len(res.objects) == 1
-    assert res.objects[0].bbox == [0.0, 0.0, 640.0, 480.0]
+    h, w = scenes[2].image.shape[:2]
+    assert res.objects[0].bbox == [0.0, 0.0, float(w), float(h)]
 
 
 BAD_REQUESTS = [

@@ -39,7 +39,7 @@ def _serve(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from aircode_server.demo import run_demo
 
-    return run_demo(out=Path(args.out), keep=args.keep)
+    return run_demo(out=Path(args.out), keep=args.keep, photos=args.photos)
 
 
 def _train(argv: list[str]) -> int:
@@ -76,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="start a server, ingest sample frames, query changed views, draw matches")
     d.add_argument("--out", default="aircode-demo", help="folder for the demo's PNG and data")
     d.add_argument("--keep", action="store_true", help="keep the demo's data directory")
+    d.add_argument("--photos", default=None,
+                   help="coco128-style folder of photos with YOLO-seg labels (default: ../shared/datasets/coco128 "
+                        "if present, else rendered scenes); 'none' forces rendered scenes")
     d.set_defaults(func=_demo)
 
     sub.add_parser("train", help="train AirCode weights (see 'aircode-db train --help')", add_help=False)

@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from aircode_server.samples import changed_view, encode_jpeg, render_scene
+from aircode_server.samples import changed_view, encode_jpeg, load_photo_scenes, render_scene
 
 N_SCENES = 4
 
@@ -74,7 +74,24 @@ def draw_matches(query_img, query_boxes, stored_img, stored_boxes, pairs, scores
     return canvas
 
 
-def run_demo(out: Path, keep: bool = False) -> int:
+def _photo_root(photos: str | None) -> Path | None:
+    """Where to find real photos with object boxes: --photos, else the shared datasets
+    beside this checkout or the current directory (coco128 val2017, YOLO-seg labels)."""
+    if photos == "none":
+        return None
+    candidates = [Path(photos)] if photos else [
+        Path.cwd().parent / "shared" / "datasets" / "coco128",
+        Path(__file__).resolve().parents[3] / "shared" / "datasets" / "coco128",
+    ]
+    for c in candidates:
+        if (c / "instance_segmentation" / "labels" / "val2017").is_dir():
+            return c
+    if photos:
+        raise SystemExit(f"--photos {photos}: no instance_segmentation/labels/val2017 folder there")
+    return None
+
+
+def run_demo(out: Path, keep: bool = False, photos: str | None = None) -> int:
     from rich.console import Console
     from rich.table import Table
 
@@ -93,7 +110,13 @@ def run_demo(out: Path, keep: bool = False) -> int:
             health = _wait_healthy(db, proc, log_path)
             console.print(f"server ready: weights [cyan]{health.weights}[/cyan], key-points [cyan]{health.keypoints}[/cyan]")
 
-            scenes = [render_scene(seed) for seed in range(N_SCENES)]
+            root = _photo_root(photos)
+            scenes = load_photo_scenes(root, N_SCENES) if root else []
+            if len(scenes) == N_SCENES:
+                console.print(f"sample frames: {N_SCENES} photos of {root} (val2017, never used in training)")
+            else:
+                scenes = [render_scene(seed) for seed in range(N_SCENES)]
+                console.print(f"sample frames: {N_SCENES} rendered scenes (pass --photos DIR for real photos)")
             stored = []
             for i, sc in enumerate(scenes):
                 regions = [{"bbox": b, "label": l} for b, l in zip(sc.boxes, sc.labels)]

@@ -136,3 +136,47 @@ def encode_jpeg(image: np.ndarray, quality: int = 92) -> bytes:
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
     assert ok
     return buf.tobytes()
+
+
+def load_photo_scenes(
+    root, n: int, *, split: str = "val2017", objects_per_frame: int = 3, min_side: float = 64.0
+) -> list[SampleFrame]:
+    """Real photos with object boxes from a YOLO-seg folder (``images/<split>/*.jpg`` +
+    ``instance_segmentation/labels/<split>/*.txt``, e.g. coco128): the ``n`` first frames
+    that have ``objects_per_frame`` instances with both box sides >= ``min_side`` pixels,
+    keeping the largest ones. The pose is made up (seeded by the file name's position)."""
+    from pathlib import Path
+
+    root = Path(root)
+    labels = sorted((root / "instance_segmentation" / "labels" / split).glob("*.txt"))
+    out: list[SampleFrame] = []
+    for i, label_path in enumerate(labels):
+        image_path = root / "images" / split / (label_path.stem + ".jpg")
+        bgr = cv2.imread(str(image_path))
+        if bgr is None:
+            continue
+        h, w = bgr.shape[:2]
+        boxes = []
+        for line in label_path.read_text().splitlines():
+            values = line.split()
+            if len(values) < 7:
+                continue
+            pts = np.asarray(values[1:], float).reshape(-1, 2) * [w, h]
+            x0, y0 = pts.min(0)
+            x1, y1 = pts.max(0)
+            if x1 - x0 >= min_side and y1 - y0 >= min_side:
+                boxes.append([float(x0), float(y0), float(x1), float(y1)])
+        if len(boxes) < objects_per_frame:
+            continue
+        boxes.sort(key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))
+        boxes = sorted(boxes[:objects_per_frame], key=lambda b: b[0])
+        rng = np.random.default_rng(i)
+        yaw = float(rng.uniform(-np.pi, np.pi))
+        pose = {
+            "position": [float(v) for v in rng.uniform(-10, 10, 3) * [1, 1, 0.1]],
+            "orientation": [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))],
+        }
+        out.append(SampleFrame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), boxes, ["object"] * len(boxes), pose))
+        if len(out) == n:
+            break
+    return out
