@@ -325,7 +325,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.quick:
         args.sizes, args.objects, args.reps, args.warmup = [16], 2, 2, 1
     torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(True)  # as EncoderPipeline does
+    torch.set_flush_denormal(True)  # as the server does (EncoderPipeline(flush_denormal=True))
     progress = not args.json and sys.stderr.isatty()
 
     model, weights = load_model(args.weights)

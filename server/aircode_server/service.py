@@ -62,6 +62,9 @@ class AirCodeService:
             min_keypoints=settings.min_keypoints,
             num_threads=settings.torch_threads,
             precision=resolve_precision(settings.encoder_precision),
+            # Process-wide CPU state: right for the server process, so set here and not
+            # by default in the library (it breaks e.g. hypothesis' float generation).
+            flush_denormal=True,
             allow_untrained=settings.allow_untrained,
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)

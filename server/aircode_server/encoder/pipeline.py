@@ -85,7 +85,7 @@ class EncoderPipeline:
             model (``inference_model``, BatchNorm folded); ``model`` stays the plain AirCode.
         flush_denormal: flush float32 denormals to zero on the CPU (tiny attention weights
             otherwise hit the slow denormal path; values below 1e-38 change nothing we keep).
-            A process-wide torch setting.
+            A process-wide torch setting, so off by default; the server turns it on.
     """
 
     def __init__(
@@ -101,7 +101,7 @@ class EncoderPipeline:
         keypoint_conf: dict[str, Any] | None = None,
         device: str = "cpu",
         precision: str = "fp32",
-        flush_denormal: bool = True,
+        flush_denormal: bool = False,
     ):
         if keypoints not in KEYPOINT_DIMS:
             raise ValueError(f"unknown key-points backend {keypoints!r}; known: {sorted(KEYPOINT_DIMS)}")
