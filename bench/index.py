@@ -45,8 +45,6 @@ import gc
 import json
 import os
 import platform
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -58,6 +56,8 @@ ROOT = Path(__file__).resolve().parents[1]
 for sub in ("schemas", "server", "client"):
     if str(ROOT / sub) not in sys.path:
         sys.path.insert(0, str(ROOT / sub))
+
+from _server import LocalServer  # noqa: E402  (bench/ is the script's directory)
 
 DIM = 2048
 SHIPPED_WEIGHTS = ROOT / "server" / "aircode_server" / "weights" / "aircode_sift.pt"
@@ -228,54 +228,6 @@ def rss_bytes(pid: int | None = None) -> int:
     except OSError:
         pass
     return 0
-
-
-class LocalServer:
-    """``python -m aircode_server.cli serve`` in a child process on a free loopback port."""
-
-    def __init__(self, data_dir: Path, env_overrides: dict[str, str]):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = s.getsockname()[1]
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log_path = data_dir.parent / f"server-{self.port}.log"
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(
-            [str(ROOT / "schemas"), str(ROOT / "server"), str(ROOT / "client"), env.get("PYTHONPATH", "")]
-        )
-        env.update(env_overrides)
-        self._log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "aircode_server.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-             "--data-dir", str(data_dir)],
-            env=env, stdout=self._log, stderr=subprocess.STDOUT,
-        )
-
-    def wait_ready(self, timeout: float = 180.0) -> None:
-        import httpx
-
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited ({self.proc.returncode}); see {self.log_path}")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError(f"server not ready after {timeout} s; see {self.log_path}")
-
-    def stop(self, timeout: float = 300.0) -> None:
-        # SIGTERM -> graceful shutdown -> Store.close() saves the index file.
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
 
 
 # ------------------------------------------------------------------ one size

@@ -52,8 +52,6 @@ import argparse
 import json
 import os
 import random
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -68,6 +66,7 @@ for _p in ("schemas", "server", "client"):
     if str(ROOT / _p) not in sys.path:
         sys.path.insert(0, str(ROOT / _p))
 
+from _server import LocalServer  # noqa: E402
 from aircode_client import Client  # noqa: E402
 from aircode_client.errors import AirCodeAPIError, AirCodeConnectionError  # noqa: E402
 
@@ -77,56 +76,6 @@ SHIPPED_WEIGHTS = ROOT / "server" / "aircode_server" / "weights" / "aircode_sift
 
 
 # ------------------------------------------------------------------ server
-class LocalServer:
-    """``aircode-db serve`` in a child process on a free loopback port."""
-
-    def __init__(self, data_dir: Path, torch_threads: int, allow_untrained: bool):
-        self.data_dir = data_dir
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = s.getsockname()[1]
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log_path = data_dir.parent / f"server-{self.port}.log"
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(
-            [str(ROOT / "schemas"), str(ROOT / "server"), str(ROOT / "client"), env.get("PYTHONPATH", "")]
-        )
-        env["AIRCODE_TORCH_THREADS"] = str(torch_threads)
-        if allow_untrained:
-            env["AIRCODE_ALLOW_UNTRAINED"] = "1"
-        self._log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "aircode_server.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-             "--data-dir", str(data_dir)],
-            env=env, stdout=self._log, stderr=subprocess.STDOUT,
-        )
-
-    def wait_ready(self, timeout: float = 120.0) -> None:
-        import httpx
-
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited ({self.proc.returncode}); see {self.log_path}")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError(f"server not ready after {timeout} s; see {self.log_path}")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-
-
 # ------------------------------------------------------------------ workload
 @dataclass
 class Scene:
@@ -308,7 +257,10 @@ def run(args: argparse.Namespace) -> dict:
         tmp = tempfile.TemporaryDirectory(prefix="aircode-load-")
         data_dir = Path(args.data_dir) if args.data_dir else Path(tmp.name) / "data"
         allow_untrained = args.allow_untrained or not SHIPPED_WEIGHTS.exists()
-        server = LocalServer(data_dir, args.torch_threads, allow_untrained)
+        env = {"AIRCODE_TORCH_THREADS": str(args.torch_threads)}
+        if allow_untrained:
+            env["AIRCODE_ALLOW_UNTRAINED"] = "1"
+        server = LocalServer(data_dir, env)
         url = server.url
     try:
         if server is not None:

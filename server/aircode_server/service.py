@@ -192,21 +192,7 @@ class AirCodeService:
             for o in encoded.objects
         ]
         frame_id, object_ids = self.store.add_frame(frame, objects)
-        return FrameCreated(
-            frame_id=frame_id,
-            objects=[
-                ObjectCreated(
-                    object_id=oid,
-                    region_index=o.region_index,
-                    bbox=list(o.bbox),
-                    num_keypoints=o.num_keypoints,
-                    label=o.label,
-                    track_id=o.track_id,
-                )
-                for oid, o in zip(object_ids, objects)
-            ],
-            skipped=self._skipped(encoded),
-        )
+        return _frame_created(frame_id, object_ids, objects, self._skipped(encoded))
 
     def add_descriptors(self, descriptors: np.ndarray, meta: DescriptorBatchMeta) -> DescriptorsAdded:
         from aircode_server.store.records import ObjectRecord
@@ -248,26 +234,12 @@ class AirCodeService:
                 row += 1
             batch.append((self._frame_record(f, f.width, f.height), objs))
         results = self.store.add_frames(batch)
-        frames = []
-        for (frame_id, object_ids), (_, objs) in zip(results, batch):
-            frames.append(
-                FrameCreated(
-                    frame_id=frame_id,
-                    objects=[
-                        ObjectCreated(
-                            object_id=oid,
-                            region_index=o.region_index,
-                            bbox=list(o.bbox),
-                            num_keypoints=o.num_keypoints,
-                            label=o.label,
-                            track_id=o.track_id,
-                        )
-                        for oid, o in zip(object_ids, objs)
-                    ],
-                    skipped=[],
-                )
-            )
-        return DescriptorsAdded(frames=frames)
+        return DescriptorsAdded(
+            frames=[
+                _frame_created(frame_id, object_ids, objs, [])
+                for (frame_id, object_ids), (_, objs) in zip(results, batch)
+            ]
+        )
 
     # ---- read / delete ----------------------------------------------------------------------
     def get_frame(self, frame_id: int) -> FramePublic:
@@ -410,6 +382,24 @@ def resolve_precision(setting: str) -> str:
         flags = ""
     native = ("avx512_bf16" in flags or "amx_bf16" in flags) and torch.backends.mkldnn.is_available()
     return "bf16" if native else "fp32"
+
+
+def _frame_created(frame_id: int, object_ids, objects, skipped) -> FrameCreated:
+    return FrameCreated(
+        frame_id=frame_id,
+        objects=[
+            ObjectCreated(
+                object_id=oid,
+                region_index=o.region_index,
+                bbox=list(o.bbox),
+                num_keypoints=o.num_keypoints,
+                label=o.label,
+                track_id=o.track_id,
+            )
+            for oid, o in zip(object_ids, objects)
+        ],
+        skipped=skipped,
+    )
 
 
 def _polygon_bbox(polygon) -> list[float]:
