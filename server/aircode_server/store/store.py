@@ -106,6 +106,45 @@ def _json_ids(ids: Iterable[int]) -> str:
     return json.dumps([int(i) for i in ids])
 
 
+LOCK_FILENAME = "aircode.lock"
+
+
+class StoreInUseError(StoreError):
+    """Another process has the data directory open."""
+
+
+def _lock_data_dir(data_dir: Path):
+    """Hold an exclusive lock on the data dir for this process.
+
+    Each process keeps its own in-memory index, so two servers on one data dir would
+    silently diverge. POSIX record locks are per process (a second Store in the same
+    process, e.g. a test reopening, is allowed) and vanish when the process dies, so a
+    crash never leaves a stale lock behind.
+    """
+    import os
+
+    f = open(data_dir / LOCK_FILENAME, "a+")
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no cross-process protection
+        return f
+    try:
+        fcntl.lockf(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        holder = f.read().strip() or "unknown"
+        f.close()
+        raise StoreInUseError(
+            f"data dir {data_dir} is in use by another aircode-db process (pid {holder}); "
+            "only one process may open a data dir (each holds its own copy of the index)"
+        ) from None
+    f.seek(0)
+    f.truncate()
+    f.write(str(os.getpid()))
+    f.flush()
+    return f
+
+
 class Store:
     """SQLite + vector index. See the module docstring for the guarantees.
 
@@ -126,6 +165,7 @@ class Store:
             raise ValueError(f"unknown index kind {self.index_kind!r}; known: {sorted(INDEX_KINDS)}")
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
+        self._dir_lock = _lock_data_dir(self.data_dir)
         self.db_path = self.data_dir / DB_FILENAME
         self.index_path = self.data_dir / ("index" + INDEX_KINDS[self.index_kind].file_suffix)
         self.index_meta_path = self.index_path.with_name(self.index_path.name + ".json")
@@ -163,6 +203,7 @@ class Store:
             self._open_index()
         except BaseException:
             self._writer.close()
+            self._dir_lock.close()
             raise
 
     # ------------------------------------------------------------------ connections
@@ -532,6 +573,7 @@ class Store:
                         conn.close()
                     self._reader_conns.clear()
                 self._writer.close()
+                self._dir_lock.close()
 
     def __enter__(self) -> "Store":
         return self
