@@ -26,16 +26,13 @@ import io
 import json
 import logging
 import math
-import os
 import struct
-import tempfile
 import threading
-from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
-from .index import BaseIndex, FaissFlatIndex, _faiss, _fsync_dir
+from .index import BaseIndex, FaissFlatIndex, _faiss, atomic_write
 
 logger = logging.getLogger(__name__)
 
@@ -387,7 +384,7 @@ class IVFIndex(BaseIndex):
         return index
 
     def save(self, path) -> None:
-        _atomic_stream(path, self.write_to)
+        atomic_write(path, self.write_to)
 
     @classmethod
     def load(cls, path, **conf):
@@ -396,26 +393,6 @@ class IVFIndex(BaseIndex):
 
     def __repr__(self) -> str:
         return f"IVFIndex(dim={self.dim}, size={len(self)}, nlist={self.nlist}, tombstones={self._n_dead})"
-
-
-def _atomic_stream(path, write) -> None:
-    """Like ``atomic_write_bytes`` but ``write(fh)`` streams the content."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(path.parent)
 
 
 class AutoIndex(BaseIndex):
@@ -620,7 +597,7 @@ class AutoIndex(BaseIndex):
                 del writer
 
     def save(self, path) -> None:
-        _atomic_stream(path, self.write_to)
+        atomic_write(path, self.write_to)
 
     @classmethod
     def load(cls, path, **conf):

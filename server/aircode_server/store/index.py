@@ -58,8 +58,9 @@ def _as_vectors(vectors, dim: int, what: str = "vectors") -> np.ndarray:
     return arr
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview) -> None:
-    """Write ``data`` to ``path`` so that a crash leaves either the old or the new file.
+def atomic_write(path: str | os.PathLike, write) -> None:
+    """Write a file so that a crash leaves either the old or the new one; ``write(fh)``
+    writes (or streams) the content.
 
     temp file in the same directory -> fsync -> os.replace -> fsync of the directory
     (the rename itself is only durable once the directory entry is flushed).
@@ -69,7 +70,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview) -> Non
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+            write(fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -80,6 +81,11 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview) -> Non
             pass
         raise
     _fsync_dir(path.parent)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview) -> None:
+    """:func:`atomic_write` of a buffer already in memory."""
+    atomic_write(path, lambda fh: fh.write(data))
 
 
 def _fsync_dir(directory: Path) -> None:
