@@ -18,6 +18,23 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def _check_inputs(data: dict, descriptor_dim: int):
+    """The forward inputs, shape-checked where one stage hands over to the next; the mask
+    defaults to all key-points real. Returns (descriptors, positions, bool mask)."""
+    descriptors = data["descriptors"]
+    positions = data["positions"]
+    if descriptors.dim() != 3:
+        _check_shape("descriptors", descriptors, (None, None, descriptor_dim))
+    batch, length = descriptors.shape[:2]
+    _check_shape("descriptors", descriptors, (batch, length, descriptor_dim))
+    _check_shape("positions", positions, (batch, length, 2))
+    mask = data.get("mask")
+    if mask is None:
+        mask = torch.ones(batch, length, dtype=torch.bool, device=descriptors.device)
+    _check_shape("mask", mask, (batch, length))
+    return descriptors, positions, mask.bool()
+
+
 def _check_shape(name: str, tensor: torch.Tensor, expected: tuple[int | None, ...]) -> None:
     """Raise ValueError naming the actual and expected shape (None = any size)."""
     actual = tuple(tensor.shape)
@@ -141,18 +158,8 @@ class AirCode(nn.Module):
         self.ragged_attention: bool | None = None
 
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        descriptors = data["descriptors"]
-        positions = data["positions"]
-        if descriptors.dim() != 3:
-            _check_shape("descriptors", descriptors, (None, None, self.descriptor_dim))
-        batch, length = descriptors.shape[:2]
-        _check_shape("descriptors", descriptors, (batch, length, self.descriptor_dim))
-        _check_shape("positions", positions, (batch, length, 2))
-        mask = data.get("mask")
-        if mask is None:
-            mask = torch.ones(batch, length, dtype=torch.bool, device=descriptors.device)
-        _check_shape("mask", mask, (batch, length))
-        mask = mask.bool()
+        descriptors, positions, mask = _check_inputs(data, self.descriptor_dim)
+        batch, length = mask.shape
         counts = mask.sum(dim=1)
         if batch == 0:
             raise ValueError("AirCode needs at least one object, got a batch of size 0")
@@ -456,17 +463,6 @@ class AirCodeInference(nn.Module):
         return F.normalize(self.output(pooled), p=2, dim=-1)
 
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        descriptors = data["descriptors"]
-        positions = data["positions"]
-        if descriptors.dim() != 3:
-            _check_shape("descriptors", descriptors, (None, None, self.descriptor_dim))
-        batch, length = descriptors.shape[:2]
-        _check_shape("descriptors", descriptors, (batch, length, self.descriptor_dim))
-        _check_shape("positions", positions, (batch, length, 2))
-        mask = data.get("mask")
-        if mask is None:
-            mask = torch.ones(batch, length, dtype=torch.bool, device=descriptors.device)
-        _check_shape("mask", mask, (batch, length))
-        mask = mask.bool()
+        descriptors, positions, mask = _check_inputs(data, self.descriptor_dim)
         counts = mask.sum(dim=1).tolist()
         return {"descriptor": self.encode_packed(positions[mask], descriptors[mask], counts)}
