@@ -201,15 +201,15 @@ def run_evaluation(args: argparse.Namespace) -> dict:
 
     t0 = time.perf_counter()
     pipeline = None
+    pipeline_conf = dict(
+        keypoints=args.keypoints,
+        superpoint_weights=args.superpoint_weights,
+        max_keypoints_per_object=args.max_keypoints_per_object,
+        min_keypoints=args.min_keypoints,
+        num_threads=args.threads,
+    )
     try:
-        pipeline = EncoderPipeline(
-            keypoints=args.keypoints,
-            weights_path=args.weights,
-            superpoint_weights=args.superpoint_weights,
-            max_keypoints_per_object=args.max_keypoints_per_object,
-            min_keypoints=args.min_keypoints,
-            num_threads=args.threads,
-        )
+        pipeline = EncoderPipeline(weights_path=args.weights, **pipeline_conf)
         if not pipeline.trained:
             notes.append(f"weights {pipeline.weights_id} are marked untrained")
     except WeightsError as exc:
@@ -224,11 +224,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         base = pipeline
     else:
         random_pipeline = EncoderPipeline(
-            keypoints=args.keypoints,
-            superpoint_weights=args.superpoint_weights,
-            max_keypoints_per_object=args.max_keypoints_per_object,
-            min_keypoints=args.min_keypoints,
-            num_threads=args.threads,
+            **pipeline_conf,
             allow_untrained=True,
         )
         base = random_pipeline
