@@ -220,3 +220,37 @@ def test_time_budget_stops_cleanly_and_exports_untrained(records, extractor, tmp
     _, info = load_weights(tmp_path / "w.pt")
     assert info.trained == (summary["steps"] > 0)
     assert json.loads(card_path.read_text())["stopped_by"] == "time"
+
+
+def test_cosine_schedule_runs_by_global_step(records, extractor, tmp_path):
+    trainer = Trainer(
+        records, extractor=extractor, conf=_conf(steps=100, lr=1e-3, lr_schedule="cosine", lr_min=1e-5),
+        cache_dir=tmp_path / "cache",
+    )
+    assert trainer.learning_rate(0) == pytest.approx(1e-3)
+    assert trainer.learning_rate(50) == pytest.approx((1e-3 + 1e-5) / 2)
+    assert trainer.learning_rate(100) == pytest.approx(1e-5)
+    assert trainer.learning_rate(25) > trainer.learning_rate(26)  # monotone decay
+    trainer.step = 50
+    trainer.train_step()  # the optimiser gets the learning rate of the step it takes
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(trainer.learning_rate(50))
+    constant = Trainer(records, extractor=extractor, conf=_conf(lr=3e-4), cache_dir=tmp_path / "cache")
+    assert constant.learning_rate(0) == constant.learning_rate(10**6) == pytest.approx(3e-4)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        Trainer(records, extractor=extractor, conf=_conf(lr_schedule="linear"), cache_dir=tmp_path / "cache")
+    with pytest.raises(ValueError, match="precision"):
+        Trainer(records, extractor=extractor, conf=_conf(precision="fp16"), cache_dir=tmp_path / "cache")
+
+
+def test_bf16_autocast_training_lowers_the_loss(records, extractor, tmp_path):
+    torch.set_num_threads(1)
+    trainer = Trainer(records, extractor=extractor, conf=_conf(precision="bf16"), cache_dir=tmp_path / "cache")
+    assert trainer.autocast
+    fixed = trainer.sample_batch()
+    before = _batch_loss(trainer, fixed)
+    trainer.fit(progress=False)
+    trainer.recalibrate_batchnorm()
+    after = _batch_loss(trainer, fixed)
+    assert after < 0.6 * before, (before, after)
+    # The weights stay float32 (autocast casts per op), so export and serving are unchanged.
+    assert all(p.dtype == torch.float32 for p in trainer.model.parameters())

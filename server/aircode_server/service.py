@@ -51,6 +51,7 @@ class AirCodeService:
 
     @classmethod
     def open(cls, settings: Settings) -> AirCodeService:
+        from aircode_server.encoder.aircode import resolve_precision
         from aircode_server.encoder.pipeline import EncoderPipeline
         from aircode_server.store.store import Store
 
@@ -368,20 +369,6 @@ _SQLITE_MAX_INT = 2**63 - 1
 
 def _is_row_id(value: int) -> bool:
     return 0 < int(value) <= _SQLITE_MAX_INT
-
-
-def resolve_precision(setting: str) -> str:
-    """``auto`` picks bf16 only where the CPU computes it natively; emulated bf16 is slower than fp32."""
-    if setting != "auto":
-        return setting
-    import torch
-
-    try:
-        flags = open("/proc/cpuinfo").read()
-    except OSError:
-        flags = ""
-    native = ("avx512_bf16" in flags or "amx_bf16" in flags) and torch.backends.mkldnn.is_available()
-    return "bf16" if native else "fp32"
 
 
 def _frame_created(frame_id: int, object_ids, objects, skipped) -> FrameCreated:

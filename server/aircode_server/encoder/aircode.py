@@ -18,6 +18,18 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def resolve_precision(setting: str) -> str:
+    """``auto`` picks bf16 only where the CPU computes it natively; emulated bf16 is slower than fp32."""
+    if setting != "auto":
+        return setting
+    try:
+        flags = open("/proc/cpuinfo").read()
+    except OSError:
+        flags = ""
+    native = ("avx512_bf16" in flags or "amx_bf16" in flags) and torch.backends.mkldnn.is_available()
+    return "bf16" if native else "fp32"
+
+
 def _check_inputs(data: dict, descriptor_dim: int):
     """The forward inputs, shape-checked where one stage hands over to the next; the mask
     defaults to all key-points real. Returns (descriptors, positions, bool mask)."""
@@ -182,7 +194,10 @@ class AirCode(nn.Module):
         location = F.relu(self.location_2(F.relu(self.location_1(nodes))))  # (M, N_o)
         content = F.relu(self.content_2(F.relu(self.content_1(nodes))))
         object_index = torch.nonzero(mask, as_tuple=True)[0]
-        pooled = location.new_zeros(batch, self.output_dim).index_add_(0, object_index, location * content)
+        # The sum runs in float32 also under bf16 autocast (training): a bf16 sum over
+        # hundreds of key-points would lose the small contributions.
+        products = location.float() * content.float()
+        pooled = products.new_zeros(batch, self.output_dim).index_add_(0, object_index, products)
         descriptor = F.normalize(self.output(pooled), p=2, dim=-1)
 
         location_padded = location.new_zeros(batch, length, self.output_dim)

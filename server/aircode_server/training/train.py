@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..encoder.aircode import AirCode
+from ..encoder.aircode import AirCode, resolve_precision
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import save_weights
 from .data import ImageRecord, load_datasets
@@ -52,6 +52,9 @@ train_conf: dict[str, Any] = {
     "steps": 300,  # total optimisation steps (a resumed run continues up to this number)
     "batch_images": 8,  # images per step; each gives its objects in two views
     "lr": 1e-4,  # RMSprop learning rate (authors' config; the paper says 1e-5)
+    "lr_schedule": "constant",  # constant | cosine: lr -> lr_min over steps 0..steps (global step, so resume-safe)
+    "lr_min": 1e-5,  # the cosine schedule's final learning rate
+    "precision": "fp32",  # fp32 | bf16 (autocast matmuls to bfloat16; ~2x faster on AMX CPUs) | auto
     "weight_decay": 1e-5,  # RMSprop weight decay
     "grad_clip": 10.0,  # max gradient L2 norm (0 = off); guards against RMSprop blow-ups early on
     "seed": 0,  # seeds the model init, batch order, warps and mask noise
@@ -114,6 +117,13 @@ class Trainer:
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.data_specs = data_specs or {}
         self.loss_conf = {**loss_defaults, **conf["loss"]}
+        if conf["lr_schedule"] not in ("constant", "cosine"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {conf['lr_schedule']!r}")
+        if conf["precision"] not in ("fp32", "bf16", "auto"):
+            raise ValueError(f"precision must be 'fp32', 'bf16' or 'auto', got {conf['precision']!r}")
+        # bf16 autocast runs the Linear layers in bfloat16 (AMX on recent Xeons); pooling,
+        # normalisation and the losses stay float32.
+        self.autocast = conf["precision"] == "bf16" or resolve_precision(conf["precision"]) == "bf16"
 
         torch.manual_seed(int(conf["seed"]))
         self.rng = np.random.default_rng(int(conf["seed"]))
@@ -213,9 +223,13 @@ class Trainer:
         data_seconds = time.perf_counter() - started
 
         self.model.train()
-        out = self.model(batch)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate(self.step)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.autocast):
+            out = self.model(batch)
         n = len(pairs)
-        parts = aircode_loss(out["descriptor"][:n], out["descriptor"][n:], out["location"], batch["mask"], self.loss_conf)
+        descriptor = out["descriptor"].float()
+        parts = aircode_loss(descriptor[:n], descriptor[n:], out["location"].float(), batch["mask"], self.loss_conf)
         self.optimizer.zero_grad(set_to_none=True)
         parts["total"].backward()
         grad_norm = None
@@ -247,6 +261,15 @@ class Trainer:
         self.history.append(record)
         self._append_log({"type": "step", **record})
         return record
+
+    def learning_rate(self, step: int) -> float:
+        """The learning rate of optimisation step ``step`` (0-based, global across resumes)."""
+        lr = float(self.conf["lr"])
+        if self.conf["lr_schedule"] == "constant":
+            return lr
+        lr_min = float(self.conf["lr_min"])
+        progress = min(max(step / max(int(self.conf["steps"]), 1), 0.0), 1.0)
+        return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
     # ------------------------------------------------------------------ validation
     def recalibrate_batchnorm(self, num_batches: int | None = None) -> None:
@@ -501,6 +524,9 @@ class Trainer:
                 "seed": self.conf["seed"],
                 "batch_images": self.conf["batch_images"],
                 "lr": self.conf["lr"],
+                "lr_schedule": self.conf["lr_schedule"],
+                "lr_min": self.conf["lr_min"],
+                "precision": "bf16 autocast" if self.autocast else "fp32",
                 "weight_decay": self.conf["weight_decay"],
                 "optimizer": "RMSprop",
                 "grad_clip": self.conf["grad_clip"],
@@ -538,6 +564,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=train_conf["steps"])
     parser.add_argument("--batch-images", type=int, default=train_conf["batch_images"])
     parser.add_argument("--lr", type=float, default=train_conf["lr"])
+    parser.add_argument("--lr-schedule", default=train_conf["lr_schedule"], choices=["constant", "cosine"],
+                        help="cosine decays lr to --lr-min over --steps (by global step, so --resume keeps the curve)")
+    parser.add_argument("--lr-min", type=float, default=train_conf["lr_min"])
+    parser.add_argument("--precision", default=train_conf["precision"], choices=["fp32", "bf16", "auto"],
+                        help="bf16 autocasts the matmuls (about 2x faster on CPUs with AMX/AVX512-BF16); auto = bf16 where native")
     parser.add_argument("--weight-decay", type=float, default=train_conf["weight_decay"])
     parser.add_argument("--grad-clip", type=float, default=train_conf["grad_clip"])
     parser.add_argument("--seed", type=int, default=train_conf["seed"])
@@ -576,6 +607,9 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "steps": args.steps,
         "batch_images": args.batch_images,
         "lr": args.lr,
+        "lr_schedule": args.lr_schedule,
+        "lr_min": args.lr_min,
+        "precision": args.precision,
         "weight_decay": args.weight_decay,
         "grad_clip": args.grad_clip,
         "seed": args.seed,
