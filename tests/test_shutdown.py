@@ -119,6 +119,9 @@ def test_sigterm_finishes_in_flight_requests_and_saves_the_index(tmp_path):
             assert sorted(o.object_id for o in frame.objects) == sorted(o.object_id for o in ingest_result.objects)
             stats = db.stats()
             assert stats.objects == stats.index_size == 120
+            # /v1/stats says what the store did with the index file at open.
+            assert stats.index_status is not None and stats.index_status.action == "loaded"
+            assert stats.index_status.added == stats.index_status.removed == 0
         open_log = [m for m in _store_log(again.log) if " index " in f" {m} " or m.startswith("index ")]
         assert any("loaded: 120 vectors" in m for m in open_log), open_log
         assert not any(w in m for m in open_log for w in ("repaired", "rebuilt")), open_log

@@ -103,6 +103,7 @@ def test_index_with_extra_and_missing_ids_is_repaired(populated, kind):
     store, after = reopen(data_dir, kind, queries)
     assert store.index_status["action"] == "repaired"
     assert (store.index_status["added"], store.index_status["removed"]) == (2, 1)
+    assert store.stats()["index_status"] == store.index_status  # what /v1/stats reports
     assert after == before
     assert 10_000 not in store.index and all(int(i) in store.index for i in ids[:2])
     store.close()

@@ -187,8 +187,10 @@ def test_stats(store):
     st = store.stats()
     assert st.pop("index_memory_bytes") >= 3 * DIM * 4
     assert st.pop("filter_memory_bytes") > 0
+    assert st.pop("index_status")["action"] == "created"
     assert st == {
         "maps": 2, "frames": 2, "objects": 3, "index_size": 3, "index_type": "flat", "index_active": "flat",
+        "index_switching": False, "index_tombstones": 0,
         "per_map": {"a": {"frames": 2, "objects": 3}, "b": {"frames": 0, "objects": 0}},
     }
 

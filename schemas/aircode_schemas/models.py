@@ -282,6 +282,15 @@ class Health(_Public):
     model_card: dict | None = None
 
 
+class IndexOpenStatus(_Public):
+    """What the store did with the index file when it opened."""
+
+    action: str  # created | loaded | repaired | rebuilt
+    reason: str | None = None  # why it was repaired or rebuilt
+    added: int = 0  # vectors added from SQLite
+    removed: int = 0  # stale vectors dropped
+
+
 class Stats(_Public):
     maps: int
     frames: int
@@ -289,6 +298,12 @@ class Stats(_Public):
     index_size: int
     index_type: str
     per_map: dict[str, dict[str, int]] = {}
+    index_active: str | None = None  # the index answering now (flat | ivf)
+    index_memory_bytes: int | None = None
+    filter_memory_bytes: int | None = None
+    index_switching: bool = False  # auto: an IVF is being trained in the background
+    index_tombstones: int = 0  # deleted vectors not yet compacted away
+    index_status: IndexOpenStatus | None = None
 
 
 class ErrorDetail(_Public):

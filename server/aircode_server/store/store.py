@@ -729,6 +729,9 @@ class Store:
             active = getattr(self.index, "active_kind", self.index.kind)
             memory = getattr(self.index, "memory_bytes", None)
             memory = int(memory()) if memory is not None else index_size * (self.dim * 4 + 8)
+            switching = bool(getattr(self.index, "_switching", False))
+            active_index = getattr(self.index, "_active", self.index)
+            tombstones = int(getattr(active_index, "tombstones", 0) or 0)
         return {
             "maps": n_maps,
             "frames": n_frames,
@@ -739,6 +742,9 @@ class Store:
             "index_active": active,
             "index_memory_bytes": memory,
             "filter_memory_bytes": self._columns.nbytes,
+            "index_switching": switching,
+            "index_tombstones": tombstones,
+            "index_status": dict(self.index_status) if self.index_status else None,
             "per_map": per_map,
         }
 
