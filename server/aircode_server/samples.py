@@ -138,6 +138,35 @@ def encode_jpeg(image: np.ndarray, quality: int = 92) -> bytes:
     return buf.tobytes()
 
 
+def yolo_class_names(config_path) -> dict[int, str]:
+    """``{class id: name}`` from the ``names:`` block of a YOLO ``config.yaml`` (either the
+    ``id: name`` mapping or a ``- name`` list); {} when the file is missing or has none."""
+    from pathlib import Path
+
+    path = Path(config_path)
+    if not path.is_file():
+        return {}
+    names: dict[int, str] = {}
+    inside = False
+    for raw in path.read_text(errors="replace").splitlines():
+        line = raw.split("#", 1)[0].rstrip()
+        if not line.strip():
+            continue
+        if not raw.startswith((" ", "\t", "-")):
+            inside = line.strip() == "names:"
+            continue
+        if not inside:
+            continue
+        item = line.strip()
+        if item.startswith("- "):
+            names[len(names)] = item[2:].strip().strip("'\"")
+        elif ":" in item:
+            key, value = item.split(":", 1)
+            if key.strip().isdigit():
+                names[int(key)] = value.strip().strip("'\"")
+    return names
+
+
 def load_photo_scenes(
     root, n: int, *, split: str = "val2017", objects_per_frame: int = 3, min_side: float = 64.0
 ) -> list[SampleFrame]:
@@ -148,6 +177,7 @@ def load_photo_scenes(
     from pathlib import Path
 
     root = Path(root)
+    class_names = yolo_class_names(root / "instance_segmentation" / "config.yaml")
     labels = sorted((root / "instance_segmentation" / "labels" / split).glob("*.txt"))
     out: list[SampleFrame] = []
     for i, label_path in enumerate(labels):
@@ -165,18 +195,24 @@ def load_photo_scenes(
             x0, y0 = pts.min(0)
             x1, y1 = pts.max(0)
             if x1 - x0 >= min_side and y1 - y0 >= min_side:
-                boxes.append([float(x0), float(y0), float(x1), float(y1)])
+                try:
+                    name = class_names.get(int(float(values[0])), "object")
+                except ValueError:
+                    name = "object"
+                boxes.append(([float(x0), float(y0), float(x1), float(y1)], name))
         if len(boxes) < objects_per_frame:
             continue
-        boxes.sort(key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))
-        boxes = sorted(boxes[:objects_per_frame], key=lambda b: b[0])
+        boxes.sort(key=lambda b: -(b[0][2] - b[0][0]) * (b[0][3] - b[0][1]))
+        kept = sorted(boxes[:objects_per_frame], key=lambda b: b[0][0])
+        boxes = [box for box, _ in kept]
+        names = [name for _, name in kept]
         rng = np.random.default_rng(i)
         yaw = float(rng.uniform(-np.pi, np.pi))
         pose = {
             "position": [float(v) for v in rng.uniform(-10, 10, 3) * [1, 1, 0.1]],
             "orientation": [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))],
         }
-        out.append(SampleFrame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), boxes, ["object"] * len(boxes), pose))
+        out.append(SampleFrame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), boxes, names, pose))
         if len(out) == n:
             break
     return out
