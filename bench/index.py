@@ -181,6 +181,22 @@ class RunningTopK:
         self.ids = np.take_along_axis(i, order, 1)
 
 
+def _drop_from_page_cache(path: Path) -> None:
+    """Write back and drop the benchmark's own scratch file from the page cache.
+
+    At 1M objects the generated vectors are 8 GB, next to the server's 8.7 GB SQLite file on a
+    24 GB machine: left cached, they evict the database pages the server re-ranks from, and
+    the query tail then measures the benchmark's own disk traffic, not the service.
+    """
+    os.sync()
+    if hasattr(os, "posix_fadvise"):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
 def recall_at_k(truth: np.ndarray, got: list[list[int]], k: int) -> float:
     vals = []
     for t, g in zip(truth, got):
@@ -304,6 +320,7 @@ def run_size(n: int, args, workdir: Path) -> dict:
             out["insert_per_s"] = n / t_requests
             vectors.flush()
             del vectors
+            _drop_from_page_cache(vectors_path)
             # auto: wait until the IVF answers (the switch runs in the background).
             t_wait0 = time.perf_counter()
             index_type = None
