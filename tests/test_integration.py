@@ -242,7 +242,10 @@ def test_delete_then_restart_gives_same_answers(tmp_path, server_factory, scenes
     srv.stop()
     srv.start()
     with Client(srv.url, timeout=60) as db:
-        assert db.stats().model_dump() == stats_before.model_dump()
+        stats_after = db.stats()
+        # Same counts and index; only what the store did with the index file at open differs.
+        assert stats_before.index_status.action == "created" and stats_after.index_status.action == "loaded"
+        assert stats_after.model_dump(exclude={"index_status"}) == stats_before.model_dump(exclude={"index_status"})
         after = db.query_objects(view.image, **q)
         assert [[m.object_id for m in o.matches] for o in after.objects] == [[m.object_id for m in o.matches] for o in before.objects]
         np.testing.assert_allclose(
