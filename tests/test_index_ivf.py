@@ -297,7 +297,16 @@ def test_store_auto_deletes_and_reopen(tmp_path, data):
     frames = fill(store, x[:2000])
     top = {h.object_id for row in store.search(q, 5) for h in row}
     doomed = [fid for fid in frames if any(o.object_id in top for o in store.get_frame(fid).objects)]
-    store.delete_frames(doomed)
+    # /v1/stats shows the IVF's tombstones: a few deletes stay as tombstones, a large
+    # share of the codes gets compacted away.
+    first = doomed[0]
+    n_first = len(store.get_frame(first).objects)
+    store.delete_frames([first])
+    stats = store.stats()
+    assert stats["index_tombstones"] == store.index.tombstones == n_first > 0
+    assert stats["index_switching"] is False
+    store.delete_frames(doomed[1:])
+    assert store.stats()["index_tombstones"] == store.index.tombstones == 0
     after = store.search(q, 5)
     assert not top & {h.object_id for row in after for h in row}
     assert all(len(row) == 5 for row in after)

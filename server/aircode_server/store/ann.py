@@ -446,6 +446,14 @@ class AutoIndex(BaseIndex):
     def reconstruct_min_cos(self) -> float:
         return getattr(self._active, "reconstruct_min_cos", 1.0)
 
+    @property
+    def tombstones(self) -> int:  # type: ignore[override]
+        return self._active.tombstones
+
+    @property
+    def switching(self) -> bool:  # type: ignore[override]
+        return self._switching
+
     def memory_bytes(self) -> int:
         a = self._active
         if hasattr(a, "memory_bytes"):

@@ -112,6 +112,10 @@ class BaseIndex:
     # None: reconstruct() returns the stored float32 vector; a float: only a code whose
     # cosine to the stored vector is at least this (the store's spot check uses it).
     reconstruct_min_cos: ClassVar[float | None] = None
+    # Deleted vectors still held (approximate kinds compact them later); exact kinds hold none.
+    tombstones: ClassVar[int] = 0
+    # True while an index is rebuilding itself in the background (AutoIndex's IVF switch).
+    switching: ClassVar[bool] = False
 
     def __init__(self, dim: int):
         if int(dim) <= 0:

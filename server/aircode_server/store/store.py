@@ -729,9 +729,8 @@ class Store:
             active = getattr(self.index, "active_kind", self.index.kind)
             memory = getattr(self.index, "memory_bytes", None)
             memory = int(memory()) if memory is not None else index_size * (self.dim * 4 + 8)
-            switching = bool(getattr(self.index, "_switching", False))
-            active_index = getattr(self.index, "_active", self.index)
-            tombstones = int(getattr(active_index, "tombstones", 0) or 0)
+            switching = bool(self.index.switching)
+            tombstones = int(self.index.tombstones)
         return {
             "maps": n_maps,
             "frames": n_frames,

@@ -123,7 +123,7 @@ class Trainer:
             raise ValueError(f"precision must be 'fp32', 'bf16' or 'auto', got {conf['precision']!r}")
         # bf16 autocast runs the Linear layers in bfloat16 (AMX on recent Xeons); pooling,
         # normalisation and the losses stay float32.
-        self.autocast = conf["precision"] == "bf16" or resolve_precision(conf["precision"]) == "bf16"
+        self.autocast = resolve_precision(conf["precision"]) == "bf16"
 
         torch.manual_seed(int(conf["seed"]))
         self.rng = np.random.default_rng(int(conf["seed"]))
