@@ -234,6 +234,14 @@ def test_cosine_schedule_runs_by_global_step(records, extractor, tmp_path):
     trainer.step = 50
     trainer.train_step()  # the optimiser gets the learning rate of the step it takes
     assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(trainer.learning_rate(50))
+    restart = Trainer(
+        records, extractor=extractor,
+        conf=_conf(steps=300, lr=1e-3, lr_schedule="cosine", lr_min=1e-5, lr_cycle_start=100),
+        cache_dir=tmp_path / "cache",
+    )  # a warm restart for a resumed run: the curve starts over at step 100
+    assert restart.learning_rate(100) == pytest.approx(1e-3)
+    assert restart.learning_rate(200) == pytest.approx((1e-3 + 1e-5) / 2)
+    assert restart.learning_rate(300) == pytest.approx(1e-5)
     constant = Trainer(records, extractor=extractor, conf=_conf(lr=3e-4), cache_dir=tmp_path / "cache")
     assert constant.learning_rate(0) == constant.learning_rate(10**6) == pytest.approx(3e-4)
     with pytest.raises(ValueError, match="lr_schedule"):

@@ -54,6 +54,7 @@ train_conf: dict[str, Any] = {
     "lr": 1e-4,  # RMSprop learning rate (authors' config; the paper says 1e-5)
     "lr_schedule": "constant",  # constant | cosine: lr -> lr_min over steps 0..steps (global step, so resume-safe)
     "lr_min": 1e-5,  # the cosine schedule's final learning rate
+    "lr_cycle_start": 0,  # cosine: the step where the curve starts at lr (a warm restart for a resumed run)
     "precision": "fp32",  # fp32 | bf16 (autocast matmuls to bfloat16; ~2x faster on AMX CPUs) | auto
     "weight_decay": 1e-5,  # RMSprop weight decay
     "grad_clip": 10.0,  # max gradient L2 norm (0 = off); guards against RMSprop blow-ups early on
@@ -268,7 +269,8 @@ class Trainer:
         if self.conf["lr_schedule"] == "constant":
             return lr
         lr_min = float(self.conf["lr_min"])
-        progress = min(max(step / max(int(self.conf["steps"]), 1), 0.0), 1.0)
+        start = int(self.conf["lr_cycle_start"])
+        progress = min(max((step - start) / max(int(self.conf["steps"]) - start, 1), 0.0), 1.0)
         return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
     # ------------------------------------------------------------------ validation
@@ -567,6 +569,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--lr-schedule", default=train_conf["lr_schedule"], choices=["constant", "cosine"],
                         help="cosine decays lr to --lr-min over --steps (by global step, so --resume keeps the curve)")
     parser.add_argument("--lr-min", type=float, default=train_conf["lr_min"])
+    parser.add_argument("--lr-cycle-start", type=int, default=train_conf["lr_cycle_start"], metavar="STEP",
+                        help="cosine: start the curve at --lr from this global step (a warm restart when resuming)")
     parser.add_argument("--precision", default=train_conf["precision"], choices=["fp32", "bf16", "auto"],
                         help="bf16 autocasts the matmuls (about 2x faster on CPUs with AMX/AVX512-BF16); auto = bf16 where native")
     parser.add_argument("--weight-decay", type=float, default=train_conf["weight_decay"])
@@ -609,6 +613,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "lr": args.lr,
         "lr_schedule": args.lr_schedule,
         "lr_min": args.lr_min,
+        "lr_cycle_start": args.lr_cycle_start,
         "precision": args.precision,
         "weight_decay": args.weight_decay,
         "grad_clip": args.grad_clip,
