@@ -81,7 +81,7 @@ class _ClientMethods:
         return _base.image_request("/v1/relocalize", image, meta, RelocalizeResult)
 
     def _add_descriptors(self, descriptors: np.ndarray, frames: Sequence[Any], encoder_version) -> PreparedRequest:
-        meta = {"frames": [_base._dump(f) for f in frames], "encoder_version": encoder_version}
+        meta = {"frames": list(frames), "encoder_version": encoder_version}  # metadata_part dumps them
         files = {"descriptors": _base.npy_part(descriptors), "metadata": _base.metadata_part(meta)}
         return PreparedRequest("POST", "/v1/descriptors", files=files, expected=DescriptorsAdded)
 

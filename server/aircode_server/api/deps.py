@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import io
-import json
 from dataclasses import dataclass
 from typing import Annotated, Any, TypeVar
 
 import numpy as np
 from fastapi import Depends, Request
 from pydantic import BaseModel, ValidationError
-from starlette.datastructures import UploadFile
+from python_multipart.multipart import MultipartParseError, MultipartParser, parse_options_header
 
 from aircode_server.errors import BadMetadata, LimitExceeded, MissingPart, PayloadTooLarge
 
@@ -60,23 +59,84 @@ async def read_multipart(request: Request) -> MultipartBody:
                 details={"limit": "max_upload_bytes", "value": limit},
             )
         chunks.append(chunk)
-    request._body = b"".join(chunks)
-    try:
-        form = await request.form(max_files=8, max_fields=8, max_part_size=limit)
-    except Exception as exc:  # starlette raises MultiPartException / ValueError on garbage
-        raise BadMetadata(f"malformed multipart body: {exc}", code="invalid_multipart") from exc
+    body = b"".join(chunks)
+    request._body = body
+    return MultipartBody(parse_multipart(body, ctype))
+
+
+MAX_PARTS = 16
+
+
+def parse_multipart(body: bytes, content_type: str, *, max_parts: int = MAX_PARTS) -> dict[str, bytes]:
+    """The parts of a multipart/form-data ``body`` by name, as bytes.
+
+    Parses the buffered body in one pass with python-multipart and slices each part out of
+    it: no per-part temporary files (starlette's form parser spools parts above 1 MB to
+    disk, and a 16 MB descriptor batch went to disk and back for every request).
+    """
+    _, options = parse_options_header(content_type)
+    boundary = options.get(b"boundary")
+    if not boundary:
+        raise BadMetadata("malformed multipart body: the content-type has no boundary", code="invalid_multipart")
     parts: dict[str, bytes] = {}
+    state: dict[str, Any] = {"field": b"", "value": b"", "headers": {}, "chunks": [], "ended": False}
+
+    def on_part_begin() -> None:
+        state["headers"] = {}
+        state["chunks"] = []
+
+    def on_header_field(data: bytes, start: int, end: int) -> None:
+        state["field"] += data[start:end]
+
+    def on_header_value(data: bytes, start: int, end: int) -> None:
+        state["value"] += data[start:end]
+
+    def on_header_end() -> None:
+        state["headers"][state["field"].lower()] = state["value"]
+        state["field"], state["value"] = b"", b""
+
+    def on_part_data(data: bytes, start: int, end: int) -> None:
+        state["chunks"].append(data[start:end])
+
+    def on_part_end() -> None:
+        disposition = state["headers"].get(b"content-disposition")
+        if disposition is None:
+            raise BadMetadata("malformed multipart body: a part has no Content-Disposition header", code="invalid_multipart")
+        _, params = parse_options_header(disposition)
+        raw_name = params.get(b"name")
+        if raw_name is None:
+            raise BadMetadata("malformed multipart body: a part has no name", code="invalid_multipart")
+        name = raw_name.decode("utf-8", "replace")
+        if name in parts:
+            raise BadMetadata(f"part '{name}' was sent more than once", code="invalid_multipart")
+        if len(parts) >= max_parts:
+            raise BadMetadata(f"the multipart body has more than {max_parts} parts", code="invalid_multipart")
+        chunks = state["chunks"]
+        parts[name] = chunks[0] if len(chunks) == 1 else b"".join(chunks)
+
+    def on_end() -> None:
+        state["ended"] = True
+
+    parser = MultipartParser(
+        boundary,
+        {
+            "on_part_begin": on_part_begin,
+            "on_header_field": on_header_field,
+            "on_header_value": on_header_value,
+            "on_header_end": on_header_end,
+            "on_part_data": on_part_data,
+            "on_part_end": on_part_end,
+            "on_end": on_end,
+        },
+    )
     try:
-        for key, value in form.multi_items():
-            if key in parts:
-                raise BadMetadata(f"part '{key}' was sent more than once", code="invalid_multipart")
-            if isinstance(value, UploadFile):
-                parts[key] = await value.read()
-            else:
-                parts[key] = value.encode("utf-8")
-    finally:
-        await form.close()
-    return MultipartBody(parts)
+        parser.write(body)
+        parser.finalize()
+    except MultipartParseError as exc:
+        raise BadMetadata(f"malformed multipart body: {exc}", code="invalid_multipart") from exc
+    if not state["ended"]:
+        raise BadMetadata("malformed multipart body: it ends before the closing boundary", code="invalid_multipart")
+    return parts
 
 
 def require_part(body: MultipartBody, name: str) -> bytes:
@@ -92,17 +152,19 @@ def parse_metadata(body: MultipartBody, model: type[M], *, required: bool = True
         if required:
             raise MissingPart("the multipart body needs a 'metadata' part with a JSON object")
         raw = b"{}"
+    # pydantic parses the JSON itself (in Rust): a 2,048-row descriptor batch carries ~90 kB
+    # of frame metadata, and json.loads + model_validate took twice as long.
     try:
-        data = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BadMetadata(f"the 'metadata' part is not valid JSON: {exc}") from exc
-    if not isinstance(data, dict):
-        raise BadMetadata(f"the 'metadata' part must be a JSON object, got {type(data).__name__}")
-    try:
-        return model.model_validate(data)
+        return model.model_validate_json(raw)
     except ValidationError as exc:
+        errors = exc.errors()
+        first_error = errors[0]
+        if first_error["type"] == "json_invalid":
+            raise BadMetadata(f"the 'metadata' part is not valid JSON: {first_error['msg']}") from exc
+        if first_error["type"] == "model_type" and not first_error["loc"]:
+            raise BadMetadata("the 'metadata' part must be a JSON object") from exc
         details = [
-            {"loc": [str(p) for p in e["loc"]], "msg": e["msg"], "type": e["type"]} for e in exc.errors()
+            {"loc": [str(p) for p in e["loc"]], "msg": e["msg"], "type": e["type"]} for e in errors
         ]
         first = details[0]
         where = ".".join(first["loc"]) or "metadata"
