@@ -197,6 +197,17 @@ def _drop_from_page_cache(path: Path) -> None:
             os.close(fd)
 
 
+def _write_rows_uncached(f, offset: int, rows: np.ndarray) -> None:
+    """Write ``rows`` at ``offset``, flush them to disk and drop them from the page cache."""
+    data = np.ascontiguousarray(rows, dtype=np.float32).tobytes()
+    f.seek(offset)
+    f.write(data)
+    f.flush()
+    os.fdatasync(f.fileno())
+    if hasattr(os, "posix_fadvise"):
+        os.posix_fadvise(f.fileno(), offset, len(data), os.POSIX_FADV_DONTNEED)
+
+
 def recall_at_k(truth: np.ndarray, got: list[list[int]], k: int) -> float:
     vals = []
     for t, g in zip(truth, got):
@@ -300,10 +311,15 @@ def run_size(n: int, args, workdir: Path) -> dict:
         all_ids = np.empty(n, np.int64)
         # The vectors go to disk too, so the flat baseline need not generate them again.
         vectors_path = workdir / f"n{n}" / "vectors.npy"
-        vectors = np.lib.format.open_memmap(vectors_path, mode="w+", dtype=np.float32, shape=(n, DIM))
+        # Written chunk by chunk through a plain file and dropped from the page cache as it
+        # goes: the benchmark's own 8 GB (at 1M) must not evict the server's database pages.
+        header = np.lib.format.open_memmap(vectors_path, mode="w+", dtype=np.float32, shape=(n, DIM))
+        vectors_offset = header.offset
+        del header
+        vectors = open(vectors_path, "r+b")
         with Client(server.url, timeout=600) as db:
             for start, rows in synth.iter_chunks(n):
-                vectors[start : start + rows.shape[0]] = rows
+                _write_rows_uncached(vectors, vectors_offset + start * DIM * 4, rows)
                 for b in range(0, rows.shape[0], args.batch):
                     part = rows[b : b + args.batch]
                     frames = frames_for(start + b, part.shape[0], per_frame, n_robots)
@@ -318,8 +334,7 @@ def run_size(n: int, args, workdir: Path) -> dict:
                 mask = (frame_no % n_robots == 3) & (frame_no >= filt["time_min"]) & (frame_no <= filt["time_max"])
                 truth_f.update(rows, ids, mask)
             out["insert_per_s"] = n / t_requests
-            vectors.flush()
-            del vectors
+            vectors.close()
             _drop_from_page_cache(vectors_path)
             # auto: wait until the IVF answers (the switch runs in the background).
             t_wait0 = time.perf_counter()
@@ -371,6 +386,10 @@ def run_size(n: int, args, workdir: Path) -> dict:
     store = Store(data_dir, dim=DIM, **settings.store_options())
     out["load_s"] = time.perf_counter() - t0
     out["load_action"] = store.index_status["action"]
+    # The store asks the OS to read its SQLite file into the page cache at open (in the
+    # background); like a server that has been up a little while, queries start after it.
+    store.prewarm_done.wait(600)
+    out["prewarm"] = {**(store.prewarm_status or {}), "done_after_s": time.perf_counter() - t0}
     try:
         st = store.stats()
         out["index_active"] = st["index_active"]
@@ -391,7 +410,7 @@ def run_size(n: int, args, workdir: Path) -> dict:
                 times_idx.append(dt_idx)
                 got.append([h.object_id for h in hits[0]])
         out["inproc"] = {"p50_ms": pct(times, 50), "p99_ms": pct(times, 99), "recall": recall_at_k(truth.ids, got, args.k),
-                         "index_only_p50_ms": pct(times_idx, 50)}
+                         "index_only_p50_ms": pct(times_idx, 50), "index_only_p99_ms": pct(times_idx, 99)}
         ivf = getattr(store.index, "_active", store.index)
         if getattr(ivf, "kind", None) == "ivf":
             # nprobe sweep on the loaded index: the recall / latency trade-off.

@@ -29,6 +29,9 @@ class Settings(BaseSettings):
     index_nlist: int = Field(0, ge=0, description="IVF inverted lists; 0 = sized from the store (about sqrt(n))")
     index_nprobe: int = Field(16, ge=1, description="IVF lists scanned per query (recall vs latency)")
     index_rerank: int = Field(3, ge=0, description="approximate index: re-score k * this candidates with the float32 descriptors")
+    prewarm_cache: bool = Field(
+        True, description="at start-up, have the OS read the SQLite file into its page cache when it fits in half the free memory"
+    )
     min_score: float | None = Field(
         None, description="default match threshold; None = the threshold recorded in the weights' model card"
     )
@@ -62,7 +65,10 @@ class Settings(BaseSettings):
             options = ivf
         elif self.index_kind == "auto":
             options = {"threshold": self.index_auto_threshold, "ivf": ivf}
-        return {"index_kind": self.index_kind, "index_options": options, "rerank": self.index_rerank}
+        return {
+            "index_kind": self.index_kind, "index_options": options, "rerank": self.index_rerank,
+            "prewarm": self.prewarm_cache,
+        }
 
 
 FALLBACK_MIN_SCORE = 0.8

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sqlite3
 import threading
 import time
@@ -68,7 +69,46 @@ default_conf = {
     "verify_sample": 16,  # at open, compare this many vectors of a loaded index with SQLite
     "rebuild_batch": 8192,  # descriptor BLOBs read per step when (re)building the index
     "index_threads": None,  # OpenMP threads for faiss (process-wide); None = leave faiss' default
+    "prewarm": True,  # at open, have the OS read the database file into its page cache (if it fits; see prewarm_file)
 }
+
+
+def _mem_available_bytes() -> int | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def prewarm_file(path: str | Path, *, max_fraction: float = 0.5, available: int | None = None) -> dict:
+    """Ask the OS to read ``path`` into its page cache (POSIX_FADV_WILLNEED), if it fits.
+
+    Re-ranking reads ~30 descriptor BLOBs per query; each 8 KB BLOB is a leaf cell plus two
+    overflow pages that SQLite reads one after another, so a query on a cold cache waits for
+    ~90 dependent disk reads (the p99 at 1M objects went from 9 to 58 ms on a cold file).
+    The advice is only given when the file is at most ``max_fraction`` of the available
+    memory, so a large database does not push everything else out of the cache. Returns
+    {"action": "advised" | "skipped" | "unsupported", "bytes": size, "reason": ...}.
+    """
+    path = Path(path)
+    size = path.stat().st_size if path.exists() else 0
+    if not hasattr(os, "posix_fadvise"):
+        return {"action": "unsupported", "bytes": size, "reason": "no posix_fadvise on this platform"}
+    available = _mem_available_bytes() if available is None else available
+    if available is None:
+        return {"action": "skipped", "bytes": size, "reason": "available memory unknown"}
+    if size > max_fraction * available:
+        return {"action": "skipped", "bytes": size,
+                "reason": f"file is {size} bytes, above {max_fraction:.0%} of the {available} bytes available"}
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
+    finally:
+        os.close(fd)
+    return {"action": "advised", "bytes": size, "reason": None}
 
 _OBJECT_COLUMNS = (
     "o.object_id, o.frame_id, o.region_index, o.x0, o.y0, o.x1, o.y1, o.label, o.track_id, "
@@ -194,6 +234,15 @@ class Store:
                     f"database {self.db_path} holds {stored_dim}-d descriptors, store opened with dim={self.dim}"
                 )
             self.store_uuid = meta["store_uuid"]
+            #: What the page-cache prewarm did (see prewarm_file); None until it finished.
+            self.prewarm_status: dict | None = None
+            self.prewarm_done = threading.Event()
+            if self.conf["prewarm"]:
+                # In the background: it overlaps with loading the index file, and the OS
+                # does the reading; queries never wait for it.
+                threading.Thread(target=self._prewarm, name="aircode-prewarm", daemon=True).start()
+            else:
+                self.prewarm_done.set()
             self.index: BaseIndex
             #: What happened to the index file at open: {"action": "created" | "loaded" |
             #: "repaired" | "rebuilt", "reason": str | None, "added": n, "removed": n}.
@@ -205,6 +254,16 @@ class Store:
             self._writer.close()
             self._dir_lock.close()
             raise
+
+    def _prewarm(self) -> None:
+        try:
+            self.prewarm_status = prewarm_file(self.db_path)
+            logger.info("page-cache prewarm of %s: %s", self.db_path.name, self.prewarm_status)
+        except OSError as exc:  # advice only: never fail the store for it
+            self.prewarm_status = {"action": "failed", "bytes": None, "reason": str(exc)}
+            logger.warning("page-cache prewarm of %s failed: %s", self.db_path, exc)
+        finally:
+            self.prewarm_done.set()
 
     # ------------------------------------------------------------------ connections
     def _connect(self) -> sqlite3.Connection:

@@ -1,0 +1,35 @@
+"""Page-cache prewarm at open: advice given when the file fits, skipped when it does not."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from aircode_server.store.records import FrameRecord, ObjectRecord
+from aircode_server.store.store import Store, prewarm_file
+
+
+def _unit(seed: int) -> np.ndarray:
+    v = np.random.default_rng(seed).random(2048, dtype=np.float32)
+    return v / np.linalg.norm(v)
+
+
+def test_prewarm_advises_a_file_that_fits_and_skips_one_that_does_not(tmp_path):
+    path = tmp_path / "f.bin"
+    path.write_bytes(b"\0" * 100_000)
+    assert prewarm_file(path, available=10**9) == {"action": "advised", "bytes": 100_000, "reason": None}
+    skipped = prewarm_file(path, available=150_000)  # 100 kB > 50 % of 150 kB
+    assert skipped["action"] == "skipped" and "above 50%" in skipped["reason"]
+    assert prewarm_file(path, available=150_000, max_fraction=0.9)["action"] == "advised"
+
+
+def test_store_prewarms_in_the_background_and_can_be_turned_off(tmp_path):
+    with Store(tmp_path / "a", dim=2048) as store:
+        store.add_frame(FrameRecord(robot_id="r", map_id="m", timestamp=1.0),
+                        [ObjectRecord(region_index=0, bbox=(0, 0, 1, 1), descriptor=_unit(0))])
+    with Store(tmp_path / "a", dim=2048) as store:
+        assert store.prewarm_done.wait(30)
+        assert store.prewarm_status["action"] in ("advised", "skipped", "unsupported")
+        assert store.prewarm_status["bytes"] == (tmp_path / "a" / "aircode.sqlite3").stat().st_size
+        assert len(store.search(_unit(0)[None], 1)[0]) == 1
+    with Store(tmp_path / "a", dim=2048, prewarm=False) as store:
+        assert store.prewarm_done.is_set() and store.prewarm_status is None
