@@ -208,6 +208,43 @@ def _write_rows_uncached(f, offset: int, rows: np.ndarray) -> None:
         os.posix_fadvise(f.fileno(), offset, len(data), os.POSIX_FADV_DONTNEED)
 
 
+def _timed(fn, *args) -> float:
+    t0 = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t0
+
+
+def machine_jitter(target_ms: float, reps: int = 200) -> dict:
+    """The tail of a FIXED computation on this machine, in the same run as the queries.
+
+    A numpy mat-vec loop is sized to take about ``target_ms`` (the query p50) and timed
+    ``reps`` times. Its work never changes, so its p99 / max measure how the machine (its
+    scheduler, the hypervisor, other tenants) stretches a computation of that length: a
+    query p99 near this one is the machine's tail, not the service's.
+    """
+    rng = np.random.default_rng(0)
+    a = rng.random((4096, 512), dtype=np.float32)
+    x = rng.random(512, dtype=np.float32)
+
+    def unit(n: int) -> float:
+        acc = 0.0
+        for _ in range(n):
+            acc += float((a @ x)[0])
+        return acc
+
+    unit(20)  # warm-up
+    per = min(_timed(unit, 50) for _ in range(3)) / 50  # the unloaded cost of one mat-vec
+    n = max(1, int(round(target_ms / 1000 / max(per, 1e-7))))
+    times = []
+    for _ in range(reps):
+        t1 = time.perf_counter()
+        unit(n)
+        times.append(time.perf_counter() - t1)
+    p50 = pct(times, 50)
+    return {"target_ms": target_ms, "p50_ms": p50, "p99_ms": pct(times, 99), "max_ms": max(times) * 1000,
+            "over_3x_p50": int(sum(t * 1000 > 3 * p50 for t in times)), "reps": reps}
+
+
 def recall_at_k(truth: np.ndarray, got: list[list[int]], k: int) -> float:
     vals = []
     for t, g in zip(truth, got):
@@ -369,6 +406,8 @@ def run_size(n: int, args, workdir: Path) -> dict:
                 "p50_ms": pct(times, 50), "p99_ms": pct(times, 99), "recall": recall_at_k(truth_f.ids, got, args.k),
                 "results_per_query": float(np.mean([len(g) for g in got])),
             }
+            # Same period, same machine: the tail of a fixed computation as long as a query.
+            out["machine_jitter"] = machine_jitter(out["http"]["p50_ms"], reps=m)
         out["server_rss_bytes_per_object"] = (rss_bytes(server.proc.pid) - rss0) / n
     finally:
         server.stop()
@@ -599,6 +638,12 @@ def main(argv: list[str] | None = None) -> int:
             if r.get("nprobe_sweep"):
                 cells = ", ".join(f"nprobe {e['nprobe']}: p50 {e['p50_ms']:.2f} ms, recall {e['recall']:.3f}" for e in r["nprobe_sweep"])
                 print(f"{r['size']:,} objects, {r.get('nlist')} lists, in-process: {cells}")
+        for r in report["results"]:
+            if r.get("machine_jitter"):
+                j = r["machine_jitter"]
+                print(f"{r['size']:,} objects, machine tail (fixed {j['target_ms']:.1f} ms computation, {j['reps']} runs "
+                      f"right after the HTTP queries): p50 {j['p50_ms']:.1f}, p99 {j['p99_ms']:.1f}, max {j['max_ms']:.1f} ms, "
+                      f"{j['over_3x_p50']} runs over 3x p50")
         print("latencies in ms (one-object queries, k=10); speedup = flat p50 / in-process p50")
     return 0
 

@@ -37,3 +37,5 @@ def test_bench_index_quick_json(tmp_path):
         assert 0.0 <= stats["recall"] <= 1.0, part
     assert row["flat"]["recall"] == 1.0  # the baseline is the exact search the truth came from
     assert row["http_filtered"]["results_per_query"] == row["k"]  # filters still give k results
+    jitter = row["machine_jitter"]  # the same-run tail of a fixed computation as long as a query
+    assert 0 < jitter["p50_ms"] <= jitter["p99_ms"] <= jitter["max_ms"] and jitter["reps"] == row["queries"]
