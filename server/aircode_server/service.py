@@ -235,7 +235,7 @@ class AirCodeService:
                 row += 1
             batch.append((self._frame_record(f, f.width, f.height), objs))
         results = self.store.add_frames(batch)
-        return DescriptorsAdded.model_construct(
+        return DescriptorsAdded(
             frames=[
                 _frame_created(frame_id, object_ids, objs, [])
                 for (frame_id, object_ids), (_, objs) in zip(results, batch)
@@ -372,22 +372,20 @@ def _is_row_id(value: int) -> bool:
 
 
 def _frame_created(frame_id: int, object_ids, objects, skipped) -> FrameCreated:
-    # model_construct: the values come from the store's own records (already validated on
-    # the way in); validating a 2,048-object bulk response again cost ~5 ms per request.
-    return FrameCreated.model_construct(
-        frame_id=int(frame_id),
+    return FrameCreated(
+        frame_id=frame_id,
         objects=[
-            ObjectCreated.model_construct(
-                object_id=int(oid),
-                region_index=int(o.region_index),
-                bbox=[float(v) for v in o.bbox],
-                num_keypoints=int(o.num_keypoints),
+            ObjectCreated(
+                object_id=oid,
+                region_index=o.region_index,
+                bbox=list(o.bbox),
+                num_keypoints=o.num_keypoints,
                 label=o.label,
-                track_id=None if o.track_id is None else int(o.track_id),
+                track_id=o.track_id,
             )
             for oid, o in zip(object_ids, objects)
         ],
-        skipped=list(skipped),
+        skipped=skipped,
     )
 
 

@@ -152,8 +152,8 @@ def parse_metadata(body: MultipartBody, model: type[M], *, required: bool = True
         if required:
             raise MissingPart("the multipart body needs a 'metadata' part with a JSON object")
         raw = b"{}"
-    # pydantic parses the JSON itself (in Rust): a 2,048-row descriptor batch carries ~90 kB
-    # of frame metadata, and json.loads + model_validate took twice as long.
+    # pydantic parses and validates the JSON in one pass (a 2,048-row descriptor batch carries
+    # ~90 kB of frame metadata); its JSON errors map to the same messages as before.
     try:
         return model.model_validate_json(raw)
     except ValidationError as exc:
