@@ -83,7 +83,9 @@ def _mem_available_bytes() -> int | None:
     return None
 
 
-def prewarm_file(path: str | Path, *, max_fraction: float = 0.5, available: int | None = None) -> dict:
+def prewarm_file(
+    path: str | Path, *, fd: int | None = None, max_fraction: float = 0.5, available: int | None = None
+) -> dict:
     """Ask the OS to read ``path`` into its page cache (POSIX_FADV_WILLNEED), if it fits.
 
     Re-ranking reads ~30 descriptor BLOBs per query; each 8 KB BLOB is a leaf cell plus two
@@ -92,6 +94,10 @@ def prewarm_file(path: str | Path, *, max_fraction: float = 0.5, available: int 
     The advice is only given when the file is at most ``max_fraction`` of the available
     memory, so a large database does not push everything else out of the cache. Returns
     {"action": "advised" | "skipped" | "unsupported", "bytes": size, "reason": ...}.
+
+    ``fd``: an open descriptor of ``path`` to advise through, left open. Pass one for a file
+    SQLite has open in this process: closing ANY descriptor of a file drops the process's
+    POSIX locks on it, SQLite's included, so this function must not open-and-close such a file.
     """
     path = Path(path)
     size = path.stat().st_size if path.exists() else 0
@@ -103,11 +109,14 @@ def prewarm_file(path: str | Path, *, max_fraction: float = 0.5, available: int 
     if size > max_fraction * available:
         return {"action": "skipped", "bytes": size,
                 "reason": f"file is {size} bytes, above {max_fraction:.0%} of the {available} bytes available"}
-    fd = os.open(path, os.O_RDONLY)
-    try:
+    if fd is not None:
         os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
-    finally:
-        os.close(fd)
+    else:
+        own = os.open(path, os.O_RDONLY)
+        try:
+            os.posix_fadvise(own, 0, 0, os.POSIX_FADV_WILLNEED)
+        finally:
+            os.close(own)
     return {"action": "advised", "bytes": size, "reason": None}
 
 _OBJECT_COLUMNS = (
@@ -237,6 +246,11 @@ class Store:
             #: What the page-cache prewarm did (see prewarm_file); None until it finished.
             self.prewarm_status: dict | None = None
             self.prewarm_done = threading.Event()
+            # The prewarm advises through a descriptor the store keeps until its SQLite
+            # connections are closed (see prewarm_file: closing one would drop SQLite's locks).
+            self._prewarm_fd: int | None = None
+            if self.conf["prewarm"] and hasattr(os, "posix_fadvise"):
+                self._prewarm_fd = os.open(self.db_path, os.O_RDONLY)
             if self.conf["prewarm"]:
                 # In the background: it overlaps with loading the index file, and the OS
                 # does the reading; queries never wait for it.
@@ -252,12 +266,13 @@ class Store:
             self._open_index()
         except BaseException:
             self._writer.close()
+            self._release_prewarm_fd()
             self._dir_lock.close()
             raise
 
     def _prewarm(self) -> None:
         try:
-            self.prewarm_status = prewarm_file(self.db_path)
+            self.prewarm_status = prewarm_file(self.db_path, fd=self._prewarm_fd)
             logger.info("page-cache prewarm of %s: %s", self.db_path.name, self.prewarm_status)
         except OSError as exc:  # advice only: never fail the store for it
             self.prewarm_status = {"action": "failed", "bytes": None, "reason": str(exc)}
@@ -632,7 +647,20 @@ class Store:
                         conn.close()
                     self._reader_conns.clear()
                 self._writer.close()
+                self._release_prewarm_fd()
                 self._dir_lock.close()
+
+    def _release_prewarm_fd(self) -> None:
+        """Close the prewarm descriptor; only after every SQLite connection here is closed."""
+        fd = getattr(self, "_prewarm_fd", None)
+        if fd is None:
+            return
+        done = getattr(self, "prewarm_done", None)
+        if done is not None and not done.wait(60):
+            logger.warning("page-cache prewarm still running at close; leaving its descriptor open")
+            return
+        self._prewarm_fd = None
+        os.close(fd)
 
     def __enter__(self) -> "Store":
         return self
