@@ -89,8 +89,8 @@ def prewarm_file(
     """Ask the OS to read ``path`` into its page cache (POSIX_FADV_WILLNEED), if it fits.
 
     Re-ranking reads ~30 descriptor BLOBs per query; each 8 KB BLOB is a leaf cell plus two
-    overflow pages that SQLite reads one after another, so a query on a cold cache waits for
-    ~90 dependent disk reads (the p99 at 1M objects went from 9 to 58 ms on a cold file).
+    overflow pages that SQLite reads one after another, so on a cold cache a query can wait
+    for ~90 dependent disk reads (see bench/RESULTS_index.md for what it did at 1M objects).
     The advice is only given when the file is at most ``max_fraction`` of the available
     memory, so a large database does not push everything else out of the cache. Returns
     {"action": "advised" | "skipped" | "unsupported", "bytes": size, "reason": ...}.
@@ -118,6 +118,7 @@ def prewarm_file(
         finally:
             os.close(own)
     return {"action": "advised", "bytes": size, "reason": None}
+
 
 _OBJECT_COLUMNS = (
     "o.object_id, o.frame_id, o.region_index, o.x0, o.y0, o.x1, o.y1, o.label, o.track_id, "
