@@ -59,9 +59,7 @@ async def read_multipart(request: Request) -> MultipartBody:
                 details={"limit": "max_upload_bytes", "value": limit},
             )
         chunks.append(chunk)
-    body = b"".join(chunks)
-    request._body = body
-    return MultipartBody(parse_multipart(body, ctype))
+    return MultipartBody(parse_multipart(b"".join(chunks), ctype))
 
 
 MAX_PARTS = 16
