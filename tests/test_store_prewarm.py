@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from aircode_server.store.records import FrameRecord, ObjectRecord
@@ -16,10 +18,14 @@ def _unit(seed: int) -> np.ndarray:
 def test_prewarm_advises_a_file_that_fits_and_skips_one_that_does_not(tmp_path):
     path = tmp_path / "f.bin"
     path.write_bytes(b"\0" * 100_000)
-    assert prewarm_file(path, available=10**9) == {"action": "advised", "bytes": 100_000, "reason": None}
-    skipped = prewarm_file(path, available=150_000)  # 100 kB > 50 % of 150 kB
-    assert skipped["action"] == "skipped" and "above 50%" in skipped["reason"]
-    assert prewarm_file(path, available=150_000, max_fraction=0.9)["action"] == "advised"
+    fd = os.open(path, os.O_RDONLY)  # the caller owns the descriptor (see prewarm_file)
+    try:
+        assert prewarm_file(path, fd, available=10**9) == {"action": "advised", "bytes": 100_000, "reason": None}
+        skipped = prewarm_file(path, fd, available=150_000)  # 100 kB > 50 % of 150 kB
+        assert skipped["action"] == "skipped" and "above 50%" in skipped["reason"]
+        assert prewarm_file(path, fd, available=150_000, max_fraction=0.9)["action"] == "advised"
+    finally:
+        os.close(fd)
 
 
 def test_store_prewarms_in_the_background_and_can_be_turned_off(tmp_path):

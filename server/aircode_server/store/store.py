@@ -83,9 +83,7 @@ def _mem_available_bytes() -> int | None:
     return None
 
 
-def prewarm_file(
-    path: str | Path, *, fd: int | None = None, max_fraction: float = 0.5, available: int | None = None
-) -> dict:
+def prewarm_file(path: str | Path, fd: int | None, *, max_fraction: float = 0.5, available: int | None = None) -> dict:
     """Ask the OS to read ``path`` into its page cache (POSIX_FADV_WILLNEED), if it fits.
 
     Re-ranking reads ~30 descriptor BLOBs per query; each 8 KB BLOB is a leaf cell plus two
@@ -95,9 +93,10 @@ def prewarm_file(
     memory, so a large database does not push everything else out of the cache. Returns
     {"action": "advised" | "skipped" | "unsupported", "bytes": size, "reason": ...}.
 
-    ``fd``: an open descriptor of ``path`` to advise through, left open. Pass one for a file
-    SQLite has open in this process: closing ANY descriptor of a file drops the process's
-    POSIX locks on it, SQLite's included, so this function must not open-and-close such a file.
+    ``fd``: an open descriptor of ``path`` to advise through (None only where the platform has
+    no posix_fadvise); it is left open. The caller owns it on purpose: closing ANY descriptor
+    of a file drops the process's POSIX locks on it, SQLite's included, so a database file
+    must not be opened and closed here.
     """
     path = Path(path)
     size = path.stat().st_size if path.exists() else 0
@@ -109,14 +108,7 @@ def prewarm_file(
     if size > max_fraction * available:
         return {"action": "skipped", "bytes": size,
                 "reason": f"file is {size} bytes, above {max_fraction:.0%} of the {available} bytes available"}
-    if fd is not None:
-        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
-    else:
-        own = os.open(path, os.O_RDONLY)
-        try:
-            os.posix_fadvise(own, 0, 0, os.POSIX_FADV_WILLNEED)
-        finally:
-            os.close(own)
+    os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
     return {"action": "advised", "bytes": size, "reason": None}
 
 
@@ -273,7 +265,7 @@ class Store:
 
     def _prewarm(self) -> None:
         try:
-            self.prewarm_status = prewarm_file(self.db_path, fd=self._prewarm_fd)
+            self.prewarm_status = prewarm_file(self.db_path, self._prewarm_fd)
             logger.info("page-cache prewarm of %s: %s", self.db_path.name, self.prewarm_status)
         except OSError as exc:  # advice only: never fail the store for it
             self.prewarm_status = {"action": "failed", "bytes": None, "reason": str(exc)}
