@@ -10,7 +10,7 @@ import pytest
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.training.augment import apply_homography
 from aircode_server.training.data import ImageRecord, ObjectAnnotation, load_dataset
-from aircode_server.training.views import FeatureCache, WarpPool, object_pairs, usable_objects
+from aircode_server.training.views import FeatureCache, WarpPool, object_pairs, random_regions, usable_objects
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 COCO128 = DATASETS / "coco128"
@@ -120,3 +120,31 @@ def test_box_regions_take_the_background_keypoints_too(record, extractor):
     assert [p.object_index for p in masks] == [p.object_index for p in boxes]
     assert sum(len(p.positions_a) for p in boxes) > sum(len(p.positions_a) for p in masks)
     assert sum(len(p.positions_b) for p in boxes) > sum(len(p.positions_b) for p in masks)
+
+
+def test_random_regions_are_new_objects_with_few_shared_keypoints(record, extractor):
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 10_000, "random_regions_per_image": 3, "random_region_min_keypoints": 8}
+    image = usable_objects(record, features, conf)
+    regions = random_regions(image, np.random.default_rng(0), conf)
+    assert 1 <= len(regions) <= 3
+    points = features["keypoints"]
+    sets = [set(ids.tolist()) for ids in image.keypoint_indices]
+    for inside, (x0, y0, x1, y1) in regions:
+        assert inside.size >= 8
+        assert np.all((points[inside, 0] >= x0) & (points[inside, 0] <= x1))
+        assert np.all((points[inside, 1] >= y0) & (points[inside, 1] <= y1))
+        ids = set(inside.tolist())
+        for other in sets:
+            assert len(ids & other) <= 0.2 * min(len(ids), len(other))
+        sets.append(ids)
+    # The pairs: instances first, then the random boxes as objects -1, -2, ... in both views.
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    pairs = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "mask_augment": False})
+    plain = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "random_regions_per_image": 0, "mask_augment": False})
+    extra = [p.object_index for p in pairs if p.object_index < 0]
+    assert extra and extra == list(range(-1, -len(extra) - 1, -1))
+    assert [p.object_index for p in pairs if p.object_index >= 0] == [p.object_index for p in plain]
+    for pair in pairs:
+        assert np.abs(pair.positions_a).max() <= 1.0 + 1e-5 and np.abs(pair.positions_b).max() <= 1.0 + 1e-5
+    assert random_regions(image, np.random.default_rng(0), {**conf, "random_regions_per_image": 0}) == []

@@ -593,6 +593,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-objects-per-image", type=int, default=None)
     parser.add_argument("--box-probability", type=float, default=None,
                         help="chance an object is given by its box instead of its mask (default 0.3)")
+    parser.add_argument("--random-regions-per-image", type=int, default=None, metavar="N",
+                        help="also train on N random boxes per image as extra objects (default 0)")
     for name in ("positive", "negative", "sparse", "dense"):
         parser.add_argument(f"--{name}-weight", type=float, default=None, help=f"loss weight (default {loss_defaults[name + '_weight']})")
     parser.add_argument("--model-conf", default=None, help="JSON AirCode conf overrides, e.g. '{\"head_dim\": 64}'")
@@ -606,6 +608,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "max_keypoints_per_object": args.max_keypoints_per_object,
         "max_objects_per_image": args.max_objects_per_image,
         "box_probability": 0.3 if args.box_probability is None else args.box_probability,
+        "random_regions_per_image": args.random_regions_per_image,
     }
     return {
         "steps": args.steps,

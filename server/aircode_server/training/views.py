@@ -43,6 +43,15 @@ view_conf: dict[str, Any] = {
     # Chance that an object is given by its box in both views instead of its mask, as when a
     # robot sends detector boxes: the box adds background key-points the model must tolerate.
     "box_probability": 0.0,
+    # Random boxes of each image used as extra objects ("pseudo-objects"): the same box in both
+    # views is a positive, like an instance. The annotated instances of ~200 images are few
+    # enough for the model to memorise; a fresh random box each step is a new key-point set
+    # every time. Boxes that share many key-points with an instance or another box are redrawn.
+    "random_regions_per_image": 0,
+    "random_region_min_keypoints": 16,  # fewer key-points than this in the original view: redraw
+    "random_region_max_overlap": 0.2,  # max shared key-points / the smaller set, vs each other object
+    "random_region_width": [0.1, 0.45],  # box width as a fraction of the image width
+    "random_region_aspect": [0.5, 3.0],  # height / width, drawn log-uniformly (pedestrians ~2-3)
 }
 
 
@@ -399,6 +408,56 @@ def usable_objects(record: ImageRecord, features: Features, conf: dict[str, Any]
     return out
 
 
+def random_regions(image: ImageObjects, rng: np.random.Generator, conf: dict[str, Any] | None = None) -> list[tuple[np.ndarray, list[float]]]:
+    """Random boxes in the original view of ``image`` -> [(key-point indices, box), ...].
+
+    Each box has at least ``random_region_min_keypoints`` key-points and shares at most
+    ``random_region_max_overlap`` of the smaller key-point set with every usable instance
+    (its mask key-points) and every box drawn before it, so no two objects of a batch are
+    nearly the same key-points. Gives fewer than asked when the image has no room.
+    """
+    conf = _merge(view_conf, conf)
+    count = int(conf["random_regions_per_image"])
+    if count <= 0:
+        return []
+    record, features = image.record, image.features
+    height, width = record.height, record.width
+    taken = [set(ids.tolist()) for ids in image.keypoint_indices]
+    low_w, high_w = (float(v) for v in conf["random_region_width"])
+    low_a, high_a = (np.log(float(v)) for v in conf["random_region_aspect"])
+    limit = int(conf["max_keypoints_per_object"])
+    out: list[tuple[np.ndarray, list[float]]] = []
+    for _ in range(6 * count):
+        if len(out) >= count:
+            break
+        box_w = width * rng.uniform(low_w, high_w)
+        box_h = min(box_w * float(np.exp(rng.uniform(low_a, high_a))), 0.9 * height)
+        x0 = rng.uniform(0.0, max(width - box_w, 0.0))
+        y0 = rng.uniform(0.0, max(height - box_h, 0.0))
+        spec = _box_region([x0, y0, x0 + box_w, y0 + box_h], height, width)
+        if spec.skip_reason is not None:
+            continue
+        inside = keypoints_in_region(features["keypoints"], spec)
+        if inside.size < int(conf["random_region_min_keypoints"]):
+            continue
+        inside = _strongest(inside, features["scores"], limit)
+        ids = set(inside.tolist())
+        share = float(conf["random_region_max_overlap"])
+        if any(len(ids & other) > share * min(len(ids), len(other)) for other in taken):
+            continue
+        taken.append(ids)
+        out.append((inside, list(spec.bbox)))
+    return out
+
+
+def _box_mask(box: list[float], height: int, width: int) -> np.ndarray:
+    """Boolean (H, W) mask of the pixels whose centres lie in ``box`` (what a box region selects)."""
+    cols = np.arange(width)
+    rows = np.arange(height)
+    x0, y0, x1, y1 = box
+    return ((rows >= y0) & (rows <= y1))[:, None] & ((cols >= x0) & (cols <= x1))[None, :]
+
+
 def object_pairs(
     image_index: int,
     image: ImageObjects,
@@ -407,7 +466,8 @@ def object_pairs(
     conf: dict[str, Any] | None = None,
     mask_conf: dict[str, Any] | None = None,
 ) -> list[ObjectPair]:
-    """Pairs for the usable objects of ``image`` that keep >= min_keypoints in the warped view."""
+    """Pairs for the usable objects of ``image`` that keep >= min_keypoints in the warped view,
+    then for ``random_regions_per_image`` random boxes (object_index -1, -2, ...)."""
     conf = _merge(view_conf, conf)
     record = image.record
     count = len(image.object_indices)
@@ -415,11 +475,23 @@ def object_pairs(
     limit = conf["max_objects_per_image"]
     if limit is not None and count > limit:
         chosen = np.sort(rng.choice(count, size=int(limit), replace=False))
+    # (object index, original-view mask, mask key-points, box key-points, box) per candidate
+    candidates = [
+        (
+            int(image.object_indices[k]),
+            object_mask(record.objects[image.object_indices[k]], record.height, record.width),
+            image.keypoint_indices[k],
+            image.box_keypoint_indices[k],
+            image.boxes[k],
+        )
+        for k in chosen
+    ]
+    for j, (inside, box) in enumerate(random_regions(image, rng, conf)):
+        candidates.append((-(j + 1), _box_mask(box, record.height, record.width), inside, inside, box))
     pairs = []
     features_a, features_b = image.features, view.features
-    for k in chosen:
-        obj = record.objects[image.object_indices[k]]
-        warped = warp_mask(object_mask(obj, record.height, record.width), view.homography)
+    for object_index, mask, mask_keypoints, box_keypoints, box_a in candidates:
+        warped = warp_mask(mask, view.homography)
         if conf["mask_augment"]:
             warped = augment_mask(warped, rng, mask_conf)
         spec = _mask_region(warped)
@@ -434,12 +506,12 @@ def object_pairs(
         if inside_b.size < conf["min_keypoints"]:
             continue
         inside_b = _strongest(inside_b, features_b["scores"], int(conf["max_keypoints_per_object"]))
-        inside_a = image.box_keypoint_indices[k] if use_box else image.keypoint_indices[k]
+        inside_a = box_keypoints if use_box else mask_keypoints
         pairs.append(
             ObjectPair(
                 image_index=image_index,
-                object_index=int(image.object_indices[k]),
-                positions_a=normalize_positions(features_a["keypoints"][inside_a], image.boxes[k]),
+                object_index=object_index,
+                positions_a=normalize_positions(features_a["keypoints"][inside_a], box_a),
                 descriptors_a=features_a["descriptors"][inside_a],
                 positions_b=normalize_positions(features_b["keypoints"][inside_b], spec.bbox),
                 descriptors_b=features_b["descriptors"][inside_b],
