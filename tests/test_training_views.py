@@ -148,3 +148,13 @@ def test_random_regions_are_new_objects_with_few_shared_keypoints(record, extrac
     for pair in pairs:
         assert np.abs(pair.positions_a).max() <= 1.0 + 1e-5 and np.abs(pair.positions_b).max() <= 1.0 + 1e-5
     assert random_regions(image, np.random.default_rng(0), {**conf, "random_regions_per_image": 0}) == []
+
+
+def test_validation_pairs_never_take_the_random_training_boxes(record, extractor, tmp_path):
+    from aircode_server.training.validate import build_validation_pairs
+
+    conf = {"max_keypoints_per_object": 128, "random_regions_per_image": 2, "random_region_min_keypoints": 8}
+    pairs = build_validation_pairs([record], extractor, cache_dir=tmp_path, view_conf=conf)
+    plain = build_validation_pairs([record], extractor, cache_dir=tmp_path, view_conf={**conf, "random_regions_per_image": 0})
+    assert pairs and all(p.object_index >= 0 for p in pairs)
+    assert [p.object_index for p in pairs] == [p.object_index for p in plain]
