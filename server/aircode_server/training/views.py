@@ -426,6 +426,7 @@ def random_regions(image: ImageObjects, rng: np.random.Generator, conf: dict[str
     low_w, high_w = (float(v) for v in conf["random_region_width"])
     low_a, high_a = (np.log(float(v)) for v in conf["random_region_aspect"])
     limit = int(conf["max_keypoints_per_object"])
+    share = float(conf["random_region_max_overlap"])
     out: list[tuple[np.ndarray, list[float]]] = []
     for _ in range(6 * count):
         if len(out) >= count:
@@ -442,7 +443,6 @@ def random_regions(image: ImageObjects, rng: np.random.Generator, conf: dict[str
             continue
         inside = _strongest(inside, features["scores"], limit)
         ids = set(inside.tolist())
-        share = float(conf["random_region_max_overlap"])
         if any(len(ids & other) > share * min(len(ids), len(other)) for other in taken):
             continue
         taken.append(ids)
