@@ -262,3 +262,17 @@ def test_bf16_autocast_training_lowers_the_loss(records, extractor, tmp_path):
     assert after < 0.6 * before, (before, after)
     # The weights stay float32 (autocast casts per op), so export and serving are unchanged.
     assert all(p.dtype == torch.float32 for p in trainer.model.parameters())
+
+
+def test_resume_drops_a_best_measured_on_another_validation_set(records, extractor, tmp_path):
+    kw = dict(extractor=extractor, conf=_conf(steps=1), cache_dir=tmp_path / "c")
+    first = Trainer(records[:2], val_records=records[2:4], out_dir=tmp_path / "run", **kw)
+    first.fit(progress=False)
+    assert first.best is not None
+    same = Trainer(records[:2], val_records=records[2:4], **kw)
+    same.load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")
+    assert same.best == first.best
+    other = Trainer(records[:2], val_records=records[3:4], **kw)
+    assert other.validation_signature() != first.validation_signature()
+    other.load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")
+    assert other.best is None

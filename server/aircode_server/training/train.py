@@ -367,7 +367,15 @@ class Trainer:
             "step_seconds": self.step_seconds,
             "keypoints": self.keypoints,
             "image_keys": [image.record.key for image in self.images],
+            "validation_set": self.validation_signature(),
         }
+
+    def validation_signature(self) -> list:
+        """What makes two runs' validation figures comparable: the same objects and key-point sets."""
+        return [
+            [p.image_index, p.object_index, len(p.positions_a), len(p.positions_b)]
+            for p in [*self.val_pairs, *self.val_box_pairs]
+        ]
 
     def save_checkpoint(self, path: str | Path) -> Path:
         path = Path(path)
@@ -395,6 +403,11 @@ class Trainer:
         if self.best is not None and "selection" not in self.best:
             # A checkpoint from before box validation: its best is not comparable, start over.
             logger.info("checkpoint's best validation has no selection score; keeping the best from here on")
+            self.best = None
+        saved_set = state.get("validation_set")
+        if self.best is not None and saved_set is not None and saved_set != self.validation_signature():
+            # Another validation set: the saved best is not comparable with what this run measures.
+            logger.info("checkpoint's best was measured on another validation set; keeping the best from here on")
             self.best = None
         self.baseline = state["baseline"]
         self.step_seconds = list(state["step_seconds"])
