@@ -242,9 +242,9 @@ class Store:
             # The prewarm advises through a descriptor the store keeps until its SQLite
             # connections are closed (see prewarm_file: closing one would drop SQLite's locks).
             self._prewarm_fd: int | None = None
-            if self.conf["prewarm"] and hasattr(os, "posix_fadvise"):
-                self._prewarm_fd = os.open(self.db_path, os.O_RDONLY)
             if self.conf["prewarm"]:
+                if hasattr(os, "posix_fadvise"):
+                    self._prewarm_fd = os.open(self.db_path, os.O_RDONLY)
                 # In the background: it overlaps with loading the index file, and the OS
                 # does the reading; queries never wait for it.
                 threading.Thread(target=self._prewarm, name="aircode-prewarm", daemon=True).start()
