@@ -400,14 +400,15 @@ class Trainer:
         self.history = list(state["history"])
         self.validations = list(state["validations"])
         self.best = state["best"]
-        if self.best is not None and "selection" not in self.best:
-            # A checkpoint from before box validation: its best is not comparable, start over.
-            logger.info("checkpoint's best validation has no selection score; keeping the best from here on")
-            self.best = None
+        # A saved best this run cannot compare with is dropped: it keeps the best from here on.
         saved_set = state.get("validation_set")
-        if self.best is not None and saved_set is not None and saved_set != self.validation_signature():
-            # Another validation set: the saved best is not comparable with what this run measures.
-            logger.info("checkpoint's best was measured on another validation set; keeping the best from here on")
+        incomparable = None
+        if self.best is not None and "selection" not in self.best:
+            incomparable = "has no selection score (a checkpoint from before box validation)"
+        elif self.best is not None and saved_set is not None and saved_set != self.validation_signature():
+            incomparable = "was measured on another validation set"
+        if incomparable is not None:
+            logger.info("checkpoint's best validation %s; keeping the best from here on", incomparable)
             self.best = None
         self.baseline = state["baseline"]
         self.step_seconds = list(state["step_seconds"])
