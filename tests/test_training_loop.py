@@ -14,7 +14,8 @@ from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.weights import load_weights
 from aircode_server.training.data import load_dataset
 from aircode_server.training.losses import aircode_loss
-from aircode_server.training.train import Trainer, train_main
+from aircode_server.training.data import ImageRecord
+from aircode_server.training.train import Trainer, hold_out_validation, train_main
 from aircode_server.training.validate import average_precision, revisit_metrics
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
@@ -276,3 +277,24 @@ def test_resume_drops_a_best_measured_on_another_validation_set(records, extract
     assert other.validation_signature() != first.validation_signature()
     other.load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")
     assert other.best is None
+
+
+def test_validation_images_are_held_out_of_training_and_the_rest_of_their_split_trains():
+    def rec(folder, name):
+        return ImageRecord(path=Path(folder) / name, width=64, height=48)
+
+    train = [rec("coco128/train2017", "a.jpg"), rec("coco_tiny/val2017", "v2.jpg"), rec("coco_tiny/val2017", "x.jpg")]
+    val_split = [rec("coco128/val2017", n) for n in ("v1.jpg", "v2.jpg", "v3.jpg", "v4.jpg")]
+    # The rest of a validation split joins training; only the sampled images are held out.
+    kept, val = hold_out_validation(train + val_split, val_split, max_images=2)
+    assert [r.path.name for r in val] == ["v1.jpg", "v2.jpg"]
+    # v2.jpg is held out under any folder (the same COCO image in coco_tiny).
+    assert [str(r.path) for r in kept] == ["coco128/train2017/a.jpg", "coco_tiny/val2017/x.jpg", "coco128/val2017/v3.jpg", "coco128/val2017/v4.jpg"]
+    kept, val = hold_out_validation(train, val_split, max_images=None)
+    assert len(val) == 4 and [r.path.name for r in kept] == ["a.jpg", "x.jpg"]
+
+
+def test_cli_refuses_a_run_whose_every_training_image_is_a_validation_image(tmp_path):
+    data = _tiny_coco(tmp_path / "tiny", "val2017", TINY_IMAGES[:2])
+    code = train_main(["--data", f"{data}::val2017", "--val-data", str(data), "--steps", "1", "--no-progress"])
+    assert code == 2

@@ -648,6 +648,26 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def hold_out_validation(
+    records: list[ImageRecord], val_records: list[ImageRecord], max_images: int | None = None
+) -> tuple[list[ImageRecord], list[ImageRecord]]:
+    """The validation images (the first ``max_images`` of ``val_records``) and the training
+    images without them.
+
+    An image is the same image under any folder when its file name is (COCO names are image
+    ids; coco_tiny and coco128 share a few), so a validation image never trains, and the
+    rest of a split that validation only samples (``coco128::val2017`` past image 40) can.
+    """
+    if max_images is not None:
+        val_records = val_records[: int(max_images)]
+    held_out = {r.path.name for r in val_records}
+    kept = [r for r in records if r.path.name not in held_out]
+    if len(kept) < len(records):
+        # Training on a validation image would overstate its AP.
+        logger.info("left %d validation images out of training", len(records) - len(kept))
+    return kept, val_records
+
+
 def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``aircode-db train``; returns the process exit code."""
     args = build_parser().parse_args(argv)
@@ -664,12 +684,10 @@ def train_main(argv: list[str] | None = None) -> int:
 
     records = load_datasets(args.data, split="train")
     val_records = load_datasets(args.val_data, split="val") if args.val_data else []
-    train_names = {r.path.name for r in records}
-    overlap = [r for r in val_records if r.path.name in train_names]
-    if overlap:
-        # Evaluating on training images would overstate the AP.
-        logger.info("dropping %d validation images that are also training images", len(overlap))
-        val_records = [r for r in val_records if r.path.name not in train_names]
+    records, val_records = hold_out_validation(records, val_records, args.val_max_images)
+    if not records:
+        logger.error("no training images are left once the validation images are held out")
+        return 2
     logger.info("training images: %d, validation images: %d", len(records), len(val_records))
 
     extractor_conf = {"weights_path": args.superpoint_weights} if args.keypoints == "superpoint" else {}
