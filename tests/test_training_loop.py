@@ -12,9 +12,8 @@ import torch
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.weights import load_weights
-from aircode_server.training.data import load_dataset
+from aircode_server.training.data import ImageRecord, load_dataset
 from aircode_server.training.losses import aircode_loss
-from aircode_server.training.data import ImageRecord
 from aircode_server.training.train import Trainer, hold_out_validation, train_main
 from aircode_server.training.validate import average_precision, revisit_metrics
 
