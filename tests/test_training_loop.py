@@ -297,3 +297,35 @@ def test_cli_refuses_a_run_whose_every_training_image_is_a_validation_image(tmp_
     data = _tiny_coco(tmp_path / "tiny", "val2017", TINY_IMAGES[:2])
     code = train_main(["--data", f"{data}::val2017", "--val-data", str(data), "--steps", "1", "--no-progress"])
     assert code == 2
+
+
+@pytest.mark.parametrize("mean_ap", [0.7, 0.4])
+def test_export_mean_ships_the_mean_of_best_and_last_only_when_validation_prefers_it(records, extractor, tmp_path, monkeypatch, mean_ap):
+    import aircode_server.training.train as train_module
+
+    aps = iter([0.1, 0.5, 0.3, mean_ap])  # steps 0, 2 (best), 4 (last), then the mean of 2 and 4
+    seen = []
+
+    def fake_evaluate(model, pairs, batch_objects=64):
+        seen.append({k: v.clone() for k, v in model.state_dict().items()})
+        return {"ap": next(aps), "threshold": 0.1 * len(seen), "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
+
+    monkeypatch.setattr(train_module, "evaluate_model", fake_evaluate)
+    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False}),
+                      cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
+    summary = trainer.fit(progress=False)
+    trainer.export(tmp_path / "w.pt", summary=summary, try_mean=True)
+    model, info = load_weights(tmp_path / "w.pt", keypoints="sift")
+    card = info.model_card
+    assert len(seen) == 4 and card["mean_candidate"]["ap"] == mean_ap and card["mean_candidate"]["step"] == "mean of steps 2 and 4"
+    best, last = seen[1], seen[2]
+    if mean_ap > 0.5:
+        assert card["exported"].startswith("mean") and card["validation_best"]["ap"] == mean_ap
+        assert card["threshold"] == pytest.approx(0.4) and card["validation_best_checkpoint"]["step"] == 2
+        expected = {k: (best[k] + last[k]) / 2 for k in best if best[k].is_floating_point()}
+    else:
+        assert card["exported"].startswith("best") and card["validation_best"]["step"] == 2 and card["threshold"] == pytest.approx(0.2)
+        expected = {k: best[k] for k in best if best[k].is_floating_point()}
+    for name, tensor in model.state_dict().items():
+        if name in expected:
+            assert torch.allclose(tensor, expected[name].half().float(), atol=1e-3), name

@@ -313,21 +313,25 @@ class Trainer:
                 m.momentum = momentum
             self.model.train(was_training)
 
+    def score(self, model: AirCode) -> dict[str, Any]:
+        """Validation figures of ``model`` as it is (no BatchNorm recalibration, nothing kept)."""
+        batch_objects = int({**validation_conf, **self.conf["validation"]}["batch_objects"])
+        metrics = evaluate_model(model, self.val_pairs, batch_objects)
+        metrics["selection"] = metrics["ap"]
+        if len(self.val_box_pairs) >= 2:
+            boxes = evaluate_model(model, self.val_box_pairs, batch_objects)
+            metrics.update({f"box_{k}": v for k, v in boxes.items() if k in ("ap", "best_f1", "threshold", "recall_at_1", "num_objects")})
+            # Pick checkpoints good for both kinds of region the server receives.
+            metrics["selection"] = (metrics["ap"] + metrics["box_ap"]) / 2
+        return metrics
+
     def validate(self) -> dict[str, Any] | None:
         """Revisit AP etc. on the validation pairs; keeps checkpoint_best.pt on a new best AP."""
         if not self.val_pairs:
             return None
         started = time.perf_counter()
         self.recalibrate_batchnorm()
-        batch_objects = int({**validation_conf, **self.conf["validation"]}["batch_objects"])
-        metrics = evaluate_model(self.model, self.val_pairs, batch_objects)
-        metrics["selection"] = metrics["ap"]
-        if len(self.val_box_pairs) >= 2:
-            boxes = evaluate_model(self.model, self.val_box_pairs, batch_objects)
-            metrics.update({f"box_{k}": v for k, v in boxes.items() if k in ("ap", "best_f1", "threshold", "recall_at_1", "num_objects")})
-            # Pick checkpoints good for both kinds of region the server receives.
-            metrics["selection"] = (metrics["ap"] + metrics["box_ap"]) / 2
-        metrics = {"step": self.step, **metrics, "seconds": time.perf_counter() - started}
+        metrics = {"step": self.step, **self.score(self.model), "seconds": time.perf_counter() - started}
         if self.baseline is None:
             self.baseline = mean_descriptor_baseline(self.val_pairs)
         self.validations.append(metrics)
@@ -503,19 +507,43 @@ class Trainer:
             "warp_pool": {"computed": self.pool.computed, "loaded_from_cache": self.pool.loaded},
         }
 
-    def export(self, path: str | Path, *, summary: dict[str, Any], use_best: bool = True) -> tuple[str, Path]:
-        """save_weights + ``<path>.json`` model card; exports the best-validation weights when known."""
+    def export(
+        self, path: str | Path, *, summary: dict[str, Any], use_best: bool = True, try_mean: bool = False
+    ) -> tuple[str, Path]:
+        """save_weights + ``<path>.json`` model card; exports the best-validation weights when known.
+
+        try_mean: also score the element-wise mean of the best and the last weights (BatchNorm
+        statistics averaged too) and export it when its validation selection is higher than
+        the best checkpoint's; the card's ``mean_candidate`` keeps its figures either way.
+        """
         path = Path(path)
         exported = "last"
         if not (self.validations and self.validations[-1]["step"] == self.step):
             self.recalibrate_batchnorm()  # validation already did it for these weights
         model = self.model
-        if use_best and self.best is not None and getattr(self, "best_state", None) is not None:
+        has_best = self.best is not None and getattr(self, "best_state", None) is not None
+        if use_best and has_best:
             model = AirCode(dict(self.model.conf))
             model.load_state_dict(self.best_state)
             exported = f"best validation AP (step {self.best['step']})"
+        extra: dict[str, Any] = {}
+        if try_mean and has_best and self.val_pairs and self.best["step"] != self.step:
+            last = self.model.state_dict()
+            mean = AirCode(dict(self.model.conf))
+            mean.load_state_dict(
+                {k: (v.float() + last[k].float()).div(2).to(v.dtype) if v.is_floating_point() else last[k] for k, v in self.best_state.items()}
+            )
+            steps = f"steps {self.best['step']} and {self.step}"
+            figures = {"step": f"mean of {steps}", **self.score(mean.eval())}
+            extra["mean_candidate"] = figures
+            logger.info("mean of %s: validation selection %.4f (best checkpoint %.4f)", steps, figures["selection"], self.best["selection"])
+            if figures["selection"] > self.best["selection"]:
+                model, exported = mean, f"mean of the best-validation and the last weights ({steps})"
+                extra["validation_best_checkpoint"] = self.best
+                extra["validation_best"] = figures
+                extra["threshold"], extra["box_threshold"] = figures["threshold"], figures.get("box_threshold")
         model.eval()
-        card = self.model_card(summary, exported=exported)
+        card = {**self.model_card(summary, exported=exported), **_jsonable(extra)}
         trained = self.step > 0 and not (exported.startswith("best") and self.best["step"] == 0)
         weights_id = save_weights(path, model, keypoints=self.keypoints, model_card=card, trained=trained)
         card = {"weights_id": weights_id, **card}
@@ -594,6 +622,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_last.pt")
     parser.add_argument("--export", default=None, help="write the final weights (+ .json model card) here")
     parser.add_argument("--export-last", action="store_true", help="export the last weights instead of the best-validation ones")
+    parser.add_argument("--export-mean", action="store_true",
+                        help="also score the mean of the best and the last weights on validation; export it when it scores higher")
     parser.add_argument("--val-every", type=int, default=train_conf["val_every"])
     parser.add_argument("--val-max-images", type=int, default=None)
     parser.add_argument("--checkpoint-every", type=int, default=train_conf["checkpoint_every"])
@@ -717,7 +747,7 @@ def train_main(argv: list[str] | None = None) -> int:
         if summary.get(name):
             logger.info("%s: %s", name, json.dumps(_jsonable(summary[name])))
     if args.export:
-        weights_id, card_path = trainer.export(args.export, summary=summary, use_best=not args.export_last)
+        weights_id, card_path = trainer.export(args.export, summary=summary, use_best=not args.export_last, try_mean=args.export_mean)
         logger.info("exported %s to %s (model card %s)", weights_id, args.export, card_path)
     return 0
 
