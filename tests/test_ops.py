@@ -7,6 +7,7 @@ import re
 import sqlite3
 import tarfile
 import threading
+import time
 
 import httpx
 import numpy as np
@@ -57,14 +58,25 @@ def test_one_json_log_line_per_request(live):
     srv, db = live
     httpx.get(srv.url + "/v1/frames/424242", headers={"X-Request-ID": "log-check-1"})
     httpx.get(srv.url + "/v1/stats", headers={"X-Request-ID": "log-check-2"})
-    lines = []
-    for raw in srv.log.read_text().splitlines():
-        try:
-            rec = json.loads(raw)
-        except ValueError:
-            continue
-        if rec.get("event") == "request" and rec.get("request_id", "").startswith("log-check-"):
-            lines.append(rec)
+
+    def request_lines() -> list[dict]:
+        lines = []
+        for raw in srv.log.read_text().splitlines():
+            try:
+                rec = json.loads(raw)
+            except ValueError:
+                continue
+            if rec.get("event") == "request" and rec.get("request_id", "").startswith("log-check-"):
+                lines.append(rec)
+        return lines
+
+    # The server writes a request's line after the response has gone out, so the client can
+    # read the file first (seen on a loaded machine): wait for the lines, do not time them.
+    deadline = time.monotonic() + 10
+    lines = request_lines()
+    while len(lines) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+        lines = request_lines()
     by_id = {r["request_id"]: r for r in lines}
     assert set(by_id) == {"log-check-1", "log-check-2"} and len(lines) == 2
     miss = by_id["log-check-1"]
