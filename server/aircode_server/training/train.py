@@ -507,6 +507,12 @@ class Trainer:
             "warp_pool": {"computed": self.pool.computed, "loaded_from_cache": self.pool.loaded},
         }
 
+    def _model_with(self, state: dict[str, torch.Tensor]) -> AirCode:
+        """A fresh model of this run's conf holding ``state`` (the training model is left as is)."""
+        model = AirCode(dict(self.model.conf))
+        model.load_state_dict(state)
+        return model
+
     def export(
         self, path: str | Path, *, summary: dict[str, Any], use_best: bool = True, try_mean: bool = False
     ) -> tuple[str, Path]:
@@ -523,14 +529,12 @@ class Trainer:
         model = self.model
         has_best = self.best is not None and getattr(self, "best_state", None) is not None
         if use_best and has_best:
-            model = AirCode(dict(self.model.conf))
-            model.load_state_dict(self.best_state)
+            model = self._model_with(self.best_state)
             exported = f"best validation AP (step {self.best['step']})"
         extra: dict[str, Any] = {}
         if try_mean and has_best and self.val_pairs and self.best["step"] != self.step:
             last = self.model.state_dict()
-            mean = AirCode(dict(self.model.conf))
-            mean.load_state_dict(
+            mean = self._model_with(
                 {k: (v.float() + last[k].float()).div(2).to(v.dtype) if v.is_floating_point() else last[k] for k, v in self.best_state.items()}
             )
             steps = f"steps {self.best['step']} and {self.step}"
