@@ -329,3 +329,30 @@ def test_export_mean_ships_the_mean_of_best_and_last_only_when_validation_prefer
     for name, tensor in model.state_dict().items():
         if name in expected:
             assert torch.allclose(tensor, expected[name].half().float(), atol=1e-3), name
+
+
+def test_whole_frames_train_without_their_own_objects_as_negatives(records, extractor, tmp_path):
+    from aircode_server.training.train import not_negatives
+
+    torch.set_num_threads(1)
+    view = {"max_keypoints_per_object": 32, "max_objects_per_image": 4, "whole_frame_probability": 1.0}
+    trainer = Trainer(records, extractor=extractor, conf=_conf(steps=3, view=view), cache_dir=tmp_path / "cache")
+    pairs = trainer.sample_batch()
+    frames = [i for i, p in enumerate(pairs) if p.whole_frame]
+    assert len(frames) == len({p.image_index for p in pairs})  # one frame per batch image
+    mark = not_negatives(pairs)
+    for i, p in enumerate(pairs):
+        for j, q in enumerate(pairs):
+            assert bool(mark[i, j]) == (p.image_index == q.image_index and (p.whole_frame or q.whole_frame))
+    assert not_negatives([p for p in pairs if not p.whole_frame]) is None
+    summary = trainer.fit(progress=False)
+    assert summary["steps"] == 3 and all(np.isfinite(h["total"]) for h in trainer.history)
+
+
+def test_cli_refuses_out_of_range_whole_frame_and_box_width_options(capsys):
+    with pytest.raises(SystemExit) as exc:
+        train_main(["--data", str(COCO128), "--whole-frame-probability", "1.5"])
+    assert exc.value.code == 2 and "--whole-frame-probability" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        train_main(["--data", str(COCO128), "--random-region-width", "0.5", "0.2"])
+    assert exc.value.code == 2 and "--random-region-width" in capsys.readouterr().err

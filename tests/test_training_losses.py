@@ -121,3 +121,24 @@ def test_aircode_loss_weights_and_unknown_keys():
     assert float(parts["total"]) == pytest.approx(float(expected), rel=1e-6)
     with pytest.raises(ValueError, match="unknown loss conf"):
         aircode_loss(a, b, location, mask, bogus=1.0)
+
+
+def test_matching_loss_skips_the_pairs_marked_not_negative():
+    # Objects 0 and 1 are nearly the same direction (a frame and an object inside it); 2 is apart.
+    a = F.normalize(torch.tensor([[1.0, 0.0, 0.0], [0.9, 0.1, 0.0], [0.0, 0.0, 1.0]]), dim=-1)
+    b = a.clone()
+    plain = matching_loss(a, b)
+    assert float(plain["negative"]) > 0.5  # 0 and 1 are each other's hardest negative
+    mark = torch.zeros(3, 3, dtype=torch.bool)
+    mark[0, 1] = mark[1, 0] = True
+    skipped = matching_loss(a, b, not_negative=mark)
+    # Now the hardest negative of every object is at cosine 0 (below the 0.2 margin).
+    assert float(skipped["negative"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(skipped["positive"]) == pytest.approx(float(plain["positive"]))
+    # Every other object excluded: no negative at all, not an infinite loss.
+    alone = matching_loss(a[:2], b[:2], not_negative=torch.ones(2, 2, dtype=torch.bool))
+    assert float(alone["negative"]) == 0.0
+    with pytest.raises(ValueError, match="not_negative"):
+        matching_loss(a, b, not_negative=torch.zeros(2, 2, dtype=torch.bool))
+    total = aircode_loss(a, b, torch.rand(6, 4, 8), torch.ones(6, 4, dtype=torch.bool), not_negative=mark)
+    assert float(total["negative"]) == pytest.approx(0.0, abs=1e-6)

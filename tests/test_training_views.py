@@ -158,3 +158,27 @@ def test_validation_pairs_never_take_the_random_training_boxes(record, extractor
     plain = build_validation_pairs([record], extractor, cache_dir=tmp_path, view_conf={**conf, "random_regions_per_image": 0})
     assert pairs and all(p.object_index >= 0 for p in pairs)
     assert [p.object_index for p in pairs] == [p.object_index for p in plain]
+
+
+def test_whole_frame_pairs_cut_the_frame_as_relocalization_does(record, extractor):
+    from aircode_server.evaluation.harness import object_set
+    from aircode_server.training.views import WHOLE_FRAME_INDEX
+
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 96, "mask_augment": False}
+    image = usable_objects(record, features, conf)
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    plain = object_pairs(0, image, view, np.random.default_rng(0), conf)
+    pairs = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "whole_frame_probability": 1.0})
+    assert [p.object_index for p in pairs[:-1]] == [p.object_index for p in plain]
+    assert not any(p.whole_frame for p in plain)
+    frame = pairs[-1]
+    assert frame.whole_frame and frame.object_index == WHOLE_FRAME_INDEX
+    # The original view is exactly the set a region-less frame gives the eval and the service.
+    reference = object_set({**features, "height": record.height, "width": record.width}, None, max_keypoints=96)
+    np.testing.assert_allclose(frame.positions_a, reference.positions, atol=1e-6)
+    np.testing.assert_allclose(frame.descriptors_a, reference.descriptors, atol=1e-6)
+    assert len(frame.positions_b) == 96  # the warped view's strongest key-points, anywhere in the frame
+    assert np.abs(frame.positions_b).max() <= 1.0 + 1e-5
+    never = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "whole_frame_probability": 0.0})
+    assert [p.object_index for p in never] == [p.object_index for p in plain]

@@ -35,6 +35,7 @@ def matching_loss(
     *,
     positive_margin: float = 1.0,
     negative_margin: float = 0.2,
+    not_negative: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """descriptors_a, descriptors_b: (n, D) L2-normalised, row i = the same object.
 
@@ -42,6 +43,8 @@ def matching_loss(
     descriptors of max(0, S_hardest - nm), where S_hardest is the largest similarity to any
     other object of the batch in either view (0 when n == 1: no negative exists);
     ``positive_score`` / ``negative_score``: detached means for logging.
+    ``not_negative``: optional (n, n) bool, True where objects i and j are not negatives of
+    each other in either view (a whole frame and the objects inside it).
     """
     _check("descriptors_a", descriptors_a, 2)
     if descriptors_b.shape != descriptors_a.shape:
@@ -49,6 +52,8 @@ def matching_loss(
     n = descriptors_a.shape[0]
     if n == 0:
         raise ValueError("matching_loss needs at least one object, got descriptors of shape (0, D)")
+    if not_negative is not None and tuple(not_negative.shape) != (n, n):
+        raise ValueError(f"not_negative has shape {tuple(not_negative.shape)}, expected {(n, n)}")
     positive_scores = (descriptors_a * descriptors_b).sum(dim=-1)
     positive = F.relu(positive_margin - positive_scores).mean()
     if n < 2:
@@ -64,10 +69,15 @@ def matching_loss(
     scores = both @ both.T  # (2n, 2n)
     object_id = torch.arange(n, device=both.device).repeat(2)
     same_object = object_id[:, None] == object_id[None, :]
-    negative_scores = scores.masked_fill(same_object, float("-inf"))
+    excluded = same_object
+    if not_negative is not None:
+        excluded = same_object | not_negative.to(device=both.device, dtype=torch.bool).repeat(2, 2)
+    negative_scores = scores.masked_fill(excluded, float("-inf"))
     hardest = negative_scores.max(dim=1).values
+    # An object whose every other object is excluded has no negative: it adds 0.
+    hardest = hardest.masked_fill(torch.isinf(hardest), negative_margin)
     negative = F.relu(hardest - negative_margin).mean()
-    off = scores[~same_object]
+    off = scores[~excluded]
     return {
         "positive": positive,
         "negative": negative,
@@ -111,6 +121,7 @@ def aircode_loss(
     location: torch.Tensor,
     mask: torch.Tensor,
     conf: dict[str, Any] | None = None,
+    not_negative: torch.Tensor | None = None,
     **kwargs: Any,
 ) -> dict[str, torch.Tensor]:
     """Weighted AirCode loss.
@@ -129,6 +140,7 @@ def aircode_loss(
         descriptors_b,
         positive_margin=merged["positive_margin"],
         negative_margin=merged["negative_margin"],
+        not_negative=not_negative,
     )
     parts["sparse"] = sparse_loss(location, mask)
     parts["dense"] = dense_loss(location, mask, delta=merged["dense_delta"])

@@ -230,7 +230,8 @@ class Trainer:
             out = self.model(batch)
         n = len(pairs)
         descriptor = out["descriptor"].float()
-        parts = aircode_loss(descriptor[:n], descriptor[n:], out["location"].float(), batch["mask"], self.loss_conf)
+        parts = aircode_loss(descriptor[:n], descriptor[n:], out["location"].float(), batch["mask"], self.loss_conf,
+                             not_negative=not_negatives(pairs))
         self.optimizer.zero_grad(set_to_none=True)
         parts["total"].backward()
         grad_norm = None
@@ -598,6 +599,18 @@ class Trainer:
 # ---------------------------------------------------------------------- CLI
 
 
+def not_negatives(pairs: list[ObjectPair]) -> torch.Tensor | None:
+    """(n, n) bool: True where one pair is a whole frame and the other an object of the same
+    image (the frame contains it, so pushing them apart would teach the wrong thing); None
+    when the batch has no whole frame."""
+    frames = torch.tensor([p.whole_frame for p in pairs], dtype=torch.bool)
+    if not bool(frames.any()):
+        return None
+    image = torch.tensor([p.image_index for p in pairs])
+    same_image = image[:, None] == image[None, :]
+    return same_image & (frames[:, None] | frames[None, :])
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="aircode-db train",
@@ -643,6 +656,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="chance an object is given by its box instead of its mask (default 0.3)")
     parser.add_argument("--random-regions-per-image", type=int, default=None, metavar="N",
                         help="also train on N random boxes per image as extra objects (default 0)")
+    parser.add_argument("--random-region-width", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                        help="random box width as a fraction of the image width (default 0.1 0.45)")
+    parser.add_argument("--whole-frame-probability", type=float, default=None, metavar="P",
+                        help="chance an image also trains as one whole-frame object, the region relocalization sends (default 0)")
     for name in ("positive", "negative", "sparse", "dense"):
         parser.add_argument(f"--{name}-weight", type=float, default=None, help=f"loss weight (default {loss_defaults[name + '_weight']})")
     parser.add_argument("--model-conf", default=None, help="JSON AirCode conf overrides, e.g. '{\"head_dim\": 64}'")
@@ -657,6 +674,8 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "max_objects_per_image": args.max_objects_per_image,
         "box_probability": 0.3 if args.box_probability is None else args.box_probability,
         "random_regions_per_image": args.random_regions_per_image,
+        "random_region_width": list(args.random_region_width) if args.random_region_width else None,
+        "whole_frame_probability": args.whole_frame_probability,
     }
     return {
         "steps": args.steps,
@@ -704,7 +723,12 @@ def hold_out_validation(
 
 def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``aircode-db train``; returns the process exit code."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.whole_frame_probability is not None and not 0.0 <= args.whole_frame_probability <= 1.0:
+        parser.error(f"--whole-frame-probability must lie in [0, 1], got {args.whole_frame_probability}")
+    if args.random_region_width is not None and not 0.0 < args.random_region_width[0] <= args.random_region_width[1] <= 1.0:
+        parser.error(f"--random-region-width needs 0 < LOW <= HIGH <= 1, got {args.random_region_width}")
     started = time.perf_counter()  # --max-minutes covers data setup too, not only the steps
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.threads:

@@ -50,9 +50,10 @@ def build_validation_pairs(
         "max_objects_per_image": None,
         "mask_augment": bool(conf["mask_augment"]),
         "box_probability": 1.0 if boxes else 0.0,
-        # Only the annotated instances: random training boxes would change the set with a
+        # Only the annotated instances: random training boxes or whole frames would change the set with a
         # training option and make validation figures of two runs incomparable.
         "random_regions_per_image": 0,
+        "whole_frame_probability": 0.0,
     }
     features = FeatureCache(extractor, cache_dir)
     pool = WarpPool(records, extractor, views_per_image=int(conf["views_per_image"]), seed=int(conf["seed"]), cache_dir=cache_dir)

@@ -52,7 +52,15 @@ view_conf: dict[str, Any] = {
     "random_region_max_overlap": 0.2,  # max shared key-points / the smaller set, vs each other object
     "random_region_width": [0.1, 0.45],  # box width as a fraction of the image width
     "random_region_aspect": [0.5, 3.0],  # height / width, drawn log-uniformly (pedestrians ~2-3)
+    # Chance that an image also trains as one whole-frame object (all its key-points, the
+    # strongest max_keypoints_per_object, positions normalised by the full frame in both
+    # views), the region relocalization queries send. The frame holds the image's other
+    # objects, so they are not its negatives (ObjectPair.whole_frame, the loss's not_negative).
+    "whole_frame_probability": 0.0,
 }
+
+
+WHOLE_FRAME_INDEX = -1_000_000  # ObjectPair.object_index of a whole-frame pair (random boxes are -1, -2, ...)
 
 
 def _merge(defaults: dict[str, Any], conf: dict[str, Any] | None) -> dict[str, Any]:
@@ -365,6 +373,7 @@ class ObjectPair:
     descriptors_a: np.ndarray  # (n_a, N_p)
     positions_b: np.ndarray  # (n_b, 2) warped view
     descriptors_b: np.ndarray  # (n_b, N_p)
+    whole_frame: bool = False  # the whole image: it contains the image's other objects
 
 
 def _mask_region(mask: np.ndarray):
@@ -467,7 +476,8 @@ def object_pairs(
     mask_conf: dict[str, Any] | None = None,
 ) -> list[ObjectPair]:
     """Pairs for the usable objects of ``image`` that keep >= min_keypoints in the warped view,
-    then for ``random_regions_per_image`` random boxes (object_index -1, -2, ...)."""
+    then for ``random_regions_per_image`` random boxes (object_index -1, -2, ...), then, with
+    ``whole_frame_probability``, the whole frame (``whole_frame=True``)."""
     conf = _merge(view_conf, conf)
     record = image.record
     count = len(image.object_indices)
@@ -517,4 +527,28 @@ def object_pairs(
                 descriptors_b=features_b["descriptors"][inside_b],
             )
         )
+    if conf["whole_frame_probability"] > 0 and rng.random() < conf["whole_frame_probability"]:
+        frame = whole_frame_pair(image_index, image, view, conf)
+        if frame is not None:
+            pairs.append(frame)
     return pairs
+
+
+def whole_frame_pair(image_index: int, image: ImageObjects, view: WarpedView, conf: dict[str, Any] | None = None) -> ObjectPair | None:
+    """The whole image as one object in both views, cut as a frame without regions is
+    (EncoderPipeline.encode, the relocalization eval): every key-point, the strongest
+    ``max_keypoints_per_object``, positions normalised by the full frame. None when either
+    view has fewer than ``min_keypoints``."""
+    conf = _merge(view_conf, conf)
+    limit = int(conf["max_keypoints_per_object"])
+    # A warped view keeps the original's size (warp_image), so one frame box serves both.
+    spec = prepare_regions(None, image.record.height, image.record.width)[0]
+    cut = []
+    for features in (image.features, view.features):
+        inside = keypoints_in_region(features["keypoints"], spec)
+        if inside.size < int(conf["min_keypoints"]):
+            return None
+        inside = _strongest(inside, features["scores"], limit)
+        cut.append((normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]))
+    (positions_a, descriptors_a), (positions_b, descriptors_b) = cut
+    return ObjectPair(image_index, WHOLE_FRAME_INDEX, positions_a, descriptors_a, positions_b, descriptors_b, whole_frame=True)
