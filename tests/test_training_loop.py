@@ -356,3 +356,6 @@ def test_cli_refuses_out_of_range_whole_frame_and_box_width_options(capsys):
     with pytest.raises(SystemExit) as exc:
         train_main(["--data", str(COCO128), "--random-region-width", "0.5", "0.2"])
     assert exc.value.code == 2 and "--random-region-width" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        train_main(["--data", str(COCO128), "--whole-frame-crop", "0", "1"])
+    assert exc.value.code == 2 and "--whole-frame-crop" in capsys.readouterr().err

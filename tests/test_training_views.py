@@ -182,3 +182,18 @@ def test_whole_frame_pairs_cut_the_frame_as_relocalization_does(record, extracto
     assert np.abs(frame.positions_b).max() <= 1.0 + 1e-5
     never = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "whole_frame_probability": 0.0})
     assert [p.object_index for p in never] == [p.object_index for p in plain]
+
+
+def test_whole_frame_crops_cut_the_warped_view_to_a_part_of_the_frame(record, extractor):
+    from aircode_server.training.views import whole_frame_pair
+
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 10_000, "whole_frame_crop": [0.5, 0.6]}
+    image = usable_objects(record, features, conf)
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    full = whole_frame_pair(0, image, view, {**conf, "whole_frame_crop": [1.0, 1.0]}, np.random.default_rng(0))
+    crop = whole_frame_pair(0, image, view, conf, np.random.default_rng(0))
+    np.testing.assert_array_equal(crop.positions_a, full.positions_a)  # the original view stays the whole frame
+    assert len(crop.positions_b) < 0.7 * len(full.positions_b)  # about a third of the frame's area
+    assert np.abs(crop.positions_b).max() <= 1.0 + 1e-5
+    assert np.abs(crop.positions_b).max() > 0.8  # normalised by the crop, not by the frame

@@ -660,6 +660,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="random box width as a fraction of the image width (default 0.1 0.45)")
     parser.add_argument("--whole-frame-probability", type=float, default=None, metavar="P",
                         help="chance an image also trains as one whole-frame object, the region relocalization sends (default 0)")
+    parser.add_argument("--whole-frame-crop", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                        help="the whole frame's warped view is a random crop of LOW-HIGH of its width and height (default 1 1)")
     for name in ("positive", "negative", "sparse", "dense"):
         parser.add_argument(f"--{name}-weight", type=float, default=None, help=f"loss weight (default {loss_defaults[name + '_weight']})")
     parser.add_argument("--model-conf", default=None, help="JSON AirCode conf overrides, e.g. '{\"head_dim\": 64}'")
@@ -676,6 +678,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "random_regions_per_image": args.random_regions_per_image,
         "random_region_width": list(args.random_region_width) if args.random_region_width else None,
         "whole_frame_probability": args.whole_frame_probability,
+        "whole_frame_crop": list(args.whole_frame_crop) if args.whole_frame_crop else None,
     }
     return {
         "steps": args.steps,
@@ -727,8 +730,10 @@ def train_main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.whole_frame_probability is not None and not 0.0 <= args.whole_frame_probability <= 1.0:
         parser.error(f"--whole-frame-probability must lie in [0, 1], got {args.whole_frame_probability}")
-    if args.random_region_width is not None and not 0.0 < args.random_region_width[0] <= args.random_region_width[1] <= 1.0:
-        parser.error(f"--random-region-width needs 0 < LOW <= HIGH <= 1, got {args.random_region_width}")
+    for name in ("random_region_width", "whole_frame_crop"):
+        value = getattr(args, name)
+        if value is not None and not 0.0 < value[0] <= value[1] <= 1.0:
+            parser.error(f"--{name.replace('_', '-')} needs 0 < LOW <= HIGH <= 1, got {value}")
     started = time.perf_counter()  # --max-minutes covers data setup too, not only the steps
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.threads:

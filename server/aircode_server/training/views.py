@@ -57,6 +57,10 @@ view_conf: dict[str, Any] = {
     # views), the region relocalization queries send. The frame holds the image's other
     # objects, so they are not its negatives (ObjectPair.whole_frame, the loss's not_negative).
     "whole_frame_probability": 0.0,
+    # The warped view of a whole frame is a random crop of it, [low, high] of the width and of
+    # the height, normalised by the crop: another photo of a place frames it differently and
+    # shares only part of its content. [1, 1] = the full warped frame.
+    "whole_frame_crop": [1.0, 1.0],
 }
 
 
@@ -528,23 +532,39 @@ def object_pairs(
             )
         )
     if conf["whole_frame_probability"] > 0 and rng.random() < conf["whole_frame_probability"]:
-        frame = whole_frame_pair(image_index, image, view, conf)
+        frame = whole_frame_pair(image_index, image, view, conf, rng)
         if frame is not None:
             pairs.append(frame)
     return pairs
 
 
-def whole_frame_pair(image_index: int, image: ImageObjects, view: WarpedView, conf: dict[str, Any] | None = None) -> ObjectPair | None:
+def whole_frame_pair(
+    image_index: int,
+    image: ImageObjects,
+    view: WarpedView,
+    conf: dict[str, Any] | None = None,
+    rng: np.random.Generator | None = None,
+) -> ObjectPair | None:
     """The whole image as one object in both views, cut as a frame without regions is
     (EncoderPipeline.encode, the relocalization eval): every key-point, the strongest
-    ``max_keypoints_per_object``, positions normalised by the full frame. None when either
-    view has fewer than ``min_keypoints``."""
+    ``max_keypoints_per_object``, positions normalised by the full frame. In the warped
+    view, a random crop of ``whole_frame_crop`` of the frame (needs ``rng``) takes the
+    frame's place. None when either view has fewer than ``min_keypoints``."""
     conf = _merge(view_conf, conf)
     limit = int(conf["max_keypoints_per_object"])
+    height, width = image.record.height, image.record.width
     # A warped view keeps the original's size (warp_image), so one frame box serves both.
-    spec = prepare_regions(None, image.record.height, image.record.width)[0]
+    spec = prepare_regions(None, height, width)[0]
+    specs = [spec, spec]
+    low, high = (float(v) for v in conf["whole_frame_crop"])
+    if low < 1.0 and rng is not None:
+        crop_w, crop_h = width * rng.uniform(low, high), height * rng.uniform(low, high)
+        x0, y0 = rng.uniform(0.0, width - crop_w), rng.uniform(0.0, height - crop_h)
+        specs[1] = _box_region([x0, y0, x0 + crop_w, y0 + crop_h], height, width)
+        if specs[1].skip_reason is not None:
+            return None
     cut = []
-    for features in (image.features, view.features):
+    for features, spec in zip((image.features, view.features), specs):
         inside = keypoints_in_region(features["keypoints"], spec)
         if inside.size < int(conf["min_keypoints"]):
             return None
