@@ -377,7 +377,11 @@ class ObjectPair:
     descriptors_a: np.ndarray  # (n_a, N_p)
     positions_b: np.ndarray  # (n_b, 2) warped view
     descriptors_b: np.ndarray  # (n_b, N_p)
-    whole_frame: bool = False  # the whole image: it contains the image's other objects
+
+    @property
+    def whole_frame(self) -> bool:
+        """The whole image (whole_frame_pair): it contains the image's other objects."""
+        return self.object_index == WHOLE_FRAME_INDEX
 
 
 def _mask_region(mask: np.ndarray):
@@ -481,7 +485,7 @@ def object_pairs(
 ) -> list[ObjectPair]:
     """Pairs for the usable objects of ``image`` that keep >= min_keypoints in the warped view,
     then for ``random_regions_per_image`` random boxes (object_index -1, -2, ...), then, with
-    ``whole_frame_probability``, the whole frame (``whole_frame=True``)."""
+    ``whole_frame_probability``, the whole frame (object_index WHOLE_FRAME_INDEX)."""
     conf = _merge(view_conf, conf)
     record = image.record
     count = len(image.object_indices)
@@ -571,4 +575,4 @@ def whole_frame_pair(
         inside = _strongest(inside, features["scores"], limit)
         cut.append((normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]))
     (positions_a, descriptors_a), (positions_b, descriptors_b) = cut
-    return ObjectPair(image_index, WHOLE_FRAME_INDEX, positions_a, descriptors_a, positions_b, descriptors_b, whole_frame=True)
+    return ObjectPair(image_index, WHOLE_FRAME_INDEX, positions_a, descriptors_a, positions_b, descriptors_b)
