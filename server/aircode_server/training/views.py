@@ -546,13 +546,13 @@ def whole_frame_pair(
     image_index: int,
     image: ImageObjects,
     view: WarpedView,
-    conf: dict[str, Any] | None = None,
-    rng: np.random.Generator | None = None,
+    conf: dict[str, Any] | None,
+    rng: np.random.Generator,
 ) -> ObjectPair | None:
     """The whole image as one object in both views, cut as a frame without regions is
     (EncoderPipeline.encode, the relocalization eval): every key-point, the strongest
     ``max_keypoints_per_object``, positions normalised by the full frame. In the warped
-    view, a random crop of ``whole_frame_crop`` of the frame (needs ``rng``) takes the
+    view, a random crop of ``whole_frame_crop`` of the frame (drawn with ``rng``) takes the
     frame's place. None when either view has fewer than ``min_keypoints``."""
     conf = _merge(view_conf, conf)
     limit = int(conf["max_keypoints_per_object"])
@@ -561,7 +561,7 @@ def whole_frame_pair(
     spec = prepare_regions(None, height, width)[0]
     specs = [spec, spec]
     low, high = (float(v) for v in conf["whole_frame_crop"])
-    if low < 1.0 and rng is not None:
+    if low < 1.0:
         crop_w, crop_h = width * rng.uniform(low, high), height * rng.uniform(low, high)
         x0, y0 = rng.uniform(0.0, width - crop_w), rng.uniform(0.0, height - crop_h)
         specs[1] = _box_region([x0, y0, x0 + crop_w, y0 + crop_h], height, width)
