@@ -53,8 +53,8 @@ view_conf: dict[str, Any] = {
     "random_region_width": [0.1, 0.45],  # box width as a fraction of the image width
     "random_region_aspect": [0.5, 3.0],  # height / width, drawn log-uniformly (pedestrians ~2-3)
     # Chance that an image also trains as one whole-frame object (all its key-points, the
-    # strongest max_keypoints_per_object, positions normalised by the full frame in both
-    # views), the region relocalization queries send. The frame holds the image's other
+    # strongest max_keypoints_per_object, positions normalised by the full frame; the warped
+    # view may be cropped, below), the region relocalization queries send. The frame holds the image's other
     # objects, so they are not its negatives (ObjectPair.whole_frame, the loss's not_negative).
     "whole_frame_probability": 0.0,
     # The warped view of a whole frame is a random crop of it, [low, high] of the width and of
