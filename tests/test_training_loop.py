@@ -359,3 +359,56 @@ def test_cli_refuses_out_of_range_whole_frame_and_box_width_options(capsys):
     with pytest.raises(SystemExit) as exc:
         train_main(["--data", str(COCO128), "--whole-frame-crop", "0", "1"])
     assert exc.value.code == 2 and "--whole-frame-crop" in capsys.readouterr().err
+
+
+def test_init_weights_fine_tunes_from_a_weights_file(records, extractor, tmp_path):
+    from aircode_server.encoder.weights import save_weights
+
+    torch.set_num_threads(1)
+    source = AirCode({**TINY_MODEL, "descriptor_dim": 128})
+    with torch.no_grad():
+        for p in source.parameters():
+            p.normal_(0.0, 0.05)
+    path = tmp_path / "start.pt"
+    weights_id = save_weights(path, source, keypoints="sift", trained=True)  # stored as float16
+    stored, _ = load_weights(path)
+    trainer = Trainer(records, extractor=extractor, conf=_conf(steps=2, lr_warmup=10), cache_dir=tmp_path / "cache")
+    random_init = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.load_initial_weights(path)
+    for name, value in stored.state_dict().items():
+        torch.testing.assert_close(trainer.model.state_dict()[name], value)  # the file's weights, not the random init
+    assert not torch.equal(trainer.model.state_dict()["output.weight"], random_init["output.weight"])
+    assert trainer.model.training and trainer.step == 0
+    assert trainer.initialized_from == {"path": str(path), "weights_id": weights_id}
+    # The warm-up raises lr linearly over the first steps of the new optimizer.
+    assert trainer.learning_rate(0) == pytest.approx(1e-5)
+    assert trainer.learning_rate(4) == pytest.approx(5e-5)
+    assert trainer.learning_rate(9) == trainer.learning_rate(500) == pytest.approx(1e-4)
+    summary = trainer.fit(progress=False)
+    assert summary["steps"] == 2
+    card = trainer.model_card(summary, exported="last")
+    assert card["initialized_from"]["weights_id"] == weights_id and card["lr_warmup"] == 10
+    trainer.out_dir = tmp_path / "run"
+    resumed = Trainer(records, extractor=extractor, conf=_conf(steps=2), cache_dir=tmp_path / "cache")
+    resumed.load_checkpoint(trainer.save_checkpoint(tmp_path / "run" / "checkpoint_last.pt"))
+    assert resumed.initialized_from == trainer.initialized_from  # a resumed fine-tune still names its start
+    other = AirCode({**TINY_MODEL, "output_dim": 32, "descriptor_dim": 128})
+    save_weights(tmp_path / "other.pt", other, keypoints="sift", trained=True)
+    with pytest.raises(ValueError, match="model conf"):
+        trainer.load_initial_weights(tmp_path / "other.pt")
+
+
+def test_cli_refuses_init_weights_it_cannot_use(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        train_main(["--data", str(COCO128), "--init-weights", str(tmp_path / "missing.pt")])
+    assert exc.value.code == 2 and "missing.pt is not a file" in capsys.readouterr().err
+    (tmp_path / "w.pt").write_bytes(b"x")
+    with pytest.raises(SystemExit) as exc:
+        train_main(["--data", str(COCO128), "--init-weights", str(tmp_path / "w.pt"), "--resume", "--out", str(tmp_path)])
+    assert exc.value.code == 2 and "--resume" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        train_main(["--data", str(COCO128), "--whole-frame-max-keypoints", "0"])
+    assert exc.value.code == 2 and "--whole-frame-max-keypoints" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        train_main(["--data", str(COCO128), "--lr-warmup", "-1"])
+    assert exc.value.code == 2 and "--lr-warmup" in capsys.readouterr().err

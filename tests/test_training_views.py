@@ -197,3 +197,21 @@ def test_whole_frame_crops_cut_the_warped_view_to_a_part_of_the_frame(record, ex
     assert len(crop.positions_b) < 0.7 * len(full.positions_b)  # about a third of the frame's area
     assert np.abs(crop.positions_b).max() <= 1.0 + 1e-5
     assert np.abs(crop.positions_b).max() > 0.8  # normalised by the crop, not by the frame
+
+
+def test_whole_frames_keep_their_own_key_point_cap(record, extractor):
+    from aircode_server.training.views import whole_frame_pair
+
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 32}
+    image = usable_objects(record, features, conf)
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    objects_cap = whole_frame_pair(0, image, view, conf, np.random.default_rng(0))
+    frames_cap = whole_frame_pair(0, image, view, {**conf, "whole_frame_max_keypoints": 96}, np.random.default_rng(0))
+    assert len(objects_cap.positions_a) == len(objects_cap.positions_b) == 32  # None: the objects' cap
+    assert len(frames_cap.positions_a) == len(frames_cap.positions_b) == 96
+    # The strongest 32 are among the strongest 96: a larger cap adds weaker key-points.
+    strong = {tuple(p) for p in np.round(frames_cap.positions_a, 5)}
+    assert {tuple(p) for p in np.round(objects_cap.positions_a, 5)} <= strong
+    pairs = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "whole_frame_probability": 1.0})
+    assert all(len(p.positions_a) <= 32 for p in pairs if not p.whole_frame)  # objects keep theirs

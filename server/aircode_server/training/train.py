@@ -37,7 +37,7 @@ import torch
 
 from ..encoder.aircode import AirCode, resolve_precision
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.weights import save_weights
+from ..encoder.weights import WeightsError, load_weights, save_weights
 from .data import ImageRecord, load_datasets
 from .losses import aircode_loss
 from .losses import default_conf as loss_defaults
@@ -55,6 +55,10 @@ train_conf: dict[str, Any] = {
     "lr_schedule": "constant",  # constant | cosine: lr -> lr_min over steps 0..steps (global step, so resume-safe)
     "lr_min": 1e-5,  # the cosine schedule's final learning rate
     "lr_cycle_start": 0,  # cosine: the step where the curve starts at lr (a warm restart for a resumed run)
+    # Steps from lr_cycle_start over which lr rises linearly to its value (either schedule). A
+    # fresh RMSprop's squared-gradient average starts at 0, so its first steps are ~10x too large
+    # for weights that are already trained (--init-weights, a new optimizer).
+    "lr_warmup": 0,
     "precision": "fp32",  # fp32 | bf16 (autocast matmuls to bfloat16; ~2x faster on AMX CPUs) | auto
     "weight_decay": 1e-5,  # RMSprop weight decay
     "grad_clip": 10.0,  # max gradient L2 norm (0 = off); guards against RMSprop blow-ups early on
@@ -171,6 +175,7 @@ class Trainer:
                     boxes=True,
                 )
 
+        self.initialized_from: dict[str, Any] | None = None
         self.step = 0
         self.epoch = 0
         self._order: list[int] = []
@@ -267,12 +272,14 @@ class Trainer:
     def learning_rate(self, step: int) -> float:
         """The learning rate of optimisation step ``step`` (0-based, global across resumes)."""
         lr = float(self.conf["lr"])
-        if self.conf["lr_schedule"] == "constant":
-            return lr
-        lr_min = float(self.conf["lr_min"])
         start = int(self.conf["lr_cycle_start"])
+        warmup = int(self.conf["lr_warmup"])
+        scale = min(max((step - start + 1) / warmup, 0.0), 1.0) if warmup > 0 else 1.0
+        if self.conf["lr_schedule"] == "constant":
+            return lr * scale
+        lr_min = float(self.conf["lr_min"])
         progress = min(max((step - start) / max(int(self.conf["steps"]) - start, 1), 0.0), 1.0)
-        return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * progress))
+        return scale * (lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
     # ------------------------------------------------------------------ validation
     def recalibrate_batchnorm(self, num_batches: int | None = None) -> None:
@@ -373,6 +380,7 @@ class Trainer:
             "keypoints": self.keypoints,
             "image_keys": [image.record.key for image in self.images],
             "validation_set": self.validation_signature(),
+            "initialized_from": self.initialized_from,
         }
 
     def validation_signature(self) -> list:
@@ -389,6 +397,17 @@ class Trainer:
         torch.save(self.state(), tmp)
         tmp.replace(path)
         return path
+
+    def load_initial_weights(self, path: str | Path) -> None:
+        """Start from a weights file (save_weights: e.g. the shipped default) instead of a
+        random initialisation: fine-tuning. The optimizer and the step count start afresh;
+        the model card names the file in ``initialized_from``."""
+        model, info = load_weights(path, keypoints=self.keypoints)
+        if dict(model.conf) != dict(self.model.conf):
+            raise ValueError(f"{path} has model conf {dict(model.conf)}, this run builds {dict(self.model.conf)}")
+        self.model.load_state_dict(model.state_dict())  # float16 files load into the float32 model
+        self.model.train()
+        self.initialized_from = {"path": str(path), "weights_id": info.id}
 
     def load_checkpoint(self, path: str | Path) -> None:
         state = torch.load(Path(path), map_location="cpu", weights_only=False)
@@ -416,6 +435,7 @@ class Trainer:
             logger.info("checkpoint's best validation %s; keeping the best from here on", incomparable)
             self.best = None
         self.baseline = state["baseline"]
+        self.initialized_from = state.get("initialized_from")
         self.step_seconds = list(state["step_seconds"])
         torch.set_rng_state(state["torch_rng"])
         if state["image_keys"] == [image.record.key for image in self.images]:
@@ -570,11 +590,13 @@ class Trainer:
                 "num_train_images_with_objects": len(self.images),
                 "num_val_images": self.num_val_images,
                 "num_val_objects": len(self.val_pairs),
+                "initialized_from": self.initialized_from,  # None = a random initialisation
                 "seed": self.conf["seed"],
                 "batch_images": self.conf["batch_images"],
                 "lr": self.conf["lr"],
                 "lr_schedule": self.conf["lr_schedule"],
                 "lr_min": self.conf["lr_min"],
+                "lr_warmup": self.conf["lr_warmup"],
                 "precision": "bf16 autocast" if self.autocast else "fp32",
                 "weight_decay": self.conf["weight_decay"],
                 "optimizer": "RMSprop",
@@ -630,6 +652,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--lr-min", type=float, default=train_conf["lr_min"])
     parser.add_argument("--lr-cycle-start", type=int, default=train_conf["lr_cycle_start"], metavar="STEP",
                         help="cosine: start the curve at --lr from this global step (a warm restart when resuming)")
+    parser.add_argument("--lr-warmup", type=int, default=train_conf["lr_warmup"], metavar="STEPS",
+                        help="raise lr linearly over this many steps from --lr-cycle-start (use with --init-weights)")
     parser.add_argument("--precision", default=train_conf["precision"], choices=["fp32", "bf16", "auto"],
                         help="bf16 autocasts the matmuls (about 2x faster on CPUs with AMX/AVX512-BF16); auto = bf16 where native")
     parser.add_argument("--weight-decay", type=float, default=train_conf["weight_decay"])
@@ -637,6 +661,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=train_conf["seed"])
     parser.add_argument("--out", default=None, help="run folder for checkpoints and history (e.g. runs/NAME)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_last.pt")
+    parser.add_argument("--init-weights", default=None, metavar="PATH",
+                        help="fine-tune: start from this weights file (e.g. the shipped default) instead of a random init")
     parser.add_argument("--export", default=None, help="write the final weights (+ .json model card) here")
     parser.add_argument("--export-last", action="store_true", help="export the last weights instead of the best-validation ones")
     parser.add_argument("--export-mean", action="store_true",
@@ -662,6 +688,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="chance an image also trains as one whole-frame object, the region relocalization sends (default 0)")
     parser.add_argument("--whole-frame-crop", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
                         help="the whole frame's warped view is a random crop of LOW-HIGH of its width and height (default 1 1)")
+    parser.add_argument("--whole-frame-max-keypoints", type=int, default=None, metavar="N",
+                        help="strongest key-points kept per whole frame (default: --max-keypoints-per-object; the service cuts frames at 512)")
     for name in ("positive", "negative", "sparse", "dense"):
         parser.add_argument(f"--{name}-weight", type=float, default=None, help=f"loss weight (default {loss_defaults[name + '_weight']})")
     parser.add_argument("--model-conf", default=None, help="JSON AirCode conf overrides, e.g. '{\"head_dim\": 64}'")
@@ -679,6 +707,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "random_region_width": list(args.random_region_width) if args.random_region_width else None,
         "whole_frame_probability": args.whole_frame_probability,
         "whole_frame_crop": list(args.whole_frame_crop) if args.whole_frame_crop else None,
+        "whole_frame_max_keypoints": args.whole_frame_max_keypoints,
     }
     return {
         "steps": args.steps,
@@ -687,6 +716,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "lr_schedule": args.lr_schedule,
         "lr_min": args.lr_min,
         "lr_cycle_start": args.lr_cycle_start,
+        "lr_warmup": args.lr_warmup,
         "precision": args.precision,
         "weight_decay": args.weight_decay,
         "grad_clip": args.grad_clip,
@@ -734,6 +764,14 @@ def train_main(argv: list[str] | None = None) -> int:
         value = getattr(args, name)
         if value is not None and not 0.0 < value[0] <= value[1] <= 1.0:
             parser.error(f"--{name.replace('_', '-')} needs 0 < LOW <= HIGH <= 1, got {value}")
+    if args.whole_frame_max_keypoints is not None and args.whole_frame_max_keypoints < 1:
+        parser.error(f"--whole-frame-max-keypoints must be at least 1, got {args.whole_frame_max_keypoints}")
+    if args.lr_warmup < 0:
+        parser.error(f"--lr-warmup must be >= 0, got {args.lr_warmup}")
+    if args.init_weights is not None and not Path(args.init_weights).is_file():
+        parser.error(f"--init-weights: {args.init_weights} is not a file")
+    if args.init_weights is not None and args.resume:
+        parser.error("--init-weights starts a new run; --resume continues one from its checkpoint (give one of them)")
     started = time.perf_counter()  # --max-minutes covers data setup too, not only the steps
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.threads:
@@ -772,6 +810,13 @@ def train_main(argv: list[str] | None = None) -> int:
     if args.resume:
         trainer.load_checkpoint(out_dir / "checkpoint_last.pt")
         logger.info("resumed at step %d", trainer.step)
+    elif args.init_weights:
+        try:
+            trainer.load_initial_weights(args.init_weights)
+        except (WeightsError, ValueError) as exc:
+            logger.error("--init-weights: %s", exc)
+            return 2
+        logger.info("starting from weights %s", trainer.initialized_from["weights_id"])
     if args.max_minutes is not None:
         trainer.conf["max_minutes"] = max(args.max_minutes - (time.perf_counter() - started) / 60.0, 1e-3)
     summary = trainer.fit(progress=not args.no_progress)

@@ -53,7 +53,7 @@ view_conf: dict[str, Any] = {
     "random_region_width": [0.1, 0.45],  # box width as a fraction of the image width
     "random_region_aspect": [0.5, 3.0],  # height / width, drawn log-uniformly (pedestrians ~2-3)
     # Chance that an image also trains as one whole-frame object (all its key-points, the
-    # strongest max_keypoints_per_object, positions normalised by the full frame; the warped
+    # strongest whole_frame_max_keypoints, positions normalised by the full frame; the warped
     # view may be cropped, below), the region relocalization queries send. The frame holds the image's other
     # objects, so they are not its negatives (ObjectPair.whole_frame, the loss's not_negative).
     "whole_frame_probability": 0.0,
@@ -61,6 +61,9 @@ view_conf: dict[str, Any] = {
     # the height, normalised by the crop: another photo of a place frames it differently and
     # shares only part of its content. [1, 1] = the full warped frame.
     "whole_frame_crop": [1.0, 1.0],
+    # Strongest key-points kept per whole frame; None = max_keypoints_per_object. The service
+    # and the relocalization eval cut a region-less frame at 512; objects train at fewer.
+    "whole_frame_max_keypoints": None,
 }
 
 
@@ -550,12 +553,13 @@ def whole_frame_pair(
     rng: np.random.Generator,
 ) -> ObjectPair | None:
     """The whole image as one object in both views, cut as a frame without regions is
-    (EncoderPipeline.encode, the relocalization eval): every key-point, the strongest
-    ``max_keypoints_per_object``, positions normalised by the full frame. In the warped
+    (EncoderPipeline.encode, the relocalization eval): every key-point, the strongest few,
+    positions normalised by the full frame. In the warped
     view, a random crop of ``whole_frame_crop`` of the frame (drawn with ``rng``) takes the
-    frame's place. None when either view has fewer than ``min_keypoints``."""
+    frame's place. The cap is ``whole_frame_max_keypoints`` when set. None when either view
+    has fewer than ``min_keypoints``."""
     conf = _merge(view_conf, conf)
-    limit = int(conf["max_keypoints_per_object"])
+    limit = int(conf["whole_frame_max_keypoints"] or conf["max_keypoints_per_object"])
     height, width = image.record.height, image.record.width
     # A warped view keeps the original's size (warp_image), so one frame box serves both.
     spec = prepare_regions(None, height, width)[0]
