@@ -34,6 +34,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from ..process_lock import FolderInUseError, lock_folder
 from .columns import FilterColumns
 from .index import INDEX_KINDS, BaseIndex, atomic_write_bytes, load_index, make_index
 from .locks import RWLock
@@ -156,35 +157,19 @@ class StoreInUseError(StoreError):
 
 
 def _lock_data_dir(data_dir: Path):
-    """Hold an exclusive lock on the data dir for this process.
+    """Hold an exclusive lock on the data dir for this process (process_lock.lock_folder).
 
     Each process keeps its own in-memory index, so two servers on one data dir would
-    silently diverge. POSIX record locks are per process (a second Store in the same
-    process, e.g. a test reopening, is allowed) and vanish when the process dies, so a
-    crash never leaves a stale lock behind.
+    silently diverge. The lock is per process (a second Store in the same process, e.g. a
+    test reopening, is allowed) and vanishes when the process dies.
     """
-    import os
-
-    f = open(data_dir / LOCK_FILENAME, "a+")
     try:
-        import fcntl
-    except ImportError:  # not POSIX: no cross-process protection
-        return f
-    try:
-        fcntl.lockf(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        f.seek(0)
-        holder = f.read().strip() or "unknown"
-        f.close()
+        return lock_folder(data_dir, LOCK_FILENAME)
+    except FolderInUseError as exc:
         raise StoreInUseError(
-            f"data dir {data_dir} is in use by another aircode-db process (pid {holder}); "
+            f"data dir {data_dir} is in use by another aircode-db process (pid {exc.holder}); "
             "only one process may open a data dir (each holds its own copy of the index)"
         ) from None
-    f.seek(0)
-    f.truncate()
-    f.write(str(os.getpid()))
-    f.flush()
-    return f
 
 
 class Store:

@@ -38,7 +38,8 @@ import torch
 from ..encoder.aircode import AirCode, resolve_precision
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import WeightsError, load_weights, save_weights
-from .data import ImageRecord, load_datasets
+from ..process_lock import FolderInUseError, lock_folder
+from .data import DatasetError, ImageRecord, load_datasets
 from .losses import aircode_loss
 from .losses import default_conf as loss_defaults
 from .validate import build_validation_pairs, evaluate_model, mean_descriptor_baseline, validation_conf
@@ -47,6 +48,8 @@ from .views import FeatureCache, ImageObjects, ObjectPair, WarpPool, object_pair
 logger = logging.getLogger("aircode_server.training")
 
 CHECKPOINT_FORMAT = "aircode-db-train-checkpoint/1"
+
+RUN_LOCK_FILENAME = "train.lock"  # in the run folder (--out), held by the training process
 
 train_conf: dict[str, Any] = {
     "steps": 300,  # total optimisation steps (a resumed run continues up to this number)
@@ -782,9 +785,21 @@ def train_main(argv: list[str] | None = None) -> int:
         logger.error("--resume needs --out with a checkpoint_last.pt in it")
         return 2
     cache_dir = Path(args.cache_dir) if args.cache_dir else (out_dir.parent / ".cache" / "keypoints" if out_dir else None)
+    run_lock = None  # held until the process exits: two trainers in one folder overwrite each other's checkpoints
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            run_lock = lock_folder(out_dir, RUN_LOCK_FILENAME)
+        except FolderInUseError as exc:
+            logger.error("run folder %s is in use by another training process (pid %s)", out_dir, exc.holder)
+            return 2
 
-    records = load_datasets(args.data, split="train")
-    val_records = load_datasets(args.val_data, split="val") if args.val_data else []
+    try:
+        records = load_datasets(args.data, split="train")
+        val_records = load_datasets(args.val_data, split="val") if args.val_data else []
+    except DatasetError as exc:
+        logger.error("%s", exc)
+        return 2
     records, val_records = hold_out_validation(records, val_records, args.val_max_images)
     if not records:
         logger.error("no training images are left once the validation images are held out")
@@ -827,6 +842,8 @@ def train_main(argv: list[str] | None = None) -> int:
     if args.export:
         weights_id, card_path = trainer.export(args.export, summary=summary, use_best=not args.export_last, try_mean=args.export_mean)
         logger.info("exported %s to %s (model card %s)", weights_id, args.export, card_path)
+    if run_lock is not None:
+        run_lock.close()
     return 0
 
 
