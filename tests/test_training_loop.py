@@ -354,6 +354,9 @@ def test_cli_refuses_out_of_range_whole_frame_and_box_width_options(capsys):
         train_main(["--data", str(COCO128), "--whole-frame-probability", "1.5"])
     assert exc.value.code == 2 and "--whole-frame-probability" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
+        train_main(["--data", str(COCO128), "--box-probability", "-0.1"])
+    assert exc.value.code == 2 and "--box-probability" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
         train_main(["--data", str(COCO128), "--random-region-width", "0.5", "0.2"])
     assert exc.value.code == 2 and "--random-region-width" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:

@@ -761,8 +761,10 @@ def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``aircode-db train``; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.whole_frame_probability is not None and not 0.0 <= args.whole_frame_probability <= 1.0:
-        parser.error(f"--whole-frame-probability must lie in [0, 1], got {args.whole_frame_probability}")
+    for name in ("box_probability", "whole_frame_probability"):
+        value = getattr(args, name)
+        if value is not None and not 0.0 <= value <= 1.0:
+            parser.error(f"--{name.replace('_', '-')} must lie in [0, 1], got {value}")
     for name in ("random_region_width", "whole_frame_crop"):
         value = getattr(args, name)
         if value is not None and not 0.0 < value[0] <= value[1] <= 1.0:
