@@ -196,7 +196,7 @@ def test_best_validation_weights_are_kept_and_exported(records, extractor, tmp_p
         return {"ap": next(aps), "threshold": 0.5, "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
 
     monkeypatch.setattr(train_module, "evaluate_model", fake_evaluate)
-    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False}),
+    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False, "frame_regions": False}),
                       cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     summary = trainer.fit(progress=False)
     assert [v["step"] for v in trainer.validations] == [0, 2, 4]
@@ -311,7 +311,7 @@ def test_export_mean_ships_the_mean_of_best_and_last_only_when_validation_prefer
         return {"ap": next(aps), "threshold": 0.1 * len(seen), "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
 
     monkeypatch.setattr(train_module, "evaluate_model", fake_evaluate)
-    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False}),
+    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False, "frame_regions": False}),
                       cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     summary = trainer.fit(progress=False)
     trainer.export(tmp_path / "w.pt", summary=summary, try_mean=True)
@@ -415,3 +415,28 @@ def test_cli_refuses_init_weights_it_cannot_use(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         train_main(["--data", str(COCO128), "--lr-warmup", "-1"])
     assert exc.value.code == 2 and "--lr-warmup" in capsys.readouterr().err
+
+
+def test_selection_is_the_mean_ap_over_masks_boxes_and_whole_frames(records, extractor, tmp_path, monkeypatch):
+    import aircode_server.training.train as train_module
+
+    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=1), cache_dir=tmp_path / "c")
+    assert trainer.val_pairs and trainer.val_box_pairs
+    assert len(trainer.val_frame_pairs) == len(records) and all(p.whole_frame for p in trainer.val_frame_pairs)
+    by_set = {id(trainer.val_pairs): 0.9, id(trainer.val_box_pairs): 0.6, id(trainer.val_frame_pairs): 0.3}
+
+    def fake_evaluate(model, pairs, batch_objects=64):
+        return {"ap": by_set[id(pairs)], "threshold": 0.5, "recall_at_1": 1.0, "num_objects": len(pairs)}
+
+    monkeypatch.setattr(train_module, "evaluate_model", fake_evaluate)
+    figures = trainer.score(trainer.model)
+    assert figures["box_ap"] == 0.6 and figures["frame_ap"] == 0.3 and figures["frame_num_objects"] == len(records)
+    assert figures["selection"] == pytest.approx(0.6)
+    only_objects = Trainer(records[:3], extractor=extractor, val_records=records, cache_dir=tmp_path / "c",
+                           conf=_conf(steps=1, validation={"frame_regions": False}))
+    assert only_objects.val_frame_pairs == []
+    assert only_objects.validation_signature() != trainer.validation_signature()  # frames change the validation set
+    by_set = {id(only_objects.val_pairs): 0.9, id(only_objects.val_box_pairs): 0.6}
+    assert only_objects.score(only_objects.model)["selection"] == pytest.approx(0.75)
+    card = trainer.model_card(trainer.summary(), exported="last")
+    assert card["num_val_frames"] == len(records) and "frame_ap" in card["validation_protocol"]

@@ -160,6 +160,31 @@ def test_validation_pairs_never_take_the_random_training_boxes(record, extractor
     assert [p.object_index for p in pairs] == [p.object_index for p in plain]
 
 
+def test_frame_validation_pairs_are_whole_frames_cut_as_the_service_cuts_them(record, extractor, tmp_path):
+    from aircode_server.evaluation.harness import object_set
+    from aircode_server.training.validate import build_validation_pairs
+
+    conf = {"max_keypoints_per_object": 64, "random_regions_per_image": 2}
+    frames = build_validation_pairs([record, record], extractor, cache_dir=tmp_path, view_conf=conf, frames=True,
+                                    conf={"frame_max_keypoints": 300})
+    again = build_validation_pairs([record, record], extractor, cache_dir=tmp_path, view_conf=conf, frames=True,
+                                   conf={"frame_max_keypoints": 300})
+    assert [p.image_index for p in frames] == [0, 1] and all(p.whole_frame for p in frames)
+    features = FeatureCache(extractor)(record)
+    reference = object_set({**features, "height": record.height, "width": record.width}, None, max_keypoints=300)
+    np.testing.assert_allclose(frames[0].positions_a, reference.positions, atol=1e-6)  # the frame's own cap, not 64
+    for p, q in zip(frames, again):  # seeded: the same crops every time, so checkpoints compare
+        np.testing.assert_array_equal(p.positions_b, q.positions_b)
+    # A 50-100 % crop of the warped view by default: fewer key-points than the whole warped frame.
+    whole = build_validation_pairs([record], extractor, cache_dir=tmp_path, view_conf=conf, frames=True,
+                                   conf={"frame_max_keypoints": 10_000, "frame_crop": [1.0, 1.0]})
+    cropped = build_validation_pairs([record], extractor, cache_dir=tmp_path, view_conf=conf, frames=True,
+                                     conf={"frame_max_keypoints": 10_000})
+    assert len(cropped[0].positions_b) < len(whole[0].positions_b)
+    with pytest.raises(ValueError, match="not both"):
+        build_validation_pairs([record], extractor, view_conf=conf, frames=True, boxes=True)
+
+
 def test_whole_frame_pairs_cut_the_frame_as_relocalization_does(record, extractor):
     from aircode_server.evaluation.harness import object_set
     from aircode_server.training.views import WHOLE_FRAME_INDEX

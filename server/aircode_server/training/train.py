@@ -163,6 +163,7 @@ class Trainer:
 
         self.val_pairs: list[ObjectPair] = []
         self.val_box_pairs: list[ObjectPair] = []
+        self.val_frame_pairs: list[ObjectPair] = []
         self.num_val_images = 0
         if val_records:
             self.num_val_images = len(val_records)
@@ -172,11 +173,13 @@ class Trainer:
             if len(self.val_pairs) < 2:
                 logger.warning("validation set gave only %d object pairs; validation is off", len(self.val_pairs))
                 self.val_pairs = []
-            elif {**validation_conf, **conf["validation"]}["box_regions"]:
-                self.val_box_pairs = build_validation_pairs(
-                    val_records, extractor, cache_dir=self.cache_dir, view_conf=conf["view"], conf=conf["validation"],
-                    boxes=True,
-                )
+            else:
+                val_conf = {**validation_conf, **conf["validation"]}
+                build = dict(cache_dir=self.cache_dir, view_conf=conf["view"], conf=conf["validation"])
+                if val_conf["box_regions"]:
+                    self.val_box_pairs = build_validation_pairs(val_records, extractor, boxes=True, **build)
+                if val_conf["frame_regions"]:
+                    self.val_frame_pairs = build_validation_pairs(val_records, extractor, frames=True, **build)
 
         self.initialized_from: dict[str, Any] | None = None
         self.step = 0
@@ -328,12 +331,15 @@ class Trainer:
         """Validation figures of ``model`` as it is (no BatchNorm recalibration, nothing kept)."""
         batch_objects = int({**validation_conf, **self.conf["validation"]}["batch_objects"])
         metrics = evaluate_model(model, self.val_pairs, batch_objects)
-        metrics["selection"] = metrics["ap"]
-        if len(self.val_box_pairs) >= 2:
-            boxes = evaluate_model(model, self.val_box_pairs, batch_objects)
-            metrics.update({f"box_{k}": v for k, v in boxes.items() if k in ("ap", "best_f1", "threshold", "recall_at_1", "num_objects")})
-            # Pick checkpoints good for both kinds of region the server receives.
-            metrics["selection"] = (metrics["ap"] + metrics["box_ap"]) / 2
+        # Selection: the mean AP over the kinds of region the server receives (masks, boxes,
+        # whole frames), so a checkpoint is picked for all of them.
+        aps = [metrics["ap"]]
+        for kind, pairs in (("box", self.val_box_pairs), ("frame", self.val_frame_pairs)):
+            if len(pairs) >= 2:
+                extra = evaluate_model(model, pairs, batch_objects)
+                metrics.update({f"{kind}_{k}": v for k, v in extra.items() if k in ("ap", "best_f1", "threshold", "recall_at_1", "num_objects")})
+                aps.append(metrics[f"{kind}_ap"])
+        metrics["selection"] = float(np.mean(aps))
         return metrics
 
     def validate(self) -> dict[str, Any] | None:
@@ -390,7 +396,7 @@ class Trainer:
         """What makes two runs' validation figures comparable: the same objects and key-point sets."""
         return [
             [p.image_index, p.object_index, len(p.positions_a), len(p.positions_b)]
-            for p in [*self.val_pairs, *self.val_box_pairs]
+            for p in [*self.val_pairs, *self.val_box_pairs, *self.val_frame_pairs]
         ]
 
     def save_checkpoint(self, path: str | Path) -> Path:
@@ -593,6 +599,7 @@ class Trainer:
                 "num_train_images_with_objects": len(self.images),
                 "num_val_images": self.num_val_images,
                 "num_val_objects": len(self.val_pairs),
+                "num_val_frames": len(self.val_frame_pairs),
                 "initialized_from": self.initialized_from,  # None = a random initialisation
                 "seed": self.conf["seed"],
                 "batch_images": self.conf["batch_images"],
@@ -612,7 +619,9 @@ class Trainer:
                 "box_threshold": (self.best or {}).get("box_threshold"),
                 "validation_protocol": (
                     "revisit AP over all object pairs between each validation image and a fixed seeded "
-                    "warped view (homography + photometric + mask noise); positive = same object"
+                    "warped view (homography + photometric + mask noise); positive = same object; "
+                    "objects by mask (ap), by box (box_ap) and whole frames against a seeded crop of the "
+                    "warped view (frame_ap, when num_val_frames > 0); selection = the mean of these APs"
                 ),
                 "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                 "host": {"python": platform.python_version(), "torch": str(torch.__version__), "threads": torch.get_num_threads()},

@@ -16,7 +16,7 @@ import torch
 
 from ..encoder.aircode import AirCode
 from .data import ImageRecord
-from .views import FeatureCache, ObjectPair, WarpPool, object_pairs, usable_objects
+from .views import FeatureCache, ObjectPair, WarpPool, object_pairs, usable_objects, whole_frame_pair
 
 validation_conf: dict[str, Any] = {
     "seed": 1234,  # fixes the validation warps; keep it apart from the training seed
@@ -25,6 +25,12 @@ validation_conf: dict[str, Any] = {
     "batch_objects": 64,  # key-point sets per forward pass when encoding
     "mask_augment": True,  # noisy warped-view masks, as a detector would give
     "box_regions": True,  # also measure with every object given by its box (box_ap), as detectors send
+    # Also measure whole frames (frame_ap), the region a relocalization query sends: each image
+    # against a seeded random crop of frame_crop of its warped view (another photo of the place),
+    # cut as the service cuts a region-less frame (its strongest frame_max_keypoints).
+    "frame_regions": True,
+    "frame_max_keypoints": 512,
+    "frame_crop": [0.5, 1.0],
 }
 
 
@@ -36,12 +42,17 @@ def build_validation_pairs(
     view_conf: dict[str, Any] | None = None,
     conf: dict[str, Any] | None = None,
     boxes: bool = False,
+    frames: bool = False,
 ) -> list[ObjectPair]:
     """Object pairs (original view, fixed warped view) of every usable validation object.
 
     boxes=True gives every object by its box (in both views) instead of its mask; the warps
-    and noise are the same, so the two sets differ only in the region type.
+    and noise are the same, so the two sets differ only in the region type. frames=True
+    gives one whole-frame pair per image instead (views.whole_frame_pair with the
+    ``frame_max_keypoints`` and ``frame_crop`` of ``conf``), also for images without objects.
     """
+    if boxes and frames:
+        raise ValueError("give boxes=True or frames=True, not both")
     conf = {**validation_conf, **(conf or {})}
     if conf["max_images"] is not None:
         records = records[: int(conf["max_images"])]
@@ -54,18 +65,24 @@ def build_validation_pairs(
         # training option and make validation figures of two runs incomparable.
         "random_regions_per_image": 0,
         "whole_frame_probability": 0.0,
+        "whole_frame_max_keypoints": int(conf["frame_max_keypoints"]),
+        "whole_frame_crop": [float(v) for v in conf["frame_crop"]],
     }
     features = FeatureCache(extractor, cache_dir)
     pool = WarpPool(records, extractor, views_per_image=int(conf["views_per_image"]), seed=int(conf["seed"]), cache_dir=cache_dir)
     pairs: list[ObjectPair] = []
     for index, record in enumerate(records):
         image = usable_objects(record, features(record), view_conf)
-        if not image.object_indices:
+        if not image.object_indices and not frames:
             continue
         for slot in range(int(conf["views_per_image"])):
             view = pool.refresh(index, slot)
             rng = np.random.default_rng([int(conf["seed"]), index, slot])
-            pairs.extend(object_pairs(index, image, view, rng, view_conf))
+            if frames:
+                frame = whole_frame_pair(index, image, view, view_conf, rng)
+                pairs.extend([frame] if frame is not None else [])
+            else:
+                pairs.extend(object_pairs(index, image, view, rng, view_conf))
     return pairs
 
 
