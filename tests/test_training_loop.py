@@ -349,19 +349,24 @@ def test_whole_frames_train_without_their_own_objects_as_negatives(records, extr
     assert summary["steps"] == 3 and all(np.isfinite(h["total"]) for h in trainer.history)
 
 
-def test_cli_refuses_out_of_range_whole_frame_and_box_width_options(capsys):
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        (["--whole-frame-probability", "1.5"], "--whole-frame-probability"),
+        (["--box-probability", "-0.1"], "--box-probability"),
+        (["--random-region-width", "0.5", "0.2"], "--random-region-width"),
+        (["--whole-frame-crop", "0", "1"], "--whole-frame-crop"),
+        (["--whole-frame-max-keypoints", "0"], "--whole-frame-max-keypoints"),
+        (["--lr-warmup", "-1"], "--lr-warmup"),
+        (["--init-weights", "{tmp}/missing.pt"], "missing.pt is not a file"),
+        (["--init-weights", "{tmp}/w.pt", "--resume", "--out", "{tmp}"], "--resume"),
+    ],
+)
+def test_cli_refuses_options_it_cannot_use(options, message, tmp_path, capsys):
+    (tmp_path / "w.pt").write_bytes(b"x")
     with pytest.raises(SystemExit) as exc:
-        train_main(["--data", str(COCO128), "--whole-frame-probability", "1.5"])
-    assert exc.value.code == 2 and "--whole-frame-probability" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:
-        train_main(["--data", str(COCO128), "--box-probability", "-0.1"])
-    assert exc.value.code == 2 and "--box-probability" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:
-        train_main(["--data", str(COCO128), "--random-region-width", "0.5", "0.2"])
-    assert exc.value.code == 2 and "--random-region-width" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:
-        train_main(["--data", str(COCO128), "--whole-frame-crop", "0", "1"])
-    assert exc.value.code == 2 and "--whole-frame-crop" in capsys.readouterr().err
+        train_main(["--data", str(COCO128), *[o.format(tmp=tmp_path) for o in options]])
+    assert exc.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_init_weights_fine_tunes_from_a_weights_file(records, extractor, tmp_path):
@@ -400,21 +405,6 @@ def test_init_weights_fine_tunes_from_a_weights_file(records, extractor, tmp_pat
     with pytest.raises(ValueError, match="model conf"):
         trainer.load_initial_weights(tmp_path / "other.pt")
 
-
-def test_cli_refuses_init_weights_it_cannot_use(tmp_path, capsys):
-    with pytest.raises(SystemExit) as exc:
-        train_main(["--data", str(COCO128), "--init-weights", str(tmp_path / "missing.pt")])
-    assert exc.value.code == 2 and "missing.pt is not a file" in capsys.readouterr().err
-    (tmp_path / "w.pt").write_bytes(b"x")
-    with pytest.raises(SystemExit) as exc:
-        train_main(["--data", str(COCO128), "--init-weights", str(tmp_path / "w.pt"), "--resume", "--out", str(tmp_path)])
-    assert exc.value.code == 2 and "--resume" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:
-        train_main(["--data", str(COCO128), "--whole-frame-max-keypoints", "0"])
-    assert exc.value.code == 2 and "--whole-frame-max-keypoints" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:
-        train_main(["--data", str(COCO128), "--lr-warmup", "-1"])
-    assert exc.value.code == 2 and "--lr-warmup" in capsys.readouterr().err
 
 
 def test_selection_is_the_mean_ap_over_masks_boxes_and_whole_frames(records, extractor, tmp_path, monkeypatch):
