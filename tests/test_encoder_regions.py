@@ -83,3 +83,13 @@ def test_normalize_positions_maps_box_to_unit_square():
     assert out.dtype == np.float32
     # Points a little outside (mask rounding) are clipped, never beyond [-1, 1].
     assert np.abs(normalize_positions(np.array([[0.0, 100.0]]), bbox)).max() == 1.0
+
+
+def test_the_settings_default_key_point_cap_is_the_encoders():
+    # config.py repeats the number as a literal (loading settings must not import torch).
+    from aircode_server.config import Settings
+    from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT
+    from aircode_server.training.validate import validation_conf
+
+    assert Settings.model_fields["max_keypoints_per_object"].default == MAX_KEYPOINTS_PER_OBJECT
+    assert validation_conf["frame_max_keypoints"] == MAX_KEYPOINTS_PER_OBJECT  # frames validate as the service cuts them

@@ -35,7 +35,7 @@ class Settings(BaseSettings):
     min_score: float | None = Field(
         None, description="default match threshold; None = the threshold recorded in the weights' model card"
     )
-    max_keypoints_per_object: int = Field(512, ge=5)
+    max_keypoints_per_object: int = Field(512, ge=5)  # = encoder.regions.MAX_KEYPOINTS_PER_OBJECT (a test checks)
     min_keypoints: int = Field(5, ge=1)
     torch_threads: int | None = Field(None, description="torch intra-op threads; None = torch default")
     encoder_precision: Literal["auto", "fp32", "bf16", "int8"] = Field(

@@ -17,7 +17,7 @@ import torch
 from .aircode import PRECISIONS, AirCode, AirCodeInference
 from .errors import WeightsError
 from .keypoints import KEYPOINT_DIMS, build_keypoint_extractor
-from .regions import keypoints_in_region, normalize_positions, prepare_regions
+from .regions import MAX_KEYPOINTS_PER_OBJECT, keypoints_in_region, normalize_positions, prepare_regions
 from .weights import default_weights_path, load_weights, weights_id_for
 
 UNTRAINED_SEED = 0  # the random init used with allow_untrained=True, so its id is reproducible
@@ -93,7 +93,7 @@ class EncoderPipeline:
         keypoints: str = "sift",
         weights_path: str | Path | None = None,
         superpoint_weights: str | Path | None = None,
-        max_keypoints_per_object: int = 512,
+        max_keypoints_per_object: int = MAX_KEYPOINTS_PER_OBJECT,
         min_keypoints: int = 5,
         num_threads: int | None = None,
         *,

@@ -16,6 +16,10 @@ from typing import Any
 import cv2
 import numpy as np
 
+# Strongest key-points the service encodes per region, a region-less frame included (attention
+# is O(n^2)); config.Settings repeats it as a literal so that loading settings imports no torch.
+MAX_KEYPOINTS_PER_OBJECT = 512
+
 OUTSIDE_IMAGE = "region lies outside the image"
 EMPTY_MASK = "region mask covers no pixel of the image"
 

@@ -18,6 +18,7 @@ import numpy as np
 from PIL import Image
 
 from aircode_server.encoder import keypoints_in_region, normalize_positions, prepare_regions
+from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT
 from aircode_server.encoder.pipeline import to_gray
 
 from .baselines import VladCodebook, mean_pool_sets, vlad_sets
@@ -127,7 +128,7 @@ def object_set(
     region: dict | None,
     *,
     min_keypoints: int = 5,
-    max_keypoints: int = 512,
+    max_keypoints: int = MAX_KEYPOINTS_PER_OBJECT,
 ) -> ObjectSet | str:
     """Cut one region's key-points as EncoderPipeline.encode does, or return why not.
 

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ..encoder.aircode import AirCode
+from ..encoder.regions import MAX_KEYPOINTS_PER_OBJECT
 from .data import ImageRecord
 from .views import FeatureCache, ObjectPair, WarpPool, object_pairs, usable_objects, whole_frame_pair
 
@@ -29,7 +30,7 @@ validation_conf: dict[str, Any] = {
     # against a seeded random crop of frame_crop of its warped view (another photo of the place),
     # cut as the service cuts a region-less frame (its strongest frame_max_keypoints).
     "frame_regions": True,
-    "frame_max_keypoints": 512,
+    "frame_max_keypoints": MAX_KEYPOINTS_PER_OBJECT,
     "frame_crop": [0.5, 1.0],
 }
 
