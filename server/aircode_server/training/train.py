@@ -407,13 +407,17 @@ class Trainer:
         tmp.replace(path)
         return path
 
+    def _require_model_conf(self, path: str | Path, conf: dict[str, Any]) -> None:
+        """Weights of another architecture cannot load into this run's model: say which differs."""
+        if conf != dict(self.model.conf):
+            raise ValueError(f"{path} has model conf {conf}, this run builds {dict(self.model.conf)}")
+
     def load_initial_weights(self, path: str | Path) -> None:
         """Start from a weights file (save_weights: e.g. the shipped default) instead of a
         random initialisation: fine-tuning. The optimizer and the step count start afresh;
         the model card names the file in ``initialized_from``."""
         model, info = load_weights(path, keypoints=self.keypoints)
-        if dict(model.conf) != dict(self.model.conf):
-            raise ValueError(f"{path} has model conf {dict(model.conf)}, this run builds {dict(self.model.conf)}")
+        self._require_model_conf(path, dict(model.conf))
         self.model.load_state_dict(model.state_dict())  # float16 files load into the float32 model
         self.model.train()
         self.initialized_from = {"path": str(path), "weights_id": info.id}
@@ -424,8 +428,7 @@ class Trainer:
             raise ValueError(f"{path} is not an aircode-db training checkpoint")
         if state["keypoints"] != self.keypoints:
             raise ValueError(f"{path} was trained with key-points {state['keypoints']!r}, this run uses {self.keypoints!r}")
-        if state["model_conf"] != dict(self.model.conf):
-            raise ValueError(f"{path} has model conf {state['model_conf']}, this run builds {dict(self.model.conf)}")
+        self._require_model_conf(path, state["model_conf"])
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.step = int(state["step"])
