@@ -54,8 +54,9 @@ view_conf: dict[str, Any] = {
     "random_region_aspect": [0.5, 3.0],  # height / width, drawn log-uniformly (pedestrians ~2-3)
     # Chance that an image also trains as one whole-frame object (all its key-points, the
     # strongest whole_frame_max_keypoints, positions normalised by the full frame; the warped
-    # view may be cropped, below), the region relocalization queries send. The frame holds the image's other
-    # objects, so they are not its negatives (ObjectPair.whole_frame, the loss's not_negative).
+    # view may be cropped, below), the region relocalization queries send. The frame holds the
+    # image's other objects, so they are not its negatives (ObjectPair.whole_frame, the loss's
+    # not_negative).
     "whole_frame_probability": 0.0,
     # The warped view of a whole frame is a random crop of it, [low, high] of the width and of
     # the height, normalised by the crop: another photo of a place frames it differently and
@@ -553,11 +554,11 @@ def whole_frame_pair(
     rng: np.random.Generator,
 ) -> ObjectPair | None:
     """The whole image as one object in both views, cut as a frame without regions is
-    (EncoderPipeline.encode, the relocalization eval): every key-point, the strongest few,
-    positions normalised by the full frame. In the warped
-    view, a random crop of ``whole_frame_crop`` of the frame (drawn with ``rng``) takes the
-    frame's place. The cap is ``whole_frame_max_keypoints`` when set. None when either view
-    has fewer than ``min_keypoints``."""
+    (EncoderPipeline.encode, the relocalization eval): every key-point, the strongest
+    ``whole_frame_max_keypoints`` (else ``max_keypoints_per_object``), positions normalised
+    by the full frame. In the warped view, a random crop of ``whole_frame_crop`` of the
+    frame (drawn with ``rng``) takes the frame's place. None when either view has fewer
+    than ``min_keypoints``."""
     conf = _merge(view_conf, conf)
     limit = int(conf["whole_frame_max_keypoints"] or conf["max_keypoints_per_object"])
     height, width = image.record.height, image.record.width
