@@ -331,6 +331,59 @@ def test_export_mean_ships_the_mean_of_best_and_last_only_when_validation_prefer
             assert torch.allclose(tensor, expected[name].half().float(), atol=1e-3), name
 
 
+@pytest.mark.parametrize("average_ap", [0.9, 0.2])
+def test_weight_averaging_ships_the_average_of_the_validated_steps_only_when_validation_prefers_it(
+    records, extractor, tmp_path, monkeypatch, average_ap
+):
+    import aircode_server.training.train as train_module
+
+    aps = iter([0.1, 0.3, 0.5, 0.4, average_ap])  # steps 0, 2, 4 (best), 6 (last), then the average of 2, 4, 6
+    seen = []
+
+    def fake_evaluate(model, pairs, batch_objects=64):
+        seen.append({k: v.clone() for k, v in model.state_dict().items()})
+        return {"ap": next(aps), "threshold": 0.1 * len(seen), "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
+
+    monkeypatch.setattr(train_module, "evaluate_model", fake_evaluate)
+    conf = _conf(steps=6, val_every=2, average_from=2, validation={"box_regions": False, "frame_regions": False})
+    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=conf, cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
+    summary = trainer.fit(progress=False)
+    assert trainer.average["steps"] == [2, 4, 6]
+    trainer.export(tmp_path / "w.pt", summary=summary)
+    model, info = load_weights(tmp_path / "w.pt", keypoints="sift")
+    card = info.model_card
+    assert len(seen) == 5 and card["average_from"] == 2
+    assert card["average_candidate"]["ap"] == average_ap and card["average_candidate"]["step"] == "average of the 3 validated steps 2-6"
+    validated = seen[1:4]  # the weights each validation scored, BatchNorm statistics included
+    if average_ap > 0.5:
+        assert card["exported"].startswith("equal-weight average") and card["validation_best"]["ap"] == average_ap
+        assert card["threshold"] == pytest.approx(0.5) and card["validation_best_checkpoint"]["step"] == 4
+        expected = {k: sum(s[k] for s in validated) / 3 for k in validated[0] if validated[0][k].is_floating_point()}
+    else:
+        assert card["exported"].startswith("best") and card["validation_best"]["step"] == 4
+        expected = {k: validated[1][k] for k in validated[1] if validated[1][k].is_floating_point()}
+    for name, tensor in model.state_dict().items():
+        if name in expected:
+            assert torch.allclose(tensor, expected[name].half().float(), atol=1e-3), name
+
+
+def test_weight_average_survives_resume(records, extractor, tmp_path):
+    conf = dict(steps=4, val_every=2, checkpoint_every=2, average_from=2, validation={"box_regions": False, "frame_regions": False})
+    straight = Trainer(records[:3], extractor=extractor, val_records=records[:2], conf=_conf(**conf), cache_dir=tmp_path / "c")
+    straight.fit(progress=False)
+    first = Trainer(records[:3], extractor=extractor, val_records=records[:2], conf=_conf(**{**conf, "steps": 2}),
+                    cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
+    first.fit(progress=False)
+    resumed = Trainer(records[:3], extractor=extractor, val_records=records[:2], conf=_conf(**conf),
+                      cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
+    resumed.load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")
+    assert resumed.average["steps"] == [2]
+    resumed.fit(progress=False)
+    assert resumed.average["steps"] == straight.average["steps"] == [2, 4]
+    for name, tensor in straight.average["state"].items():
+        assert torch.allclose(resumed.average["state"][name].float(), tensor.float(), atol=1e-5), name
+
+
 def test_whole_frames_train_without_their_own_objects_as_negatives(records, extractor, tmp_path):
     from aircode_server.training.train import not_negatives
 
@@ -360,6 +413,8 @@ def test_whole_frames_train_without_their_own_objects_as_negatives(records, extr
         (["--lr-warmup", "-1"], "--lr-warmup"),
         (["--init-weights", "{tmp}/missing.pt"], "missing.pt is not a file"),
         (["--init-weights", "{tmp}/w.pt", "--resume", "--out", "{tmp}"], "--resume"),
+        (["--average-from", "0", "--val-data", str(COCO128)], "--average-from must be"),
+        (["--average-from", "10"], "it needs --val-data"),
     ],
 )
 def test_cli_refuses_options_it_cannot_use(options, message, tmp_path, capsys):

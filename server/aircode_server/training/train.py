@@ -72,6 +72,10 @@ train_conf: dict[str, Any] = {
     "val_every": 50,  # steps between validations (0 = only at the start and the end)
     "checkpoint_every": 25,  # steps between checkpoint_last.pt writes
     "max_minutes": None,  # wall-clock budget; stops cleanly (validate, checkpoint, export) before it
+    # Stochastic weight averaging (Izmailov et al. 2018): from this global step on, the weights of
+    # every validation (BatchNorm statistics as validated) join an equal-weight running average,
+    # which export scores and ships when validation prefers it. None = off.
+    "average_from": None,
     "bn_batches": 8,  # forward-only batches that re-estimate BatchNorm statistics before validation / export
     "min_objects": 2,  # a step needs at least this many object pairs (negatives need 2)
     "model": {},  # AirCode conf overrides (descriptor_dim is set from the key-point backend)
@@ -192,6 +196,8 @@ class Trainer:
         self.baseline: dict[str, Any] | None = None
         self.step_seconds: list[float] = []
         self._refresh_cursor = 0
+        # {"state": averaged state dict, "steps": [the validated steps in it]}; see conf average_from.
+        self.average: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ batches
     def _next_image(self) -> int:
@@ -358,7 +364,28 @@ class Trainer:
             self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
             if self.out_dir is not None and self.step > 0:
                 self.save_checkpoint(self.out_dir / "checkpoint_best.pt")
+        start = self.conf["average_from"]
+        if start is not None and self.step > 0 and self.step >= int(start):
+            self.fold_into_average()
         return metrics
+
+    def fold_into_average(self) -> None:
+        """Add the current weights (and BatchNorm statistics) to the equal-weight running
+        average; integer buffers (BatchNorm's batch counter) keep the latest value."""
+        current = self.model.state_dict()
+        if self.average is None:
+            self.average = {"state": {k: v.detach().clone().float() if v.is_floating_point() else v.clone() for k, v in current.items()}, "steps": [self.step]}
+            return
+        if self.average["steps"][-1] == self.step:
+            return  # already folded in (the final validation of a run that stopped on a validation step)
+        count = len(self.average["steps"])
+        state = self.average["state"]
+        for name, value in current.items():
+            if value.is_floating_point():
+                state[name] += (value.detach().float() - state[name]) / (count + 1)
+            else:
+                state[name] = value.clone()
+        self.average["steps"].append(self.step)
 
     # ------------------------------------------------------------------ checkpoints
     def _append_log(self, record: dict[str, Any]) -> None:
@@ -390,6 +417,7 @@ class Trainer:
             "image_keys": [image.record.key for image in self.images],
             "validation_set": self.validation_signature(),
             "initialized_from": self.initialized_from,
+            "average": self.average,
         }
 
     def validation_signature(self) -> list:
@@ -448,6 +476,7 @@ class Trainer:
             self.best = None
         self.baseline = state["baseline"]
         self.initialized_from = state.get("initialized_from")
+        self.average = state.get("average")
         self.step_seconds = list(state["step_seconds"])
         torch.set_rng_state(state["torch_rng"])
         if state["image_keys"] == [image.record.key for image in self.images]:
@@ -551,9 +580,11 @@ class Trainer:
     ) -> tuple[str, Path]:
         """save_weights + ``<path>.json`` model card; exports the best-validation weights when known.
 
-        try_mean: also score the element-wise mean of the best and the last weights (BatchNorm
-        statistics averaged too) and export it when its validation selection is higher than
-        the best checkpoint's; the card's ``mean_candidate`` keeps its figures either way.
+        Candidates beside the best checkpoint, each scored on validation and exported when its
+        selection is higher (the card keeps each one's figures either way):
+        try_mean: the element-wise mean of the best and the last weights (BatchNorm statistics
+        averaged too), ``mean_candidate``; a weight average kept by conf ``average_from`` of at
+        least two validated steps, ``average_candidate``.
         """
         path = Path(path)
         exported = "last"
@@ -564,21 +595,30 @@ class Trainer:
         if use_best and has_best:
             model = self._model_with(self.best_state)
             exported = f"best validation AP (step {self.best['step']})"
-        extra: dict[str, Any] = {}
-        if try_mean and has_best and self.val_pairs and self.best["step"] != self.step:
+        candidates: list[tuple[str, str, str, dict[str, torch.Tensor]]] = []  # (card key, label, exported as, state)
+        if try_mean and has_best and self.best["step"] != self.step:
             last = self.model.state_dict()
-            mean = self._model_with(
-                {k: (v.float() + last[k].float()).div(2).to(v.dtype) if v.is_floating_point() else last[k] for k, v in self.best_state.items()}
-            )
+            mean = {k: (v.float() + last[k].float()).div(2).to(v.dtype) if v.is_floating_point() else last[k] for k, v in self.best_state.items()}
             steps = f"steps {self.best['step']} and {self.step}"
-            figures = {"step": f"mean of {steps}", **self.score(mean.eval())}
-            extra["mean_candidate"] = figures
-            logger.info("mean of %s: validation selection %.4f (best checkpoint %.4f)", steps, figures["selection"], self.best["selection"])
-            if figures["selection"] > self.best["selection"]:
-                model, exported = mean, f"mean of the best-validation and the last weights ({steps})"
-                extra["validation_best_checkpoint"] = self.best
-                extra["validation_best"] = figures
-                extra["threshold"], extra["box_threshold"] = figures["threshold"], figures.get("box_threshold")
+            candidates.append(("mean_candidate", f"mean of {steps}", f"mean of the best-validation and the last weights ({steps})", mean))
+        if self.average is not None and len(self.average["steps"]) >= 2:
+            steps = self.average["steps"]
+            label = f"average of the {len(steps)} validated steps {steps[0]}-{steps[-1]}"
+            what = f"equal-weight average of the weights of the {len(steps)} validations at steps {', '.join(map(str, steps))}"
+            candidates.append(("average_candidate", label, what, self.average["state"]))
+        extra: dict[str, Any] = {}
+        chosen = self.best if has_best else None
+        for key, label, what, state in candidates if self.val_pairs and has_best else []:
+            candidate = self._model_with(state)
+            figures = {"step": label, **self.score(candidate.eval())}
+            extra[key] = figures
+            logger.info("%s: validation selection %.4f (best so far %.4f)", label, figures["selection"], chosen["selection"])
+            if figures["selection"] > chosen["selection"]:
+                model, exported, chosen = candidate, what, figures
+        if chosen is not None and chosen is not self.best:
+            extra["validation_best_checkpoint"] = self.best
+            extra["validation_best"] = chosen
+            extra["threshold"], extra["box_threshold"] = chosen["threshold"], chosen.get("box_threshold")
         model.eval()
         card = {**self.model_card(summary, exported=exported), **_jsonable(extra)}
         trained = self.step > 0 and not (exported.startswith("best") and self.best["step"] == 0)
@@ -610,6 +650,7 @@ class Trainer:
                 "lr_schedule": self.conf["lr_schedule"],
                 "lr_min": self.conf["lr_min"],
                 "lr_warmup": self.conf["lr_warmup"],
+                "average_from": self.conf["average_from"],
                 "precision": "bf16 autocast" if self.autocast else "fp32",
                 "weight_decay": self.conf["weight_decay"],
                 "optimizer": "RMSprop",
@@ -682,6 +723,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--export-last", action="store_true", help="export the last weights instead of the best-validation ones")
     parser.add_argument("--export-mean", action="store_true",
                         help="also score the mean of the best and the last weights on validation; export it when it scores higher")
+    parser.add_argument("--average-from", type=int, default=None, metavar="STEP",
+                        help="from this step on, average the weights of every validation (stochastic weight averaging); "
+                        "--export ships the average when validation prefers it")
     parser.add_argument("--val-every", type=int, default=train_conf["val_every"])
     parser.add_argument("--val-max-images", type=int, default=None)
     parser.add_argument("--checkpoint-every", type=int, default=train_conf["checkpoint_every"])
@@ -742,6 +786,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "val_every": args.val_every,
         "checkpoint_every": args.checkpoint_every,
         "max_minutes": args.max_minutes,
+        "average_from": args.average_from,
         "model": json.loads(args.model_conf) if args.model_conf else {},
         "loss": {k: v for k, v in loss.items() if v is not None},
         "view": {k: v for k, v in view.items() if v is not None},
@@ -783,6 +828,10 @@ def train_main(argv: list[str] | None = None) -> int:
             parser.error(f"--{name.replace('_', '-')} needs 0 < LOW <= HIGH <= 1, got {value}")
     if args.whole_frame_max_keypoints is not None and args.whole_frame_max_keypoints < 1:
         parser.error(f"--whole-frame-max-keypoints must be at least 1, got {args.whole_frame_max_keypoints}")
+    if args.average_from is not None and args.average_from < 1:
+        parser.error(f"--average-from must be a step >= 1, got {args.average_from}")
+    if args.average_from is not None and not args.val_data:
+        parser.error("--average-from averages the weights of each validation; it needs --val-data")
     if args.lr_warmup < 0:
         parser.error(f"--lr-warmup must be >= 0, got {args.lr_warmup}")
     if args.init_weights is not None and not Path(args.init_weights).is_file():
