@@ -384,6 +384,31 @@ def test_weight_average_survives_resume(records, extractor, tmp_path):
         assert torch.allclose(resumed.average["state"][name].float(), tensor.float(), atol=1e-5), name
 
 
+def test_negative_memory_keeps_earlier_steps_as_negatives_but_never_the_same_image(records, extractor, tmp_path, monkeypatch):
+    import aircode_server.training.train as train_module
+
+    seen = []
+    real_loss = train_module.aircode_loss
+
+    def spy(*args, memory=None, memory_excluded=None, **kwargs):
+        seen.append((memory, memory_excluded))
+        return real_loss(*args, memory=memory, memory_excluded=memory_excluded, **kwargs)
+
+    monkeypatch.setattr(train_module, "aircode_loss", spy)
+    trainer = Trainer(records, extractor=extractor, conf=_conf(steps=4, batch_images=2, negative_memory=2), cache_dir=tmp_path / "c")
+    images = []
+    for _ in range(4):
+        trainer.train_step()
+        images.append(trainer._memory[-1][1])
+    assert seen[0] == (None, None)  # the first step has no memory yet
+    for step in range(1, 4):
+        memory, excluded = seen[step]
+        kept = torch.cat(images[max(0, step - 2):step])  # the last two steps' rows, oldest first
+        assert memory.shape[0] == kept.shape[0] and not memory.requires_grad
+        assert torch.equal(excluded, images[step][:, None] == kept[None, :])
+    assert len(trainer._memory) == 2
+
+
 def test_whole_frames_train_without_their_own_objects_as_negatives(records, extractor, tmp_path):
     from aircode_server.training.train import not_negatives
 
@@ -415,6 +440,7 @@ def test_whole_frames_train_without_their_own_objects_as_negatives(records, extr
         (["--init-weights", "{tmp}/w.pt", "--resume", "--out", "{tmp}"], "--resume"),
         (["--average-from", "0", "--val-data", str(COCO128)], "--average-from must be"),
         (["--average-from", "10"], "it needs --val-data"),
+        (["--negative-memory", "-1"], "--negative-memory"),
     ],
 )
 def test_cli_refuses_options_it_cannot_use(options, message, tmp_path, capsys):

@@ -142,3 +142,29 @@ def test_matching_loss_skips_the_pairs_marked_not_negative():
         matching_loss(a, b, not_negative=torch.zeros(2, 2, dtype=torch.bool))
     total = aircode_loss(a, b, torch.rand(6, 4, 8), torch.ones(6, 4, dtype=torch.bool), not_negative=mark)
     assert float(total["negative"]) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_matching_loss_searches_the_hardest_negative_in_a_memory_of_earlier_batches():
+    a = torch.eye(2, 4)  # two objects, perfectly separated in the batch
+    b = a.clone()
+    assert float(matching_loss(a, b)["negative"]) == pytest.approx(0.0, abs=1e-7)
+    # An earlier batch held a descriptor equal to object 0 (of another image) and one at 45 degrees to object 1.
+    memory = _unit(torch.tensor([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 1.0, 0.0]]))
+    parts = matching_loss(a, b, memory=memory)
+    s = 1 / math.sqrt(2)
+    # rows [a0, a1, b0, b1]: hardest 1, s, 1, s against the 0.2 margin
+    assert float(parts["negative"]) == pytest.approx((2 * 0.8 + 2 * (s - 0.2)) / 4, abs=1e-6)
+    assert float(parts["positive"]) == pytest.approx(0.0, abs=1e-7)
+    # Memory rows of the same image as a row are no negatives of it: object 0's copy is excluded for its rows.
+    excluded = torch.tensor([[True, False], [False, False], [True, False], [False, False]])
+    parts = matching_loss(a, b, memory=memory, memory_excluded=excluded)
+    assert float(parts["negative"]) == pytest.approx((2 * 0.0 + 2 * (s - 0.2)) / 4, abs=1e-6)
+    # The memory carries no gradient: only the batch descriptors move.
+    grad_memory = memory.clone().requires_grad_(True)
+    a_param = a.clone().requires_grad_(True)
+    matching_loss(a_param, b, memory=grad_memory)["negative"].backward()
+    assert grad_memory.grad is None and a_param.grad is not None and float(a_param.grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="memory has shape"):
+        matching_loss(a, b, memory=torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="memory_excluded"):
+        matching_loss(a, b, memory=memory, memory_excluded=torch.zeros(2, 2, dtype=torch.bool))

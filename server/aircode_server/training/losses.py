@@ -36,6 +36,8 @@ def matching_loss(
     positive_margin: float = 1.0,
     negative_margin: float = 0.2,
     not_negative: torch.Tensor | None = None,
+    memory: torch.Tensor | None = None,
+    memory_excluded: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """descriptors_a, descriptors_b: (n, D) L2-normalised, row i = the same object.
 
@@ -45,6 +47,9 @@ def matching_loss(
     ``positive_score`` / ``negative_score``: detached means for logging.
     ``not_negative``: optional (n, n) bool, True where objects i and j are not negatives of
     each other in either view (a whole frame and the objects inside it).
+    ``memory``: optional (m, D) L2-normalised descriptors of earlier batches (no gradient), extra
+    negatives for the hardest-negative search (a cross-batch memory); ``memory_excluded``:
+    (2n, m) bool, True where memory row j is not a negative of row i of [a; b] (the same image).
     """
     _check("descriptors_a", descriptors_a, 2)
     if descriptors_b.shape != descriptors_a.shape:
@@ -74,6 +79,15 @@ def matching_loss(
         excluded = same_object | not_negative.to(device=both.device, dtype=torch.bool).repeat(2, 2)
     negative_scores = scores.masked_fill(excluded, float("-inf"))
     hardest = negative_scores.max(dim=1).values
+    if memory is not None and memory.shape[0] > 0:
+        if memory.dim() != 2 or memory.shape[1] != both.shape[1]:
+            raise ValueError(f"memory has shape {tuple(memory.shape)}, expected (m, {both.shape[1]})")
+        from_memory = both @ memory.detach().to(both.dtype).T  # (2n, m)
+        if memory_excluded is not None:
+            if tuple(memory_excluded.shape) != tuple(from_memory.shape):
+                raise ValueError(f"memory_excluded has shape {tuple(memory_excluded.shape)}, expected {tuple(from_memory.shape)}")
+            from_memory = from_memory.masked_fill(memory_excluded.to(device=both.device, dtype=torch.bool), float("-inf"))
+        hardest = torch.maximum(hardest, from_memory.max(dim=1).values)
     # An object whose every other object is excluded has no negative: it adds 0.
     hardest = hardest.masked_fill(torch.isinf(hardest), negative_margin)
     negative = F.relu(hardest - negative_margin).mean()
@@ -122,12 +136,15 @@ def aircode_loss(
     mask: torch.Tensor,
     conf: dict[str, Any] | None = None,
     not_negative: torch.Tensor | None = None,
+    memory: torch.Tensor | None = None,
+    memory_excluded: torch.Tensor | None = None,
     **kwargs: Any,
 ) -> dict[str, torch.Tensor]:
     """Weighted AirCode loss.
 
     descriptors_a, descriptors_b: (n, D) the same n objects in two views;
     location: (B, N, C) location features of every forward-pass row (both views), mask (B, N).
+    memory / memory_excluded: extra negatives from earlier batches (see matching_loss).
     Returns ``total`` (differentiable) and the unweighted parts ``positive``, ``negative``,
     ``sparse``, ``dense`` plus score means for logging.
     """
@@ -141,6 +158,8 @@ def aircode_loss(
         positive_margin=merged["positive_margin"],
         negative_margin=merged["negative_margin"],
         not_negative=not_negative,
+        memory=memory,
+        memory_excluded=memory_excluded,
     )
     parts["sparse"] = sparse_loss(location, mask)
     parts["dense"] = dense_loss(location, mask, delta=merged["dense_delta"])

@@ -76,6 +76,10 @@ train_conf: dict[str, Any] = {
     # every validation (BatchNorm statistics as validated) join an equal-weight running average,
     # which export scores and ships when validation prefers it. None = off.
     "average_from": None,
+    # Cross-batch memory (Wang et al., CVPR 2020): the descriptors of this many earlier steps are
+    # extra negatives in the hardest-negative search (rows of the same image excluded: an earlier
+    # view of the same object is no negative). 0 = off; the memory starts empty after --resume.
+    "negative_memory": 0,
     "bn_batches": 8,  # forward-only batches that re-estimate BatchNorm statistics before validation / export
     "min_objects": 2,  # a step needs at least this many object pairs (negatives need 2)
     "model": {},  # AirCode conf overrides (descriptor_dim is set from the key-point backend)
@@ -198,6 +202,8 @@ class Trainer:
         self._refresh_cursor = 0
         # {"state": averaged state dict, "steps": [the validated steps in it]}; see conf average_from.
         self.average: dict[str, Any] | None = None
+        # [(descriptors (2n, D) detached, image index per row (2n,)), ...]; see conf negative_memory.
+        self._memory: list[tuple[torch.Tensor, torch.Tensor]] = []
 
     # ------------------------------------------------------------------ batches
     def _next_image(self) -> int:
@@ -247,8 +253,13 @@ class Trainer:
             out = self.model(batch)
         n = len(pairs)
         descriptor = out["descriptor"].float()
+        row_image = torch.tensor([p.image_index for p in pairs] * 2)
+        memory = memory_excluded = None
+        if self._memory:
+            memory = torch.cat([m for m, _ in self._memory])
+            memory_excluded = row_image[:, None] == torch.cat([i for _, i in self._memory])[None, :]
         parts = aircode_loss(descriptor[:n], descriptor[n:], out["location"].float(), batch["mask"], self.loss_conf,
-                             not_negative=not_negatives(pairs))
+                             not_negative=not_negatives(pairs), memory=memory, memory_excluded=memory_excluded)
         self.optimizer.zero_grad(set_to_none=True)
         parts["total"].backward()
         grad_norm = None
@@ -256,6 +267,8 @@ class Trainer:
             grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), float(self.conf["grad_clip"])))
         self.optimizer.step()
         self.step += 1
+        if int(self.conf["negative_memory"]) > 0:
+            self._memory = [*self._memory, (descriptor.detach(), row_image)][-int(self.conf["negative_memory"]) :]
 
         if self.conf["warp_worker"]:
             self.pool.grant(int(self.conf["refresh_per_step"]))
@@ -651,6 +664,7 @@ class Trainer:
                 "lr_min": self.conf["lr_min"],
                 "lr_warmup": self.conf["lr_warmup"],
                 "average_from": self.conf["average_from"],
+                "negative_memory": self.conf["negative_memory"],
                 "precision": "bf16 autocast" if self.autocast else "fp32",
                 "weight_decay": self.conf["weight_decay"],
                 "optimizer": "RMSprop",
@@ -726,6 +740,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--average-from", type=int, default=None, metavar="STEP",
                         help="from this step on, average the weights of every validation (stochastic weight averaging); "
                         "--export ships the average when validation prefers it")
+    parser.add_argument("--negative-memory", type=int, default=train_conf["negative_memory"], metavar="STEPS",
+                        help="also search the hardest negative among the descriptors of this many earlier steps (cross-batch memory)")
     parser.add_argument("--val-every", type=int, default=train_conf["val_every"])
     parser.add_argument("--val-max-images", type=int, default=None)
     parser.add_argument("--checkpoint-every", type=int, default=train_conf["checkpoint_every"])
@@ -787,6 +803,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "checkpoint_every": args.checkpoint_every,
         "max_minutes": args.max_minutes,
         "average_from": args.average_from,
+        "negative_memory": args.negative_memory,
         "model": json.loads(args.model_conf) if args.model_conf else {},
         "loss": {k: v for k, v in loss.items() if v is not None},
         "view": {k: v for k, v in view.items() if v is not None},
@@ -832,6 +849,8 @@ def train_main(argv: list[str] | None = None) -> int:
         parser.error(f"--average-from must be a step >= 1, got {args.average_from}")
     if args.average_from is not None and not args.val_data:
         parser.error("--average-from averages the weights of each validation; it needs --val-data")
+    if args.negative_memory < 0:
+        parser.error(f"--negative-memory must be >= 0, got {args.negative_memory}")
     if args.lr_warmup < 0:
         parser.error(f"--lr-warmup must be >= 0, got {args.lr_warmup}")
     if args.init_weights is not None and not Path(args.init_weights).is_file():
