@@ -168,17 +168,20 @@ def yolo_class_names(config_path) -> dict[int, str]:
 
 
 def load_photo_scenes(
-    root, n: int, *, split: str = "val2017", objects_per_frame: int = 3, min_side: float = 64.0
+    root, n: int, *, split: str = "val2017", objects_per_frame: int = 3, min_side: float = 64.0,
+    first_files: int | None = None,
 ) -> list[SampleFrame]:
     """Real photos with object boxes from a YOLO-seg folder (``images/<split>/*.jpg`` +
     ``instance_segmentation/labels/<split>/*.txt``, e.g. coco128): the ``n`` first frames
     that have ``objects_per_frame`` instances with both box sides >= ``min_side`` pixels,
-    keeping the largest ones. The pose is made up (seeded by the file name's position)."""
+    keeping the largest ones. The pose is made up (seeded by the file name's position).
+    ``first_files``: look only at the first that many label files (by name), e.g. the 40
+    coco128 val2017 images that training holds out for validation."""
     from pathlib import Path
 
     root = Path(root)
     class_names = yolo_class_names(root / "instance_segmentation" / "config.yaml")
-    labels = sorted((root / "instance_segmentation" / "labels" / split).glob("*.txt"))
+    labels = sorted((root / "instance_segmentation" / "labels" / split).glob("*.txt"))[:first_files]
     out: list[SampleFrame] = []
     for i, label_path in enumerate(labels):
         image_path = root / "images" / split / (label_path.stem + ".jpg")
