@@ -89,7 +89,7 @@ def test_end_to_end_tiny_run(tmp_path):
         "--weights", str(weights), "--datasets", "mot,phototourism", "--data-root", str(SHARED),
         "--gaps", "1,3", "--max-frames", "5", "--out", str(out), "--methods", "aircode,meanpool,vlad",
         "--vlad-max-images", "3", "--vlad-words", "8", "--calibrate-max-images", "2",
-        "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--threads", "1",
+        "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--threads", "1", "--reloc-grid", "2",
     ]
     assert eval_main(argv) == 0
     results = json.loads((out / "results.json").read_text())
@@ -110,6 +110,9 @@ def test_end_to_end_tiny_run(tmp_path):
     photo = results["relocalization"]["phototourism"]
     assert photo["num_queries"] == 13
     assert set(photo["methods"]["meanpool"]) >= {"recall@1", "recall@5"}
+    grid = results["relocalization"]["phototourism grid 2x2"]  # the diagnostic beside the whole-frame protocol
+    assert grid["num_queries"] == 13 and grid["grid"]["boxes_per_side"] == 2
+    assert 13 < grid["grid"]["regions_encoded"] <= 13 * 5 and "phototourism grid 2x2 R@1" in md
     assert any("subsampled" in n for n in results["notes"])
 
 
@@ -124,7 +127,38 @@ def test_vlad_training_on_eval_images_is_refused(tmp_path, capsys):
     assert "shares" in capsys.readouterr().err
 
 
+def test_grid_boxes_tile_the_image():
+    from aircode_server.evaluation.protocol import grid_boxes
+
+    boxes = grid_boxes(100, 50, 3, 0.4)
+    assert len(boxes) == 9
+    assert np.allclose(boxes[0]["bbox"], [0, 0, 40, 20]) and np.allclose(boxes[4]["bbox"], [30, 15, 70, 35])
+    assert np.allclose(boxes[8]["bbox"], [60, 30, 100, 50])
+    assert grid_boxes(100, 50, 0, 0.4) == []
+    assert np.allclose(grid_boxes(100, 50, 1, 0.5)[0]["bbox"], [25, 12.5, 75, 37.5])
+    with pytest.raises(ValueError, match="size"):
+        grid_boxes(100, 50, 2, 1.5)
+
+
+def test_region_scores_rank_images_by_the_services_relocalization_rule():
+    from aircode_server.evaluation.protocol import _region_scores
+
+    # Images 0 and 1 are queries, 2 and 3 the database; one-hot region descriptors.
+    e = np.eye(4, dtype=np.float32)
+    enc = np.stack([e[0], e[1], e[2], e[0], e[1], e[3], e[2]])
+    image_of = np.array([0, 0, 1, 2, 2, 3, 3])
+    scores = _region_scores(enc, image_of, np.array([0, 1]), np.array([2, 3]), None)
+    # query 0 (regions e0, e1): image 2 explains both (1 + 1), image 3 neither (0 + 0)
+    # query 1 (region e2): image 2 scores 0, image 3 scores 1
+    assert np.allclose(scores, [[2.0, 0.0], [0.0, 1.0]])
+    # Leave-one-out exclusion: an excluded database image is never scored above a real score.
+    excluded = _region_scores(enc, image_of, np.array([0, 1]), np.array([2, 3]), np.array([[True, False], [False, False]]))
+    assert excluded[0, 0] < -1 and np.allclose(excluded[0, 1], 0.0) and np.allclose(excluded[1], [0.0, 1.0])
+
+
 def test_bad_arguments_exit_2(tmp_path, capsys):
+    assert eval_main(["--reloc-grid", "-1", "--out", str(tmp_path)]) == 2
+    assert "--reloc-grid" in capsys.readouterr().err
     assert eval_main(["--gaps", "0,1", "--out", str(tmp_path)]) == 2
     assert "--gaps" in capsys.readouterr().err
     assert eval_main(["--methods", "netvlad", "--datasets", str(tmp_path), "--out", str(tmp_path)]) == 2

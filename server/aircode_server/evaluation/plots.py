@@ -80,6 +80,11 @@ def markdown_report(results: dict) -> str:
     if results.get("relocalization"):
         lines.append("## Relocalization (whole-frame descriptor, no geometric verification)")
         lines.append("")
+        if any("grid" in r for r in results["relocalization"].values()):
+            lines.append("'grid NxN' columns (a diagnostic, `--reloc-grid N`): every image is its whole frame plus N x N boxes, "
+                         "and database images are ranked by the service's relocalization rule (sum over query regions of the "
+                         "best similarity to the image's regions, no threshold).")
+            lines.append("")
         dsets = list(results["relocalization"])
         lines.append("| method | " + " | ".join(f"{ds} R@1 | {ds} R@5" for ds in dsets) + " |")
         lines.append("|" + "---|" * (1 + 2 * len(dsets)))

@@ -9,7 +9,10 @@ reported.
 
 Relocalization: every query image's whole-frame descriptor is ranked against the
 database images' whole-frame descriptors; recall@k = share of queries with a correct
-database image among the top k.
+database image among the top k. With ``grid`` > 0 (a diagnostic, not the default protocol)
+every image is instead its whole frame plus a grid x grid of boxes, and database images are
+ranked by the service's relocalization rule (``query.relocalize.relocalize_dense`` with no
+threshold: the sum over query regions of the best similarity to the image's regions).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from tqdm import tqdm
 
 from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
 from .harness import FeatureCache, Method, ObjectSet, encode_all, object_set
+from ..query.relocalize import relocalize_dense
 from .metrics import average_precision, best_f1_threshold, downsample_curve, precision_recall_curve, precision_recall_f1, recall_at_k
 
 
@@ -213,17 +217,25 @@ def evaluate_retrieval(
     min_keypoints: int = 5,
     max_keypoints: int = 512,
     progress: bool = True,
+    grid: int = 0,
+    grid_box: float = 0.4,
 ) -> dict:
-    """Whole-frame relocalization recall@k; images with too few key-points never match."""
+    """Whole-frame relocalization recall@k; images with too few key-points never match.
+
+    ``grid`` > 0: regions = the whole frame + grid x grid boxes of ``grid_box`` of the image's
+    width and height (centres evenly spaced, boxes inside the image), scored by the service's
+    relocalization rule (see the module docstring)."""
     paths = list(dict.fromkeys([*dataset.database, *dataset.queries]))
     row = {p: i for i, p in enumerate(paths)}
     sets: list[ObjectSet] = []
-    valid: list[int] = []
+    valid: list[int] = []  # the image of each set
     for i, p in enumerate(tqdm(paths, desc=f"{dataset.name} key-points", disable=not progress, leave=False)):
-        cut = object_set(features(p), None, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
-        if not isinstance(cut, str):
-            valid.append(i)
-            sets.append(cut)
+        feats = features(p)
+        for region in [None, *grid_boxes(feats["width"], feats["height"], grid, grid_box)]:
+            cut = object_set(feats, region, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+            if not isinstance(cut, str):
+                valid.append(i)
+                sets.append(cut)
     db_rows = np.array([row[p] for p in dataset.database])
     q_rows = np.array([row[p] for p in dataset.queries])
     positives = np.zeros((len(q_rows), len(db_rows)), bool)
@@ -231,9 +243,15 @@ def evaluate_retrieval(
         positives[qi, sorted(pos)] = True
     exclude = np.eye(len(q_rows), len(db_rows), dtype=bool) if dataset.exclude_self else None
     out = {"kind": "retrieval", "num_database": len(db_rows), "num_queries": len(q_rows),
-           "images_without_descriptor": len(paths) - len(valid), "notes": list(dataset.notes), "methods": {}}
+           "images_without_descriptor": len(paths) - len(set(valid)), "notes": list(dataset.notes), "methods": {}}
+    if grid > 0:
+        out["grid"] = {"boxes_per_side": int(grid), "box_size": float(grid_box), "regions_encoded": len(sets)}
     for m in methods:
         enc = encode_all(m, sets)
+        if grid > 0:
+            scores = _region_scores(enc, np.asarray(valid), q_rows, db_rows, exclude)
+            out["methods"][m.name] = recall_at_k(scores, positives, ks, exclude)
+            continue
         full = np.zeros((len(paths), enc.shape[1] if enc.size else 1), np.float32)
         full[valid] = enc
         # An image without a descriptor scores -2 against everything: below any cosine.
@@ -245,3 +263,39 @@ def evaluate_retrieval(
         res = recall_at_k(scores, positives, ks, exclude)
         out["methods"][m.name] = res
     return out
+
+
+def grid_boxes(width: int, height: int, grid: int, size: float) -> list[dict]:
+    """grid x grid bbox regions, each ``size`` of the image's width and height, centres evenly
+    spaced so the outer boxes touch the borders (row by row); [] for grid 0."""
+    if grid <= 0:
+        return []
+    if not 0.0 < size <= 1.0:
+        raise ValueError(f"grid box size must lie in (0, 1], got {size}")
+    centres = np.linspace(size / 2, 1 - size / 2, grid) if grid > 1 else np.array([0.5])
+    return [
+        {"bbox": [(cx - size / 2) * width, (cy - size / 2) * height, (cx + size / 2) * width, (cy + size / 2) * height]}
+        for cy in centres
+        for cx in centres
+    ]
+
+
+def _region_scores(enc: np.ndarray, image_of: np.ndarray, q_rows: np.ndarray, db_rows: np.ndarray,
+                   exclude: np.ndarray | None) -> np.ndarray:
+    """(Q, DB) image scores from region descriptors by the service's relocalization rule with
+    no threshold; -2 for an image with no region (never ranked above a real score)."""
+    scores = np.full((len(q_rows), len(db_rows)), -2.0 * (1 + len(enc)))
+    db_of_image = {int(img): j for j, img in enumerate(db_rows)}
+    stored = np.array([db_of_image.get(int(img), -1) for img in image_of])
+    stored_rows = np.flatnonzero(stored >= 0)
+    for qi, img in enumerate(q_rows):
+        query = np.flatnonzero(image_of == img)
+        if not query.size or not stored_rows.size:
+            continue
+        block = enc[query] @ enc[stored_rows].T
+        skip = None
+        if exclude is not None:
+            skip = np.broadcast_to(exclude[qi][stored[stored_rows]], block.shape)
+        for cand in relocalize_dense(block, stored[stored_rows], None, len(db_rows), exclude=skip):
+            scores[qi, cand.frame_id] = cand.score
+    return scores

@@ -85,6 +85,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-keypoints-per-object", type=int, default=512, help="strongest key-points kept per object")
     p.add_argument("--min-keypoints", type=int, default=5, help="objects with fewer key-points are not encoded")
     p.add_argument("--seed", type=int, default=0, help="seed of every subsampling and warp")
+    p.add_argument("--reloc-grid", type=int, default=0, metavar="N",
+                   help="also score relocalization with every image as its whole frame + N x N boxes, ranked by the "
+                   "service's relocalization rule (a diagnostic; 0 = off)")
+    p.add_argument("--reloc-grid-box", type=float, default=0.4, metavar="F",
+                   help="--reloc-grid box size as a fraction of the image's width and height")
     p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default ~/.cache/aircode-db/eval)")
     p.add_argument("--no-cache", action="store_true", help="do not read or write the disk cache")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -178,6 +183,8 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     timing: dict[str, float] = {}
     progress = not args.no_progress
     gaps = _parse_gaps(args.gaps)
+    if args.reloc_grid < 0 or not 0.0 < args.reloc_grid_box <= 1.0:
+        raise EvalError(f"--reloc-grid must be >= 0 and --reloc-grid-box in (0, 1], got {args.reloc_grid} and {args.reloc_grid_box}")
     methods_wanted = _parse_methods(args.methods)
     max_frames = args.max_frames or None
     max_pairs = args.max_pairs or None
@@ -342,6 +349,13 @@ def run_evaluation(args: argparse.Namespace) -> dict:
                 ds, methods, features, min_keypoints=args.min_keypoints,
                 max_keypoints=args.max_keypoints_per_object, progress=progress,
             )
+            if args.reloc_grid:
+                # A diagnostic beside the whole-frame protocol: frames as region grids, ranked by the service's rule.
+                results["relocalization"][f"{ds.name} grid {args.reloc_grid}x{args.reloc_grid}"] = evaluate_retrieval(
+                    ds, methods, features, min_keypoints=args.min_keypoints,
+                    max_keypoints=args.max_keypoints_per_object, progress=progress,
+                    grid=args.reloc_grid, grid_box=args.reloc_grid_box,
+                )
         timing[f"eval {ds.name}"] = time.perf_counter() - t0
     timing["total"] = time.perf_counter() - t_start
     results["timing_s"] = timing
