@@ -20,9 +20,9 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
+from ..query.relocalize import relocalize_dense
 from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
 from .harness import FeatureCache, Method, ObjectSet, encode_all, object_set
-from ..query.relocalize import relocalize_dense
 from .metrics import average_precision, best_f1_threshold, downsample_curve, precision_recall_curve, precision_recall_f1, recall_at_k
 
 
@@ -283,7 +283,8 @@ def grid_boxes(width: int, height: int, grid: int, size: float) -> list[dict]:
 def _region_scores(enc: np.ndarray, image_of: np.ndarray, q_rows: np.ndarray, db_rows: np.ndarray,
                    exclude: np.ndarray | None) -> np.ndarray:
     """(Q, DB) image scores from region descriptors by the service's relocalization rule with
-    no threshold; -2 for an image with no region (never ranked above a real score)."""
+    no threshold. A database image that is no candidate (no region, or excluded) gets a score
+    below any sum of similarities, so it never ranks above a real one."""
     scores = np.full((len(q_rows), len(db_rows)), -2.0 * (1 + len(enc)))
     db_of_image = {int(img): j for j, img in enumerate(db_rows)}
     stored = np.array([db_of_image.get(int(img), -1) for img in image_of])
@@ -293,9 +294,7 @@ def _region_scores(enc: np.ndarray, image_of: np.ndarray, q_rows: np.ndarray, db
         if not query.size or not stored_rows.size:
             continue
         block = enc[query] @ enc[stored_rows].T
-        skip = None
-        if exclude is not None:
-            skip = np.broadcast_to(exclude[qi][stored[stored_rows]], block.shape)
+        skip = None if exclude is None else exclude[qi][stored[stored_rows]]  # (M,): per stored region
         for cand in relocalize_dense(block, stored[stored_rows], None, len(db_rows), exclude=skip):
             scores[qi, cand.frame_id] = cand.score
     return scores

@@ -390,7 +390,7 @@ class Trainer:
             self.average = {"state": {k: v.detach().clone().float() if v.is_floating_point() else v.clone() for k, v in current.items()}, "steps": [self.step]}
             return
         if self.average["steps"][-1] == self.step:
-            return  # already folded in (the final validation of a run that stopped on a validation step)
+            return  # validate() called again at the same step must not count these weights twice
         count = len(self.average["steps"])
         state = self.average["state"]
         for name, value in current.items():
