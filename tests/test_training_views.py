@@ -10,7 +10,14 @@ import pytest
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.training.augment import apply_homography
 from aircode_server.training.data import ImageRecord, ObjectAnnotation, load_dataset
-from aircode_server.training.views import FeatureCache, WarpPool, object_pairs, random_regions, usable_objects
+from aircode_server.training.views import (
+    FeatureCache,
+    WarpPool,
+    object_pairs,
+    random_regions,
+    shift_box_context,
+    usable_objects,
+)
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 COCO128 = DATASETS / "coco128"
@@ -240,3 +247,60 @@ def test_whole_frames_keep_their_own_key_point_cap(record, extractor):
     assert {tuple(p) for p in np.round(objects_cap.positions_a, 5)} <= strong
     pairs = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "whole_frame_probability": 1.0})
     assert all(len(p.positions_a) <= 32 for p in pairs if not p.whole_frame)  # objects keep theirs
+
+
+def _grid_features(step: int = 4, size: int = 200) -> dict:
+    """Key-points on a regular grid; each one's descriptor encodes its own position."""
+    xs, ys = np.meshgrid(np.arange(0, size, step, dtype=np.float32), np.arange(0, size, step, dtype=np.float32))
+    points = np.stack([xs.ravel(), ys.ravel()], axis=1)
+    descriptors = np.zeros((len(points), 128), np.float32)
+    descriptors[:, :2] = points
+    return {"keypoints": points, "descriptors": descriptors, "scores": np.ones(len(points), np.float32)}
+
+
+def test_box_context_shift_keeps_the_object_and_moves_only_its_background():
+    features = _grid_features()
+    box = [80.0, 80.0, 120.0, 120.0]
+    mask = np.zeros((200, 200), bool)
+    mask[90:111, 90:111] = True  # the object: the box's centre
+
+    def on_mask(xy):
+        return mask[np.round(xy[:, 1]).astype(int), np.round(xy[:, 0]).astype(int)]
+
+    for seed in range(6):
+        moved = shift_box_context(features, box, mask, np.random.default_rng(seed), (0.5, 1.0), limit=10_000)
+        assert moved is not None
+        xy, desc = moved
+        assert np.array_equal(desc[:, :2][on_mask(xy)], xy[on_mask(xy)])  # object points stay where they are
+        assert on_mask(xy).sum() == on_mask(features["keypoints"]).sum()  # all of them
+        background, source = xy[~on_mask(xy)], desc[~on_mask(xy), :2]
+        assert len(background) > 0 and (background >= 80).all() and (background <= 120).all()
+        shift = source - background  # one displacement for the whole background, of 0.5-1 box sizes
+        assert np.allclose(shift, shift[0])
+        assert 0.5 * 40 - 1e-3 <= np.linalg.norm(shift[0]) <= 40 + 1e-3  # box 40 x 40 px
+        assert not on_mask(source).any()  # the object's own points never come back as background
+
+
+def test_box_context_shift_gives_up_when_no_displaced_box_fits_and_keeps_the_strongest():
+    features = _grid_features()
+    mask = np.zeros((200, 200), bool)
+    mask[20:180, 20:180] = True
+    assert shift_box_context(features, [0.0, 0.0, 199.0, 199.0], mask, np.random.default_rng(0), (0.5, 1.0), 100) is None
+    features["scores"] = features["descriptors"][:, 0].copy()  # stronger to the right
+    xy, _ = shift_box_context(features, [80.0, 80.0, 120.0, 120.0], mask, np.random.default_rng(0), (0.3, 0.3), 20)
+    assert len(xy) == 20 and xy[:, 0].min() >= 116  # the 20 strongest (rightmost) object points
+
+
+def test_object_pairs_move_box_backgrounds_only_when_asked(record, extractor):
+    features = FeatureCache(extractor)(record)
+    image = usable_objects(record, features, {"max_keypoints_per_object": 10_000})
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    conf = {"max_keypoints_per_object": 10_000, "mask_augment": False, "box_probability": 1.0}
+    plain = object_pairs(0, image, view, np.random.default_rng(0), conf)
+    shifted = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "box_context_shift": 1.0})
+    assert [p.object_index for p in plain] == [p.object_index for p in shifted]
+    for a, b in zip(plain, shifted):
+        assert np.array_equal(a.positions_a, b.positions_a)  # the original view is untouched
+    changed = [not (len(a.positions_b) == len(b.positions_b) and np.array_equal(a.descriptors_b, b.descriptors_b))
+               for a, b in zip(plain, shifted)]
+    assert any(changed)

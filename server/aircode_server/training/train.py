@@ -755,6 +755,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-objects-per-image", type=int, default=None)
     parser.add_argument("--box-probability", type=float, default=None,
                         help="chance an object is given by its box instead of its mask (default 0.3)")
+    parser.add_argument("--box-context-shift", type=float, default=None, metavar="P",
+                        help="chance a box-given object's warped view gets the background of a displaced box, as when a "
+                        "tracked object moves across the scene (default 0)")
+    parser.add_argument("--box-context-shift-range", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                        help="that displacement as a fraction of the box's size (default 0.25 1)")
     parser.add_argument("--random-regions-per-image", type=int, default=None, metavar="N",
                         help="also train on N random boxes per image as extra objects (default 0)")
     parser.add_argument("--random-region-width", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
@@ -778,6 +783,8 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "max_keypoints_per_object": args.max_keypoints_per_object,
         "max_objects_per_image": args.max_objects_per_image,
         "box_probability": 0.3 if args.box_probability is None else args.box_probability,
+        "box_context_shift": args.box_context_shift,
+        "box_context_shift_range": list(args.box_context_shift_range) if args.box_context_shift_range else None,
         "random_regions_per_image": args.random_regions_per_image,
         "random_region_width": list(args.random_region_width) if args.random_region_width else None,
         "whole_frame_probability": args.whole_frame_probability,
@@ -835,7 +842,7 @@ def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``aircode-db train``; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("box_probability", "whole_frame_probability"):
+    for name in ("box_probability", "box_context_shift", "whole_frame_probability"):
         value = getattr(args, name)
         if value is not None and not 0.0 <= value <= 1.0:
             parser.error(f"--{name.replace('_', '-')} must lie in [0, 1], got {value}")
@@ -843,6 +850,8 @@ def train_main(argv: list[str] | None = None) -> int:
         value = getattr(args, name)
         if value is not None and not 0.0 < value[0] <= value[1] <= 1.0:
             parser.error(f"--{name.replace('_', '-')} needs 0 < LOW <= HIGH <= 1, got {value}")
+    if args.box_context_shift_range is not None and not 0.0 <= args.box_context_shift_range[0] <= args.box_context_shift_range[1]:
+        parser.error(f"--box-context-shift-range needs 0 <= LOW <= HIGH, got {args.box_context_shift_range}")
     if args.whole_frame_max_keypoints is not None and args.whole_frame_max_keypoints < 1:
         parser.error(f"--whole-frame-max-keypoints must be at least 1, got {args.whole_frame_max_keypoints}")
     if args.average_from is not None and args.average_from < 1:

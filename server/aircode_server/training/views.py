@@ -43,6 +43,13 @@ view_conf: dict[str, Any] = {
     # Chance that an object is given by its box in both views instead of its mask, as when a
     # robot sends detector boxes: the box adds background key-points the model must tolerate.
     "box_probability": 0.0,
+    # Chance that an annotated object given by its box has the background of its warped-view
+    # box replaced: the key-points off its (warped) mask are taken from the same box moved by
+    # box_context_shift_range of its size in a random direction (and moved back), the ones
+    # that would lie under the object dropped. A tracked object moves across the scene, so
+    # the background its detector box holds changes between frames while the object does not.
+    "box_context_shift": 0.0,
+    "box_context_shift_range": [0.25, 1.0],
     # Random boxes of each image used as extra objects ("pseudo-objects"): the same box in both
     # views is a positive, like an instance. The annotated instances of ~200 images are few
     # enough for the model to memorise; a fresh random box each step is a new key-point set
@@ -527,7 +534,15 @@ def object_pairs(
         inside_b = keypoints_in_region(features_b["keypoints"], spec)
         if inside_b.size < conf["min_keypoints"]:
             continue
-        inside_b = _strongest(inside_b, features_b["scores"], int(conf["max_keypoints_per_object"]))
+        limit = int(conf["max_keypoints_per_object"])
+        points_b, descriptors_b = None, None
+        if use_box and object_index >= 0 and conf["box_context_shift"] > 0 and rng.random() < conf["box_context_shift"]:
+            moved = shift_box_context(features_b, spec.bbox, warped, rng, conf["box_context_shift_range"], limit)
+            if moved is not None and moved[0].shape[0] >= conf["min_keypoints"]:
+                points_b, descriptors_b = moved
+        if points_b is None:
+            inside_b = _strongest(inside_b, features_b["scores"], limit)
+            points_b, descriptors_b = features_b["keypoints"][inside_b], features_b["descriptors"][inside_b]
         inside_a = box_keypoints if use_box else mask_keypoints
         pairs.append(
             ObjectPair(
@@ -535,8 +550,8 @@ def object_pairs(
                 object_index=object_index,
                 positions_a=normalize_positions(features_a["keypoints"][inside_a], box_a),
                 descriptors_a=features_a["descriptors"][inside_a],
-                positions_b=normalize_positions(features_b["keypoints"][inside_b], spec.bbox),
-                descriptors_b=features_b["descriptors"][inside_b],
+                positions_b=normalize_positions(points_b, spec.bbox),
+                descriptors_b=descriptors_b,
             )
         )
     if conf["whole_frame_probability"] > 0 and rng.random() < conf["whole_frame_probability"]:
@@ -544,6 +559,55 @@ def object_pairs(
         if frame is not None:
             pairs.append(frame)
     return pairs
+
+
+def shift_box_context(
+    features: Features,
+    box: list[float],
+    mask: np.ndarray,
+    rng: np.random.Generator,
+    shift_range: tuple[float, float] | list[float],
+    limit: int,
+    tries: int = 4,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The key-points of ``box`` with its background moved: (pixel [x, y] (n, 2), descriptors).
+
+    The object's key-points (in the box and on ``mask``) stay. The background ones come from
+    the box displaced by a fraction in ``shift_range`` of its width and height along a random
+    direction, moved back by the displacement; those that land on ``mask`` are dropped (the
+    object hides them), and so are the object's own (on ``mask`` where they are). The strongest ``limit`` of the union are kept. None when no displaced
+    box within ``tries`` lies inside the image."""
+    points, scores = features["keypoints"], features["scores"]
+    height, width = mask.shape
+    x0, y0, x1, y1 = (float(v) for v in box)
+    box_w, box_h = x1 - x0, y1 - y0
+
+    def in_box(xy: np.ndarray) -> np.ndarray:
+        return (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
+
+    def on_mask(xy: np.ndarray) -> np.ndarray:
+        cols = np.clip(np.round(xy[:, 0]).astype(np.int64), 0, width - 1)
+        rows = np.clip(np.round(xy[:, 1]).astype(np.int64), 0, height - 1)
+        return mask[rows, cols]
+
+    low, high = (float(v) for v in shift_range)
+    for _ in range(tries):
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        magnitude = rng.uniform(low, high)
+        dx, dy = magnitude * box_w * np.cos(angle), magnitude * box_h * np.sin(angle)
+        if not (0.0 <= x0 + dx and x1 + dx <= width - 1 and 0.0 <= y0 + dy and y1 + dy <= height - 1):
+            continue
+        obj = np.flatnonzero(in_box(points) & on_mask(points))
+        moved = points - np.array([dx, dy], dtype=points.dtype)
+        # Background only: not under the object where it lands, nor the object's own points.
+        background = np.flatnonzero(in_box(moved) & ~on_mask(moved) & ~on_mask(points))
+        keep = np.concatenate([obj, background])
+        xy = np.concatenate([points[obj], moved[background]])
+        if keep.size > limit:
+            order = np.argsort(-scores[keep], kind="stable")[:limit]
+            keep, xy = keep[order], xy[order]
+        return xy.astype(np.float32), features["descriptors"][keep]
+    return None
 
 
 def whole_frame_pair(
