@@ -441,6 +441,10 @@ def test_whole_frames_train_without_their_own_objects_as_negatives(records, extr
         (["--average-from", "0", "--val-data", str(COCO128)], "--average-from must be"),
         (["--average-from", "10"], "it needs --val-data"),
         (["--negative-memory", "-1"], "--negative-memory"),
+        (["--box-context-shift", "2"], "--box-context-shift"),
+        (["--box-context-shift-range", "0.8", "0.2"], "--box-context-shift-range"),
+        (["--whole-frame-crop-both"], "--whole-frame-crop-both"),
+        (["--whole-frame-crop-both", "--whole-frame-crop", "1", "1"], "give LOW < 1"),
     ],
 )
 def test_cli_refuses_options_it_cannot_use(options, message, tmp_path, capsys):

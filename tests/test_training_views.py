@@ -231,6 +231,28 @@ def test_whole_frame_crops_cut_the_warped_view_to_a_part_of_the_frame(record, ex
     assert np.abs(crop.positions_b).max() > 0.8  # normalised by the crop, not by the frame
 
 
+def test_whole_frame_crops_of_both_views_overlap(record, extractor):
+    from aircode_server.training.views import whole_frame_pair
+
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 10_000, "whole_frame_crop": [0.5, 0.6], "whole_frame_crop_both": True}
+    image = usable_objects(record, features, conf)
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    full = whole_frame_pair(0, image, view, {**conf, "whole_frame_crop": [1.0, 1.0]}, np.random.default_rng(0))
+    shared = []
+    for seed in range(8):
+        pair = whole_frame_pair(0, image, view, conf, np.random.default_rng(seed))
+        assert len(pair.positions_a) < 0.7 * len(full.positions_a)  # the original view is cut too
+        assert np.abs(pair.positions_a).max() > 0.8 and np.abs(pair.positions_b).max() > 0.8  # each by its crop
+        # The crops share content: many warped-crop key-points have a near-twin descriptor in the other crop.
+        a = pair.descriptors_a / np.linalg.norm(pair.descriptors_a, axis=1, keepdims=True)
+        b = pair.descriptors_b / np.linalg.norm(pair.descriptors_b, axis=1, keepdims=True)
+        shared.append(float(((b @ a.T).max(axis=1) > 0.9).mean()))
+    assert min(shared) > 0.25  # measured 0.34-0.42
+    one_sided = whole_frame_pair(0, image, view, {**conf, "whole_frame_crop_both": False}, np.random.default_rng(0))
+    np.testing.assert_array_equal(one_sided.positions_a, full.positions_a)
+
+
 def test_whole_frames_keep_their_own_key_point_cap(record, extractor):
     from aircode_server.training.views import whole_frame_pair
 

@@ -768,6 +768,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="chance an image also trains as one whole-frame object, the region relocalization sends (default 0)")
     parser.add_argument("--whole-frame-crop", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
                         help="the whole frame's warped view is a random crop of LOW-HIGH of its width and height (default 1 1)")
+    parser.add_argument("--whole-frame-crop-both", action="store_true", default=None,
+                        help="crop the original view of a whole frame too; the warped crop overlaps it (needs --whole-frame-crop)")
     parser.add_argument("--whole-frame-max-keypoints", type=int, default=None, metavar="N",
                         help="strongest key-points kept per whole frame (default: --max-keypoints-per-object; the service cuts frames at 512)")
     for name in ("positive", "negative", "sparse", "dense"):
@@ -790,6 +792,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "whole_frame_probability": args.whole_frame_probability,
         "whole_frame_crop": list(args.whole_frame_crop) if args.whole_frame_crop else None,
         "whole_frame_max_keypoints": args.whole_frame_max_keypoints,
+        "whole_frame_crop_both": args.whole_frame_crop_both,
     }
     return {
         "steps": args.steps,
@@ -852,6 +855,8 @@ def train_main(argv: list[str] | None = None) -> int:
             parser.error(f"--{name.replace('_', '-')} needs 0 < LOW <= HIGH <= 1, got {value}")
     if args.box_context_shift_range is not None and not 0.0 <= args.box_context_shift_range[0] <= args.box_context_shift_range[1]:
         parser.error(f"--box-context-shift-range needs 0 <= LOW <= HIGH, got {args.box_context_shift_range}")
+    if args.whole_frame_crop_both and (args.whole_frame_crop is None or args.whole_frame_crop[0] >= 1.0):
+        parser.error("--whole-frame-crop-both crops both views to --whole-frame-crop LOW HIGH; give LOW < 1")
     if args.whole_frame_max_keypoints is not None and args.whole_frame_max_keypoints < 1:
         parser.error(f"--whole-frame-max-keypoints must be at least 1, got {args.whole_frame_max_keypoints}")
     if args.average_from is not None and args.average_from < 1:

@@ -69,6 +69,7 @@ def build_validation_pairs(
         "whole_frame_probability": 0.0,
         "whole_frame_max_keypoints": int(conf["frame_max_keypoints"]),
         "whole_frame_crop": [float(v) for v in conf["frame_crop"]],
+        "whole_frame_crop_both": False,
     }
     features = FeatureCache(extractor, cache_dir)
     pool = WarpPool(records, extractor, views_per_image=int(conf["views_per_image"]), seed=int(conf["seed"]), cache_dir=cache_dir)

@@ -27,7 +27,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..encoder.regions import keypoints_in_region, normalize_positions, prepare_regions
-from .augment import augment_mask, photometric, sample_homography, warp_image, warp_mask
+from .augment import apply_homography, augment_mask, photometric, sample_homography, warp_image, warp_mask
 from .data import ImageRecord, object_mask, read_gray
 
 Features = dict[str, np.ndarray]
@@ -69,6 +69,11 @@ view_conf: dict[str, Any] = {
     # the height, normalised by the crop: another photo of a place frames it differently and
     # shares only part of its content. [1, 1] = the full warped frame.
     "whole_frame_crop": [1.0, 1.0],
+    # Crop the original view too (the same size range): two photos of a place each hold some
+    # of it the other does not. The warped crop is centred within whole_frame_crop_offset of
+    # its size from where the original crop's centre maps to (they overlap), kept in the frame.
+    "whole_frame_crop_both": False,
+    "whole_frame_crop_offset": 0.25,
     # Strongest key-points kept per whole frame; None = max_keypoints_per_object. The service
     # and the relocalization eval cut a region-less frame at 512; objects train at fewer.
     "whole_frame_max_keypoints": None,
@@ -621,7 +626,8 @@ def whole_frame_pair(
     (EncoderPipeline.encode, the relocalization eval): every key-point, the strongest
     ``whole_frame_max_keypoints`` (else ``max_keypoints_per_object``), positions normalised
     by the full frame. In the warped view, a random crop of ``whole_frame_crop`` of the
-    frame (drawn with ``rng``) takes the frame's place. None when either view has fewer
+    frame (drawn with ``rng``) takes the frame's place; with ``whole_frame_crop_both`` the
+    original view is cropped too and the warped crop overlaps it. None when either view has fewer
     than ``min_keypoints``."""
     conf = _merge(view_conf, conf)
     limit = int(conf["whole_frame_max_keypoints"] or conf["max_keypoints_per_object"])
@@ -633,6 +639,18 @@ def whole_frame_pair(
     if low < 1.0:
         crop_w, crop_h = width * rng.uniform(low, high), height * rng.uniform(low, high)
         x0, y0 = rng.uniform(0.0, width - crop_w), rng.uniform(0.0, height - crop_h)
+        if conf["whole_frame_crop_both"]:
+            specs[0] = _box_region([x0, y0, x0 + crop_w, y0 + crop_h], height, width)
+            if specs[0].skip_reason is not None:
+                return None
+            mapped, _ = apply_homography(view.homography, np.array([[x0 + crop_w / 2, y0 + crop_h / 2]]))
+            cx, cy = (float(v) for v in mapped[0])
+            crop_w, crop_h = width * rng.uniform(low, high), height * rng.uniform(low, high)
+            offset = float(conf["whole_frame_crop_offset"])
+            cx += rng.uniform(-offset, offset) * crop_w
+            cy += rng.uniform(-offset, offset) * crop_h
+            x0 = float(np.clip(cx - crop_w / 2, 0.0, width - crop_w))
+            y0 = float(np.clip(cy - crop_h / 2, 0.0, height - crop_h))
         specs[1] = _box_region([x0, y0, x0 + crop_w, y0 + crop_h], height, width)
         if specs[1].skip_reason is not None:
             return None
