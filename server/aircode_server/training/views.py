@@ -27,7 +27,14 @@ from typing import Any, Callable
 import numpy as np
 
 from ..encoder.regions import keypoints_in_region, normalize_positions, prepare_regions
-from .augment import apply_homography, augment_mask, photometric, sample_homography, warp_image, warp_mask
+from .augment import (
+    apply_homography,
+    augment_mask,
+    photometric,
+    sample_homography,
+    warp_image,
+    warp_mask,
+)
 from .data import ImageRecord, object_mask, read_gray
 
 Features = dict[str, np.ndarray]
