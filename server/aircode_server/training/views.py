@@ -587,8 +587,9 @@ def shift_box_context(
     The object's key-points (in the box and on ``mask``) stay. The background ones come from
     the box displaced by a fraction in ``shift_range`` of its width and height along a random
     direction, moved back by the displacement; those that land on ``mask`` are dropped (the
-    object hides them), and so are the object's own (on ``mask`` where they are). The strongest ``limit`` of the union are kept. None when no displaced
-    box within ``tries`` lies inside the image."""
+    object hides them), and so are the object's own (on ``mask`` where they are). The
+    strongest ``limit`` of the union are kept. None when no displaced box within ``tries``
+    lies inside the image."""
     points, scores = features["keypoints"], features["scores"]
     height, width = mask.shape
     x0, y0, x1, y1 = (float(v) for v in box)
@@ -634,8 +635,8 @@ def whole_frame_pair(
     ``whole_frame_max_keypoints`` (else ``max_keypoints_per_object``), positions normalised
     by the full frame. In the warped view, a random crop of ``whole_frame_crop`` of the
     frame (drawn with ``rng``) takes the frame's place; with ``whole_frame_crop_both`` the
-    original view is cropped too and the warped crop overlaps it. None when either view has fewer
-    than ``min_keypoints``."""
+    original view is cropped too and the warped crop overlaps it. None when either view has
+    fewer than ``min_keypoints``."""
     conf = _merge(view_conf, conf)
     limit = int(conf["whole_frame_max_keypoints"] or conf["max_keypoints_per_object"])
     height, width = image.record.height, image.record.width
