@@ -472,7 +472,7 @@ def test_init_weights_fine_tunes_from_a_weights_file(records, extractor, tmp_pat
         torch.testing.assert_close(trainer.model.state_dict()[name], value)  # the file's weights, not the random init
     assert not torch.equal(trainer.model.state_dict()["output.weight"], random_init["output.weight"])
     assert trainer.model.training and trainer.step == 0
-    assert trainer.initialized_from == {"path": str(path), "weights_id": weights_id}
+    assert trainer.initialized_from == {"path": str(path), "weights_id": weights_id, "trained": True}
     # The warm-up raises lr linearly over the first steps of the new optimizer.
     assert trainer.learning_rate(0) == pytest.approx(1e-5)
     assert trainer.learning_rate(4) == pytest.approx(5e-5)
@@ -485,6 +485,12 @@ def test_init_weights_fine_tunes_from_a_weights_file(records, extractor, tmp_pat
     resumed = Trainer(records, extractor=extractor, conf=_conf(steps=2), cache_dir=tmp_path / "cache")
     resumed.load_checkpoint(trainer.save_checkpoint(tmp_path / "run" / "checkpoint_last.pt"))
     assert resumed.initialized_from == trainer.initialized_from  # a resumed fine-tune still names its start
+    # When validation prefers the start (step 0), the export is those trained weights, marked trained.
+    trainer.best = {"step": 0, "selection": 1.0}
+    trainer.best_state = {k: v.clone() for k, v in stored.state_dict().items()}
+    trainer.export(tmp_path / "kept.pt", summary=summary)
+    kept, kept_info = load_weights(tmp_path / "kept.pt")
+    assert kept_info.trained and kept_info.id == weights_id  # the start's weights, byte for byte
     other = AirCode({**TINY_MODEL, "output_dim": 32, "descriptor_dim": 128})
     save_weights(tmp_path / "other.pt", other, keypoints="sift", trained=True)
     with pytest.raises(ValueError, match="model conf"):

@@ -461,7 +461,7 @@ class Trainer:
         self._require_model_conf(path, dict(model.conf))
         self.model.load_state_dict(model.state_dict())  # float16 files load into the float32 model
         self.model.train()
-        self.initialized_from = {"path": str(path), "weights_id": info.id}
+        self.initialized_from = {"path": str(path), "weights_id": info.id, "trained": bool(info.trained)}
 
     def load_checkpoint(self, path: str | Path) -> None:
         state = torch.load(Path(path), map_location="cpu", weights_only=False)
@@ -634,7 +634,9 @@ class Trainer:
             extra["threshold"], extra["box_threshold"] = chosen["threshold"], chosen.get("box_threshold")
         model.eval()
         card = {**self.model_card(summary, exported=exported), **_jsonable(extra)}
-        trained = self.step > 0 and not (exported.startswith("best") and self.best["step"] == 0)
+        # Step 0's weights are the start: random, or a fine-tune's --init-weights (trained if those were).
+        start_trained = bool((self.initialized_from or {}).get("trained", False))
+        trained = self.step > 0 and (start_trained or not (exported.startswith("best") and self.best["step"] == 0))
         weights_id = save_weights(path, model, keypoints=self.keypoints, model_card=card, trained=trained)
         card = {"weights_id": weights_id, **card}
         card_path = path.with_suffix(".json")
