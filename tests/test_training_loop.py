@@ -186,7 +186,7 @@ def test_best_f1_threshold_separates_scores():
 
 
 def test_best_validation_weights_are_kept_and_exported(records, extractor, tmp_path, monkeypatch):
-    import aircode_server.training.train as train_module
+    import aircode_server.training.validate as validate_module
 
     aps = iter([0.1, 0.5, 0.3])  # step 0, step 2, step 4: the best is step 2
     snapshots = {}
@@ -195,7 +195,7 @@ def test_best_validation_weights_are_kept_and_exported(records, extractor, tmp_p
         snapshots[trainer.step] = {k: v.clone() for k, v in model.state_dict().items()}
         return {"ap": next(aps), "threshold": 0.5, "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
 
-    monkeypatch.setattr(train_module, "evaluate_model", fake_evaluate)
+    monkeypatch.setattr(validate_module, "evaluate_model", fake_evaluate)
     trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False, "frame_regions": False}),
                       cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     summary = trainer.fit(progress=False)
@@ -301,7 +301,7 @@ def test_cli_refuses_a_run_whose_every_training_image_is_a_validation_image(tmp_
 
 @pytest.mark.parametrize("mean_ap", [0.7, 0.4])
 def test_export_mean_ships_the_mean_of_best_and_last_only_when_validation_prefers_it(records, extractor, tmp_path, monkeypatch, mean_ap):
-    import aircode_server.training.train as train_module
+    import aircode_server.training.validate as validate_module
 
     aps = iter([0.1, 0.5, 0.3, mean_ap])  # steps 0, 2 (best), 4 (last), then the mean of 2 and 4
     seen = []
@@ -310,7 +310,7 @@ def test_export_mean_ships_the_mean_of_best_and_last_only_when_validation_prefer
         seen.append({k: v.clone() for k, v in model.state_dict().items()})
         return {"ap": next(aps), "threshold": 0.1 * len(seen), "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
 
-    monkeypatch.setattr(train_module, "evaluate_model", fake_evaluate)
+    monkeypatch.setattr(validate_module, "evaluate_model", fake_evaluate)
     trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False, "frame_regions": False}),
                       cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     summary = trainer.fit(progress=False)
@@ -335,7 +335,7 @@ def test_export_mean_ships_the_mean_of_best_and_last_only_when_validation_prefer
 def test_weight_averaging_ships_the_average_of_the_validated_steps_only_when_validation_prefers_it(
     records, extractor, tmp_path, monkeypatch, average_ap
 ):
-    import aircode_server.training.train as train_module
+    import aircode_server.training.validate as validate_module
 
     aps = iter([0.1, 0.3, 0.5, 0.4, average_ap])  # steps 0, 2, 4 (best), 6 (last), then the average of 2, 4, 6
     seen = []
@@ -344,7 +344,7 @@ def test_weight_averaging_ships_the_average_of_the_validated_steps_only_when_val
         seen.append({k: v.clone() for k, v in model.state_dict().items()})
         return {"ap": next(aps), "threshold": 0.1 * len(seen), "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
 
-    monkeypatch.setattr(train_module, "evaluate_model", fake_evaluate)
+    monkeypatch.setattr(validate_module, "evaluate_model", fake_evaluate)
     conf = _conf(steps=6, val_every=2, average_from=2, validation={"box_regions": False, "frame_regions": False})
     trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=conf, cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     summary = trainer.fit(progress=False)
@@ -499,7 +499,7 @@ def test_init_weights_fine_tunes_from_a_weights_file(records, extractor, tmp_pat
 
 
 def test_selection_is_the_mean_ap_over_masks_boxes_and_whole_frames(records, extractor, tmp_path, monkeypatch):
-    import aircode_server.training.train as train_module
+    import aircode_server.training.validate as validate_module
 
     trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=1), cache_dir=tmp_path / "c")
     assert trainer.val_pairs and trainer.val_box_pairs
@@ -509,7 +509,7 @@ def test_selection_is_the_mean_ap_over_masks_boxes_and_whole_frames(records, ext
     def fake_evaluate(model, pairs, batch_objects=64):
         return {"ap": by_set[id(pairs)], "threshold": 0.5, "recall_at_1": 1.0, "num_objects": len(pairs)}
 
-    monkeypatch.setattr(train_module, "evaluate_model", fake_evaluate)
+    monkeypatch.setattr(validate_module, "evaluate_model", fake_evaluate)
     figures = trainer.score(trainer.model)
     assert figures["box_ap"] == 0.6 and figures["frame_ap"] == 0.3 and figures["frame_num_objects"] == len(records)
     assert figures["selection"] == pytest.approx(0.6)

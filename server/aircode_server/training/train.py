@@ -42,7 +42,7 @@ from ..process_lock import FolderInUseError, lock_folder
 from .data import DatasetError, ImageRecord, load_datasets
 from .losses import aircode_loss
 from .losses import default_conf as loss_defaults
-from .validate import build_validation_pairs, evaluate_model, mean_descriptor_baseline, validation_conf
+from .validate import build_validation_sets, mean_descriptor_baseline, score_validation, validation_conf
 from .views import FeatureCache, ImageObjects, ObjectPair, WarpPool, object_pairs, usable_objects
 
 logger = logging.getLogger("aircode_server.training")
@@ -175,19 +175,12 @@ class Trainer:
         self.num_val_images = 0
         if val_records:
             self.num_val_images = len(val_records)
-            self.val_pairs = build_validation_pairs(
+            self.val_pairs, self.val_box_pairs, self.val_frame_pairs = build_validation_sets(
                 val_records, extractor, cache_dir=self.cache_dir, view_conf=conf["view"], conf=conf["validation"]
             )
             if len(self.val_pairs) < 2:
                 logger.warning("validation set gave only %d object pairs; validation is off", len(self.val_pairs))
                 self.val_pairs = []
-            else:
-                val_conf = {**validation_conf, **conf["validation"]}
-                build = dict(cache_dir=self.cache_dir, view_conf=conf["view"], conf=conf["validation"])
-                if val_conf["box_regions"]:
-                    self.val_box_pairs = build_validation_pairs(val_records, extractor, boxes=True, **build)
-                if val_conf["frame_regions"]:
-                    self.val_frame_pairs = build_validation_pairs(val_records, extractor, frames=True, **build)
 
         self.initialized_from: dict[str, Any] | None = None
         self.step = 0
@@ -349,17 +342,7 @@ class Trainer:
     def score(self, model: AirCode) -> dict[str, Any]:
         """Validation figures of ``model`` as it is (no BatchNorm recalibration, nothing kept)."""
         batch_objects = int({**validation_conf, **self.conf["validation"]}["batch_objects"])
-        metrics = evaluate_model(model, self.val_pairs, batch_objects)
-        # Selection: the mean AP over the kinds of region the server receives (masks, boxes,
-        # whole frames), so a checkpoint is picked for all of them.
-        aps = [metrics["ap"]]
-        for kind, pairs in (("box", self.val_box_pairs), ("frame", self.val_frame_pairs)):
-            if len(pairs) >= 2:
-                extra = evaluate_model(model, pairs, batch_objects)
-                metrics.update({f"{kind}_{k}": v for k, v in extra.items() if k in ("ap", "best_f1", "threshold", "recall_at_1", "num_objects")})
-                aps.append(metrics[f"{kind}_ap"])
-        metrics["selection"] = float(np.mean(aps))
-        return metrics
+        return score_validation(model, self.val_pairs, self.val_box_pairs, self.val_frame_pairs, batch_objects)
 
     def validate(self) -> dict[str, Any] | None:
         """Revisit AP etc. on the validation pairs; keeps checkpoint_best.pt on a new best AP."""

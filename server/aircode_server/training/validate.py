@@ -9,6 +9,7 @@ the warped-view ones; the pair (i, j) is positive when i == j (the same object).
 from __future__ import annotations
 
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any, Callable
 
 import numpy as np
@@ -88,6 +89,49 @@ def build_validation_pairs(
             else:
                 pairs.extend(object_pairs(index, image, view, rng, view_conf))
     return pairs
+
+
+def build_validation_sets(
+    records: list[ImageRecord],
+    extractor: Callable[[np.ndarray], dict[str, np.ndarray]],
+    *,
+    cache_dir: str | Path | None = None,
+    view_conf: dict[str, Any] | None = None,
+    conf: dict[str, Any] | None = None,
+) -> tuple[list[ObjectPair], list[ObjectPair], list[ObjectPair]]:
+    """(mask pairs, box pairs, whole-frame pairs) of the validation images, the last two
+    empty where ``conf`` turns them off (``box_regions``, ``frame_regions``) or when there
+    are fewer than 2 mask pairs (no validation)."""
+    full = {**validation_conf, **(conf or {})}
+    build = {"cache_dir": cache_dir, "view_conf": view_conf, "conf": conf}
+    pairs = build_validation_pairs(records, extractor, **build)
+    if len(pairs) < 2:
+        return pairs, [], []
+    boxes = build_validation_pairs(records, extractor, boxes=True, **build) if full["box_regions"] else []
+    frames = build_validation_pairs(records, extractor, frames=True, **build) if full["frame_regions"] else []
+    return pairs, boxes, frames
+
+
+def score_validation(
+    model: AirCode,
+    pairs: list[ObjectPair],
+    box_pairs: Sequence[ObjectPair] = (),
+    frame_pairs: Sequence[ObjectPair] = (),
+    batch_objects: int = 64,
+) -> dict[str, Any]:
+    """Validation figures of ``model`` as it is: the mask pairs' metrics, ``box_*`` and
+    ``frame_*`` ones, and ``selection``, the mean AP over the kinds of region the server
+    receives (masks, boxes, whole frames), so weights are picked for all of them."""
+    metrics: dict[str, Any] = evaluate_model(model, pairs, batch_objects)
+    aps = [metrics["ap"]]
+    for kind, extra_pairs in (("box", box_pairs), ("frame", frame_pairs)):
+        if len(extra_pairs) >= 2:
+            extra = evaluate_model(model, extra_pairs, batch_objects)
+            kept = ("ap", "best_f1", "threshold", "recall_at_1", "num_objects")
+            metrics.update({f"{kind}_{k}": v for k, v in extra.items() if k in kept})
+            aps.append(metrics[f"{kind}_ap"])
+    metrics["selection"] = float(np.mean(aps))
+    return metrics
 
 
 def encode_sets(
