@@ -47,6 +47,12 @@ def _train(argv: list[str]) -> int:
     return train_main(argv)
 
 
+def _average(argv: list[str]) -> int:
+    from aircode_server.training.average import average_main
+
+    return average_main(argv)
+
+
 def _eval(argv: list[str]) -> int:
     from aircode_server.evaluation.run import eval_main
 
@@ -82,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("train", help="train AirCode weights (see 'aircode-db train --help')", add_help=False)
     sub.add_parser("eval", help="evaluate matching and relocalization (see 'aircode-db eval --help')", add_help=False)
+    sub.add_parser("average-weights", help="element-wise mean of weights files, scored on validation "
+                   "(see 'aircode-db average-weights --help')", add_help=False)
     return parser
 
 
@@ -90,11 +98,13 @@ def main(argv: list[str] | None = None) -> int:
     # slower encoder with the default policy); must be set before torch is imported.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     argv = list(sys.argv[1:] if argv is None else argv)
-    # train/eval own their argument parsers.
+    # train/eval/average-weights own their argument parsers.
     if argv and argv[0] == "train":
         return _train(argv[1:])
     if argv and argv[0] == "eval":
         return _eval(argv[1:])
+    if argv and argv[0] == "average-weights":
+        return _average(argv[1:])
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -1,0 +1,184 @@
+"""``aircode-db average-weights``: the element-wise mean of AirCode weights files ("model soup").
+
+Fine-tunes of one start that end in the same basin average into weights that often score
+higher than each (Wortsman et al. 2022); the shipped default is such a mean. This command
+makes one reproducible: every floating tensor (BatchNorm statistics too) is the float32 mean
+of the inputs', integer counters their floor mean. With ``--val-data`` each input and the
+mean are scored by the trainer's validation rule (validate.score_validation) and the mean's
+best-F1 mask threshold becomes its card's ``threshold`` (the service's default
+``min_score``); the card names the inputs with their figures.
+
+    aircode-db average-weights a.pt b.pt --out mean.pt --val-data ../shared/datasets/coco128::val2017 --val-max-images 40
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..encoder.aircode import AirCode
+from ..encoder.keypoints import build_keypoint_extractor
+from ..encoder.weights import WeightsError, load_weights, save_weights
+from .data import DatasetError, load_datasets
+from .validate import build_validation_sets, score_validation, validation_conf
+
+logger = logging.getLogger("aircode_server.training")
+
+
+def average_states(models: list[AirCode]) -> dict[str, torch.Tensor]:
+    """Element-wise mean of the models' state dicts: floating tensors summed in float32 in
+    input order and divided (cast back to their dtype), integer ones (BatchNorm's
+    num_batches_tracked) by floor division. Deterministic: the same inputs in the same order
+    give the same bytes, so the same weights id."""
+    if not models:
+        raise ValueError("average_states needs at least one model")
+    states = [m.state_dict() for m in models]
+    keys = list(states[0])
+    for i, state in enumerate(states[1:], start=1):
+        if list(state) != keys or any(state[k].shape != states[0][k].shape for k in keys):
+            raise ValueError(f"model {i} has other parameters than model 0 (another architecture)")
+    mean: dict[str, torch.Tensor] = {}
+    for k in keys:
+        first = states[0][k]
+        if first.is_floating_point():
+            total = first.float()
+            for state in states[1:]:
+                total = total + state[k].float()  # from the first tensor, not 0: -0.0 stays -0.0
+            mean[k] = (total / len(states)).to(first.dtype)
+        else:
+            mean[k] = torch.stack([s[k] for s in states]).sum(dim=0) // len(states)
+    return mean
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="aircode-db average-weights",
+        description="element-wise mean of AirCode weights files, scored on validation data",
+    )
+    p.add_argument("inputs", nargs="+", type=Path, help="weights files (save_weights), the same architecture and key-points")
+    p.add_argument("--out", type=Path, required=True, help="the mean's weights file (+ .json model card beside it)")
+    p.add_argument("--val-data", action="append", required=True, metavar="PATH[::SPLIT]",
+                   help="validation images (as aircode-db train --val-data); the threshold comes from them")
+    p.add_argument("--val-max-images", type=int, default=None)
+    p.add_argument("--max-keypoints-per-object", type=int, default=None,
+                   help="validation key-point cap per object (default: the inputs' cards' training view, else 256)")
+    p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    return p
+
+
+def average_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``aircode-db average-weights``; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if len(args.inputs) < 2:
+        parser.error("give at least two weights files to average")
+    if args.out.resolve() in {p.resolve() for p in args.inputs}:
+        parser.error(f"--out {args.out} is one of the inputs; write the mean elsewhere")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    models, infos = [], []
+    for path in args.inputs:
+        try:
+            model, info = load_weights(path)
+        except (OSError, WeightsError) as exc:
+            parser.error(f"{path}: {exc}")
+        models.append(model)
+        infos.append(info)
+    keypoints = {i.keypoints for i in infos}
+    if len(keypoints) > 1:
+        parser.error(f"the inputs were trained for different key-points {sorted(keypoints)}")
+    if any(dict(m.conf) != dict(models[0].conf) for m in models):
+        parser.error("the inputs have different model confs (architectures); only like weights average")
+    if not all(i.trained for i in infos):
+        parser.error("an input is marked untrained; averaging it in would ship random weights")
+    try:
+        val_records = load_datasets(args.val_data, split="val")
+    except DatasetError as exc:
+        logger.error("%s", exc)
+        return 2
+    if args.val_max_images is not None:
+        val_records = val_records[: int(args.val_max_images)]
+
+    cards = [dict(i.model_card or {}) for i in infos]
+    # The one training view option validation takes: the key-point cap per object.
+    caps = {int(c["view"]["max_keypoints_per_object"]) for c in cards if "max_keypoints_per_object" in (c.get("view") or {})}
+    view: dict[str, Any] = {}
+    if args.max_keypoints_per_object is not None:
+        view["max_keypoints_per_object"] = args.max_keypoints_per_object
+    elif len(caps) > 1:
+        parser.error(f"the inputs' cards validated at different key-point caps {sorted(caps)}; "
+                     "give --max-keypoints-per-object")
+    elif caps:
+        view["max_keypoints_per_object"] = caps.pop()
+    extractor = build_keypoint_extractor(infos[0].keypoints)
+    sets = build_validation_sets(val_records, extractor, cache_dir=args.cache_dir, view_conf=view)
+    if len(sets[0]) < 2:
+        logger.error("the validation data gave %d object pairs; need at least 2", len(sets[0]))
+        return 2
+
+    inputs = []
+    for path, model, info in zip(args.inputs, models, infos):
+        figures = score_validation(model, *sets)
+        logger.info("%s (%s): validation selection %.4f", path, info.id, figures["selection"])
+        inputs.append({"path": str(path), "weights_id": info.id, "validation": figures})
+    mean = AirCode(dict(models[0].conf))
+    mean.load_state_dict(average_states(models))
+    # Score what ships: the weights as stored (float16), read back.
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    staged = args.out.with_name(args.out.name + ".staged")
+    save_weights(staged, mean, keypoints=infos[0].keypoints, trained=True)
+    try:
+        mean, _ = load_weights(staged)
+    finally:
+        staged.unlink(missing_ok=True)
+    figures = score_validation(mean, *sets)
+    best = max(inputs, key=lambda i: i["validation"]["selection"])
+    logger.info("mean: validation selection %.4f (best input %.4f)", figures["selection"], best["validation"]["selection"])
+
+    stages: list[Any] = []
+    for card in cards:
+        for stage in card.get("training_stages") or []:
+            if stage not in stages:
+                stages.append(stage)
+    card = {
+        "model": "AirCode (Xu et al., RA-L 2022), graph + sparsity modules",
+        "keypoints": infos[0].keypoints,
+        "model_conf": dict(models[0].conf),
+        "exported": "element-wise mean (BatchNorm statistics too) of " + ", ".join(i.id for i in infos),
+        "averaged_from": inputs,
+        "val_data": list(args.val_data),
+        "num_val_images": len(val_records),
+        "num_val_objects": len(sets[0]),
+        "num_val_frames": len(sets[2]),
+        "view": view,
+        "threshold": figures["threshold"],  # best-F1 mask threshold on validation: the service's min_score
+        "box_threshold": figures.get("box_threshold"),
+        "validation_best": figures,
+        "validation_protocol": (
+            "aircode-db train's: revisit AP over all object pairs between each validation image and a fixed "
+            f"seeded warped view (seed {validation_conf['seed']}), by mask (ap), by box (box_ap) and whole frames "
+            "against a seeded crop of the warped view (frame_ap); selection = the mean of these APs"
+        ),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "host": {"python": platform.python_version(), "torch": str(torch.__version__), "threads": torch.get_num_threads()},
+    }
+    if "keypoint_conf" in cards[0]:
+        card["keypoint_conf"] = cards[0]["keypoint_conf"]
+    if stages:
+        card["training_stages"] = stages
+    weights_id = save_weights(args.out, mean, keypoints=infos[0].keypoints, model_card=card, trained=True)
+    card = {"weights_id": weights_id, **card}
+    args.out.with_suffix(".json").write_text(json.dumps(card, indent=2, default=float) + "\n")
+    logger.info("wrote %s (%s)", args.out, weights_id)
+    print(json.dumps({"weights_id": weights_id, "selection": figures["selection"], "threshold": figures["threshold"],
+                      "inputs": {i["weights_id"]: i["validation"]["selection"] for i in inputs}}))
+    return 0
