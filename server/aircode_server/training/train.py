@@ -617,9 +617,10 @@ class Trainer:
             extra["threshold"], extra["box_threshold"] = chosen["threshold"], chosen.get("box_threshold")
         model.eval()
         card = {**self.model_card(summary, exported=exported), **_jsonable(extra)}
-        # Step 0's weights are the start: random, or a fine-tune's --init-weights (trained if those were).
+        # A fine-tune of trained weights exports trained weights whatever it picks; from a random
+        # start, only weights past step 0 are trained.
         start_trained = bool((self.initialized_from or {}).get("trained", False))
-        trained = self.step > 0 and (start_trained or not (exported.startswith("best") and self.best["step"] == 0))
+        trained = start_trained or (self.step > 0 and not (exported.startswith("best") and self.best["step"] == 0))
         weights_id = save_weights(path, model, keypoints=self.keypoints, model_card=card, trained=trained)
         card = {"weights_id": weights_id, **card}
         card_path = path.with_suffix(".json")

@@ -8,8 +8,8 @@ the warped-view ones; the pair (i, j) is positive when i == j (the same object).
 
 from __future__ import annotations
 
-from pathlib import Path
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
