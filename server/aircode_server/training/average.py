@@ -27,6 +27,7 @@ from ..encoder.aircode import AirCode
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import WeightsError, load_weights, save_weights
 from .data import DatasetError, load_datasets
+from .train import MODEL_DESCRIPTION
 from .validate import build_validation_sets, score_validation, validation_conf
 
 logger = logging.getLogger("aircode_server.training")
@@ -150,7 +151,7 @@ def average_main(argv: list[str] | None = None) -> int:
             if stage not in stages:
                 stages.append(stage)
     card = {
-        "model": "AirCode (Xu et al., RA-L 2022), graph + sparsity modules",
+        "model": MODEL_DESCRIPTION,
         "keypoints": infos[0].keypoints,
         "model_conf": dict(models[0].conf),
         "exported": "element-wise mean (BatchNorm statistics too) of " + ", ".join(i.id for i in infos),

@@ -46,6 +46,7 @@ from .validate import build_validation_sets, mean_descriptor_baseline, score_val
 from .views import FeatureCache, ImageObjects, ObjectPair, WarpPool, object_pairs, usable_objects
 
 logger = logging.getLogger("aircode_server.training")
+MODEL_DESCRIPTION = "AirCode (Xu et al., RA-L 2022), graph + sparsity modules"  # model cards' "model"
 
 CHECKPOINT_FORMAT = "aircode-db-train-checkpoint/1"
 
@@ -630,7 +631,7 @@ class Trainer:
     def model_card(self, summary: dict[str, Any], *, exported: str) -> dict[str, Any]:
         return _jsonable(
             {
-                "model": "AirCode (Xu et al., RA-L 2022), graph + sparsity modules",
+                "model": MODEL_DESCRIPTION,
                 "keypoints": self.keypoints,
                 "keypoint_conf": getattr(self.extractor, "conf", {}),
                 "model_conf": dict(self.model.conf),
