@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from aircode_server.encoder.keypoints import build_keypoint_extractor
+from aircode_server.encoder.regions import prepare_regions
 from aircode_server.training.augment import apply_homography
 from aircode_server.training.data import ImageRecord, ObjectAnnotation, load_dataset
 from aircode_server.training.views import (
@@ -280,6 +281,14 @@ def _grid_features(step: int = 4, size: int = 200) -> dict:
     return {"keypoints": points, "descriptors": descriptors, "scores": np.ones(len(points), np.float32)}
 
 
+def _box(bbox, size=200):
+    return prepare_regions([{"bbox": bbox}], size, size)[0]
+
+
+def _mask(mask):
+    return prepare_regions([{"mask": mask}], *mask.shape)[0]
+
+
 def test_box_context_shift_keeps_the_object_and_moves_only_its_background():
     features = _grid_features()
     box = [80.0, 80.0, 120.0, 120.0]
@@ -290,7 +299,7 @@ def test_box_context_shift_keeps_the_object_and_moves_only_its_background():
         return mask[np.round(xy[:, 1]).astype(int), np.round(xy[:, 0]).astype(int)]
 
     for seed in range(6):
-        moved = shift_box_context(features, box, mask, np.random.default_rng(seed), (0.5, 1.0), limit=10_000)
+        moved = shift_box_context(features, _box(box), _mask(mask), np.random.default_rng(seed), (0.5, 1.0), limit=10_000)
         assert moved is not None
         xy, desc = moved
         assert np.array_equal(desc[:, :2][on_mask(xy)], xy[on_mask(xy)])  # object points stay where they are
@@ -307,9 +316,9 @@ def test_box_context_shift_gives_up_when_no_displaced_box_fits_and_keeps_the_str
     features = _grid_features()
     mask = np.zeros((200, 200), bool)
     mask[20:180, 20:180] = True
-    assert shift_box_context(features, [0.0, 0.0, 199.0, 199.0], mask, np.random.default_rng(0), (0.5, 1.0), 100) is None
+    assert shift_box_context(features, _box([0.0, 0.0, 199.0, 199.0]), _mask(mask), np.random.default_rng(0), (0.5, 1.0), 100) is None
     features["scores"] = features["descriptors"][:, 0].copy()  # stronger to the right
-    xy, _ = shift_box_context(features, [80.0, 80.0, 120.0, 120.0], mask, np.random.default_rng(0), (0.3, 0.3), 20)
+    xy, _ = shift_box_context(features, _box([80.0, 80.0, 120.0, 120.0]), _mask(mask), np.random.default_rng(0), (0.3, 0.3), 20)
     assert len(xy) == 20 and xy[:, 0].min() >= 116  # the 20 strongest (rightmost) object points
 
 

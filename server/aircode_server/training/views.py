@@ -26,7 +26,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..encoder.regions import keypoints_in_region, normalize_positions, prepare_regions
+from ..encoder.regions import RegionSpec, keypoints_in_region, normalize_positions, prepare_regions
 from .augment import (
     apply_homography,
     augment_mask,
@@ -535,7 +535,7 @@ def object_pairs(
         warped = warp_mask(mask, view.homography)
         if conf["mask_augment"]:
             warped = augment_mask(warped, rng, mask_conf)
-        spec = _mask_region(warped)
+        spec = mask_spec = _mask_region(warped)
         if spec.skip_reason is not None:
             continue
         use_box = conf["box_probability"] > 0 and rng.random() < conf["box_probability"]
@@ -549,7 +549,7 @@ def object_pairs(
         limit = int(conf["max_keypoints_per_object"])
         points_b, descriptors_b = None, None
         if use_box and object_index >= 0 and conf["box_context_shift"] > 0 and rng.random() < conf["box_context_shift"]:
-            moved = shift_box_context(features_b, spec.bbox, warped, rng, conf["box_context_shift_range"], limit)
+            moved = shift_box_context(features_b, spec, mask_spec, rng, conf["box_context_shift_range"], limit)
             if moved is not None and moved[0].shape[0] >= conf["min_keypoints"]:
                 points_b, descriptors_b = moved
         if points_b is None:
@@ -575,34 +575,29 @@ def object_pairs(
 
 def shift_box_context(
     features: Features,
-    box: list[float],
-    mask: np.ndarray,
+    box: RegionSpec,
+    mask: RegionSpec,
     rng: np.random.Generator,
     shift_range: tuple[float, float] | list[float],
     limit: int,
     tries: int = 4,
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """The key-points of ``box`` with its background moved: (pixel [x, y] (n, 2), descriptors).
+    """The key-points of the ``box`` region with its background moved: (pixel [x, y] (n, 2),
+    descriptors).
 
-    The object's key-points (in the box and on ``mask``) stay. The background ones come from
-    the box displaced by a fraction in ``shift_range`` of its width and height along a random
-    direction, moved back by the displacement; those that land on ``mask`` are dropped (the
-    object hides them), and so are the object's own (on ``mask`` where they are). The
-    strongest ``limit`` of the union are kept. None when no displaced box within ``tries``
-    lies inside the image."""
+    The object's key-points (in ``box`` and in the ``mask`` region) stay. The background ones
+    come from the box displaced by a fraction in ``shift_range`` of its width and height along
+    a random direction, moved back by the displacement; those that land on the mask are
+    dropped (the object hides them), and so are the object's own (on the mask where they
+    are). Region membership is ``keypoints_in_region``'s, as everywhere else. The strongest
+    ``limit`` of the union are kept. None when no displaced box within ``tries`` lies inside
+    the image."""
     points, scores = features["keypoints"], features["scores"]
-    height, width = mask.shape
-    x0, y0, x1, y1 = (float(v) for v in box)
+    height, width = mask.mask.shape
+    x0, y0, x1, y1 = (float(v) for v in box.bbox)
     box_w, box_h = x1 - x0, y1 - y0
-
-    def in_box(xy: np.ndarray) -> np.ndarray:
-        return (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
-
-    def on_mask(xy: np.ndarray) -> np.ndarray:
-        cols = np.clip(np.round(xy[:, 0]).astype(np.int64), 0, width - 1)
-        rows = np.clip(np.round(xy[:, 1]).astype(np.int64), 0, height - 1)
-        return mask[rows, cols]
-
+    on_object = keypoints_in_region(points, mask)
+    obj = np.intersect1d(on_object, keypoints_in_region(points, box))
     low, high = (float(v) for v in shift_range)
     for _ in range(tries):
         angle = rng.uniform(0.0, 2.0 * np.pi)
@@ -610,10 +605,10 @@ def shift_box_context(
         dx, dy = magnitude * box_w * np.cos(angle), magnitude * box_h * np.sin(angle)
         if not (0.0 <= x0 + dx and x1 + dx <= width - 1 and 0.0 <= y0 + dy and y1 + dy <= height - 1):
             continue
-        obj = np.flatnonzero(in_box(points) & on_mask(points))
         moved = points - np.array([dx, dy], dtype=points.dtype)
         # Background only: not under the object where it lands, nor the object's own points.
-        background = np.flatnonzero(in_box(moved) & ~on_mask(moved) & ~on_mask(points))
+        hidden = np.union1d(keypoints_in_region(moved, mask), on_object)
+        background = np.setdiff1d(keypoints_in_region(moved, box), hidden)
         keep = np.concatenate([obj, background])
         xy = np.concatenate([points[obj], moved[background]])
         if keep.size > limit:
