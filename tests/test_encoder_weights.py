@@ -7,7 +7,7 @@ import torch
 
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.errors import WeightsError
-from aircode_server.encoder.weights import FORMAT, default_weights_path, load_weights, save_weights
+from aircode_server.encoder.weights import FORMAT, as_stored, default_weights_path, load_weights, save_weights
 
 
 @pytest.fixture(autouse=True)
@@ -55,6 +55,17 @@ def test_round_trip_keeps_descriptors_and_id(tmp_path):
     assert (a * b).sum(-1).min() > 0.9999
     # Same tensors -> same id; saving the loaded model again does not drift.
     assert save_weights(tmp_path / "again.pt", loaded, keypoints="sift", model_card=card, trained=True) == weights_id
+
+
+def test_as_stored_is_what_the_file_holds(tmp_path):
+    model = _trained_like()
+    save_weights(tmp_path / "w.pt", model, keypoints="sift", trained=True)
+    loaded, _ = load_weights(tmp_path / "w.pt")
+    stored = as_stored(model)
+    assert not stored.training and stored is not model
+    for name, value in loaded.state_dict().items():
+        assert torch.equal(stored.state_dict()[name], value), name
+    assert not torch.equal(stored.state_dict()["output.weight"], model.state_dict()["output.weight"])  # rounded
 
 
 def test_id_depends_on_tensors_and_trained_flag(tmp_path):

@@ -77,6 +77,14 @@ def _make_id(keypoints: str, descriptor_dim: int, state: dict[str, torch.Tensor]
     return f"aircode-{keypoints}{descriptor_dim}-{_tensor_hash(state)}{suffix}"
 
 
+def as_stored(model: AirCode) -> AirCode:
+    """A float32 copy of ``model`` in eval mode holding exactly what save_weights would store
+    (float16 weights, exact BatchNorm statistics): what a server loading the file encodes with."""
+    copy = AirCode(dict(model.conf))
+    copy.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in _storable_state(model).items()})
+    return copy.eval()
+
+
 def weights_id_for(model: AirCode, *, keypoints: str, trained: bool) -> str:
     """The id save_weights would give this model (used for in-memory untrained models too)."""
     return _make_id(keypoints, model.descriptor_dim, _storable_state(model), trained)

@@ -25,7 +25,7 @@ import torch
 
 from ..encoder.aircode import AirCode
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.weights import WeightsError, load_weights, save_weights
+from ..encoder.weights import WeightsError, as_stored, load_weights, save_weights
 from .data import DatasetError, load_datasets
 from .train import MODEL_DESCRIPTION
 from .validate import build_validation_sets, score_validation, validation_conf
@@ -133,14 +133,7 @@ def average_main(argv: list[str] | None = None) -> int:
         inputs.append({"path": str(path), "weights_id": info.id, "validation": figures})
     mean = AirCode(dict(models[0].conf))
     mean.load_state_dict(average_states(models))
-    # Score what ships: the weights as stored (float16), read back.
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    staged = args.out.with_name(args.out.name + ".staged")
-    save_weights(staged, mean, keypoints=infos[0].keypoints, trained=True)
-    try:
-        mean, _ = load_weights(staged)
-    finally:
-        staged.unlink(missing_ok=True)
+    mean = as_stored(mean)  # score what ships: the weights as the file stores them (float16)
     figures = score_validation(mean, *sets)
     best = max(inputs, key=lambda i: i["validation"]["selection"])
     logger.info("mean: validation selection %.4f (best input %.4f)", figures["selection"], best["validation"]["selection"])
