@@ -53,6 +53,12 @@ def _average(argv: list[str]) -> int:
     return average_main(argv)
 
 
+def _whiten(argv: list[str]) -> int:
+    from aircode_server.training.whiten import whiten_main
+
+    return whiten_main(argv)
+
+
 def _eval(argv: list[str]) -> int:
     from aircode_server.evaluation.run import eval_main
 
@@ -90,6 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("eval", help="evaluate matching and relocalization (see 'aircode-db eval --help')", add_help=False)
     sub.add_parser("average-weights", help="element-wise mean of weights files, scored on validation "
                    "(see 'aircode-db average-weights --help')", add_help=False)
+    sub.add_parser("whiten", help="learned whitening of trained weights, folded into the output layer "
+                   "(see 'aircode-db whiten --help')", add_help=False)
     return parser
 
 
@@ -98,13 +106,15 @@ def main(argv: list[str] | None = None) -> int:
     # slower encoder with the default policy); must be set before torch is imported.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     argv = list(sys.argv[1:] if argv is None else argv)
-    # train/eval/average-weights own their argument parsers.
+    # train/eval/average-weights/whiten own their argument parsers.
     if argv and argv[0] == "train":
         return _train(argv[1:])
     if argv and argv[0] == "eval":
         return _eval(argv[1:])
     if argv and argv[0] == "average-weights":
         return _average(argv[1:])
+    if argv and argv[0] == "whiten":
+        return _whiten(argv[1:])
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -125,6 +125,8 @@ class AirCode(nn.Module):
         mask:        (B, N) bool, True = real key-point (optional; default all real)
     returns:
         descriptor:  (B, output_dim) L2-normalised object descriptors D
+        output:      (B, output_dim) W_o * sum_i (x^L_i * x^C_i) + b_o, D before normalisation
+                     (training/whiten.py fits a whitening of it)
         location:    (B, N, output_dim) location features x^L (zeros at padding), for the
                      sparse / dense training losses
     """
@@ -198,11 +200,12 @@ class AirCode(nn.Module):
         # hundreds of key-points would lose the small contributions.
         products = location.float() * content.float()
         pooled = products.new_zeros(batch, self.output_dim).index_add_(0, object_index, products)
-        descriptor = F.normalize(self.output(pooled), p=2, dim=-1)
+        output = self.output(pooled)
+        descriptor = F.normalize(output, p=2, dim=-1)
 
         location_padded = location.new_zeros(batch, length, self.output_dim)
         location_padded[mask] = location
-        return {"descriptor": descriptor, "location": location_padded}
+        return {"descriptor": descriptor, "location": location_padded, "output": output}
 
     def optimize_for_inference(self, precision: str = "fp32") -> "AirCodeInference":
         """A frozen, fused, descriptor-only copy of this model in eval mode (see AirCodeInference).

@@ -1,0 +1,275 @@
+"""``aircode-db whiten``: learned whitening of a trained encoder, folded into its output layer.
+
+The descriptor is D = normalize(y) with y = W_o * sum_i (x^L_i * x^C_i) + b_o. Cosine
+similarity weighs every direction of y alike, also those along which the same object moves
+between two views (warp, crop, noise, a moved background). Learned whitening (Mikolajczyk &
+Matas, ICCV 2007; Radenovic et al., TPAMI 2018) scales those directions down:
+
+    C_S = sum over positive pairs (y_a - y_b)(y_a - y_b)^T / (2 n),   P = (C_S + s * mean_eig(C_S) * I)^(-1/2)
+    D' = normalize(P (y - mu)),   mu = the mean y of the fitted views
+
+with the shrinkage s chosen on validation. P (y - mu) = (P W_o) sum + P (b_o - mu), so the
+whitened encoder is the same AirCode network with a new W_o and b_o: the architecture, the
+sparsity of x^L and the service's code are unchanged.
+
+The positive pairs are views of the training images made as the input was trained (the view
+options in its model card: homography warps, photometric and mask noise, boxes, moved box
+backgrounds, random boxes, whole-frame crops), never of the validation images. The output's
+card keeps the input's training stages, adds this one, and takes its threshold (the service's
+``min_score``) from validation like aircode-db train does.
+
+    aircode-db whiten weights.pt --data ../shared/datasets/coco128 --val-data ../shared/datasets/coco128::val2017 \\
+        --val-max-images 40 --out whitened.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..encoder.aircode import AirCode
+from ..encoder.keypoints import build_keypoint_extractor
+from ..encoder.weights import WeightsError, as_stored, load_weights, save_weights
+from .data import DatasetError, ImageRecord, load_datasets
+from .train import MODEL_DESCRIPTION, hold_out_validation
+from .validate import build_validation_sets, score_validation, validation_conf
+from .views import FeatureCache, ObjectPair, WarpPool, object_pairs, usable_objects
+
+logger = logging.getLogger("aircode_server.training")
+
+DEFAULT_SHRINKAGE = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)
+
+
+def output_features(model: AirCode, sets: list[tuple[np.ndarray, np.ndarray]], batch_objects: int = 64) -> np.ndarray:
+    """[(positions (n,2), descriptors (n,Dp))] -> (M, output_dim) float64 outputs y (D before
+    normalisation), in eval mode, no grad."""
+    was_training = model.training
+    model.eval()
+    out = []
+    try:
+        with torch.no_grad():
+            for start in range(0, len(sets), batch_objects):
+                chunk = [(torch.from_numpy(p), torch.from_numpy(d)) for p, d in sets[start : start + batch_objects]]
+                out.append(model(AirCode.pad(chunk))["output"].double().numpy())
+    finally:
+        model.train(was_training)
+    return np.concatenate(out, axis=0) if out else np.zeros((0, model.output_dim))
+
+
+def fit_whitening(a: np.ndarray, b: np.ndarray, shrinkage: float) -> tuple[np.ndarray, np.ndarray]:
+    """(P, mu) from positive pairs (rows of ``a`` and ``b``, the outputs y of two views of one
+    object): P = (C_S + shrinkage * mean eigenvalue * I)^(-1/2) with C_S the covariance of the
+    pair differences, mu the mean of all rows. P is symmetric, so y -> P (y - mu)."""
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 2 or len(a) < 1:
+        raise ValueError(f"need two (n, D) arrays of the same shape, got {a.shape} and {b.shape}")
+    if not shrinkage > 0:
+        raise ValueError(f"shrinkage must be > 0 (it keeps P finite where pairs never vary), got {shrinkage}")
+    diff = a - b
+    within = diff.T @ diff / (2 * len(diff))
+    eigenvalues, vectors = np.linalg.eigh(within)
+    eigenvalues = np.clip(eigenvalues, 0.0, None)
+    floor = float(shrinkage) * max(float(eigenvalues.mean()), 1e-12)
+    projection = (vectors * (eigenvalues + floor) ** -0.5) @ vectors.T
+    return projection, np.concatenate([a, b]).mean(axis=0)
+
+
+def fold_whitening(model: AirCode, projection: np.ndarray, mean: np.ndarray) -> AirCode:
+    """A copy of ``model`` whose output is P (y - mu) up to a positive scale (so the same
+    descriptor D'): W_o <- P W_o / c, b_o <- P (b_o - mu) / c, with c keeping the largest
+    |W_o| entry as it was (float16 storage stays in range)."""
+    weight = model.output.weight.detach().double().cpu().numpy()
+    bias = model.output.bias.detach().double().cpu().numpy()
+    if projection.shape != (len(bias), len(bias)) or mean.shape != bias.shape:
+        raise ValueError(f"projection {projection.shape} / mean {mean.shape} do not fit the output size {len(bias)}")
+    new_weight = projection @ weight
+    new_bias = projection @ (bias - mean)
+    scale = np.abs(new_weight).max() / max(np.abs(weight).max(), 1e-12)
+    copy = AirCode(dict(model.conf))
+    copy.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        copy.output.weight.copy_(torch.from_numpy(new_weight / scale))
+        copy.output.bias.copy_(torch.from_numpy(new_bias / scale))
+    return copy.eval()
+
+
+def training_pairs(
+    records: list[ImageRecord],
+    extractor: Callable[[np.ndarray], dict[str, np.ndarray]],
+    view_conf: dict[str, Any],
+    *,
+    views_per_image: int,
+    seed: int,
+    cache_dir: str | Path | None = None,
+    progress: bool = True,
+) -> list[ObjectPair]:
+    """Positive pairs as the trainer makes them (views.object_pairs with ``view_conf``):
+    ``views_per_image`` seeded warped views of each image with a usable object."""
+    features = FeatureCache(extractor, cache_dir)
+    images = [usable_objects(r, features(r), view_conf) for r in records]
+    images = [image for image in images if image.object_indices]
+    if not images:
+        return []
+    pool = WarpPool([image.record for image in images], extractor, views_per_image=views_per_image, seed=seed,
+                    cache_dir=cache_dir)
+    pairs: list[ObjectPair] = []
+    for index, image in enumerate(tqdm(images, desc="whitening views", disable=not progress)):
+        for slot in range(views_per_image):
+            view = pool.refresh(index, slot)
+            pairs.extend(object_pairs(index, image, view, np.random.default_rng([seed, index, slot]), view_conf))
+    return pairs
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="aircode-db whiten",
+        description="learned whitening of a trained encoder's output, fitted on training images, "
+        "shrinkage chosen on validation, folded into the output layer",
+    )
+    p.add_argument("weights", type=Path, help="trained weights file (save_weights)")
+    p.add_argument("--out", type=Path, required=True, help="the whitened weights file (+ .json model card beside it)")
+    p.add_argument("--data", action="append", required=True, metavar="PATH[::SPLIT]",
+                   help="training images the whitening is fitted on (as aircode-db train --data)")
+    p.add_argument("--val-data", action="append", required=True, metavar="PATH[::SPLIT]",
+                   help="validation images (as aircode-db train --val-data): they choose the shrinkage and the threshold, "
+                   "and are left out of --data")
+    p.add_argument("--max-images", type=int, default=None, help="fit on the first N training images only")
+    p.add_argument("--val-max-images", type=int, default=None)
+    p.add_argument("--views-per-image", type=int, default=3, help="warped views per training image")
+    p.add_argument("--shrinkage", type=float, nargs="+", default=list(DEFAULT_SHRINKAGE),
+                   help="candidate shrinkages (times the mean eigenvalue); validation picks one")
+    p.add_argument("--seed", type=int, default=0, help="seed of the training views")
+    p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def whiten_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``aircode-db whiten``; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if args.out.resolve() == args.weights.resolve():
+        parser.error(f"--out {args.out} is the input; write the whitened weights elsewhere")
+    if args.max_images is not None and args.max_images < 1:
+        parser.error(f"--max-images must be >= 1, got {args.max_images}")
+    if args.views_per_image < 1:
+        parser.error(f"--views-per-image must be >= 1, got {args.views_per_image}")
+    if any(not s > 0 for s in args.shrinkage):
+        parser.error(f"--shrinkage values must be > 0, got {args.shrinkage}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        model, info = load_weights(args.weights)
+    except (OSError, WeightsError) as exc:
+        parser.error(f"{args.weights}: {exc}")
+    if not info.trained:
+        parser.error(f"{args.weights} is marked untrained; whitening random weights gives nothing to ship")
+    try:
+        records = load_datasets(args.data, split="train")
+        val_records = load_datasets(args.val_data, split="val")
+    except DatasetError as exc:
+        logger.error("%s", exc)
+        return 2
+    records, val_records = hold_out_validation(records, val_records, args.val_max_images)
+    if args.max_images is not None:
+        records = records[: args.max_images]
+
+    card_in = dict(info.model_card or {})
+    view = dict(card_in.get("view") or {})  # the views the input was trained on
+    val_view = {k: view[k] for k in ("max_keypoints_per_object",) if k in view}  # as average-weights validates
+    extractor = build_keypoint_extractor(info.keypoints)
+    sets = build_validation_sets(val_records, extractor, cache_dir=args.cache_dir, view_conf=val_view)
+    if len(sets[0]) < 2:
+        logger.error("the validation data gave %d object pairs; need at least 2", len(sets[0]))
+        return 2
+    pairs = training_pairs(records, extractor, view, views_per_image=args.views_per_image, seed=args.seed,
+                           cache_dir=args.cache_dir, progress=not args.no_progress)
+    if len(pairs) < 2:
+        logger.error("the training data gave %d object pairs; need at least 2", len(pairs))
+        return 2
+    stored = as_stored(model)
+    a = output_features(stored, [(p.positions_a, p.descriptors_a) for p in pairs])
+    b = output_features(stored, [(p.positions_b, p.descriptors_b) for p in pairs])
+    logger.info("fitting on %d positive pairs of %d training images", len(pairs), len(records))
+
+    base = score_validation(stored, *sets)
+    logger.info("input %s: validation selection %.4f", info.id, base["selection"])
+    candidates = []
+    for shrinkage in args.shrinkage:
+        whitened = as_stored(fold_whitening(model, *fit_whitening(a, b, shrinkage)))
+        figures = score_validation(whitened, *sets)
+        logger.info("shrinkage %g: validation selection %.4f", shrinkage, figures["selection"])
+        candidates.append((figures["selection"], -shrinkage, shrinkage, whitened, figures))
+    _, _, shrinkage, best, figures = max(candidates, key=lambda c: (c[0], c[1]))  # ties: the stronger shrinkage
+    if figures["selection"] <= base["selection"]:
+        logger.warning("no whitening beat the input on validation (%.4f <= %.4f); writing the best anyway",
+                       figures["selection"], base["selection"])
+
+    stage = {
+        "steps": f"0 (learned whitening of {info.id}, folded into W_o and b_o)",
+        "note": (
+            f"aircode-db whiten: P = (C_S + {shrinkage:g} * mean eigenvalue * I)^(-1/2) of the pair differences of "
+            f"{len(pairs)} positive pairs ({args.views_per_image} views of {len(records)} training images, the input's "
+            f"training views); shrinkage chosen on validation among {list(args.shrinkage)} "
+            f"(selection {figures['selection']:.4f} vs {base['selection']:.4f} for the input)"
+        ),
+    }
+    card = {
+        "model": MODEL_DESCRIPTION,
+        "keypoints": info.keypoints,
+        "model_conf": dict(model.conf),
+        "exported": f"learned whitening of {info.id} (shrinkage {shrinkage:g}), folded into the output layer; "
+        f"chosen on validation (selection {figures['selection']:.4f} vs {base['selection']:.4f})",
+        # The input's own card (its training run) stays readable, without the stages listed below.
+        "whitened_from": {"path": str(args.weights), "weights_id": info.id,
+                          "model_card": {k: v for k, v in card_in.items() if k != "training_stages"}},
+        "whitening": {
+            "method": "learned whitening of the output before normalisation (Radenovic et al. 2018): "
+            "P = (C_S + shrinkage * mean eigenvalue * I)^(-1/2), y -> P (y - mu)",
+            "data": list(args.data),
+            "num_train_images": len(records),
+            "num_pairs": len(pairs),
+            "views_per_image": args.views_per_image,
+            "seed": args.seed,
+            "view": view,
+            "shrinkage": shrinkage,
+            "candidates": {f"{c[2]:g}": c[0] for c in candidates},
+            "validation_input": base,
+        },
+        "val_data": list(args.val_data),
+        "num_val_images": len(val_records),
+        "num_val_objects": len(sets[0]),
+        "num_val_frames": len(sets[2]),
+        "threshold": figures["threshold"],  # best-F1 mask threshold on validation: the service's min_score
+        "box_threshold": figures.get("box_threshold"),
+        "validation_best": figures,
+        "validation_protocol": (
+            "aircode-db train's: revisit AP over all object pairs between each validation image and a fixed "
+            f"seeded warped view (seed {validation_conf['seed']}), by mask (ap), by box (box_ap) and whole frames "
+            "against a seeded crop of the warped view (frame_ap); selection = the mean of these APs"
+        ),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "host": {"python": platform.python_version(), "torch": str(torch.__version__), "threads": torch.get_num_threads()},
+        "training_stages": [*(card_in.get("training_stages") or []), stage],
+    }
+    if "keypoint_conf" in card_in:
+        card["keypoint_conf"] = card_in["keypoint_conf"]
+    weights_id = save_weights(args.out, best, keypoints=info.keypoints, model_card=card, trained=True)
+    card = {"weights_id": weights_id, **card}
+    args.out.with_suffix(".json").write_text(json.dumps(card, indent=2, default=float) + "\n")
+    logger.info("wrote %s (%s)", args.out, weights_id)
+    print(json.dumps({"weights_id": weights_id, "shrinkage": shrinkage, "selection": figures["selection"],
+                      "input_selection": base["selection"], "threshold": figures["threshold"]}))
+    return 0

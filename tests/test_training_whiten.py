@@ -1,0 +1,164 @@
+"""aircode-db whiten: learned whitening of the encoder's output, folded into its output layer."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from aircode_server.cli import main
+from aircode_server.encoder.aircode import AirCode
+from aircode_server.encoder.keypoints import build_keypoint_extractor
+from aircode_server.encoder.weights import load_weights, save_weights
+from aircode_server.training.data import load_datasets
+from aircode_server.training.validate import build_validation_sets, revisit_metrics, score_validation
+from aircode_server.training.whiten import fit_whitening, fold_whitening, output_features
+
+DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+COCO128 = DATASETS / "coco128"
+TINY_MODEL = {"head_dim": 16, "num_heads": 2, "output_dim": 64, "descriptor_dim": 128}
+
+
+def _model(seed: int) -> AirCode:
+    torch.manual_seed(seed)
+    model = AirCode(TINY_MODEL)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.05)
+    return model.eval()
+
+
+def _normalize(x: np.ndarray) -> np.ndarray:
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def test_fit_whitening_makes_the_pair_differences_white():
+    rng = np.random.default_rng(0)
+    mixing = rng.normal(size=(6, 6)) * np.array([10.0, 3.0, 1.0, 0.3, 0.1, 0.01])  # very anisotropic noise
+    objects = rng.normal(size=(400, 6))
+    a = objects + rng.normal(size=(400, 6)) @ mixing.T
+    b = objects + rng.normal(size=(400, 6)) @ mixing.T
+    projection, mean = fit_whitening(a, b, shrinkage=1e-13)
+    np.testing.assert_allclose(projection, projection.T)
+    diff = (a - b) @ projection
+    np.testing.assert_allclose(diff.T @ diff / (2 * len(diff)), np.eye(6), atol=1e-6)
+    np.testing.assert_allclose(mean, np.concatenate([a, b]).mean(axis=0))
+    # More shrinkage: closer to a scaled identity (directions the pairs never moved along stay finite).
+    strong, _ = fit_whitening(a, b, shrinkage=1e6)
+    np.testing.assert_allclose(strong / strong[0, 0], np.eye(6), atol=1e-3)
+    with pytest.raises(ValueError, match="shrinkage"):
+        fit_whitening(a, b, shrinkage=0.0)
+    with pytest.raises(ValueError, match="same shape"):
+        fit_whitening(a, b[:-1], shrinkage=0.1)
+
+
+def test_whitening_raises_ap_when_views_move_along_a_nuisance_direction():
+    """Two views of an object differ mostly along 2 of 16 directions (as a warp or a moved
+    background moves y): cosine ranks poorly; whitened on other objects, it ranks well."""
+    rng = np.random.default_rng(1)
+
+    def views(n: int) -> tuple[np.ndarray, np.ndarray]:
+        objects = rng.normal(size=(n, 16))
+        nuisance = np.zeros(16)
+        nuisance[:2] = 6.0
+        return (objects + rng.normal(size=(n, 16)) * nuisance + 0.1 * rng.normal(size=(n, 16)),
+                objects + rng.normal(size=(n, 16)) * nuisance + 0.1 * rng.normal(size=(n, 16)))
+
+    fit_a, fit_b = views(500)
+    projection, mean = fit_whitening(fit_a, fit_b, shrinkage=0.01)
+    a, b = views(200)  # other objects than the fitted ones
+    plain = revisit_metrics(_normalize(a), _normalize(b))["ap"]
+    whitened = revisit_metrics(_normalize((a - mean) @ projection), _normalize((b - mean) @ projection))["ap"]
+    assert plain < 0.6 and whitened > 0.9, (plain, whitened)
+
+
+def test_fold_whitening_gives_the_whitened_descriptor_and_leaves_the_rest():
+    model = _model(0)
+    rng = np.random.default_rng(2)
+    sets = [(rng.uniform(-1, 1, (n, 2)).astype(np.float32), rng.random((n, 128)).astype(np.float32)) for n in (5, 9, 30)]
+    y = output_features(model, sets)
+    batch = AirCode.pad([(torch.from_numpy(p), torch.from_numpy(d)) for p, d in sets])
+    with torch.no_grad():
+        out = model(batch)
+    np.testing.assert_allclose(out["descriptor"].numpy(), _normalize(y), atol=1e-5)  # D = normalize(output)
+    root = rng.normal(size=(64, 64))
+    projection = root @ root.T + 0.5 * np.eye(64)
+    mean = rng.normal(size=64)
+    folded = fold_whitening(model, projection, mean)
+    with torch.no_grad():
+        got = folded(batch)["descriptor"].numpy()
+    np.testing.assert_allclose(got, _normalize((y - mean) @ projection), atol=1e-4)
+    assert folded.output.weight.abs().max().item() == pytest.approx(model.output.weight.abs().max().item(), rel=1e-5)
+    for name, value in model.state_dict().items():
+        if not name.startswith("output."):
+            assert folded.state_dict()[name].equal(value), name
+    with torch.no_grad():
+        again = model(batch)["descriptor"].numpy()
+    np.testing.assert_allclose(again, out["descriptor"].numpy())  # the input model is untouched
+    with pytest.raises(ValueError, match="do not fit"):
+        fold_whitening(model, np.eye(32), np.zeros(32))
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
+    view = {"max_keypoints_per_object": 32, "box_probability": 0.5}
+    card = {"view": view, "training_stages": [{"steps": "0-10"}], "keypoint_conf": {"max_keypoints": 1024}}
+    save_weights(tmp_path / "in.pt", _model(0), keypoints="sift", trained=True, model_card=card)
+    common = ["--data", f"{COCO128}", "--max-images", "4", "--val-data", f"{COCO128}::val2017", "--val-max-images", "3",
+              "--views-per-image", "1", "--shrinkage", "0.1", "1", "--cache-dir", str(tmp_path / "cache"), "--no-progress"]
+    assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "w.pt"), *common]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    model, info = load_weights(tmp_path / "w.pt")
+    assert info.trained and info.id == printed["weights_id"]
+    side = json.loads((tmp_path / "w.json").read_text())
+    white = side["whitening"]
+    assert white["shrinkage"] == printed["shrinkage"] in (0.1, 1.0) and set(white["candidates"]) == {"0.1", "1"}
+    assert white["candidates"][f"{printed['shrinkage']:g}"] == max(white["candidates"].values())
+    assert white["view"] == view and white["num_train_images"] == 4 and white["num_pairs"] >= 2
+    assert side["training_stages"][0] == {"steps": "0-10"} and len(side["training_stages"]) == 2
+    assert "learned whitening" in side["training_stages"][1]["steps"]
+    assert side["whitened_from"]["model_card"]["view"] == view and side["keypoint_conf"] == card["keypoint_conf"]
+    source = load_weights(tmp_path / "in.pt")[0]
+    for name, value in source.state_dict().items():
+        if not name.startswith("output."):
+            assert model.state_dict()[name].equal(value), name  # only W_o and b_o change
+    assert not model.output.weight.equal(source.output.weight)
+    # The figures and the threshold are the trainer's validation rule on the written file.
+    records = load_datasets([f"{COCO128}::val2017"], split="val")[:3]
+    sets = build_validation_sets(records, build_keypoint_extractor("sift"), cache_dir=tmp_path / "cache",
+                                 view_conf={"max_keypoints_per_object": 32})
+    expected = score_validation(model, *sets)
+    assert side["validation_best"]["selection"] == pytest.approx(expected["selection"]) == pytest.approx(printed["selection"])
+    assert side["threshold"] == pytest.approx(expected["threshold"])
+    assert white["validation_input"]["selection"] == pytest.approx(score_validation(source, *sets)["selection"])
+    assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "again.pt"), *common]) == 0
+    assert load_weights(tmp_path / "again.pt")[1].id == info.id  # seeded views: the same file again
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
+    save_weights(tmp_path / "in.pt", _model(0), keypoints="sift", trained=True)
+    save_weights(tmp_path / "raw.pt", _model(1), keypoints="sift", trained=False)
+    (tmp_path / "junk.pt").write_bytes(b"not weights")
+    data = ["--data", f"{COCO128}", "--max-images", "2", "--val-data", f"{COCO128}::val2017", "--val-max-images", "2"]
+    out = ["--out", str(tmp_path / "w.pt")]
+    cases = [
+        (["in.pt", "--out", str(tmp_path / "in.pt"), *data], "is the input"),
+        (["raw.pt", *out, *data], "untrained"),
+        (["junk.pt", *out, *data], "junk.pt"),
+        (["in.pt", *out, *data, "--shrinkage", "0"], "--shrinkage"),
+        (["in.pt", *out, *data, "--views-per-image", "0"], "--views-per-image"),
+        (["in.pt", *out, *data, "--max-images", "0"], "--max-images"),
+    ]
+    for argv, message in cases:
+        if argv[0] in {"in.pt", "raw.pt", "junk.pt"}:
+            argv = [str(tmp_path / argv[0]), *argv[1:]]
+        with pytest.raises(SystemExit) as exc:
+            main(["whiten", *argv])
+        assert exc.value.code == 2 and message in capsys.readouterr().err, message
+    assert main(["whiten", str(tmp_path / "in.pt"), *out, "--data", f"{COCO128}",
+                 "--val-data", str(tmp_path / "missing")]) == 2
+    assert not (tmp_path / "w.pt").exists()
