@@ -8,14 +8,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from aircode_server.cli import main
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.weights import load_weights, save_weights
 from aircode_server.training.data import load_datasets
-from aircode_server.training.validate import build_validation_sets, revisit_metrics, score_validation
-from aircode_server.training.whiten import fit_whitening, fold_whitening, output_features
+from aircode_server.training.validate import (
+    build_validation_sets,
+    revisit_metrics,
+    score_validation,
+)
+from aircode_server.training.whiten import (
+    fit_whitening,
+    fold_whitening,
+    output_features,
+)
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 COCO128 = DATASETS / "coco128"
