@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import platform
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +26,7 @@ from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import WeightsError, as_stored, load_weights, save_weights
 from .data import DatasetError, load_datasets
 from .train import MODEL_DESCRIPTION
-from .validate import build_validation_sets, score_validation, validation_conf
+from .validate import build_validation_sets, score_validation, validation_card
 
 logger = logging.getLogger("aircode_server.training")
 
@@ -149,21 +147,8 @@ def average_main(argv: list[str] | None = None) -> int:
         "model_conf": dict(models[0].conf),
         "exported": "element-wise mean (BatchNorm statistics too) of " + ", ".join(i.id for i in infos),
         "averaged_from": inputs,
-        "val_data": list(args.val_data),
-        "num_val_images": len(val_records),
-        "num_val_objects": len(sets[0]),
-        "num_val_frames": len(sets[2]),
         "view": view,
-        "threshold": figures["threshold"],  # best-F1 mask threshold on validation: the service's min_score
-        "box_threshold": figures.get("box_threshold"),
-        "validation_best": figures,
-        "validation_protocol": (
-            "aircode-db train's: revisit AP over all object pairs between each validation image and a fixed "
-            f"seeded warped view (seed {validation_conf['seed']}), by mask (ap), by box (box_ap) and whole frames "
-            "against a seeded crop of the warped view (frame_ap); selection = the mean of these APs"
-        ),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "host": {"python": platform.python_version(), "torch": str(torch.__version__), "threads": torch.get_num_threads()},
+        **validation_card(args.val_data, len(val_records), sets, figures),
     }
     if "keypoint_conf" in cards[0]:
         card["keypoint_conf"] = cards[0]["keypoint_conf"]

@@ -8,7 +8,9 @@ the warped-view ones; the pair (i, j) is positive when i == j (the same object).
 
 from __future__ import annotations
 
+import platform
 from collections.abc import Sequence
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
@@ -18,7 +20,14 @@ import torch
 from ..encoder.aircode import AirCode
 from ..encoder.regions import MAX_KEYPOINTS_PER_OBJECT
 from .data import ImageRecord
-from .views import FeatureCache, ObjectPair, WarpPool, object_pairs, usable_objects, whole_frame_pair
+from .views import (
+    FeatureCache,
+    ObjectPair,
+    WarpPool,
+    object_pairs,
+    usable_objects,
+    whole_frame_pair,
+)
 
 validation_conf: dict[str, Any] = {
     "seed": 1234,  # fixes the validation warps; keep it apart from the training seed
@@ -132,6 +141,29 @@ def score_validation(
             aps.append(metrics[f"{kind}_ap"])
     metrics["selection"] = float(np.mean(aps))
     return metrics
+
+
+def validation_card(val_data: Sequence[str], num_images: int, sets: tuple[list, list, list], figures: dict[str, Any]) -> dict[str, Any]:
+    """Model-card keys of weights chosen on validation outside the trainer (average-weights,
+    whiten): the data, the set sizes, ``figures`` (score_validation of the written weights) with
+    their thresholds (the service's default ``min_score`` is ``threshold``), the protocol, and
+    when and where it ran."""
+    return {
+        "val_data": list(val_data),
+        "num_val_images": int(num_images),
+        "num_val_objects": len(sets[0]),
+        "num_val_frames": len(sets[2]),
+        "threshold": figures["threshold"],  # best-F1 mask threshold on validation: the service's min_score
+        "box_threshold": figures.get("box_threshold"),
+        "validation_best": figures,
+        "validation_protocol": (
+            "aircode-db train's: revisit AP over all object pairs between each validation image and a fixed "
+            f"seeded warped view (seed {validation_conf['seed']}), by mask (ap), by box (box_ap) and whole frames "
+            "against a seeded crop of the warped view (frame_ap); selection = the mean of these APs"
+        ),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "host": {"python": platform.python_version(), "torch": str(torch.__version__), "threads": torch.get_num_threads()},
+    }
 
 
 def encode_sets(

@@ -27,9 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import platform
 from collections.abc import Callable
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +40,7 @@ from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import WeightsError, as_stored, load_weights, save_weights
 from .data import DatasetError, ImageRecord, load_datasets
 from .train import MODEL_DESCRIPTION, hold_out_validation
-from .validate import build_validation_sets, score_validation, validation_conf
+from .validate import build_validation_sets, score_validation, validation_card
 from .views import FeatureCache, ObjectPair, WarpPool, object_pairs, usable_objects
 
 logger = logging.getLogger("aircode_server.training")
@@ -249,20 +247,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
             "candidates": {f"{c[2]:g}": c[0] for c in candidates},
             "validation_input": base,
         },
-        "val_data": list(args.val_data),
-        "num_val_images": len(val_records),
-        "num_val_objects": len(sets[0]),
-        "num_val_frames": len(sets[2]),
-        "threshold": figures["threshold"],  # best-F1 mask threshold on validation: the service's min_score
-        "box_threshold": figures.get("box_threshold"),
-        "validation_best": figures,
-        "validation_protocol": (
-            "aircode-db train's: revisit AP over all object pairs between each validation image and a fixed "
-            f"seeded warped view (seed {validation_conf['seed']}), by mask (ap), by box (box_ap) and whole frames "
-            "against a seeded crop of the warped view (frame_ap); selection = the mean of these APs"
-        ),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "host": {"python": platform.python_version(), "torch": str(torch.__version__), "threads": torch.get_num_threads()},
+        **validation_card(args.val_data, len(val_records), sets, figures),
         "training_stages": [*(card_in.get("training_stages") or []), stage],
     }
     if "keypoint_conf" in card_in:
