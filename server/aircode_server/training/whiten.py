@@ -205,13 +205,18 @@ def whiten_main(argv: list[str] | None = None) -> int:
 
     base = score_validation(stored, *sets)
     logger.info("input %s: validation selection %.4f", info.id, base["selection"])
-    candidates = []
-    for shrinkage in args.shrinkage:
-        whitened = as_stored(fold_whitening(model, *fit_whitening(a, b, shrinkage)))
-        figures = score_validation(whitened, *sets)
-        logger.info("shrinkage %g: validation selection %.4f", shrinkage, figures["selection"])
-        candidates.append((figures["selection"], -shrinkage, shrinkage, whitened, figures))
-    _, _, shrinkage, best, figures = max(candidates, key=lambda c: (c[0], c[1]))  # ties: the stronger shrinkage
+    candidates: dict[str, float] = {}  # shrinkage -> validation selection
+    chosen: tuple[float, float, AirCode, dict[str, Any]] | None = None  # (selection, shrinkage, model, figures)
+    for value in args.shrinkage:
+        whitened = as_stored(fold_whitening(model, *fit_whitening(a, b, value)))
+        scored = score_validation(whitened, *sets)
+        logger.info("shrinkage %g: validation selection %.4f", value, scored["selection"])
+        candidates[f"{value:g}"] = scored["selection"]
+        # Only the best so far is kept (each is a full model); ties go to the stronger shrinkage.
+        if chosen is None or (scored["selection"], value) > (chosen[0], chosen[1]):
+            chosen = (scored["selection"], value, whitened, scored)
+    assert chosen is not None  # argparse's nargs="+" gives at least one shrinkage
+    _, shrinkage, best, figures = chosen
     if figures["selection"] <= base["selection"]:
         logger.warning("no whitening beat the input on validation (%.4f <= %.4f); writing the best anyway",
                        figures["selection"], base["selection"])
@@ -244,7 +249,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
             "seed": args.seed,
             "view": view,
             "shrinkage": shrinkage,
-            "candidates": {f"{c[2]:g}": c[0] for c in candidates},
+            "candidates": candidates,
             "validation_input": base,
         },
         **validation_card(args.val_data, len(val_records), sets, figures),
