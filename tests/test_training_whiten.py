@@ -143,6 +143,12 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     assert white["validation_input"]["selection"] == pytest.approx(score_validation(source, *sets)["selection"])
     assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "again.pt"), *common]) == 0
     assert load_weights(tmp_path / "again.pt")[1].id == info.id  # seeded views: the same file again
+    # Other key-point caps for the fitted views only: validation is cut as the input was validated.
+    assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "caps.pt"), *common,
+                 "--max-keypoints-per-object", "16", "--whole-frame-max-keypoints", "64"]) == 0
+    caps = json.loads((tmp_path / "caps.json").read_text())
+    assert caps["whitening"]["view"] == {**view, "max_keypoints_per_object": 16, "whole_frame_max_keypoints": 64}
+    assert caps["whitening"]["validation_input"]["selection"] == pytest.approx(white["validation_input"]["selection"])
 
 
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
@@ -159,6 +165,8 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
         (["in.pt", *out, *data, "--shrinkage", "0"], "--shrinkage"),
         (["in.pt", *out, *data, "--views-per-image", "0"], "--views-per-image"),
         (["in.pt", *out, *data, "--max-images", "0"], "--max-images"),
+        (["in.pt", *out, *data, "--max-keypoints-per-object", "4"], "--max-keypoints-per-object"),
+        (["in.pt", *out, *data, "--whole-frame-max-keypoints", "0"], "--whole-frame-max-keypoints"),
     ]
     for argv, message in cases:
         if argv[0] in {"in.pt", "raw.pt", "junk.pt"}:

@@ -147,6 +147,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views-per-image", type=int, default=3, help="warped views per training image")
     p.add_argument("--shrinkage", type=float, nargs="+", default=list(DEFAULT_SHRINKAGE),
                    help="candidate shrinkages (times the mean eigenvalue); validation picks one")
+    p.add_argument("--max-keypoints-per-object", type=int, default=None,
+                   help="key-point cap per object of the fitted views (default: the input's training view)")
+    p.add_argument("--whole-frame-max-keypoints", type=int, default=None,
+                   help="key-point cap per whole frame of the fitted views (default: the input's training view)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training views")
     p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -163,6 +167,9 @@ def whiten_main(argv: list[str] | None = None) -> int:
         parser.error(f"--out {args.out} is the input; write the whitened weights elsewhere")
     if args.max_images is not None and args.max_images < 1:
         parser.error(f"--max-images must be >= 1, got {args.max_images}")
+    for flag in ("max_keypoints_per_object", "whole_frame_max_keypoints"):
+        if getattr(args, flag) is not None and getattr(args, flag) < 5:
+            parser.error(f"--{flag.replace('_', '-')} must be >= 5 (objects need 5 key-points), got {getattr(args, flag)}")
     if args.views_per_image < 1:
         parser.error(f"--views-per-image must be >= 1, got {args.views_per_image}")
     if any(not s > 0 for s in args.shrinkage):
@@ -188,6 +195,9 @@ def whiten_main(argv: list[str] | None = None) -> int:
     card_in = dict(info.model_card or {})
     view = dict(card_in.get("view") or {})  # the views the input was trained on
     val_view = {k: view[k] for k in ("max_keypoints_per_object",) if k in view}  # as average-weights validates
+    for key in ("max_keypoints_per_object", "whole_frame_max_keypoints"):
+        if getattr(args, key) is not None:
+            view[key] = int(getattr(args, key))  # the fit only; validation stays as the input was validated
     extractor = build_keypoint_extractor(info.keypoints)
     sets = build_validation_sets(val_records, extractor, cache_dir=args.cache_dir, view_conf=val_view)
     if len(sets[0]) < 2:
