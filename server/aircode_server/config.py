@@ -41,7 +41,8 @@ class Settings(BaseSettings):
     encoder_precision: Literal["auto", "fp32", "bf16", "int8"] = Field(
         "auto",
         description="graph-encoder arithmetic: auto = bf16 where the CPU has native bf16 (AVX512-BF16/AMX; "
-        "descriptor cosine vs fp32 >= 0.999 measured), else fp32",
+        "descriptor cosine vs fp32 >= 0.998 measured on validation objects and frames, the same validation AP "
+        "within 0.001), else fp32",
     )
     relocalize_shortlist: int = Field(64, ge=1, description="neighbours fetched per query object for relocalization")
 
