@@ -167,9 +167,12 @@ def validation_card(val_data: Sequence[str], num_images: int, sets: tuple[list, 
 
 
 def encode_sets(
-    model: AirCode, sets: list[tuple[np.ndarray, np.ndarray]], batch_objects: int = 64
+    model: AirCode, sets: list[tuple[np.ndarray, np.ndarray]], batch_objects: int = 64, key: str = "descriptor"
 ) -> np.ndarray:
-    """[(positions (n,2), descriptors (n,Dp))] -> (M, output_dim) float32, in eval mode, no grad."""
+    """[(positions (n,2), descriptors (n,Dp))] -> (M, output_dim) float32, in eval mode, no grad.
+
+    ``key``: which (B, output_dim) result of AirCode.forward, the descriptor D or its ``output``
+    before normalisation (whiten.py fits on that)."""
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
@@ -179,7 +182,7 @@ def encode_sets(
             for start in range(0, len(sets), batch_objects):
                 chunk = [(torch.from_numpy(p), torch.from_numpy(d)) for p, d in sets[start : start + batch_objects]]
                 batch = {k: v.to(device) for k, v in AirCode.pad(chunk).items()}
-                out.append(model(batch)["descriptor"].float().cpu().numpy())
+                out.append(model(batch)[key].float().cpu().numpy())
     finally:
         model.train(was_training)
     return np.concatenate(out, axis=0) if out else np.zeros((0, model.output_dim), np.float32)

@@ -40,7 +40,12 @@ from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import WeightsError, as_stored, load_weights, save_weights
 from .data import DatasetError, ImageRecord, load_datasets
 from .train import MODEL_DESCRIPTION, hold_out_validation
-from .validate import build_validation_sets, score_validation, validation_card
+from .validate import (
+    build_validation_sets,
+    encode_sets,
+    score_validation,
+    validation_card,
+)
 from .views import FeatureCache, ObjectPair, WarpPool, object_pairs, usable_objects
 
 logger = logging.getLogger("aircode_server.training")
@@ -51,17 +56,7 @@ DEFAULT_SHRINKAGE = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)
 def output_features(model: AirCode, sets: list[tuple[np.ndarray, np.ndarray]], batch_objects: int = 64) -> np.ndarray:
     """[(positions (n,2), descriptors (n,Dp))] -> (M, output_dim) float64 outputs y (D before
     normalisation), in eval mode, no grad."""
-    was_training = model.training
-    model.eval()
-    out = []
-    try:
-        with torch.no_grad():
-            for start in range(0, len(sets), batch_objects):
-                chunk = [(torch.from_numpy(p), torch.from_numpy(d)) for p, d in sets[start : start + batch_objects]]
-                out.append(model(AirCode.pad(chunk))["output"].double().numpy())
-    finally:
-        model.train(was_training)
-    return np.concatenate(out, axis=0) if out else np.zeros((0, model.output_dim))
+    return encode_sets(model, sets, batch_objects, key="output").astype(np.float64)
 
 
 def fit_whitening(a: np.ndarray, b: np.ndarray, shrinkage: float) -> tuple[np.ndarray, np.ndarray]:
