@@ -43,3 +43,18 @@ def test_bench_encoder_quick_json():
     assert set(result["keypoints"]) == {"sift", "superpoint (random weights)"}
     for timing in result["keypoints"].values():
         assert timing["ms_per_frame"] > 0 and timing["keypoints_per_frame"] > 0
+
+
+def test_bench_frame_pooling_quick_json():
+    if not any(IMAGES.glob("*.jpg")):
+        pytest.skip(f"no dataset images in {IMAGES}")
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "frame_pooling.py"), "--quick", "--json", "--threads", "1"],
+        capture_output=True, text=True, timeout=300, cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(proc.stdout)
+    assert set(result["machine"]) >= {"cpu", "cores", "torch", "threads"} and result["config"]["quick"] is True
+    (row,) = result["rows"]
+    assert row["precision"] == "fp32" and row["keypoints_per_frame_set"] == 512 and row["sets_per_pooled_frame"] > 1
+    assert row["single_ms_per_frame"] > 0 and row["pooled_ms_per_frame"] > 0 and row["pooled_vs_single"] > 1

@@ -97,6 +97,60 @@ def test_whole_frame_default_with_default_caps(rgb, weights_file):
     assert frame.skipped == []
 
 
+def test_region_less_frame_is_pooled_over_its_grid_boxes(rgb, weights_file):
+    """A frame posted without regions: the normalised sum of its own set's descriptor and its
+    grid boxes' (frame_pooling_sets); frame_pooling=() and a whole-image box give the one set."""
+    from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, frame_pooling_sets
+
+    pooled = EncoderPipeline(weights_path=weights_file)
+    single = EncoderPipeline(weights_path=weights_file, frame_pooling=())
+    assert pooled.frame_pooling == FRAME_POOLING_GRIDS and single.frame_pooling == ()
+    features = pooled.extractor(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+    spec = prepare_regions(None, 480, 640)[0]
+    inside = keypoints_in_region(features["keypoints"], spec)
+    inside = np.sort(inside[np.argsort(-features["scores"][inside], kind="stable")[:512]])
+    frame_set = (normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside])
+    parts = frame_pooling_sets(*frame_set, FRAME_POOLING_GRIDS)
+    assert len(parts) == 1 + 4 + 9  # a textured 640x480 photo: every box holds >= 5 key-points
+    expected = pooled.encode_sets(parts).sum(axis=0)
+    expected /= np.linalg.norm(expected)
+
+    (obj,) = pooled.encode(rgb).objects
+    assert obj.num_keypoints == 512 and obj.bbox == [0.0, 0.0, 640.0, 480.0]
+    assert np.abs(obj.descriptor - expected).max() < 1e-4
+    (plain,) = single.encode(rgb).objects
+    assert np.abs(plain.descriptor - pooled.encode_sets([frame_set])[0]).max() < 1e-4
+    # Regions a client sends are one set each, a whole-image box too.
+    (boxed,) = pooled.encode(rgb, [{"bbox": [0, 0, 640, 480]}]).objects
+    assert np.abs(boxed.descriptor - plain.descriptor).max() < 1e-5
+    cos = float(obj.descriptor @ plain.descriptor)
+    assert 0.0 < cos < 0.9999  # the parts move the descriptor
+    assert np.abs(pooled.encode_objects([frame_set], [True])[0] - obj.descriptor).max() < 1e-5
+    with pytest.raises(ValueError, match="flags"):
+        pooled.encode_objects([frame_set], [True, False])
+
+
+@pytest.mark.parametrize("setting, grids", [(None, "default"), ("false", ())])
+def test_service_setting_turns_frame_pooling_off(tmp_path, weights_file, monkeypatch, setting, grids):
+    from aircode_server.config import Settings
+    from aircode_server.encoder.regions import FRAME_POOLING_GRIDS
+    from aircode_server.service import AirCodeService
+
+    if setting is not None:
+        monkeypatch.setenv("AIRCODE_FRAME_POOLING", setting)
+    svc = AirCodeService.open(Settings(data_dir=tmp_path / "data", weights_path=weights_file))
+    try:
+        assert svc.pipeline.frame_pooling == (FRAME_POOLING_GRIDS if grids == "default" else grids)
+    finally:
+        svc.close()
+
+
+@pytest.mark.parametrize("grids", [[(0, 0.5)], [(2, 0.0)], [(2, 1.5)], [(1.5, 0.5)]])
+def test_bad_frame_pooling_grids_are_refused(weights_file, grids):
+    with pytest.raises(ValueError, match="frame pooling grid"):
+        EncoderPipeline(weights_path=weights_file, frame_pooling=grids)
+
+
 def test_blank_frame_is_skipped_with_reason(weights_file):
     frame = EncoderPipeline(weights_path=weights_file).encode(np.full((64, 64, 3), 90, np.uint8))
     assert frame.objects == []

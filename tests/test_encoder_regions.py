@@ -93,3 +93,50 @@ def test_the_settings_default_key_point_cap_is_the_encoders():
 
     assert Settings.model_fields["max_keypoints_per_object"].default == MAX_KEYPOINTS_PER_OBJECT
     assert validation_conf["frame_max_keypoints"] == MAX_KEYPOINTS_PER_OBJECT  # frames validate as the service cuts them
+
+
+def test_frame_pooling_sets_cut_the_grid_boxes_and_renormalise():
+    from aircode_server.encoder.regions import frame_pooling_sets
+
+    # A 5 x 5 lattice of key-points over the frame, [-1, 1] in both axes, descriptor = its index.
+    xs = np.linspace(-1, 1, 5, dtype=np.float32)
+    positions = np.stack(np.meshgrid(xs, xs), axis=-1).reshape(-1, 2)
+    descriptors = np.arange(25, dtype=np.float32)[:, None]
+    sets = frame_pooling_sets(positions, descriptors, ((2, 0.6),), min_keypoints=1)
+    assert len(sets) == 5
+    np.testing.assert_array_equal(sets[0][0], positions)  # the frame itself first
+    # Top-left box: centre (-0.4, -0.4), half-size 0.6 -> x, y in [-1, 0.2]: columns/rows 0-2.
+    top_left_pos, top_left_desc = sets[1]
+    assert sorted(top_left_desc[:, 0].astype(int).tolist()) == [0, 1, 2, 5, 6, 7, 10, 11, 12]
+    assert top_left_pos.min() >= -1.0 and top_left_pos.max() <= 1.0
+    np.testing.assert_allclose(top_left_pos[top_left_desc[:, 0] == 0][0], [-1.0, -1.0], atol=1e-6)
+    np.testing.assert_allclose(top_left_pos[top_left_desc[:, 0] == 12][0], [0.4 / 0.6, 0.4 / 0.6], atol=1e-6)
+    # Row by row: the second box is the top-right one.
+    assert sorted(sets[2][1][:, 0].astype(int).tolist()) == [2, 3, 4, 7, 8, 9, 12, 13, 14]
+    # A box with fewer than min_keypoints is left out; no grids = the frame alone.
+    sparse = frame_pooling_sets(positions[:3], descriptors[:3], ((2, 0.6),), min_keypoints=2)
+    assert len(sparse) == 2  # only the top-left box holds 2+ of the three top-row points
+    assert len(frame_pooling_sets(positions, descriptors, ())) == 1
+    one = frame_pooling_sets(positions, descriptors, ((1, 1.0),), min_keypoints=1)
+    np.testing.assert_allclose(one[1][0], positions, atol=1e-6)  # one full-size box: the frame again
+
+
+def test_pool_descriptors_sums_groups_and_keeps_singletons():
+    from aircode_server.encoder.regions import pool_descriptors
+
+    rows = np.array([[1, 0], [0, 1], [0.6, 0.8], [1, 0]], np.float32)
+    out = pool_descriptors(rows, [2, 1, 1])
+    np.testing.assert_allclose(out[0], [2 ** -0.5, 2 ** -0.5], atol=1e-6)
+    np.testing.assert_array_equal(out[1], rows[2])
+    np.testing.assert_array_equal(out[2], rows[3])
+    assert pool_descriptors(np.zeros((0, 2), np.float32), []).shape == (0, 2)
+
+
+def test_describe_frame_pooling():
+    from aircode_server.encoder.regions import (
+        FRAME_POOLING_GRIDS,
+        describe_frame_pooling,
+    )
+
+    assert "2x2 boxes of 0.6 and 3x3 boxes of 0.4" in describe_frame_pooling(FRAME_POOLING_GRIDS)
+    assert "no pooling" in describe_frame_pooling(())

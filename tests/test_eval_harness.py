@@ -117,6 +117,48 @@ def test_end_to_end_tiny_run(tmp_path):
 
 
 @needs_shared
+def test_compare_weights_scores_another_file_in_the_same_run(tmp_path):
+    """--compare-weights NAME=PATH: one more AirCode row (e.g. an ablation) on the same sets,
+    with its own card's threshold; a copy of the main file scores exactly like it."""
+    torch.manual_seed(0)
+    main, other = tmp_path / "main.pt", tmp_path / "other.pt"
+    model = AirCode(descriptor_dim=128).eval()
+    save_weights(main, model, keypoints="sift", model_card={"threshold": 0.5}, trained=True)
+    save_weights(other, model, keypoints="sift", model_card={"threshold": 0.25, "note": "same weights"}, trained=True)
+    out = tmp_path / "out"
+    argv = [
+        "--weights", str(main), "--compare-weights", f"copy={other}", "--datasets", "mot", "--data-root", str(SHARED),
+        "--gaps", "1", "--max-frames", "4", "--out", str(out), "--methods", "aircode,meanpool",
+        "--calibrate", "none", "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--threads", "1",
+    ]
+    assert eval_main(argv) == 0
+    results = json.loads((out / "results.json").read_text())
+    g1 = results["matching"]["mot"]["gaps"]["1"]["methods"]
+    assert list(g1) == ["aircode", "aircode:copy", "meanpool"]
+    assert g1["aircode:copy"]["ap"] == g1["aircode"]["ap"]
+    assert results["config"]["thresholds"]["aircode:copy"] == {"threshold": 0.25, "source": "weights model card"}
+    assert results["config"]["compare_weights"]["copy"]["model_card"]["note"] == "same weights"
+    assert "AirCode (copy)" in (out / "results.md").read_text()
+
+
+@pytest.mark.parametrize("spec, message", [
+    ("nameonly", "NAME=PATH"), ("bad name=x.pt", "letters"), ("a=/no/such/file.pt", "no file"),
+])
+def test_compare_weights_refusals(tmp_path, capsys, spec, message):
+    argv = ["--compare-weights", spec, "--datasets", "mot", "--data-root", str(tmp_path), "--out", str(tmp_path / "o")]
+    assert eval_main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_compare_weights_name_given_twice(tmp_path, capsys):
+    w = tmp_path / "w.pt"
+    w.write_bytes(b"x")
+    argv = ["--compare-weights", f"a={w}", "--compare-weights", f"a={w}", "--out", str(tmp_path / "o")]
+    assert eval_main(argv) == 2
+    assert "twice" in capsys.readouterr().err
+
+
+@needs_shared
 def test_vlad_training_on_eval_images_is_refused(tmp_path, capsys):
     argv = [
         "--datasets", "mot", "--data-root", str(SHARED), "--methods", "vlad", "--out", str(tmp_path / "o"),

@@ -175,6 +175,39 @@ def test_average_precision_and_revisit_metrics():
         revisit_metrics(a, a[:2])
 
 
+def test_validation_pools_whole_frames_as_the_service_does():
+    """A whole-frame pair is scored with the pooled frame descriptor (frame_pooling_sets), an
+    object pair with its one set; validation_conf['frame_pooling'] = () turns pooling off."""
+    from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, frame_pooling_sets, pool_descriptors
+    from aircode_server.training import validate
+    from aircode_server.training.validate import encode_pair_side, encode_sets
+    from aircode_server.training.views import WHOLE_FRAME_INDEX, ObjectPair
+
+    torch.manual_seed(0)
+    model = AirCode().eval()
+    rng = np.random.default_rng(0)
+
+    def cloud(n):
+        return rng.uniform(-1, 1, (n, 2)).astype(np.float32), rng.random((n, 128)).astype(np.float32)
+
+    frame = ObjectPair(0, WHOLE_FRAME_INDEX, *cloud(300), *cloud(280))
+    obj = ObjectPair(1, 0, *cloud(60), *cloud(50))
+    assert frame.whole_frame and not obj.whole_frame
+    got = encode_pair_side(model, [frame, obj], "a")
+    parts = frame_pooling_sets(frame.positions_a, frame.descriptors_a, FRAME_POOLING_GRIDS)
+    assert len(parts) == 14
+    expected = pool_descriptors(encode_sets(model, parts + [(obj.positions_a, obj.descriptors_a)]), [14, 1])
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+    single = encode_sets(model, [(frame.positions_a, frame.descriptors_a)])[0]
+    assert float(got[0] @ single) < 0.99999
+    saved = validate.validation_conf["frame_pooling"]
+    try:
+        validate.validation_conf["frame_pooling"] = ()
+        np.testing.assert_allclose(encode_pair_side(model, [frame], "a")[0], single, atol=1e-6)
+    finally:
+        validate.validation_conf["frame_pooling"] = saved
+
+
 def test_best_f1_threshold_separates_scores():
     from aircode_server.training.validate import best_f1
 

@@ -37,6 +37,13 @@ class Settings(BaseSettings):
     )
     max_keypoints_per_object: int = Field(512, ge=5)  # = encoder.regions.MAX_KEYPOINTS_PER_OBJECT (a test checks)
     min_keypoints: int = Field(5, ge=1)
+    frame_pooling: bool = Field(
+        True,
+        description="a frame posted without regions gets the normalised sum of the descriptors of the frame and of its "
+        "2x2 and 3x3 grids of boxes (encoder.regions.FRAME_POOLING_GRIDS; whole-frame validation AP 0.897 -> 0.965, "
+        "about 4x the frame's AirCode time, bench/frame_pooling.py); False = one set per frame, as before. Regions a "
+        "client sends are never pooled",
+    )
     torch_threads: int | None = Field(None, description="torch intra-op threads; None = torch default")
     encoder_precision: Literal["auto", "fp32", "bf16", "int8"] = Field(
         "auto",

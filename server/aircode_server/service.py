@@ -53,6 +53,7 @@ class AirCodeService:
     def open(cls, settings: Settings) -> AirCodeService:
         from aircode_server.encoder.aircode import resolve_precision
         from aircode_server.encoder.pipeline import EncoderPipeline
+        from aircode_server.encoder.regions import FRAME_POOLING_GRIDS
         from aircode_server.store.store import Store
 
         pipeline = EncoderPipeline(
@@ -67,6 +68,7 @@ class AirCodeService:
             # by default in the library (it breaks e.g. hypothesis' float generation).
             flush_denormal=True,
             allow_untrained=settings.allow_untrained,
+            frame_pooling=FRAME_POOLING_GRIDS if settings.frame_pooling else (),
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         store = Store(settings.data_dir, dim=2048, **settings.store_options())

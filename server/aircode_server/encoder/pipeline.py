@@ -17,7 +17,16 @@ import torch
 from .aircode import PRECISIONS, AirCode, AirCodeInference
 from .errors import WeightsError
 from .keypoints import KEYPOINT_DIMS, build_keypoint_extractor
-from .regions import MAX_KEYPOINTS_PER_OBJECT, keypoints_in_region, normalize_positions, prepare_regions
+from .regions import (
+    FRAME_POOLING_GRIDS,
+    MAX_KEYPOINTS_PER_OBJECT,
+    check_frame_pooling,
+    frame_pooling_sets,
+    keypoints_in_region,
+    normalize_positions,
+    pool_descriptors,
+    prepare_regions,
+)
 from .weights import default_weights_path, load_weights, weights_id_for
 
 UNTRAINED_SEED = 0  # the random init used with allow_untrained=True, so its id is reproducible
@@ -86,6 +95,9 @@ class EncoderPipeline:
         flush_denormal: flush float32 denormals to zero on the CPU (tiny attention weights
             otherwise hit the slow denormal path; values below 1e-38 change nothing we keep).
             A process-wide torch setting, so off by default; the server turns it on.
+        frame_pooling: grids [(n, box size), ...] whose boxes pool a region-less frame's
+            descriptor (regions.frame_pooling_sets); () = one set for the frame. Regions a
+            client sends, a whole-image box included, are always encoded as one set each.
     """
 
     def __init__(
@@ -102,6 +114,7 @@ class EncoderPipeline:
         device: str = "cpu",
         precision: str = "fp32",
         flush_denormal: bool = False,
+        frame_pooling: Any = FRAME_POOLING_GRIDS,
     ):
         if keypoints not in KEYPOINT_DIMS:
             raise ValueError(f"unknown key-points backend {keypoints!r}; known: {sorted(KEYPOINT_DIMS)}")
@@ -117,6 +130,7 @@ class EncoderPipeline:
             torch.set_num_threads(int(num_threads))
         if flush_denormal:
             torch.set_flush_denormal(True)
+        self.frame_pooling = check_frame_pooling(frame_pooling)
         self.precision = precision
         self.keypoints_name = keypoints
         self.max_keypoints_per_object = int(max_keypoints_per_object)
@@ -203,12 +217,29 @@ class EncoderPipeline:
             descriptor = self.inference_model.encode_packed(positions_all, descriptors_all, counts)
         return descriptor.float().cpu().numpy()
 
+    def encode_objects(self, sets: list[tuple[np.ndarray, np.ndarray]], whole_frame: list[bool] | None = None) -> np.ndarray:
+        """Like ``encode_sets``, but the sets flagged in ``whole_frame`` (a region-less frame's
+        kept key-points, positions normalised to the frame) get the pooled frame descriptor."""
+        flags = whole_frame or [False] * len(sets)
+        if len(flags) != len(sets):
+            raise ValueError(f"whole_frame has {len(flags)} flags for {len(sets)} sets")
+        parts, groups = [], []
+        for (positions, descriptors), frame in zip(sets, flags):
+            if frame and self.frame_pooling:
+                pieces = frame_pooling_sets(positions, descriptors, self.frame_pooling, self.min_keypoints)
+            else:
+                pieces = [(positions, descriptors)]
+            parts.extend(pieces)
+            groups.append(len(pieces))
+        return pool_descriptors(self.encode_sets(parts), groups)
+
     def encode(self, image: np.ndarray, regions: list[Any] | None = None) -> EncodedFrame:
         """Encode the objects of one frame.
 
         image: (H, W) gray or (H, W, 3) RGB uint8. regions: wire Regions / dicts (see
-        regions.py), None = the whole frame is one object. Regions that cannot be encoded are
-        listed in ``skipped`` with a reason; they never fail the frame.
+        regions.py), None = the whole frame is one object (its descriptor pooled over boxes of the
+        frame, see ``frame_pooling``). Regions that cannot be encoded are listed in ``skipped``
+        with a reason; they never fail the frame.
         """
         gray = to_gray(image)
         height, width = gray.shape
@@ -239,7 +270,7 @@ class EncoderPipeline:
             sets.append((positions, features["descriptors"][inside]))
             pending.append((spec, int(inside.size)))
 
-        descriptors = self.encode_sets(sets)
+        descriptors = self.encode_objects(sets, [regions is None] * len(sets))
         for (spec, count), descriptor in zip(pending, descriptors):
             frame.objects.append(
                 EncodedObject(

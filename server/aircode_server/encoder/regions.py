@@ -20,6 +20,13 @@ import numpy as np
 # is O(n^2)); config.Settings repeats it as a literal so that loading settings imports no torch.
 MAX_KEYPOINTS_PER_OBJECT = 512
 
+# Regional pooling of a region-less frame (as R-MAC pools CNN regions, Tolias et al. 2016): the
+# frame's key-point set and its subsets in n x n grids of boxes are encoded alone, and the frame's
+# descriptor is the normalised sum. A place seen from elsewhere shares parts of the frame, not all
+# of it, and a part's descriptor survives what the rest of the frame changes. (n, box size as a
+# fraction of the frame's width and height); chosen on validation frames (training/validate.py).
+FRAME_POOLING_GRIDS: tuple[tuple[int, float], ...] = ((2, 0.6), (3, 0.4))
+
 OUTSIDE_IMAGE = "region lies outside the image"
 EMPTY_MASK = "region mask covers no pixel of the image"
 
@@ -145,3 +152,67 @@ def normalize_positions(keypoints: np.ndarray, bbox: list[float]) -> np.ndarray:
     # A degenerate (one-pixel) box would divide by ~0; half a pixel is the finest real extent.
     half = np.maximum(np.array([(x1 - x0) / 2, (y1 - y0) / 2], np.float32), 0.5)
     return np.clip((keypoints - centre) / half, -1.0, 1.0).astype(np.float32)
+
+
+def check_frame_pooling(grids: Any) -> tuple[tuple[int, float], ...]:
+    """Validate frame-pooling grids [(n >= 1, size in (0, 1]), ...] -> a tuple of tuples."""
+    out = []
+    for item in grids or ():
+        n, size = item
+        if int(n) != n or int(n) < 1 or not 0.0 < float(size) <= 1.0:
+            raise ValueError(f"frame pooling grid {item!r}: need (n >= 1, box size in (0, 1])")
+        out.append((int(n), float(size)))
+    return tuple(out)
+
+
+def describe_frame_pooling(grids: tuple[tuple[int, float], ...]) -> str:
+    """Words for model cards: how a whole frame's descriptor is made from ``grids``."""
+    if not grids:
+        return "one set per frame, no pooling"
+    boxes = " and ".join(f"{n}x{n} boxes of {size:g}" for n, size in grids)
+    return f"the normalised sum over the frame and its {boxes} of its width and height"
+
+
+def frame_pooling_sets(
+    positions: np.ndarray,
+    descriptors: np.ndarray,
+    grids: tuple[tuple[int, float], ...] = FRAME_POOLING_GRIDS,
+    min_keypoints: int = 5,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The key-point sets whose unit descriptors sum to a whole frame's pooled descriptor.
+
+    ``positions`` (n, 2) are the frame's kept key-points normalised to the frame ([-1, 1]), as
+    ``normalize_positions`` gives them for the full-frame box. Returns the frame's own set first,
+    then for each (g, size) of ``grids`` the g x g boxes ``size`` of the frame's width and height
+    (centres evenly spaced, outer boxes touching the borders, row by row), each with the frame's
+    key-points inside it, positions renormalised to the box. Boxes holding fewer than
+    ``min_keypoints`` are left out; ``grids`` empty = the frame alone (no pooling).
+    """
+    positions = np.asarray(positions, np.float32)
+    descriptors = np.asarray(descriptors)
+    sets = [(positions, descriptors)]
+    for g, size in grids:
+        centres = np.linspace(-1.0 + size, 1.0 - size, g) if g > 1 else np.zeros(1)
+        for cy in centres:
+            for cx in centres:
+                inside = (np.abs(positions[:, 0] - cx) <= size) & (np.abs(positions[:, 1] - cy) <= size)
+                if int(inside.sum()) < min_keypoints:
+                    continue
+                local = np.clip((positions[inside] - np.array([cx, cy], np.float32)) / np.float32(size), -1.0, 1.0)
+                sets.append((local.astype(np.float32), descriptors[inside]))
+    return sets
+
+
+def pool_descriptors(descriptors: np.ndarray, groups: list[int]) -> np.ndarray:
+    """(M, D) unit descriptors of consecutive groups of ``groups[i]`` rows -> (len(groups), D):
+    each group's normalised sum (a group of one row is that row)."""
+    out = np.zeros((len(groups), descriptors.shape[1]), np.float32)
+    start = 0
+    for i, count in enumerate(groups):
+        if count == 1:
+            out[i] = descriptors[start]
+        else:
+            total = descriptors[start : start + count].sum(axis=0, dtype=np.float64)
+            out[i] = total / max(float(np.linalg.norm(total)), 1e-12)
+        start += count
+    return out

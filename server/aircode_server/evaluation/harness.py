@@ -121,6 +121,7 @@ class ObjectSet:
     positions: np.ndarray  # (n, 2) float32 in [-1, 1], origin = box centre
     descriptors: np.ndarray  # (n, D) float32 key-point descriptors
     bbox: list[float]
+    whole_frame: bool = False  # a region-less frame: AirCode pools its descriptor (EncoderPipeline.frame_pooling)
 
 
 def object_set(
@@ -145,7 +146,7 @@ def object_set(
         strongest = np.argsort(-features["scores"][inside], kind="stable")[:max_keypoints]
         inside = np.sort(inside[strongest])
     positions = normalize_positions(features["keypoints"][inside], spec.bbox)
-    return ObjectSet(positions, np.asarray(features["descriptors"][inside], np.float32), list(spec.bbox))
+    return ObjectSet(positions, np.asarray(features["descriptors"][inside], np.float32), list(spec.bbox), region is None)
 
 
 # ---------------------------------------------------------------- methods
@@ -163,7 +164,8 @@ class Method:
 
 
 def aircode_encoder(pipeline: Any, batch_size: int = 16) -> Callable[[list[ObjectSet]], np.ndarray]:
-    """Batched AirCode forward passes via ``pipeline.encode_sets``.
+    """Batched AirCode forward passes via ``pipeline.encode_objects`` (whole frames pooled as the
+    server pools them).
 
     Sets are sorted by size before batching so that padding (and the O(n^2) attention
     over it) stays small; the output keeps the input order.
@@ -176,7 +178,9 @@ def aircode_encoder(pipeline: Any, batch_size: int = 16) -> Callable[[list[Objec
         out = np.zeros((len(sets), int(pipeline.descriptor_dim)), np.float32)
         for start in range(0, len(order), batch_size):
             idx = order[start : start + batch_size]
-            out[idx] = pipeline.encode_sets([(sets[i].positions, sets[i].descriptors) for i in idx])
+            out[idx] = pipeline.encode_objects(
+                [(sets[i].positions, sets[i].descriptors) for i in idx], [sets[i].whole_frame for i in idx]
+            )
         return out
 
     return encode

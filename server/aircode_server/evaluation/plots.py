@@ -13,6 +13,8 @@ METHOD_LABELS = {
 
 
 def _label(name: str) -> str:
+    if name.startswith("aircode:"):  # eval --compare-weights NAME=PATH
+        return f"AirCode ({name.split(':', 1)[1]})"
     return METHOD_LABELS.get(name, name)
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -54,6 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(object matching AP/F1 over frame gaps, relocalization recall@k).",
     )
     p.add_argument("--weights", type=Path, default=None, help="AirCode weights file (default: the shipped one)")
+    p.add_argument(
+        "--compare-weights", action="append", default=[], metavar="NAME=PATH",
+        help="another AirCode weights file scored in the same run on the same key-points, as method "
+        "aircode:NAME (e.g. the no-sparsity ablation); its threshold comes from its own model card; repeatable",
+    )
     p.add_argument("--keypoints", default="sift", help="key-points backend (sift | superpoint)")
     p.add_argument("--superpoint-weights", type=Path, default=None, help="superpoint_v1.pth for --keypoints superpoint")
     p.add_argument(
@@ -80,9 +86,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--calibrate-max-images", type=int, default=40, help="validation images used")
     p.add_argument("--calibrate-max-objects", type=int, default=200, help="validation objects used")
-    p.add_argument("--max-frames", type=int, default=24, help="frames encoded per sequence (0 = all)")
+    p.add_argument("--max-frames", type=int, default=0,
+                   help="frames encoded per sequence: one seeded window of this many (0 = all annotated frames)")
     p.add_argument("--max-pairs", type=int, default=0, help="frame pairs per gap per sequence (0 = all in the window)")
     p.add_argument("--max-keypoints-per-object", type=int, default=512, help="strongest key-points kept per object")
+    p.add_argument("--no-frame-pooling", action="store_true",
+                   help="encode a region-less frame as one AirCode set, not pooled over its grids of boxes as the "
+                   "service pools it (the protocol before frame pooling)")
     p.add_argument("--min-keypoints", type=int, default=5, help="objects with fewer key-points are not encoded")
     p.add_argument("--seed", type=int, default=0, help="seed of every subsampling and warp")
     p.add_argument("--reloc-grid", type=int, default=0, metavar="N",
@@ -110,6 +120,24 @@ def _parse_methods(text: str) -> list[str]:
     if not out:
         raise EvalError("--methods is empty")
     return list(dict.fromkeys(out))
+
+
+def _parse_compare(specs: list[str]) -> dict[str, Path]:
+    """``--compare-weights NAME=PATH`` values -> {NAME: PATH}, checked before any model loads."""
+    out: dict[str, Path] = {}
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        name = name.strip()
+        if not sep or not name or not path.strip():
+            raise EvalError(f"--compare-weights takes NAME=PATH, got {spec!r}")
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+            raise EvalError(f"--compare-weights name {name!r}: use letters, digits, '_', '.' or '-'")
+        if name in out:
+            raise EvalError(f"--compare-weights name {name!r} is given twice")
+        if not Path(path).is_file():
+            raise EvalError(f"--compare-weights {name}: no file {path}")
+        out[name] = Path(path)
+    return out
 
 
 def _parse_gaps(text: str) -> list[int]:
@@ -186,6 +214,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     if args.reloc_grid < 0 or not 0.0 < args.reloc_grid_box <= 1.0:
         raise EvalError(f"--reloc-grid must be >= 0 and --reloc-grid-box in (0, 1], got {args.reloc_grid} and {args.reloc_grid_box}")
     methods_wanted = _parse_methods(args.methods)
+    compare = _parse_compare(args.compare_weights)
     max_frames = args.max_frames or None
     max_pairs = args.max_pairs or None
     data_root = Path(args.data_root)
@@ -205,6 +234,10 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         eval_images |= _dataset_images(ds)
 
     from aircode_server.encoder import EncoderPipeline, WeightsError
+    from aircode_server.encoder.regions import (
+        FRAME_POOLING_GRIDS,
+        describe_frame_pooling,
+    )
 
     t0 = time.perf_counter()
     pipeline = None
@@ -214,6 +247,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         max_keypoints_per_object=args.max_keypoints_per_object,
         min_keypoints=args.min_keypoints,
         num_threads=args.threads,
+        frame_pooling=() if args.no_frame_pooling else FRAME_POOLING_GRIDS,
     )
     try:
         pipeline = EncoderPipeline(weights_path=args.weights, **pipeline_conf)
@@ -235,6 +269,12 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             allow_untrained=True,
         )
         base = random_pipeline
+    compared = {}
+    for name, path in compare.items():
+        try:
+            compared[name] = EncoderPipeline(weights_path=path, **pipeline_conf)
+        except WeightsError as exc:
+            raise EvalError(f"--compare-weights {name}: {exc}") from exc
     timing["load_model"] = time.perf_counter() - t0
 
     cache_dir = None if args.no_cache else Path(args.cache_dir or default_cache_dir())
@@ -247,6 +287,9 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         methods.append(
             Method("aircode_random", aircode_encoder(random_pipeline, args.batch_size), info={"weights_id": random_pipeline.weights_id})
         )
+    for name, other in compared.items():
+        methods.append(Method(f"aircode:{name}", aircode_encoder(other, args.batch_size),
+                              info={"weights_id": other.weights_id, "weights_path": str(compare[name])}))
     if "meanpool" in methods_wanted:
         methods.append(Method("meanpool", meanpool_encoder))
     if "vlad" in methods_wanted:
@@ -268,16 +311,18 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         calibrate_path = default_val if default_val.is_dir() else None
     else:
         calibrate_path = Path(calibrate_spec) if explicit_calibration else None
-    card_thr = model_card_threshold(pipeline.model_card) if pipeline is not None else None
+    card_thr = {f"aircode:{name}": model_card_threshold(other.model_card) for name, other in compared.items()}
+    card_thr["aircode"] = model_card_threshold(pipeline.model_card) if pipeline is not None else None
     to_calibrate = []
     for m in methods:
+        trained = m.name in card_thr
         if m.name == "aircode" and args.threshold is not None:
             m.threshold, m.threshold_source = float(args.threshold), "--threshold"
-        elif m.name == "aircode" and not explicit_calibration and card_thr is not None:
-            m.threshold, m.threshold_source = card_thr, "weights model card"
+        elif trained and not explicit_calibration and card_thr[m.name] is not None:
+            m.threshold, m.threshold_source = card_thr[m.name], "weights model card"
         elif calibrate_path is not None:
             to_calibrate.append(m)
-        elif m.name == "aircode":
+        elif trained:
             m.threshold, m.threshold_source = FALLBACK_THRESHOLD, "fallback default (no calibration data)"
     calibration = {}
     if to_calibrate:
@@ -306,6 +351,10 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             "trained": bool(pipeline.trained) if pipeline is not None else None,
             "model_card": pipeline.model_card if pipeline is not None else None,
             "random_init_weights_id": random_pipeline.weights_id if random_pipeline is not None else None,
+            "compare_weights": {
+                name: {"weights_id": other.weights_id, "weights_path": str(compare[name]), "model_card": other.model_card}
+                for name, other in compared.items()
+            },
             "keypoints": args.keypoints,
             "extractor_conf": getattr(base.extractor, "conf", {}),
             "gaps": gaps,
@@ -314,6 +363,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             "max_frames": max_frames,
             "max_pairs": max_pairs,
             "max_keypoints_per_object": args.max_keypoints_per_object,
+            "aircode_frame_pooling": describe_frame_pooling(pipeline_conf["frame_pooling"]),
             "min_keypoints": args.min_keypoints,
             "seed": args.seed,
             "thresholds": {m.name: {"threshold": m.threshold, "source": m.threshold_source} for m in methods},

@@ -37,6 +37,7 @@ import torch
 
 from ..encoder.aircode import AirCode, resolve_precision
 from ..encoder.keypoints import build_keypoint_extractor
+from ..encoder.regions import describe_frame_pooling
 from ..encoder.weights import WeightsError, load_weights, save_weights
 from ..process_lock import FolderInUseError, lock_folder
 from .data import DatasetError, ImageRecord, load_datasets
@@ -666,7 +667,9 @@ class Trainer:
                     "revisit AP over all object pairs between each validation image and a fixed seeded "
                     "warped view (homography + photometric + mask noise); positive = same object; "
                     "objects by mask (ap), by box (box_ap) and whole frames against a seeded crop of the "
-                    "warped view (frame_ap, when num_val_frames > 0); selection = the mean of these APs"
+                    "warped view (frame_ap, when num_val_frames > 0; a frame's descriptor is "
+                    f"{describe_frame_pooling(tuple(validation_conf['frame_pooling']))}, as served); "
+                    "selection = the mean of these APs"
                 ),
                 "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                 "host": {"python": platform.python_version(), "torch": str(torch.__version__), "threads": torch.get_num_threads()},

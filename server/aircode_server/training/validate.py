@@ -18,7 +18,13 @@ import numpy as np
 import torch
 
 from ..encoder.aircode import AirCode
-from ..encoder.regions import MAX_KEYPOINTS_PER_OBJECT
+from ..encoder.regions import (
+    FRAME_POOLING_GRIDS,
+    MAX_KEYPOINTS_PER_OBJECT,
+    describe_frame_pooling,
+    frame_pooling_sets,
+    pool_descriptors,
+)
 from .data import ImageRecord
 from .views import (
     FeatureCache,
@@ -42,6 +48,9 @@ validation_conf: dict[str, Any] = {
     "frame_regions": True,
     "frame_max_keypoints": MAX_KEYPOINTS_PER_OBJECT,
     "frame_crop": [0.5, 1.0],
+    # Whole frames are scored pooled over these grids of boxes, as the service encodes a
+    # region-less frame (EncoderPipeline.frame_pooling); () = one set per frame.
+    "frame_pooling": FRAME_POOLING_GRIDS,
 }
 
 
@@ -159,7 +168,9 @@ def validation_card(val_data: Sequence[str], num_images: int, sets: tuple[list, 
         "validation_protocol": (
             "aircode-db train's: revisit AP over all object pairs between each validation image and a fixed "
             f"seeded warped view (seed {validation_conf['seed']}), by mask (ap), by box (box_ap) and whole frames "
-            "against a seeded crop of the warped view (frame_ap); selection = the mean of these APs"
+            "against a seeded crop of the warped view (frame_ap; a frame's descriptor is "
+            f"{describe_frame_pooling(tuple(validation_conf['frame_pooling']))}, as served); "
+            "selection = the mean of these APs"
         ),
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "host": {"python": platform.python_version(), "torch": str(torch.__version__), "threads": torch.get_num_threads()},
@@ -246,10 +257,24 @@ def revisit_metrics(descriptors_a: np.ndarray, descriptors_b: np.ndarray) -> dic
 
 
 def evaluate_model(model: AirCode, pairs: list[ObjectPair], batch_objects: int = 64) -> dict[str, float]:
-    """Revisit metrics of a model over validation pairs."""
-    a = encode_sets(model, [(p.positions_a, p.descriptors_a) for p in pairs], batch_objects)
-    b = encode_sets(model, [(p.positions_b, p.descriptors_b) for p in pairs], batch_objects)
+    """Revisit metrics of a model over validation pairs; whole frames pooled as the service pools
+    them (``validation_conf["frame_pooling"]``)."""
+    a = encode_pair_side(model, pairs, "a", batch_objects)
+    b = encode_pair_side(model, pairs, "b", batch_objects)
     return revisit_metrics(a, b)
+
+
+def encode_pair_side(model: AirCode, pairs: Sequence[ObjectPair], side: str, batch_objects: int = 64) -> np.ndarray:
+    """Descriptors of view ``side`` ("a" or "b") of each pair: one set per object, the pooled
+    frame descriptor (encoder.regions.frame_pooling_sets) for a whole-frame pair."""
+    grids = tuple(validation_conf["frame_pooling"])
+    parts, groups = [], []
+    for p in pairs:
+        positions, descriptors = getattr(p, f"positions_{side}"), getattr(p, f"descriptors_{side}")
+        pieces = frame_pooling_sets(positions, descriptors, grids) if p.whole_frame and grids else [(positions, descriptors)]
+        parts.extend(pieces)
+        groups.append(len(pieces))
+    return pool_descriptors(encode_sets(model, parts, batch_objects), groups)
 
 
 def mean_descriptor_baseline(pairs: list[ObjectPair]) -> dict[str, float]:

@@ -1,0 +1,121 @@
+"""Whole-frame encoding cost of frame pooling: a region-less frame as one set vs pooled over its grids.
+
+    python bench/frame_pooling.py              # table: ms per frame, single vs pooled, fp32 and bf16
+    python bench/frame_pooling.py --json       # the same as JSON
+    python bench/frame_pooling.py --quick      # tiny smoke run (CI)
+
+Frames are real: COCO val2017 images resized to VGA (640 x 480), RootSIFT key-points detected
+once (their time is printed beside, as the part of a frame post that does not change). Each
+repetition encodes every frame through ``EncoderPipeline.encode_objects`` both ways, in random
+order, so both see the same load; times are medians, the ratio is the median of the ratios
+paired within a frame and repetition.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see bench/encoder.py
+for sub in ("server", "schemas", "bench"):
+    if str(ROOT / sub) not in sys.path:
+        sys.path.insert(0, str(ROOT / sub))
+
+import numpy as np
+import torch
+from aircode_server.encoder.pipeline import EncoderPipeline
+from aircode_server.encoder.regions import (
+    FRAME_POOLING_GRIDS,
+    MAX_KEYPOINTS_PER_OBJECT,
+    describe_frame_pooling,
+    frame_pooling_sets,
+    normalize_positions,
+)
+from encoder import DEFAULT_IMAGES, machine_info, vga_frames
+from tqdm import tqdm
+
+
+def frame_set(features: dict[str, np.ndarray], cap: int) -> tuple[np.ndarray, np.ndarray]:
+    """A region-less frame's kept key-points, cut as EncoderPipeline.encode cuts them."""
+    order = np.sort(np.argsort(-features["scores"], kind="stable")[:cap])
+    height, width = 480, 640
+    return normalize_positions(features["keypoints"][order], [0.0, 0.0, float(width), float(height)]), features["descriptors"][order]
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
+    parser.add_argument("--images", type=Path, default=DEFAULT_IMAGES)
+    parser.add_argument("--frames", type=int, default=16, help="VGA frames")
+    parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="2 frames, 1 rep, fp32 (smoke run)")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.frames, args.reps, args.precisions = 2, 1, ["fp32"]
+    torch.set_num_threads(args.threads)
+    frames = vga_frames(args.images, args.frames)
+    rng = np.random.default_rng(0)
+    result: dict[str, Any] = {
+        "machine": machine_info(args.threads),
+        "config": {"frames": len(frames), "reps": args.reps, "grids": [list(g) for g in FRAME_POOLING_GRIDS],
+                   "pooling": describe_frame_pooling(FRAME_POOLING_GRIDS), "quick": args.quick},
+        "rows": [],
+    }
+    for precision in args.precisions:
+        pipe = EncoderPipeline(weights_path=args.weights, precision=precision, allow_untrained=args.weights is None)
+        result["weights"] = pipe.weights_id
+        t0 = time.perf_counter()
+        features = [pipe.extractor(f) for f in frames]
+        keypoint_ms = 1000 * (time.perf_counter() - t0) / len(frames)
+        sets = [frame_set(f, MAX_KEYPOINTS_PER_OBJECT) for f in features]
+        parts = [len(frame_pooling_sets(*s, FRAME_POOLING_GRIDS)) for s in sets]
+        pipe.encode_objects(sets[:1], [True])  # warm-up
+        pipe.encode_objects(sets[:1], [False])
+        times: dict[bool, list[float]] = {False: [], True: []}
+        ratios = []
+        for _ in tqdm(range(args.reps), desc=f"{precision} reps", disable=args.json or args.quick, leave=False):
+            for s in sets:
+                pair = {}
+                for pooled in rng.permutation([False, True]).tolist():
+                    t0 = time.perf_counter()
+                    pipe.encode_objects([s], [pooled])
+                    pair[pooled] = 1000 * (time.perf_counter() - t0)
+                    times[pooled].append(pair[pooled])
+                ratios.append(pair[True] / pair[False])
+        result["rows"].append({
+            "precision": precision,
+            "keypoints_per_frame_set": int(np.median([s[0].shape[0] for s in sets])),
+            "sets_per_pooled_frame": float(np.median(parts)),
+            "single_ms_per_frame": statistics.median(times[False]),
+            "pooled_ms_per_frame": statistics.median(times[True]),
+            "pooled_vs_single": statistics.median(ratios),
+            "keypoints_ms_per_frame": keypoint_ms,
+        })
+    if args.json:
+        print(json.dumps(result, indent=1))
+        return result
+    m = result["machine"]
+    print(f"machine: {m['cpu']}, {m['cores']} cores ({', '.join(m['isa'])}), torch {m['torch']}, {m['threads']} threads, "
+          f"load average at start {m['load_average']}")
+    print(f"weights: {result['weights']}; {len(frames)} VGA frames of {args.images}, {args.reps} reps; pooling: {result['config']['pooling']}")
+    print()
+    print("| precision | key-points per frame | sets per pooled frame | one set ms/frame | pooled ms/frame | pooled / one set | SIFT ms/frame |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for r in result["rows"]:
+        print(f"| {r['precision']} | {r['keypoints_per_frame_set']} | {r['sets_per_pooled_frame']:.0f} | {r['single_ms_per_frame']:.1f} | "
+              f"{r['pooled_ms_per_frame']:.1f} | {r['pooled_vs_single']:.2f}x | {r['keypoints_ms_per_frame']:.1f} |")
+    return result
+
+
+if __name__ == "__main__":
+    main()
