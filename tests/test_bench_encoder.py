@@ -58,3 +58,16 @@ def test_bench_frame_pooling_quick_json():
     (row,) = result["rows"]
     assert row["precision"] == "fp32" and row["keypoints_per_frame_set"] == 512 and row["sets_per_pooled_frame"] > 1
     assert row["single_ms_per_frame"] > 0 and row["pooled_ms_per_frame"] > 0 and row["pooled_vs_single"] > 1
+
+
+def test_bench_sparsity_quick_json():
+    if not any(IMAGES.glob("*.jpg")):
+        pytest.skip(f"no dataset images in {IMAGES}")
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "sparsity.py"), "--quick", "--json", "--threads", "1"],
+        capture_output=True, text=True, timeout=300, cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    (row,) = json.loads(proc.stdout)["rows"]
+    assert row["of"] == 2048 and 0 < row["nonzero_per_keypoint"] <= 2048 and 0 < row["fraction_used_per_object"] <= 1
+    assert row["objects"] > 0 and row["weights_id"].startswith("aircode-sift128-")

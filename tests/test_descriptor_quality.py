@@ -51,4 +51,5 @@ def test_shipped_weights_find_held_out_objects_again_in_changed_views():
                 else:
                     misses.append((seed, i, obj.region_index, round(float(scores.max()), 3), round(float(scores[right]), 3)))
     assert queries == 126
+    print(f"descriptor quality: top-1 {hits}/{queries}")
     assert hits >= 0.95 * queries, f"top-1 {hits}/{queries}; misses (seed, photo, box, best, right): {misses}"

@@ -138,11 +138,14 @@ def test_service_setting_turns_frame_pooling_off(tmp_path, weights_file, monkeyp
 
     if setting is not None:
         monkeypatch.setenv("AIRCODE_FRAME_POOLING", setting)
-    svc = AirCodeService.open(Settings(data_dir=tmp_path / "data", weights_path=weights_file))
     try:
-        assert svc.pipeline.frame_pooling == (FRAME_POOLING_GRIDS if grids == "default" else grids)
+        svc = AirCodeService.open(Settings(data_dir=tmp_path / "data", weights_path=weights_file))
+        try:
+            assert svc.pipeline.frame_pooling == (FRAME_POOLING_GRIDS if grids == "default" else grids)
+        finally:
+            svc.close()
     finally:
-        svc.close()
+        torch.set_flush_denormal(False)  # open() sets it for the server process; later tests (hypothesis) need subnormals
 
 
 @pytest.mark.parametrize("grids", [[(0, 0.5)], [(2, 0.0)], [(2, 1.5)], [(1.5, 0.5)]])
