@@ -234,10 +234,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         eval_images |= _dataset_images(ds)
 
     from aircode_server.encoder import EncoderPipeline, WeightsError
-    from aircode_server.encoder.regions import (
-        FRAME_POOLING_GRIDS,
-        describe_frame_pooling,
-    )
+    from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, describe_frame_pooling
 
     t0 = time.perf_counter()
     pipeline = None
@@ -315,14 +312,14 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     card_thr["aircode"] = model_card_threshold(pipeline.model_card) if pipeline is not None else None
     to_calibrate = []
     for m in methods:
-        trained = m.name in card_thr
+        has_card = m.name in card_thr  # a trained AirCode row: its weights' card may hold the threshold
         if m.name == "aircode" and args.threshold is not None:
             m.threshold, m.threshold_source = float(args.threshold), "--threshold"
-        elif trained and not explicit_calibration and card_thr[m.name] is not None:
+        elif has_card and not explicit_calibration and card_thr[m.name] is not None:
             m.threshold, m.threshold_source = card_thr[m.name], "weights model card"
         elif calibrate_path is not None:
             to_calibrate.append(m)
-        elif trained:
+        elif has_card:
             m.threshold, m.threshold_source = FALLBACK_THRESHOLD, "fallback default (no calibration data)"
     calibration = {}
     if to_calibrate:
