@@ -13,18 +13,23 @@ ROOT = Path(__file__).resolve().parents[1]
 IMAGES = Path("/work/shared/datasets/coco128/images/val2017")
 
 
-def test_bench_encoder_quick_json():
+def run_quick(script: str) -> dict:
+    """``bench/<script> --quick --json --threads 1`` -> its JSON; skipped without the dataset images."""
     if not any(IMAGES.glob("*.jpg")):
         pytest.skip(f"no dataset images in {IMAGES}")
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "encoder.py"), "--quick", "--json", "--threads", "1"],
+        [sys.executable, str(ROOT / "bench" / script), "--quick", "--json", "--threads", "1"],
         capture_output=True,
         text=True,
         timeout=300,
         cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
-    result = json.loads(proc.stdout)
+    return json.loads(proc.stdout)
+
+
+def test_bench_encoder_quick_json():
+    result = run_quick("encoder.py")
     assert set(result) >= {"machine", "weights", "config", "encoder", "keypoints", "targets"}
     assert set(result["machine"]) >= {"cpu", "cores", "torch", "threads"}
     assert result["machine"]["threads"] == 1 and result["config"]["quick"] is True
@@ -46,14 +51,7 @@ def test_bench_encoder_quick_json():
 
 
 def test_bench_frame_pooling_quick_json():
-    if not any(IMAGES.glob("*.jpg")):
-        pytest.skip(f"no dataset images in {IMAGES}")
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "frame_pooling.py"), "--quick", "--json", "--threads", "1"],
-        capture_output=True, text=True, timeout=300, cwd=ROOT,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    result = json.loads(proc.stdout)
+    result = run_quick("frame_pooling.py")
     assert set(result["machine"]) >= {"cpu", "cores", "torch", "threads"} and result["config"]["quick"] is True
     (row,) = result["rows"]
     assert row["precision"] == "fp32" and row["keypoints_per_frame_set"] == 512 and row["sets_per_pooled_frame"] > 1
@@ -61,13 +59,6 @@ def test_bench_frame_pooling_quick_json():
 
 
 def test_bench_sparsity_quick_json():
-    if not any(IMAGES.glob("*.jpg")):
-        pytest.skip(f"no dataset images in {IMAGES}")
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "sparsity.py"), "--quick", "--json", "--threads", "1"],
-        capture_output=True, text=True, timeout=300, cwd=ROOT,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    (row,) = json.loads(proc.stdout)["rows"]
+    (row,) = run_quick("sparsity.py")["rows"]
     assert row["of"] == 2048 and 0 < row["nonzero_per_keypoint"] <= 2048 and 0 < row["fraction_used_per_object"] <= 1
     assert row["objects"] > 0 and row["weights_id"].startswith("aircode-sift128-")
