@@ -62,3 +62,10 @@ def test_bench_sparsity_quick_json():
     (row,) = run_quick("sparsity.py")["rows"]
     assert row["of"] == 2048 and 0 < row["nonzero_per_keypoint"] <= 2048 and 0 < row["fraction_used_per_object"] <= 1
     assert row["objects"] > 0 and row["weights_id"].startswith("aircode-sift128-")
+
+
+def test_bench_frame_pooling_validation_quick_json():
+    result = run_quick("frame_pooling_validation.py")
+    assert result["seeds"] == [1234] and result["frames"] == 3
+    assert [r["config"] for r in result["rows"]] == ["none", "2x2@0.6+3x3@0.4"]
+    assert all(0.0 <= r["frame_ap"] <= 1.0 and 0.0 <= r["frame_recall_at_1"] <= 1.0 for r in result["rows"])

@@ -1,0 +1,100 @@
+"""How frame-pooling grids score on validation frames (how FRAME_POOLING_GRIDS was chosen).
+
+    python bench/frame_pooling_validation.py                       # the configurations the README lists
+    python bench/frame_pooling_validation.py --configs none 2x2@0.6+3x3@0.4 --seeds 1234
+    python bench/frame_pooling_validation.py --quick --json        # smoke run (CI)
+
+Validation frames as ``aircode-db train`` builds them (coco128 val2017 images 1-40, each whole
+frame against a seeded 50-100 % crop of its warped view, the strongest 512 key-points), one
+draw of warps per seed; every configuration pools both sides with
+``encoder.regions.frame_pooling_sets``. Prints whole-frame AP and recall@1 per configuration,
+averaged over the seeds. A configuration is ``none`` or ``NxN@SIZE`` terms joined by ``+``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+for sub in ("server", "schemas"):
+    if str(ROOT / sub) not in sys.path:
+        sys.path.insert(0, str(ROOT / sub))
+
+import numpy as np
+import torch
+from aircode_server.encoder.keypoints import build_keypoint_extractor
+from aircode_server.encoder.regions import check_frame_pooling, frame_pooling_sets, pool_descriptors
+from aircode_server.encoder.weights import default_weights_path, load_weights
+from aircode_server.training.data import load_datasets
+from aircode_server.training.validate import build_validation_pairs, encode_sets, revisit_metrics
+
+DEFAULT_VAL = "/work/shared/datasets/coco128::val2017"
+DEFAULT_CONFIGS = ["none", "2x2@0.6", "3x3@0.4", "2x2@0.6+3x3@0.4", "2x2@0.6+3x3@0.4+4x4@0.3",
+                   "2x2@0.6+3x3@0.5", "2x2@0.7+3x3@0.4"]
+
+
+def parse_config(text: str) -> tuple[tuple[int, float], ...]:
+    if text == "none":
+        return ()
+    grids = []
+    for term in text.split("+"):
+        n, _, size = term.partition("@")
+        a, _, b = n.partition("x")
+        if not size or a != b:
+            raise SystemExit(f"bad grid {term!r}: write NxN@SIZE, e.g. 3x3@0.4")
+        grids.append((int(a), float(size)))
+    return check_frame_pooling(grids)
+
+
+def pooled(model, pairs, side: str, grids) -> np.ndarray:
+    parts, groups = [], []
+    for p in pairs:
+        pieces = frame_pooling_sets(getattr(p, f"positions_{side}"), getattr(p, f"descriptors_{side}"), grids)
+        parts.extend(pieces)
+        groups.append(len(pieces))
+    return pool_descriptors(encode_sets(model, parts), groups)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
+    parser.add_argument("--configs", nargs="+", default=DEFAULT_CONFIGS)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1234, 1, 2], help="warp seeds (1234 = the trainer's)")
+    parser.add_argument("--val-data", default=DEFAULT_VAL)
+    parser.add_argument("--max-images", type=int, default=40)
+    parser.add_argument("--cache-dir", default=None, help="key-point cache of the trainer (runs/.cache/keypoints)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="3 images, one seed, two configurations")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.max_images, args.seeds, args.configs = 3, [1234], ["none", "2x2@0.6+3x3@0.4"]
+    torch.set_num_threads(args.threads)
+    configs = {c: parse_config(c) for c in args.configs}
+    model, info = load_weights(args.weights or default_weights_path("sift"), keypoints="sift")
+    records = load_datasets([args.val_data], split="val")[: args.max_images]
+    extractor = build_keypoint_extractor("sift")
+    scores: dict[str, list[tuple[float, float]]] = {c: [] for c in configs}
+    for seed in args.seeds:
+        pairs = build_validation_pairs(records, extractor, cache_dir=args.cache_dir, frames=True, conf={"seed": seed})
+        for name, grids in configs.items():
+            r = revisit_metrics(pooled(model, pairs, "a", grids), pooled(model, pairs, "b", grids))
+            scores[name].append((r["ap"], r["recall_at_1"]))
+    result = {"weights_id": info.id, "frames": len(records), "seeds": args.seeds,
+              "rows": [{"config": c, "frame_ap": float(np.mean([s[0] for s in v])),
+                        "frame_recall_at_1": float(np.mean([s[1] for s in v]))} for c, v in scores.items()]}
+    if args.json:
+        print(json.dumps(result, indent=1))
+    else:
+        print(f"weights {info.id}; {len(records)} validation frames, seeds {args.seeds} (mean over seeds)")
+        print("| pooling | frame AP | frame R@1 |\n|---|---:|---:|")
+        for r in result["rows"]:
+            print(f"| {r['config']} | {r['frame_ap']:.4f} | {r['frame_recall_at_1']:.4f} |")
+    return result
+
+
+if __name__ == "__main__":
+    main()
