@@ -31,22 +31,10 @@ for sub in ("server", "schemas", "bench"):
 import numpy as np
 import torch
 from aircode_server.encoder.pipeline import EncoderPipeline
-from aircode_server.encoder.regions import (
-    FRAME_POOLING_GRIDS,
-    MAX_KEYPOINTS_PER_OBJECT,
-    describe_frame_pooling,
-    frame_pooling_sets,
-    normalize_positions,
-)
+from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, describe_frame_pooling, frame_pooling_sets
+from aircode_server.evaluation.harness import object_set
 from encoder import DEFAULT_IMAGES, machine_info, vga_frames
 from tqdm import tqdm
-
-
-def frame_set(features: dict[str, np.ndarray], cap: int) -> tuple[np.ndarray, np.ndarray]:
-    """A region-less frame's kept key-points, cut as EncoderPipeline.encode cuts them."""
-    order = np.sort(np.argsort(-features["scores"], kind="stable")[:cap])
-    height, width = 480, 640
-    return normalize_positions(features["keypoints"][order], [0.0, 0.0, float(width), float(height)]), features["descriptors"][order]
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -77,7 +65,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         t0 = time.perf_counter()
         features = [pipe.extractor(f) for f in frames]
         keypoint_ms = 1000 * (time.perf_counter() - t0) / len(frames)
-        sets = [frame_set(f, MAX_KEYPOINTS_PER_OBJECT) for f in features]
+        # A region-less frame's kept key-points, cut as the server cuts them (harness.object_set).
+        cuts = [object_set({**f, "height": g.shape[0], "width": g.shape[1]}, None) for f, g in zip(features, frames)]
+        sets = [(c.positions, c.descriptors) for c in cuts]
         parts = [len(frame_pooling_sets(*s, FRAME_POOLING_GRIDS)) for s in sets]
         pipe.encode_objects(sets[:1], [True])  # warm-up
         pipe.encode_objects(sets[:1], [False])

@@ -26,10 +26,10 @@ for sub in ("server", "schemas"):
 import numpy as np
 import torch
 from aircode_server.encoder.keypoints import build_keypoint_extractor
-from aircode_server.encoder.regions import check_frame_pooling, frame_pooling_sets, pool_descriptors
+from aircode_server.encoder.regions import check_frame_pooling
 from aircode_server.encoder.weights import default_weights_path, load_weights
 from aircode_server.training.data import load_datasets
-from aircode_server.training.validate import build_validation_pairs, encode_sets, revisit_metrics
+from aircode_server.training.validate import build_validation_pairs, encode_pair_side, revisit_metrics
 
 DEFAULT_VAL = "/work/shared/datasets/coco128::val2017"
 DEFAULT_CONFIGS = ["none", "2x2@0.6", "3x3@0.4", "2x2@0.6+3x3@0.4", "2x2@0.6+3x3@0.4+4x4@0.3",
@@ -47,15 +47,6 @@ def parse_config(text: str) -> tuple[tuple[int, float], ...]:
             raise SystemExit(f"bad grid {term!r}: write NxN@SIZE, e.g. 3x3@0.4")
         grids.append((int(a), float(size)))
     return check_frame_pooling(grids)
-
-
-def pooled(model, pairs, side: str, grids) -> np.ndarray:
-    parts, groups = [], []
-    for p in pairs:
-        pieces = frame_pooling_sets(getattr(p, f"positions_{side}"), getattr(p, f"descriptors_{side}"), grids)
-        parts.extend(pieces)
-        groups.append(len(pieces))
-    return pool_descriptors(encode_sets(model, parts), groups)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -81,7 +72,8 @@ def main(argv: list[str] | None = None) -> dict:
     for seed in args.seeds:
         pairs = build_validation_pairs(records, extractor, cache_dir=args.cache_dir, frames=True, conf={"seed": seed})
         for name, grids in configs.items():
-            r = revisit_metrics(pooled(model, pairs, "a", grids), pooled(model, pairs, "b", grids))
+            # Every pair is a whole frame, so each side is pooled over ``grids``.
+            r = revisit_metrics(*(encode_pair_side(model, pairs, side, grids=grids) for side in "ab"))
             scores[name].append((r["ap"], r["recall_at_1"]))
     result = {"weights_id": info.id, "frames": len(records), "seeds": args.seeds,
               "rows": [{"config": c, "frame_ap": float(np.mean([s[0] for s in v])),

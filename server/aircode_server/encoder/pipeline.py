@@ -21,7 +21,7 @@ from .regions import (
     FRAME_POOLING_GRIDS,
     MAX_KEYPOINTS_PER_OBJECT,
     check_frame_pooling,
-    frame_pooling_sets,
+    frame_pooling_parts,
     keypoints_in_region,
     normalize_positions,
     pool_descriptors,
@@ -221,16 +221,7 @@ class EncoderPipeline:
         """Like ``encode_sets``, but the sets flagged in ``whole_frame`` (a region-less frame's
         kept key-points, positions normalised to the frame) get the pooled frame descriptor."""
         flags = whole_frame or [False] * len(sets)
-        if len(flags) != len(sets):
-            raise ValueError(f"whole_frame has {len(flags)} flags for {len(sets)} sets")
-        parts, groups = [], []
-        for (positions, descriptors), frame in zip(sets, flags):
-            if frame and self.frame_pooling:
-                pieces = frame_pooling_sets(positions, descriptors, self.frame_pooling, self.min_keypoints)
-            else:
-                pieces = [(positions, descriptors)]
-            parts.extend(pieces)
-            groups.append(len(pieces))
+        parts, groups = frame_pooling_parts(sets, flags, self.frame_pooling, self.min_keypoints)
         return pool_descriptors(self.encode_sets(parts), groups)
 
     def encode(self, image: np.ndarray, regions: list[Any] | None = None) -> EncodedFrame:

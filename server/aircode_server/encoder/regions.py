@@ -203,6 +203,25 @@ def frame_pooling_sets(
     return sets
 
 
+def frame_pooling_parts(
+    sets: list[tuple[np.ndarray, np.ndarray]],
+    whole_frame: list[bool],
+    grids: tuple[tuple[int, float], ...] = FRAME_POOLING_GRIDS,
+    min_keypoints: int = 5,
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[int]]:
+    """Expand the sets flagged as whole frames into their ``frame_pooling_sets`` -> (parts to
+    encode, parts per input set); ``pool_descriptors`` of the parts' descriptors by those counts
+    gives one descriptor per input set. No grids = every set as it is."""
+    if len(whole_frame) != len(sets):
+        raise ValueError(f"whole_frame has {len(whole_frame)} flags for {len(sets)} sets")
+    parts, groups = [], []
+    for (positions, descriptors), frame in zip(sets, whole_frame):
+        pieces = frame_pooling_sets(positions, descriptors, grids, min_keypoints) if frame and grids else [(positions, descriptors)]
+        parts.extend(pieces)
+        groups.append(len(pieces))
+    return parts, groups
+
+
 def pool_descriptors(descriptors: np.ndarray, groups: list[int]) -> np.ndarray:
     """(M, D) unit descriptors of consecutive groups of ``groups[i]`` rows -> (len(groups), D):
     each group's normalised sum (a group of one row is that row)."""

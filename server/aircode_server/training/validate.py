@@ -22,7 +22,7 @@ from ..encoder.regions import (
     FRAME_POOLING_GRIDS,
     MAX_KEYPOINTS_PER_OBJECT,
     describe_frame_pooling,
-    frame_pooling_sets,
+    frame_pooling_parts,
     pool_descriptors,
 )
 from .data import ImageRecord
@@ -264,16 +264,15 @@ def evaluate_model(model: AirCode, pairs: list[ObjectPair], batch_objects: int =
     return revisit_metrics(a, b)
 
 
-def encode_pair_side(model: AirCode, pairs: Sequence[ObjectPair], side: str, batch_objects: int = 64) -> np.ndarray:
+def encode_pair_side(
+    model: AirCode, pairs: Sequence[ObjectPair], side: str, batch_objects: int = 64, grids: Sequence | None = None
+) -> np.ndarray:
     """Descriptors of view ``side`` ("a" or "b") of each pair: one set per object, the pooled
-    frame descriptor (encoder.regions.frame_pooling_sets) for a whole-frame pair."""
-    grids = tuple(validation_conf["frame_pooling"])
-    parts, groups = [], []
-    for p in pairs:
-        positions, descriptors = getattr(p, f"positions_{side}"), getattr(p, f"descriptors_{side}")
-        pieces = frame_pooling_sets(positions, descriptors, grids) if p.whole_frame and grids else [(positions, descriptors)]
-        parts.extend(pieces)
-        groups.append(len(pieces))
+    frame descriptor (encoder.regions.frame_pooling_sets) for a whole-frame pair, pooled over
+    ``grids`` (default ``validation_conf["frame_pooling"]``)."""
+    grids = tuple(validation_conf["frame_pooling"] if grids is None else grids)
+    sets = [(getattr(p, f"positions_{side}"), getattr(p, f"descriptors_{side}")) for p in pairs]
+    parts, groups = frame_pooling_parts(sets, [p.whole_frame for p in pairs], grids)
     return pool_descriptors(encode_sets(model, parts, batch_objects), groups)
 
 
