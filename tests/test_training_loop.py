@@ -14,7 +14,7 @@ from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.weights import load_weights
 from aircode_server.training.data import ImageRecord, load_dataset
 from aircode_server.training.losses import aircode_loss
-from aircode_server.training.train import Trainer, hold_out_validation, train_main
+from aircode_server.training.train import Trainer, build_parser, conf_from_args, hold_out_validation, train_main
 from aircode_server.training.validate import average_precision, revisit_metrics
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
@@ -460,6 +460,14 @@ def test_whole_frames_train_without_their_own_objects_as_negatives(records, extr
     assert summary["steps"] == 3 and all(np.isfinite(h["total"]) for h in trainer.history)
 
 
+def test_subsample_options_reach_the_view_conf_and_are_off_by_default():
+    conf = conf_from_args(build_parser().parse_args(["--data", "x", "--subsample-probability", "0.3",
+                                                     "--subsample-keypoints", "8", "40"]))
+    assert conf["view"]["subsample_probability"] == 0.3 and conf["view"]["subsample_keypoints"] == [8, 40]
+    plain = conf_from_args(build_parser().parse_args(["--data", "x"]))
+    assert "subsample_probability" not in plain["view"] and "subsample_keypoints" not in plain["view"]
+
+
 @pytest.mark.parametrize(
     "options, message",
     [
@@ -478,6 +486,9 @@ def test_whole_frames_train_without_their_own_objects_as_negatives(records, extr
         (["--box-context-shift-range", "0.8", "0.2"], "--box-context-shift-range"),
         (["--whole-frame-crop-both"], "--whole-frame-crop-both"),
         (["--whole-frame-crop-both", "--whole-frame-crop", "1", "1"], "give LOW < 1"),
+        (["--subsample-probability", "1.2"], "--subsample-probability"),
+        (["--subsample-keypoints", "4", "40"], "--subsample-keypoints needs 5 <= LOW <= HIGH"),
+        (["--subsample-keypoints", "30", "10"], "--subsample-keypoints needs 5 <= LOW <= HIGH"),
     ],
 )
 def test_cli_refuses_options_it_cannot_use(options, message, tmp_path, capsys):

@@ -17,6 +17,7 @@ from aircode_server.training.views import (
     object_pairs,
     random_regions,
     shift_box_context,
+    subsample_keypoints,
     usable_objects,
 )
 
@@ -335,3 +336,60 @@ def test_object_pairs_move_box_backgrounds_only_when_asked(record, extractor):
     changed = [not (len(a.positions_b) == len(b.positions_b) and np.array_equal(a.descriptors_b, b.descriptors_b))
                for a, b in zip(plain, shifted)]
     assert any(changed)
+
+
+def test_subsample_keypoints_keeps_a_random_subset_of_the_drawn_size():
+    rng = np.random.default_rng(0)
+    points = np.arange(200, dtype=np.float32).reshape(100, 2)
+    descriptors = np.arange(100, dtype=np.float32)[:, None] * np.ones((1, 4), np.float32)
+    conf = {"subsample_keypoints": [8, 40], "min_keypoints": 5}
+    sizes = []
+    for _ in range(200):
+        kept_points, kept_descriptors = subsample_keypoints(points, descriptors, rng, conf)
+        rows = kept_descriptors[:, 0].astype(int)
+        assert np.array_equal(kept_points, points[rows])  # rows stay paired, in their order
+        assert np.all(np.diff(rows) > 0)
+        sizes.append(len(rows))
+    assert min(sizes) >= 8 and max(sizes) <= 40
+    assert np.median(sizes) < 24  # log-uniform: sqrt(8 * 40) = 17.9
+    # A set already as small as the draw is returned whole; the size never drops below min_keypoints.
+    few = subsample_keypoints(points[:6], descriptors[:6], rng, conf)
+    assert np.array_equal(few[0], points[:6])
+    tiny = subsample_keypoints(points, descriptors, rng, {"subsample_keypoints": [2, 2], "min_keypoints": 5})
+    assert len(tiny[0]) == 5
+
+
+def test_object_pairs_subsample_both_views_only_when_asked_and_never_whole_frames(record, extractor):
+    from aircode_server.training.views import WHOLE_FRAME_INDEX
+
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 10_000, "mask_augment": False, "random_regions_per_image": 2,
+            "random_region_min_keypoints": 8, "whole_frame_probability": 1.0}
+    image = usable_objects(record, features, conf)
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    plain = object_pairs(0, image, view, np.random.default_rng(0), conf)
+    again = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "subsample_probability": 0.0})
+    # Off: no extra draw, so the pairs are those of a run without the option.
+    assert [len(p.positions_b) for p in plain] == [len(p.positions_b) for p in again]
+    small = object_pairs(0, image, view, np.random.default_rng(0),
+                         {**conf, "subsample_probability": 1.0, "subsample_keypoints": [8, 12]})
+    objects = [p for p in small if p.object_index != WHOLE_FRAME_INDEX]
+    assert objects and all(len(p.positions_a) <= 12 and len(p.positions_b) <= 12 for p in objects)
+    assert any(len(p.positions_a) > 12 for p in plain if p.object_index != WHOLE_FRAME_INDEX)
+    frames = [p for p in small if p.object_index == WHOLE_FRAME_INDEX]
+    assert frames and len(frames[0].positions_a) > 12  # a whole frame is never cut down
+    for pair in objects:  # a subset of the view's key-points, positions still normalised to the box
+        assert np.abs(pair.positions_a).max() <= 1.0 + 1e-5 and np.abs(pair.positions_b).max() <= 1.0 + 1e-5
+    for rows, cut in ((view.features["descriptors"], objects[0].descriptors_b),
+                      (features["descriptors"], objects[0].descriptors_a)):
+        assert all(np.any(np.all(rows == row, axis=1)) for row in cut)
+
+
+def test_validation_pairs_are_not_subsampled(record, extractor, tmp_path):
+    from aircode_server.training.validate import build_validation_pairs
+
+    conf = {"max_keypoints_per_object": 128}
+    plain = build_validation_pairs([record], extractor, cache_dir=tmp_path, view_conf=conf)
+    asked = build_validation_pairs([record], extractor, cache_dir=tmp_path,
+                                   view_conf={**conf, "subsample_probability": 1.0, "subsample_keypoints": [8, 12]})
+    assert plain and [len(p.positions_b) for p in plain] == [len(p.positions_b) for p in asked]

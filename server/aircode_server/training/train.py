@@ -760,6 +760,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the whole frame's warped view is a random crop of LOW-HIGH of its width and height (default 1 1)")
     parser.add_argument("--whole-frame-crop-both", action="store_true", default=None,
                         help="crop the original view of a whole frame too; the warped crop overlaps it (needs --whole-frame-crop)")
+    parser.add_argument("--subsample-probability", type=float, default=None, metavar="P",
+                        help="chance an object pair is cut down to a small object: each view keeps a random subset of "
+                        "its key-points, sized by --subsample-keypoints (default 0)")
+    parser.add_argument("--subsample-keypoints", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                        help="that subset's size, drawn log-uniformly per view (default 8 40)")
     parser.add_argument("--whole-frame-max-keypoints", type=int, default=None, metavar="N",
                         help="strongest key-points kept per whole frame (default: --max-keypoints-per-object; the service cuts frames at 512)")
     for name in ("positive", "negative", "sparse", "dense"):
@@ -783,6 +788,8 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "whole_frame_crop": list(args.whole_frame_crop) if args.whole_frame_crop else None,
         "whole_frame_max_keypoints": args.whole_frame_max_keypoints,
         "whole_frame_crop_both": args.whole_frame_crop_both,
+        "subsample_probability": args.subsample_probability,
+        "subsample_keypoints": list(args.subsample_keypoints) if args.subsample_keypoints else None,
     }
     return {
         "steps": args.steps,
@@ -835,7 +842,7 @@ def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``aircode-db train``; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("box_probability", "box_context_shift", "whole_frame_probability"):
+    for name in ("box_probability", "box_context_shift", "whole_frame_probability", "subsample_probability"):
         value = getattr(args, name)
         if value is not None and not 0.0 <= value <= 1.0:
             parser.error(f"--{name.replace('_', '-')} must lie in [0, 1], got {value}")
@@ -845,6 +852,8 @@ def train_main(argv: list[str] | None = None) -> int:
             parser.error(f"--{name.replace('_', '-')} needs 0 < LOW <= HIGH <= 1, got {value}")
     if args.box_context_shift_range is not None and not 0.0 <= args.box_context_shift_range[0] <= args.box_context_shift_range[1]:
         parser.error(f"--box-context-shift-range needs 0 <= LOW <= HIGH, got {args.box_context_shift_range}")
+    if args.subsample_keypoints is not None and not 5 <= args.subsample_keypoints[0] <= args.subsample_keypoints[1]:
+        parser.error(f"--subsample-keypoints needs 5 <= LOW <= HIGH (objects need 5 key-points), got {args.subsample_keypoints}")
     if args.whole_frame_crop_both and (args.whole_frame_crop is None or args.whole_frame_crop[0] >= 1.0):
         parser.error("--whole-frame-crop-both crops both views to --whole-frame-crop LOW HIGH; give LOW < 1")
     if args.whole_frame_max_keypoints is not None and args.whole_frame_max_keypoints < 1:

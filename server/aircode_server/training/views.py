@@ -84,6 +84,13 @@ view_conf: dict[str, Any] = {
     # Strongest key-points kept per whole frame; None = max_keypoints_per_object. The service
     # and the relocalization eval cut a region-less frame at 512; objects train at fewer.
     "whole_frame_max_keypoints": None,
+    # Chance that an object pair (an instance or a random box, never a whole frame) is cut down
+    # to a small object: each view keeps a random subset of its key-points, its size drawn
+    # log-uniformly from subsample_keypoints on its own. A small or far object (a pedestrian
+    # 35 px wide holds ~35 SIFT points) is a few points, and two frames of it share only some
+    # of them; the training instances (min_area 32 x 32, random boxes >= 16 points) rarely are.
+    "subsample_probability": 0.0,
+    "subsample_keypoints": [8, 40],
 }
 
 
@@ -556,12 +563,16 @@ def object_pairs(
             inside_b = _strongest(inside_b, features_b["scores"], limit)
             points_b, descriptors_b = features_b["keypoints"][inside_b], features_b["descriptors"][inside_b]
         inside_a = box_keypoints if use_box else mask_keypoints
+        points_a, descriptors_a = features_a["keypoints"][inside_a], features_a["descriptors"][inside_a]
+        if conf["subsample_probability"] > 0 and rng.random() < conf["subsample_probability"]:
+            points_a, descriptors_a = subsample_keypoints(points_a, descriptors_a, rng, conf)
+            points_b, descriptors_b = subsample_keypoints(points_b, descriptors_b, rng, conf)
         pairs.append(
             ObjectPair(
                 image_index=image_index,
                 object_index=object_index,
-                positions_a=normalize_positions(features_a["keypoints"][inside_a], box_a),
-                descriptors_a=features_a["descriptors"][inside_a],
+                positions_a=normalize_positions(points_a, box_a),
+                descriptors_a=descriptors_a,
                 positions_b=normalize_positions(points_b, spec.bbox),
                 descriptors_b=descriptors_b,
             )
@@ -571,6 +582,20 @@ def object_pairs(
         if frame is not None:
             pairs.append(frame)
     return pairs
+
+
+def subsample_keypoints(
+    points: np.ndarray, descriptors: np.ndarray, rng: np.random.Generator, conf: dict[str, Any]
+) -> tuple[np.ndarray, np.ndarray]:
+    """A random subset of one view's key-points (rows of ``points`` and ``descriptors``, order
+    kept): its size drawn log-uniformly from ``conf["subsample_keypoints"]`` [low, high], never
+    below ``min_keypoints``; a set already that small is returned whole."""
+    low, high = (float(v) for v in conf["subsample_keypoints"])
+    size = max(int(round(np.exp(rng.uniform(np.log(low), np.log(high))))), int(conf["min_keypoints"]))
+    if points.shape[0] <= size:
+        return points, descriptors
+    keep = np.sort(rng.choice(points.shape[0], size=size, replace=False))
+    return points[keep], descriptors[keep]
 
 
 def shift_box_context(
