@@ -149,6 +149,13 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     caps = json.loads((tmp_path / "caps.json").read_text())
     assert caps["whitening"]["view"] == {**view, "max_keypoints_per_object": 16, "whole_frame_max_keypoints": 64}
     assert caps["whitening"]["validation_input"]["selection"] == pytest.approx(white["validation_input"]["selection"])
+    # Small-object views for the fit only, likewise.
+    assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "small.pt"), *common,
+                 "--subsample-probability", "1", "--subsample-keypoints", "8", "12"]) == 0
+    small = json.loads((tmp_path / "small.json").read_text())
+    assert small["whitening"]["view"] == {**view, "subsample_probability": 1.0, "subsample_keypoints": [8, 12]}
+    assert small["whitening"]["validation_input"]["selection"] == pytest.approx(white["validation_input"]["selection"])
+    assert load_weights(tmp_path / "small.pt")[1].id != info.id  # other fitted pairs, another whitening
 
 
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
@@ -167,6 +174,8 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
         (["in.pt", *out, *data, "--max-images", "0"], "--max-images"),
         (["in.pt", *out, *data, "--max-keypoints-per-object", "4"], "--max-keypoints-per-object"),
         (["in.pt", *out, *data, "--whole-frame-max-keypoints", "0"], "--whole-frame-max-keypoints"),
+        (["in.pt", *out, *data, "--subsample-probability", "-1"], "--subsample-probability"),
+        (["in.pt", *out, *data, "--subsample-keypoints", "3", "9"], "--subsample-keypoints"),
     ]
     for argv, message in cases:
         if argv[0] in {"in.pt", "raw.pt", "junk.pt"}:

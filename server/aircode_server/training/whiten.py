@@ -146,6 +146,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="key-point cap per object of the fitted views (default: the input's training view)")
     p.add_argument("--whole-frame-max-keypoints", type=int, default=None,
                    help="key-point cap per whole frame of the fitted views (default: the input's training view)")
+    p.add_argument("--subsample-probability", type=float, default=None, metavar="P",
+                   help="chance a fitted object pair is cut down to a small object, as aircode-db train's option "
+                   "(default: the input's training view)")
+    p.add_argument("--subsample-keypoints", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                   help="that subset's size per view (default: the input's training view, else 8 40)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training views")
     p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -165,6 +170,10 @@ def whiten_main(argv: list[str] | None = None) -> int:
     for flag in ("max_keypoints_per_object", "whole_frame_max_keypoints"):
         if getattr(args, flag) is not None and getattr(args, flag) < 5:
             parser.error(f"--{flag.replace('_', '-')} must be >= 5 (objects need 5 key-points), got {getattr(args, flag)}")
+    if args.subsample_probability is not None and not 0.0 <= args.subsample_probability <= 1.0:
+        parser.error(f"--subsample-probability must lie in [0, 1], got {args.subsample_probability}")
+    if args.subsample_keypoints is not None and not 5 <= args.subsample_keypoints[0] <= args.subsample_keypoints[1]:
+        parser.error(f"--subsample-keypoints needs 5 <= LOW <= HIGH (objects need 5 key-points), got {args.subsample_keypoints}")
     if args.views_per_image < 1:
         parser.error(f"--views-per-image must be >= 1, got {args.views_per_image}")
     if any(not s > 0 for s in args.shrinkage):
@@ -193,6 +202,10 @@ def whiten_main(argv: list[str] | None = None) -> int:
     for key in ("max_keypoints_per_object", "whole_frame_max_keypoints"):
         if getattr(args, key) is not None:
             view[key] = int(getattr(args, key))  # the fit only; validation stays as the input was validated
+    if args.subsample_probability is not None:
+        view["subsample_probability"] = float(args.subsample_probability)
+    if args.subsample_keypoints is not None:
+        view["subsample_keypoints"] = [int(v) for v in args.subsample_keypoints]
     extractor = build_keypoint_extractor(info.keypoints)
     sets = build_validation_sets(val_records, extractor, cache_dir=args.cache_dir, view_conf=val_view)
     if len(sets[0]) < 2:
