@@ -243,6 +243,44 @@ def test_best_validation_weights_are_kept_and_exported(records, extractor, tmp_p
             assert torch.allclose(tensor, snapshots[2][name].half().float(), atol=1e-3), name
 
 
+@pytest.mark.parametrize("keep_best_file", [True, False])
+def test_a_resumed_run_whose_best_is_its_start_exports_weights_its_card_describes(
+    records, extractor, tmp_path, monkeypatch, keep_best_file
+):
+    import aircode_server.training.validate as validate_module
+
+    aps = iter([0.9, 0.5, 0.4, 0.3])  # steps 0 (best: a fine-tune's start), 2; resumed: 2 again, 4 (last)
+    seen = []
+
+    def fake_evaluate(model, pairs, batch_objects=64):
+        seen.append({k: v.clone() for k, v in model.state_dict().items()})
+        return {"ap": next(aps), "threshold": 0.1 * len(seen), "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
+
+    monkeypatch.setattr(validate_module, "evaluate_model", fake_evaluate)
+    conf = _conf(steps=2, val_every=2, checkpoint_every=2, validation={"box_regions": False, "frame_regions": False})
+    first = Trainer(records[:3], extractor=extractor, val_records=records, conf=conf, cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
+    first.fit(progress=False)
+    assert first.best["step"] == 0 and (tmp_path / "run" / "checkpoint_best.pt").is_file()
+    if not keep_best_file:  # a run dir from before step-0 bests were kept
+        (tmp_path / "run" / "checkpoint_best.pt").unlink()
+    resumed = Trainer(records[:3], extractor=extractor, val_records=records, conf={**conf, "steps": 4},
+                      cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
+    resumed.load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")
+    summary = resumed.fit(progress=False)
+    resumed.export(tmp_path / "w.pt", summary=summary)
+    model, info = load_weights(tmp_path / "w.pt", keypoints="sift")
+    card = info.model_card
+    expected = seen[0] if keep_best_file else seen[-1]
+    if keep_best_file:
+        assert card["exported"] == "best validation AP (step 0)" and card["threshold"] == pytest.approx(0.1)
+    else:
+        assert card["exported"].startswith("last (step 4") and card["validation_best"]["step"] == 4
+        assert card["threshold"] == pytest.approx(0.1 * len(seen)) and card["validation_best_checkpoint"]["step"] == 0
+    for name, tensor in model.state_dict().items():
+        if tensor.is_floating_point() and "running" not in name:
+            assert torch.allclose(tensor, expected[name].half().float(), atol=1e-3), name
+
+
 def test_time_budget_stops_cleanly_and_exports_untrained(records, extractor, tmp_path):
     trainer = Trainer(records[:2], extractor=extractor, conf=_conf(steps=50, max_minutes=0.001), cache_dir=tmp_path / "c",
                       out_dir=tmp_path / "run")

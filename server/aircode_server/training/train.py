@@ -1,6 +1,6 @@
 """``aircode-db train``: train the AirCode graph + sparsity modules on instance-segmentation data.
 
-Recipe (Xu et al. 2022, /work/shared/AIRCODE.md): every batch image is seen twice, as is and
+Recipe (Xu et al. 2022, ../shared/AIRCODE.md): every batch image is seen twice, as is and
 warped by a random homography with photometric noise (key-points re-detected on the warped
 pixels, warped + noisy masks); the same object in both views is a positive, every other
 object of the batch a negative. Loss = 0.5 positive + 1.0 hardest negative + 0.1 sparse +
@@ -360,7 +360,8 @@ class Trainer:
         if self.best is None or metrics["selection"] > self.best.get("selection", float("-inf")):
             self.best = dict(metrics)
             self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
-            if self.out_dir is not None and self.step > 0:
+            # Step 0 too: a fine-tune's start can stay its best, and a resumed run must still export it.
+            if self.out_dir is not None:
                 self.save_checkpoint(self.out_dir / "checkpoint_best.pt")
         start = self.conf["average_from"]
         if start is not None and self.step > 0 and self.step >= int(start):
@@ -605,6 +606,17 @@ class Trainer:
             what = f"equal-weight average of the weights of the {len(steps)} validations at steps {', '.join(map(str, steps))}"
             candidates.append(("average_candidate", label, what, self.average["state"]))
         extra: dict[str, Any] = {}
+        if self.best is not None and not has_best:
+            # The best checkpoint's weights are gone (a run resumed without checkpoint_best.pt): the
+            # last weights ship, so the card's figures and threshold must be theirs, not the best's.
+            last = self.validations[-1] if self.validations and self.validations[-1]["step"] == self.step else None
+            if last is None and self.val_pairs:
+                last = {"step": self.step, **self.score(self.model)}
+            if last is not None:
+                exported = f"last (step {self.step}; the best checkpoint, step {self.best['step']}, was not on disk)"
+                extra["validation_best_checkpoint"] = self.best
+                extra["validation_best"] = last
+                extra["threshold"], extra["box_threshold"] = last["threshold"], last.get("box_threshold")
         chosen = self.best if has_best else None
         for key, label, what, state in candidates if self.val_pairs and has_best else []:
             candidate = self._model_with(state)
