@@ -54,7 +54,7 @@ from aircode_server.encoder.keypoints import build_keypoint_extractor  # noqa: E
 from aircode_server.encoder.regions import normalize_positions  # noqa: E402
 from aircode_server.encoder.weights import default_weights_path, load_weights  # noqa: E402
 
-DEFAULT_IMAGES = Path("/work/shared/datasets/coco128/images/val2017")
+DEFAULT_IMAGES = ROOT.parent / "shared" / "datasets" / "coco128" / "images" / "val2017"  # ../shared beside the checkout
 VGA = (640, 480)
 PAPER_GPU_MS = 9.28  # AirCode paper, node encoding + graph + sparsity on a GPU
 TARGET_MS_PER_OBJECT = 9.0  # at 200 key-points

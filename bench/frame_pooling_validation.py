@@ -31,7 +31,7 @@ from aircode_server.encoder.weights import default_weights_path, load_weights
 from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import build_validation_pairs, encode_pair_side, revisit_metrics
 
-DEFAULT_VAL = "/work/shared/datasets/coco128::val2017"
+DEFAULT_VAL = f"{ROOT.parent / 'shared' / 'datasets' / 'coco128'}::val2017"  # ../shared beside the checkout
 DEFAULT_CONFIGS = ["none", "2x2@0.6", "3x3@0.4", "2x2@0.6+3x3@0.4", "2x2@0.6+3x3@0.4+4x4@0.3",
                    "2x2@0.6+3x3@0.5", "2x2@0.7+3x3@0.4"]
 

@@ -30,7 +30,7 @@ from aircode_server.encoder.weights import default_weights_path, load_weights
 from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import build_validation_pairs
 
-DEFAULT_VAL = "/work/shared/datasets/coco128::val2017"
+DEFAULT_VAL = f"{ROOT.parent / 'shared' / 'datasets' / 'coco128'}::val2017"  # ../shared beside the checkout
 
 
 def location_sparsity(model: AirCode, sets: list[tuple[np.ndarray, np.ndarray]], batch: int = 32) -> dict[str, float]:

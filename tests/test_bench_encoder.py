@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-IMAGES = Path("/work/shared/datasets/coco128/images/val2017")
+IMAGES = ROOT.parent / "shared" / "datasets" / "coco128" / "images" / "val2017"  # ../shared beside the checkout
 
 
 def run_quick(script: str) -> dict:
@@ -69,3 +69,11 @@ def test_bench_frame_pooling_validation_quick_json():
     assert result["seeds"] == [1234] and result["frames"] == 3
     assert [r["config"] for r in result["rows"]] == ["none", "2x2@0.6+3x3@0.4"]
     assert all(0.0 <= r["frame_ap"] <= 1.0 and 0.0 <= r["frame_recall_at_1"] <= 1.0 for r in result["rows"])
+
+
+def test_bench_small_objects_quick_json():
+    result = run_quick("small_objects.py")
+    (row,) = result["rows"]
+    assert result["keypoints"] == [8, 40] and result["objects"]["small_mask"] == result["objects"]["mask"] > 0
+    for key in ("mask_ap", "box_ap", "small_mask_ap", "small_box_ap", "small_mean_ap"):
+        assert 0.0 <= row[key] <= 1.0, key

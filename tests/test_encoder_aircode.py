@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.weights import default_weights_path, load_weights
 
-COCO = Path("/work/shared/datasets/coco128/images/train2017")
+COCO = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "coco128" / "images" / "train2017"
 SMALL = {"descriptor_dim": 32, "head_dim": 64, "output_dim": 256}
 
 

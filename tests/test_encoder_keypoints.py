@@ -13,7 +13,7 @@ from aircode_server.encoder.errors import WeightsError
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.superpoint import SuperPoint, load_superpoint
 
-COCO = Path("/work/shared/datasets/coco128/images/train2017")
+COCO = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "coco128" / "images" / "train2017"
 PUBLIC_SUPERPOINT_KEYS = [
     f"{name}.{kind}"
     for name in ["conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a", "conv4b",

@@ -15,7 +15,7 @@ from aircode_server.encoder.pipeline import EncoderPipeline
 from aircode_server.encoder.regions import keypoints_in_region, normalize_positions, prepare_regions
 from aircode_server.encoder.weights import default_weights_path, save_weights
 
-COCO = Path("/work/shared/datasets/coco128/images/train2017")
+COCO = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "coco128" / "images" / "train2017"
 
 
 @pytest.fixture(autouse=True)

@@ -1,7 +1,7 @@
 """AirCode object encoder: key-point graph -> graph attention -> sparsity layer -> descriptor.
 
 Follows Xu et al., "AirCode: A Robust Object Encoding Method" (RA-L 2022); see
-/work/shared/AIRCODE.md for the method facts this module implements.
+../shared/AIRCODE.md for the method facts this module implements.
 
 Objects of a batch are padded into one tensor with a key-point mask. Every per-node
 layer (and therefore every BatchNorm) runs on the gathered real key-points only, and
