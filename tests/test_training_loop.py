@@ -241,6 +241,16 @@ def test_best_validation_weights_are_kept_and_exported(records, extractor, tmp_p
     for name, tensor in model.state_dict().items():
         if tensor.is_floating_point() and "running" not in name:
             assert torch.allclose(tensor, snapshots[2][name].half().float(), atol=1e-3), name
+    # --export-last: the last weights, and the card's figures and threshold are theirs (step 4).
+    trainer.validations[-1]["threshold"] = 0.7
+    trainer.export(tmp_path / "last.pt", summary=summary, use_best=False)
+    model, info = load_weights(tmp_path / "last.pt", keypoints="sift")
+    card = info.model_card
+    assert card["exported"] == "last" and card["validation_best"]["step"] == 4 and card["threshold"] == 0.7
+    assert card["validation_best_checkpoint"]["step"] == 2
+    for name, tensor in model.state_dict().items():
+        if tensor.is_floating_point() and "running" not in name:
+            assert torch.allclose(tensor, snapshots[4][name].half().float(), atol=1e-3), name
 
 
 @pytest.mark.parametrize("keep_best_file", [True, False])

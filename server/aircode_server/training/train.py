@@ -606,14 +606,15 @@ class Trainer:
             what = f"equal-weight average of the weights of the {len(steps)} validations at steps {', '.join(map(str, steps))}"
             candidates.append(("average_candidate", label, what, self.average["state"]))
         extra: dict[str, Any] = {}
-        if self.best is not None and not has_best:
-            # The best checkpoint's weights are gone (a run resumed without checkpoint_best.pt): the
-            # last weights ship, so the card's figures and threshold must be theirs, not the best's.
+        if self.best is not None and not (use_best and has_best):
+            # The last weights ship (--export-last, or a run resumed without checkpoint_best.pt), so
+            # the card's figures and threshold must be theirs, not the best checkpoint's.
             last = self.validations[-1] if self.validations and self.validations[-1]["step"] == self.step else None
             if last is None and self.val_pairs:
                 last = {"step": self.step, **self.score(self.model)}
             if last is not None:
-                exported = f"last (step {self.step}; the best checkpoint, step {self.best['step']}, was not on disk)"
+                if use_best:
+                    exported = f"last (step {self.step}; the best checkpoint, step {self.best['step']}, was not on disk)"
                 extra["validation_best_checkpoint"] = self.best
                 extra["validation_best"] = last
                 extra["threshold"], extra["box_threshold"] = last["threshold"], last.get("box_threshold")
