@@ -218,6 +218,17 @@ def test_best_f1_threshold_separates_scores():
     assert f1 == pytest.approx(0.8) and threshold < 0.7
 
 
+def _recording_evaluate(aps, seen):
+    """A stand-in for validate.evaluate_model: the next AP of ``aps``, threshold 0.1 x the call
+    number, and a copy of each scored model's weights appended to ``seen``."""
+
+    def fake_evaluate(model, pairs, batch_objects=64):
+        seen.append({k: v.clone() for k, v in model.state_dict().items()})
+        return {"ap": next(aps), "threshold": 0.1 * len(seen), "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
+
+    return fake_evaluate
+
+
 def test_best_validation_weights_are_kept_and_exported(records, extractor, tmp_path, monkeypatch):
     import aircode_server.training.validate as validate_module
 
@@ -262,11 +273,7 @@ def test_a_resumed_run_whose_best_is_its_start_exports_weights_its_card_describe
     aps = iter([0.9, 0.5, 0.4, 0.3])  # steps 0 (best: a fine-tune's start), 2; resumed: 2 again, 4 (last)
     seen = []
 
-    def fake_evaluate(model, pairs, batch_objects=64):
-        seen.append({k: v.clone() for k, v in model.state_dict().items()})
-        return {"ap": next(aps), "threshold": 0.1 * len(seen), "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
-
-    monkeypatch.setattr(validate_module, "evaluate_model", fake_evaluate)
+    monkeypatch.setattr(validate_module, "evaluate_model", _recording_evaluate(aps, seen))
     conf = _conf(steps=2, val_every=2, checkpoint_every=2, validation={"box_regions": False, "frame_regions": False})
     first = Trainer(records[:3], extractor=extractor, val_records=records, conf=conf, cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     first.fit(progress=False)
@@ -387,11 +394,7 @@ def test_export_mean_ships_the_mean_of_best_and_last_only_when_validation_prefer
     aps = iter([0.1, 0.5, 0.3, mean_ap])  # steps 0, 2 (best), 4 (last), then the mean of 2 and 4
     seen = []
 
-    def fake_evaluate(model, pairs, batch_objects=64):
-        seen.append({k: v.clone() for k, v in model.state_dict().items()})
-        return {"ap": next(aps), "threshold": 0.1 * len(seen), "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
-
-    monkeypatch.setattr(validate_module, "evaluate_model", fake_evaluate)
+    monkeypatch.setattr(validate_module, "evaluate_model", _recording_evaluate(aps, seen))
     trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False, "frame_regions": False}),
                       cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     summary = trainer.fit(progress=False)
@@ -421,11 +424,7 @@ def test_weight_averaging_ships_the_average_of_the_validated_steps_only_when_val
     aps = iter([0.1, 0.3, 0.5, 0.4, average_ap])  # steps 0, 2, 4 (best), 6 (last), then the average of 2, 4, 6
     seen = []
 
-    def fake_evaluate(model, pairs, batch_objects=64):
-        seen.append({k: v.clone() for k, v in model.state_dict().items()})
-        return {"ap": next(aps), "threshold": 0.1 * len(seen), "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
-
-    monkeypatch.setattr(validate_module, "evaluate_model", fake_evaluate)
+    monkeypatch.setattr(validate_module, "evaluate_model", _recording_evaluate(aps, seen))
     conf = _conf(steps=6, val_every=2, average_from=2, validation={"box_regions": False, "frame_regions": False})
     trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=conf, cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     summary = trainer.fit(progress=False)
