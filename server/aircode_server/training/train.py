@@ -851,11 +851,19 @@ def hold_out_validation(
     return kept, val_records
 
 
+def check_subsample_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """--subsample-probability in [0, 1], --subsample-keypoints 5 <= LOW <= HIGH (train and whiten)."""
+    if args.subsample_probability is not None and not 0.0 <= args.subsample_probability <= 1.0:
+        parser.error(f"--subsample-probability must lie in [0, 1], got {args.subsample_probability}")
+    if args.subsample_keypoints is not None and not 5 <= args.subsample_keypoints[0] <= args.subsample_keypoints[1]:
+        parser.error(f"--subsample-keypoints needs 5 <= LOW <= HIGH (objects need 5 key-points), got {args.subsample_keypoints}")
+
+
 def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``aircode-db train``; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("box_probability", "box_context_shift", "whole_frame_probability", "subsample_probability"):
+    for name in ("box_probability", "box_context_shift", "whole_frame_probability"):
         value = getattr(args, name)
         if value is not None and not 0.0 <= value <= 1.0:
             parser.error(f"--{name.replace('_', '-')} must lie in [0, 1], got {value}")
@@ -865,8 +873,7 @@ def train_main(argv: list[str] | None = None) -> int:
             parser.error(f"--{name.replace('_', '-')} needs 0 < LOW <= HIGH <= 1, got {value}")
     if args.box_context_shift_range is not None and not 0.0 <= args.box_context_shift_range[0] <= args.box_context_shift_range[1]:
         parser.error(f"--box-context-shift-range needs 0 <= LOW <= HIGH, got {args.box_context_shift_range}")
-    if args.subsample_keypoints is not None and not 5 <= args.subsample_keypoints[0] <= args.subsample_keypoints[1]:
-        parser.error(f"--subsample-keypoints needs 5 <= LOW <= HIGH (objects need 5 key-points), got {args.subsample_keypoints}")
+    check_subsample_args(parser, args)
     if args.whole_frame_crop_both and (args.whole_frame_crop is None or args.whole_frame_crop[0] >= 1.0):
         parser.error("--whole-frame-crop-both crops both views to --whole-frame-crop LOW HIGH; give LOW < 1")
     if args.whole_frame_max_keypoints is not None and args.whole_frame_max_keypoints < 1:

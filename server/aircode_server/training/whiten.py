@@ -39,7 +39,7 @@ from ..encoder.aircode import AirCode
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import WeightsError, as_stored, load_weights, save_weights
 from .data import DatasetError, ImageRecord, load_datasets
-from .train import MODEL_DESCRIPTION, hold_out_validation
+from .train import MODEL_DESCRIPTION, check_subsample_args, hold_out_validation
 from .validate import (
     build_validation_sets,
     encode_sets,
@@ -170,10 +170,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
     for flag in ("max_keypoints_per_object", "whole_frame_max_keypoints"):
         if getattr(args, flag) is not None and getattr(args, flag) < 5:
             parser.error(f"--{flag.replace('_', '-')} must be >= 5 (objects need 5 key-points), got {getattr(args, flag)}")
-    if args.subsample_probability is not None and not 0.0 <= args.subsample_probability <= 1.0:
-        parser.error(f"--subsample-probability must lie in [0, 1], got {args.subsample_probability}")
-    if args.subsample_keypoints is not None and not 5 <= args.subsample_keypoints[0] <= args.subsample_keypoints[1]:
-        parser.error(f"--subsample-keypoints needs 5 <= LOW <= HIGH (objects need 5 key-points), got {args.subsample_keypoints}")
+    check_subsample_args(parser, args)
     if args.views_per_image < 1:
         parser.error(f"--views-per-image must be >= 1, got {args.views_per_image}")
     if any(not s > 0 for s in args.shrinkage):
