@@ -53,8 +53,8 @@ from aircode_server.encoder.errors import WeightsError  # noqa: E402
 from aircode_server.encoder.keypoints import build_keypoint_extractor  # noqa: E402
 from aircode_server.encoder.regions import normalize_positions  # noqa: E402
 from aircode_server.encoder.weights import default_weights_path, load_weights  # noqa: E402
+from _datasets import VALIDATION_IMAGES  # bench/ is on sys.path when a script runs
 
-DEFAULT_IMAGES = ROOT.parent / "shared" / "datasets" / "coco128" / "images" / "val2017"  # ../shared beside the checkout
 VGA = (640, 480)
 PAPER_GPU_MS = 9.28  # AirCode paper, node encoding + graph + sparsity on a GPU
 TARGET_MS_PER_OBJECT = 9.0  # at 200 key-points
@@ -317,7 +317,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--reps", type=int, default=10, help="timed repetitions per variant (median)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed repetitions first")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    parser.add_argument("--images", type=Path, default=DEFAULT_IMAGES, help="folder of .jpg frames")
+    parser.add_argument("--images", type=Path, default=VALIDATION_IMAGES, help="folder of .jpg frames")
     parser.add_argument("--weights", default=None, help="AirCode weights file or training checkpoint (default: the shipped file, else random init)")
     parser.add_argument("--no-mixed", dest="mixed", action="store_false", help="skip the frame of mixed object sizes")
     parser.add_argument("--no-superpoint", action="store_true", help="skip the SuperPoint extraction timing")

@@ -33,14 +33,15 @@ import torch
 from aircode_server.encoder.pipeline import EncoderPipeline
 from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, describe_frame_pooling, frame_pooling_sets
 from aircode_server.evaluation.harness import object_set
-from encoder import DEFAULT_IMAGES, machine_info, vga_frames
+from _datasets import VALIDATION_IMAGES
+from encoder import machine_info, vga_frames
 from tqdm import tqdm
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
-    parser.add_argument("--images", type=Path, default=DEFAULT_IMAGES)
+    parser.add_argument("--images", type=Path, default=VALIDATION_IMAGES)
     parser.add_argument("--frames", type=int, default=16, help="VGA frames")
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])

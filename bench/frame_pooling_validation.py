@@ -25,13 +25,13 @@ for sub in ("server", "schemas"):
 
 import numpy as np
 import torch
+from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.regions import check_frame_pooling
 from aircode_server.encoder.weights import default_weights_path, load_weights
 from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import build_validation_pairs, encode_pair_side, revisit_metrics
 
-DEFAULT_VAL = f"{ROOT.parent / 'shared' / 'datasets' / 'coco128'}::val2017"  # ../shared beside the checkout
 DEFAULT_CONFIGS = ["none", "2x2@0.6", "3x3@0.4", "2x2@0.6+3x3@0.4", "2x2@0.6+3x3@0.4+4x4@0.3",
                    "2x2@0.6+3x3@0.5", "2x2@0.7+3x3@0.4"]
 
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
     parser.add_argument("--configs", nargs="+", default=DEFAULT_CONFIGS)
     parser.add_argument("--seeds", type=int, nargs="+", default=[1234, 1, 2], help="warp seeds (1234 = the trainer's)")
-    parser.add_argument("--val-data", default=DEFAULT_VAL)
+    parser.add_argument("--val-data", default=VALIDATION)
     parser.add_argument("--max-images", type=int, default=40)
     parser.add_argument("--cache-dir", default=None, help="key-point cache of the trainer (runs/.cache/keypoints)")
     parser.add_argument("--threads", type=int, default=2)

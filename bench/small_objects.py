@@ -25,13 +25,12 @@ for sub in ("server", "schemas"):
 
 import numpy as np
 import torch
+from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.weights import default_weights_path, load_weights
 from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import build_validation_pairs, evaluate_model
 from aircode_server.training.views import ObjectPair, subsample_keypoints
-
-DEFAULT_VAL = f"{ROOT.parent / 'shared' / 'datasets' / 'coco128'}::val2017"  # ../shared beside the checkout
 
 
 def cut_down(pairs: list[ObjectPair], sizes: list[int], seed: int) -> list[ObjectPair]:
@@ -49,7 +48,7 @@ def cut_down(pairs: list[ObjectPair], sizes: list[int], seed: int) -> list[Objec
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("weights", nargs="*", help="weights files (default: the shipped one)")
-    parser.add_argument("--val-data", default=DEFAULT_VAL, help="validation images PATH[::SPLIT]")
+    parser.add_argument("--val-data", default=VALIDATION, help="validation images PATH[::SPLIT]")
     parser.add_argument("--max-images", type=int, default=40)
     parser.add_argument("--keypoints", type=int, nargs=2, default=[8, 40], metavar=("LOW", "HIGH"),
                         help="key-points kept per view, drawn log-uniformly")

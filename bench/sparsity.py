@@ -24,13 +24,12 @@ for sub in ("server", "schemas"):
 
 import numpy as np
 import torch
+from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.weights import default_weights_path, load_weights
 from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import build_validation_pairs
-
-DEFAULT_VAL = f"{ROOT.parent / 'shared' / 'datasets' / 'coco128'}::val2017"  # ../shared beside the checkout
 
 
 def location_sparsity(model: AirCode, sets: list[tuple[np.ndarray, np.ndarray]], batch: int = 32) -> dict[str, float]:
@@ -51,7 +50,7 @@ def location_sparsity(model: AirCode, sets: list[tuple[np.ndarray, np.ndarray]],
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("weights", nargs="*", help="weights files (default: the shipped one)")
-    parser.add_argument("--val-data", default=DEFAULT_VAL, help="validation images PATH[::SPLIT]")
+    parser.add_argument("--val-data", default=VALIDATION, help="validation images PATH[::SPLIT]")
     parser.add_argument("--max-images", type=int, default=40)
     parser.add_argument("--cache-dir", default=None, help="key-point cache of the trainer (runs/.cache/keypoints)")
     parser.add_argument("--threads", type=int, default=2)
