@@ -8,8 +8,13 @@ import pytest
 from aircode_server.training.augment import (
     apply_homography,
     augment_mask,
+    check_deformation_conf,
+    deform_image,
+    deform_mask,
+    deform_points,
     mask_bbox,
     photometric,
+    sample_deformation,
     sample_homography,
     warp_image,
     warp_mask,
@@ -113,3 +118,44 @@ def test_mask_bbox():
     assert mask_bbox(np.zeros((4, 4), bool)) is None
     with pytest.raises(ValueError, match=r"\(2, 3, 4\)"):
         warp_mask(np.zeros((2, 3, 4), bool), np.eye(3))
+
+
+def test_deformation_off_draws_nothing_and_changes_nothing():
+    rng = np.random.default_rng(0)
+    assert sample_deformation(120, 160, rng) is None  # default probability 0
+    assert rng.random() == np.random.default_rng(0).random()  # no draw was taken
+    image = np.arange(120 * 160, dtype=np.uint8).reshape(120, 160)
+    assert deform_image(image, None) is image and deform_mask(_blob_mask(), None).sum() == _blob_mask().sum()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_bend_moves_pixels_masks_and_points_alike(seed):
+    rng = np.random.default_rng(seed)
+    offsets = sample_deformation(120, 160, rng, {"probability": 1.0, "grid": [3, 6], "amplitude": 0.2})
+    cells = offsets.shape[0] - 1
+    assert 3 <= cells <= 6 and offsets.shape == (cells + 1, cells + 1, 2)
+    assert 0 < np.abs(offsets).max() < 0.2 * 160 / cells * 6  # of the cell's size, not the image's
+    mask = _blob_mask()
+    image = np.where(mask, 200, 20).astype(np.uint8)
+    bent, bent_mask = deform_image(image, offsets), deform_mask(mask, offsets)
+    assert bent.shape == image.shape and bent.dtype == image.dtype
+    assert not np.array_equal(bent_mask, mask)  # really bent
+    assert bent[bent_mask].mean() > 190  # the bright object lands where its bent mask lands
+    assert abs(int(bent_mask.sum()) - int(mask.sum())) < 0.35 * mask.sum()
+    # A point of the object's interior lands inside the bent mask.
+    import cv2
+
+    interior = cv2.erode(mask.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    ys, xs = np.nonzero(interior)
+    moved = deform_points(offsets, np.stack([xs, ys], axis=1), *mask.shape)
+    rows = np.clip(np.rint(moved[:, 1]), 0, 119).astype(int)
+    cols = np.clip(np.rint(moved[:, 0]), 0, 159).astype(int)
+    assert bent_mask[rows, cols].mean() > 0.97
+
+
+def test_deformation_conf_ranges_name_the_key():
+    for bad, word in (({"probability": 1.5}, "probability"), ({"grid": [4, 2]}, "grid"), ({"amplitude": -1}, "amplitude")):
+        with pytest.raises(ValueError, match=word):
+            check_deformation_conf(bad)
+    with pytest.raises(ValueError, match="unknown"):
+        check_deformation_conf({"strength": 1})

@@ -515,6 +515,13 @@ def test_subsample_options_reach_the_view_conf_and_are_off_by_default():
     assert "subsample_probability" not in plain["view"] and "subsample_keypoints" not in plain["view"]
 
 
+def test_deform_options_reach_the_pool_and_are_off_by_default():
+    conf = conf_from_args(build_parser().parse_args(["--data", "x", "--deform-probability", "0.5",
+                                                     "--deform-grid", "2", "4", "--deform-amplitude", "0.1"]))
+    assert conf["deformation"] == {"probability": 0.5, "grid": [2, 4], "amplitude": 0.1}
+    assert conf_from_args(build_parser().parse_args(["--data", "x"]))["deformation"] is None
+
+
 @pytest.mark.parametrize(
     "options, message",
     [
@@ -536,6 +543,9 @@ def test_subsample_options_reach_the_view_conf_and_are_off_by_default():
         (["--subsample-probability", "1.2"], "--subsample-probability"),
         (["--subsample-keypoints", "4", "40"], "--subsample-keypoints needs 5 <= LOW <= HIGH"),
         (["--subsample-keypoints", "30", "10"], "--subsample-keypoints needs 5 <= LOW <= HIGH"),
+        (["--deform-probability", "2"], "deformation probability"),
+        (["--deform-grid", "5", "2"], "deformation grid"),
+        (["--deform-amplitude", "-0.1"], "deformation amplitude"),
     ],
 )
 def test_cli_refuses_options_it_cannot_use(options, message, tmp_path, capsys):

@@ -14,6 +14,7 @@ from aircode_server.training.data import ImageRecord, ObjectAnnotation, load_dat
 from aircode_server.training.views import (
     FeatureCache,
     WarpPool,
+    WarpedView,
     object_pairs,
     random_regions,
     shift_box_context,
@@ -393,3 +394,26 @@ def test_validation_pairs_are_not_subsampled(record, extractor, tmp_path):
     asked = build_validation_pairs([record], extractor, cache_dir=tmp_path,
                                    view_conf={**conf, "subsample_probability": 1.0, "subsample_keypoints": [8, 12]})
     assert plain and [len(p.positions_b) for p in plain] == [len(p.positions_b) for p in asked]
+
+
+def test_bent_views_bend_their_masks_and_are_cached_with_the_bend(record, extractor, tmp_path):
+    bend = {"probability": 1.0, "grid": [3, 3], "amplitude": 0.2}
+    pool = WarpPool([record], extractor, seed=1, cache_dir=tmp_path, deformation_conf=bend)
+    view = pool.refresh(0, 0)
+    assert view.deformation is not None and view.deformation.shape == (4, 4, 2)
+    again = WarpPool([record], extractor, seed=1, cache_dir=tmp_path, deformation_conf=bend).refresh(0, 0)
+    assert np.array_equal(again.deformation, view.deformation)  # read back from the cache
+    assert np.array_equal(again.features["keypoints"], view.features["keypoints"])
+    plain = WarpPool([record], extractor, seed=1, cache_dir=tmp_path).refresh(0, 0)
+    assert plain.deformation is None and np.allclose(plain.homography, view.homography)  # same warp, unbent
+    assert not np.array_equal(plain.features["keypoints"], view.features["keypoints"])
+    off = WarpPool([record], extractor, seed=1, deformation_conf={"probability": 0.0}).refresh(0, 0)
+    assert off.deformation is None and np.array_equal(off.features["keypoints"], plain.features["keypoints"])
+    # The pairs' warped masks are bent as the pixels are: the objects keep their key-points.
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 10_000, "mask_augment": False, "box_probability": 0.0}
+    image = usable_objects(record, features, conf)
+    pairs = object_pairs(0, image, view, np.random.default_rng(0), conf)
+    unbent = object_pairs(0, image, WarpedView(view.homography, view.features), np.random.default_rng(0), conf)
+    assert pairs
+    assert sum(len(p.positions_b) for p in pairs) != sum(len(p.positions_b) for p in unbent)

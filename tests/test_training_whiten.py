@@ -156,6 +156,14 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     assert small["whitening"]["view"] == {**view, "subsample_probability": 1.0, "subsample_keypoints": [8, 12]}
     assert small["whitening"]["validation_input"]["selection"] == pytest.approx(white["validation_input"]["selection"])
     assert load_weights(tmp_path / "small.pt")[1].id != info.id  # other fitted pairs, another whitening
+    # Bent views for the fit only, likewise; the card says how they were bent.
+    assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "bent.pt"), *common,
+                 "--deform-probability", "1", "--deform-grid", "3", "5"]) == 0
+    bent = json.loads((tmp_path / "bent.json").read_text())
+    assert bent["whitening"]["deformation"] == {"probability": 1.0, "grid": [3, 5]}
+    assert "deformation" not in white
+    assert bent["whitening"]["validation_input"]["selection"] == pytest.approx(white["validation_input"]["selection"])
+    assert load_weights(tmp_path / "bent.pt")[1].id != info.id
 
 
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
@@ -176,6 +184,7 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
         (["in.pt", *out, *data, "--whole-frame-max-keypoints", "0"], "--whole-frame-max-keypoints"),
         (["in.pt", *out, *data, "--subsample-probability", "-1"], "--subsample-probability"),
         (["in.pt", *out, *data, "--subsample-keypoints", "3", "9"], "--subsample-keypoints"),
+        (["in.pt", *out, *data, "--deform-grid", "0", "3"], "deformation grid"),
     ]
     for argv, message in cases:
         if argv[0] in {"in.pt", "raw.pt", "junk.pt"}:

@@ -2,6 +2,8 @@
 
 The warped view of a training image is ``warp_image(photometric(image))`` with a random
 homography from ``sample_homography``; its instance masks are ``augment_mask(warp_mask(mask))``.
+Optionally (``deformation_conf``, off by default) the warped view is also bent by a smooth random
+displacement field (``sample_deformation``), the same field moving its pixels and its masks.
 Homographies map original pixel coordinates (x, y) to warped ones, OpenCV convention, with
 pixel centres at integer coordinates (what ``cv2.warpPerspective`` uses).
 """
@@ -32,6 +34,16 @@ photometric_conf: dict[str, Any] = {
     "shade_ellipses": 12,  # max ellipses making up the shade pattern
     "motion_blur": 7,  # max motion-blur kernel length in pixels (odd)
     "probability": 0.5,  # each effect is applied independently with this probability
+}
+
+# A non-rigid bend on top of the homography (off by default, probability 0): a smooth random
+# displacement field, as a walking person's limbs or a deforming object move between frames while
+# a homography moves a plane. Its (g + 1) x (g + 1) control offsets (g drawn per view from
+# ``grid``) are normal with std ``amplitude`` times a control cell's size, upsampled bicubically.
+deformation_conf: dict[str, Any] = {
+    "probability": 0.0,  # chance a warped view is bent (0 = off, no random draw)
+    "grid": (3, 8),  # control cells per side, drawn uniformly per view (few = broad bends, many = local)
+    "amplitude": 0.07,  # offset std as a fraction of a control cell's width / height
 }
 
 mask_conf: dict[str, Any] = {
@@ -132,6 +144,74 @@ def warp_mask(mask: np.ndarray, homography: np.ndarray, size: tuple[int, int] | 
     size = size or (width, height)
     warped = cv2.warpPerspective(mask.astype(np.uint8), homography, size, flags=cv2.INTER_NEAREST, borderValue=0)
     return warped.astype(bool)
+
+
+# ----------------------------------------------------------------------------- deformation
+
+
+def check_deformation_conf(conf: dict[str, Any] | None) -> dict[str, Any]:
+    """``deformation_conf`` merged with ``conf``, ranges checked (ValueError naming the key)."""
+    conf = _merge(deformation_conf, conf)
+    if not 0.0 <= float(conf["probability"]) <= 1.0:
+        raise ValueError(f"deformation probability must lie in [0, 1], got {conf['probability']}")
+    low, high = (int(v) for v in conf["grid"])
+    if not 1 <= low <= high:
+        raise ValueError(f"deformation grid needs 1 <= low <= high, got {list(conf['grid'])}")
+    if not float(conf["amplitude"]) >= 0.0:
+        raise ValueError(f"deformation amplitude must be >= 0, got {conf['amplitude']}")
+    return conf
+
+
+def sample_deformation(
+    height: int, width: int, rng: np.random.Generator, conf: dict[str, Any] | None = None
+) -> np.ndarray | None:
+    """Random control offsets ((g + 1, g + 1, 2) float32 pixels, [dx, dy]) of a bend, or None
+    (drawn with ``probability``; probability 0 draws nothing from ``rng``)."""
+    conf = check_deformation_conf(conf)
+    if not conf["probability"] > 0 or rng.random() >= conf["probability"]:
+        return None
+    low, high = (int(v) for v in conf["grid"])
+    cells = int(rng.integers(low, high + 1))
+    scale = float(conf["amplitude"]) * np.array([width / cells, height / cells])
+    return (rng.standard_normal((cells + 1, cells + 1, 2)) * scale).astype(np.float32)
+
+
+def _deformation_field(offsets: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Backward maps of a bend: output pixel (x, y) samples its input at (map_x, map_y)."""
+    field = cv2.resize(np.asarray(offsets, np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
+    xs, ys = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    return xs + field[..., 0], ys + field[..., 1]
+
+
+def deform_image(image: np.ndarray, offsets: np.ndarray | None) -> np.ndarray:
+    """Bend an image by ``sample_deformation``'s offsets (None = unchanged); size kept."""
+    if offsets is None:
+        return image
+    map_x, map_y = _deformation_field(offsets, *image.shape[:2])
+    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def deform_mask(mask: np.ndarray, offsets: np.ndarray | None) -> np.ndarray:
+    """Bend an (H, W) bool mask as ``deform_image`` bends its image (nearest neighbour)."""
+    if offsets is None:
+        return mask
+    map_x, map_y = _deformation_field(offsets, *mask.shape)
+    return cv2.remap(mask.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool)
+
+
+def deform_points(offsets: np.ndarray | None, points: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Where (n, 2) [x, y] points of the unbent image land in the bent one: the p with
+    p + field(p) = point, by fixed-point iteration (the field is smooth and small)."""
+    points = np.asarray(points, np.float64).reshape(-1, 2)
+    if offsets is None:
+        return points
+    field = cv2.resize(np.asarray(offsets, np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
+    moved = points.copy()
+    for _ in range(5):
+        cols = np.clip(np.rint(moved[:, 0]), 0, width - 1).astype(int)
+        rows = np.clip(np.rint(moved[:, 1]), 0, height - 1).astype(int)
+        moved = points - field[rows, cols]
+    return moved
 
 
 # ----------------------------------------------------------------------------- photometric

@@ -40,6 +40,7 @@ from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.regions import describe_frame_pooling
 from ..encoder.weights import WeightsError, load_weights, save_weights
 from ..process_lock import FolderInUseError, lock_folder
+from .augment import check_deformation_conf
 from .data import DatasetError, ImageRecord, load_datasets
 from .losses import aircode_loss
 from .losses import default_conf as loss_defaults
@@ -90,6 +91,7 @@ train_conf: dict[str, Any] = {
     "validation": {},  # validate.validation_conf overrides
     "homography": None,  # augment.homography_conf overrides
     "photometric": None,  # augment.photometric_conf overrides
+    "deformation": None,  # augment.deformation_conf overrides (a bend after the homography; off by default)
 }
 
 
@@ -168,6 +170,7 @@ class Trainer:
             cache_dir=self.cache_dir,
             homography_conf=conf["homography"],
             photometric_conf=conf["photometric"],
+            deformation_conf=conf["deformation"],
         )
         self.setup_seconds = time.perf_counter() - started
 
@@ -672,6 +675,8 @@ class Trainer:
                 "grad_clip": self.conf["grad_clip"],
                 "loss": self.loss_conf,
                 "view": self.conf["view"],
+                # absent = no bends (homography views only), so earlier cards keep their bytes
+                **({"deformation": self.pool.deformation_conf} if self.pool.deformation_conf else {}),
                 "views_per_image": self.conf["views_per_image"],
                 # Operating point for revisit matching, read by evaluation/ and the server docs.
                 "threshold": (self.best or {}).get("threshold"),
@@ -778,6 +783,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "its key-points, sized by --subsample-keypoints (default 0)")
     parser.add_argument("--subsample-keypoints", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
                         help="that subset's size, drawn log-uniformly per view (default 8 40)")
+    add_deformation_args(parser, "warped view")
     parser.add_argument("--whole-frame-max-keypoints", type=int, default=None, metavar="N",
                         help="strongest key-points kept per whole frame (default: --max-keypoints-per-object; the service cuts frames at 512)")
     for name in ("positive", "negative", "sparse", "dense"):
@@ -828,7 +834,38 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "loss": {k: v for k, v in loss.items() if v is not None},
         "view": {k: v for k, v in view.items() if v is not None},
         "validation": {"max_images": args.val_max_images} if args.val_max_images else {},
+        "deformation": deformation_from_args(args),
     }
+
+
+def add_deformation_args(parser: argparse.ArgumentParser, what: str) -> None:
+    """--deform-probability / --deform-grid / --deform-amplitude (train and whiten)."""
+    parser.add_argument("--deform-probability", type=float, default=None, metavar="P",
+                        help=f"chance a {what} is also bent by a smooth random displacement field after the homography, "
+                        "its masks bent alike, as limbs and deforming objects move between frames (default 0)")
+    parser.add_argument("--deform-grid", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                        help="control cells per side of that field, drawn per view (default 3 8)")
+    parser.add_argument("--deform-amplitude", type=float, default=None, metavar="A",
+                        help="control offsets' std as a fraction of a cell's size (default 0.07)")
+
+
+def deformation_from_args(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The augment.deformation_conf overrides given on the command line; None = none given."""
+    given = {
+        "probability": args.deform_probability,
+        "grid": list(args.deform_grid) if args.deform_grid else None,
+        "amplitude": args.deform_amplitude,
+    }
+    given = {k: v for k, v in given.items() if v is not None}
+    return given or None
+
+
+def check_deformation_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """The --deform-* ranges (augment.check_deformation_conf), as a usage error (exit 2)."""
+    try:
+        check_deformation_conf(deformation_from_args(args))
+    except ValueError as exc:
+        parser.error(f"--deform-*: {exc}")
 
 
 def hold_out_validation(
@@ -874,6 +911,7 @@ def train_main(argv: list[str] | None = None) -> int:
     if args.box_context_shift_range is not None and not 0.0 <= args.box_context_shift_range[0] <= args.box_context_shift_range[1]:
         parser.error(f"--box-context-shift-range needs 0 <= LOW <= HIGH, got {args.box_context_shift_range}")
     check_subsample_args(parser, args)
+    check_deformation_args(parser, args)
     if args.whole_frame_crop_both and (args.whole_frame_crop is None or args.whole_frame_crop[0] >= 1.0):
         parser.error("--whole-frame-crop-both crops both views to --whole-frame-crop LOW HIGH; give LOW < 1")
     if args.whole_frame_max_keypoints is not None and args.whole_frame_max_keypoints < 1:

@@ -30,7 +30,12 @@ from ..encoder.regions import RegionSpec, keypoints_in_region, normalize_positio
 from .augment import (
     apply_homography,
     augment_mask,
+    check_deformation_conf,
+    deform_image,
+    deform_mask,
+    deform_points,
     photometric,
+    sample_deformation,
     sample_homography,
     warp_image,
     warp_mask,
@@ -186,6 +191,9 @@ class WarpedView:
     features: Features
     generation: int = 0
     slot: int = 0
+    # augment.sample_deformation's control offsets of a bend after the homography (None = none):
+    # the view's pixels are deform_image(warp_image(image, H)), its masks bent the same way.
+    deformation: np.ndarray | None = None
 
 
 def make_warped_view(
@@ -194,12 +202,15 @@ def make_warped_view(
     rng: np.random.Generator,
     homography_conf: dict[str, Any] | None = None,
     photometric_conf: dict[str, Any] | None = None,
-) -> tuple[np.ndarray, Features, np.ndarray]:
-    """Warp + photometric noise, then detect key-points on the new pixels -> (H, features, image)."""
+    deformation_conf: dict[str, Any] | None = None,
+) -> tuple[np.ndarray, Features, np.ndarray, np.ndarray | None]:
+    """Warp (+ a bend, with ``deformation_conf``) + photometric noise, then detect key-points on
+    the new pixels -> (H, features, image, the bend's offsets or None)."""
     height, width = gray.shape
     homography = sample_homography(height, width, rng, homography_conf)
-    warped = photometric(warp_image(gray, homography), rng, photometric_conf)
-    return homography, extractor(warped), warped
+    deformation = sample_deformation(height, width, rng, deformation_conf)
+    warped = photometric(deform_image(warp_image(gray, homography), deformation), rng, photometric_conf)
+    return homography, extractor(warped), warped, deformation
 
 
 class WarpPool:
@@ -215,6 +226,7 @@ class WarpPool:
         cache_dir: str | Path | None = None,
         homography_conf: dict[str, Any] | None = None,
         photometric_conf: dict[str, Any] | None = None,
+        deformation_conf: dict[str, Any] | None = None,
     ):
         if views_per_image < 1:
             raise ValueError(f"views_per_image must be >= 1, got {views_per_image}")
@@ -225,6 +237,9 @@ class WarpPool:
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.homography_conf = homography_conf
         self.photometric_conf = photometric_conf
+        # None when off, so an unbent pool keeps the cache names (and views) it had before bends.
+        bend = check_deformation_conf(deformation_conf)
+        self.deformation_conf = bend if bend["probability"] > 0 else None
         self._slots: list[list[WarpedView | None]] = [[None] * self.views_per_image for _ in records]
         self._next_generation: list[list[int]] = [[0] * self.views_per_image for _ in records]
         self._lock = threading.Lock()
@@ -243,7 +258,7 @@ class WarpPool:
         record = self.records[index]
         path = None
         if self.cache_dir is not None:
-            name = _stable_hash(
+            stamp = [
                 "warped",
                 _file_stamp(record.path),
                 extractor_signature(self.extractor),
@@ -252,23 +267,28 @@ class WarpPool:
                 self.seed,
                 slot,
                 generation,
-            )
+            ]
+            if self.deformation_conf is not None:
+                stamp.append(self.deformation_conf)
+            name = _stable_hash(*stamp)
             path = self.cache_dir / "warped" / f"{record.path.stem}-{name}.npz"
             if path.is_file():
                 cached = _load_features(path)
                 if cached is not None and "homography" in cached:
                     self.loaded += 1
                     features = {k: cached[k] for k in ("keypoints", "descriptors", "scores")}
-                    return WarpedView(cached["homography"].astype(np.float64), features, generation, slot)
+                    bend = cached["deformation"].astype(np.float32) if cached.get("deformation") is not None else None
+                    return WarpedView(cached["homography"].astype(np.float64), features, generation, slot, bend)
         rng = np.random.default_rng(self._view_seed(index, slot, generation))
-        homography, features, _ = make_warped_view(
-            read_gray(record.path), self.extractor, rng, self.homography_conf, self.photometric_conf
+        homography, features, _, bend = make_warped_view(
+            read_gray(record.path), self.extractor, rng, self.homography_conf, self.photometric_conf,
+            self.deformation_conf,
         )
         if path is not None:
-            _save_features(path, features, homography=homography)
+            _save_features(path, features, homography=homography, **({"deformation": bend} if bend is not None else {}))
         features = {**features, "descriptors": features["descriptors"].astype(np.float16).astype(np.float32)}
         self.computed += 1
-        return WarpedView(homography, features, generation, slot)
+        return WarpedView(homography, features, generation, slot, bend)
 
     def refresh(self, index: int, slot: int | None = None) -> WarpedView:
         """Compute the next generation of one slot (the least recently refreshed one by default)."""
@@ -539,7 +559,7 @@ def object_pairs(
     pairs = []
     features_a, features_b = image.features, view.features
     for object_index, mask, mask_keypoints, box_keypoints, box_a in candidates:
-        warped = warp_mask(mask, view.homography)
+        warped = deform_mask(warp_mask(mask, view.homography), view.deformation)
         if conf["mask_augment"]:
             warped = augment_mask(warped, rng, mask_conf)
         spec = mask_spec = _mask_region(warped)
@@ -672,7 +692,7 @@ def whole_frame_pair(
             if specs[0].skip_reason is not None:
                 return None
             mapped, _ = apply_homography(view.homography, np.array([[x0 + crop_w / 2, y0 + crop_h / 2]]))
-            cx, cy = (float(v) for v in mapped[0])
+            cx, cy = (float(v) for v in deform_points(view.deformation, mapped, height, width)[0])
             crop_w, crop_h = width * rng.uniform(low, high), height * rng.uniform(low, high)
             offset = float(conf["whole_frame_crop_offset"])
             cx += rng.uniform(-offset, offset) * crop_w

@@ -39,7 +39,15 @@ from ..encoder.aircode import AirCode
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import WeightsError, as_stored, load_weights, save_weights
 from .data import DatasetError, ImageRecord, load_datasets
-from .train import MODEL_DESCRIPTION, check_subsample_args, hold_out_validation
+from .augment import check_deformation_conf
+from .train import (
+    MODEL_DESCRIPTION,
+    add_deformation_args,
+    check_deformation_args,
+    check_subsample_args,
+    deformation_from_args,
+    hold_out_validation,
+)
 from .validate import (
     build_validation_sets,
     encode_sets,
@@ -106,16 +114,18 @@ def training_pairs(
     seed: int,
     cache_dir: str | Path | None = None,
     progress: bool = True,
+    deformation_conf: dict[str, Any] | None = None,
 ) -> list[ObjectPair]:
     """Positive pairs as the trainer makes them (views.object_pairs with ``view_conf``):
-    ``views_per_image`` seeded warped views of each image with a usable object."""
+    ``views_per_image`` seeded warped views of each image with a usable object, bent as
+    ``deformation_conf`` says (augment.deformation_conf; None = no bends)."""
     features = FeatureCache(extractor, cache_dir)
     images = [usable_objects(r, features(r), view_conf) for r in records]
     images = [image for image in images if image.object_indices]
     if not images:
         return []
     pool = WarpPool([image.record for image in images], extractor, views_per_image=views_per_image, seed=seed,
-                    cache_dir=cache_dir)
+                    cache_dir=cache_dir, deformation_conf=deformation_conf)
     pairs: list[ObjectPair] = []
     for index, image in enumerate(tqdm(images, desc="whitening views", disable=not progress)):
         for slot in range(views_per_image):
@@ -151,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: the input's training view)")
     p.add_argument("--subsample-keypoints", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
                    help="that subset's size per view (default: the input's training view, else 8 40)")
+    add_deformation_args(p, "fitted view (default: as the input's training bent its views, else 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training views")
     p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -171,6 +182,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
         if getattr(args, flag) is not None and getattr(args, flag) < 5:
             parser.error(f"--{flag.replace('_', '-')} must be >= 5 (objects need 5 key-points), got {getattr(args, flag)}")
     check_subsample_args(parser, args)
+    check_deformation_args(parser, args)
     if args.views_per_image < 1:
         parser.error(f"--views-per-image must be >= 1, got {args.views_per_image}")
     if any(not s > 0 for s in args.shrinkage):
@@ -203,13 +215,16 @@ def whiten_main(argv: list[str] | None = None) -> int:
         view["subsample_probability"] = float(args.subsample_probability)
     if args.subsample_keypoints is not None:
         view["subsample_keypoints"] = [int(v) for v in args.subsample_keypoints]
+    bend = {**(card_in.get("deformation") or {}), **(deformation_from_args(args) or {})} or None
+    if bend is not None and not check_deformation_conf(bend)["probability"] > 0:
+        bend = None  # --deform-probability 0: no bends
     extractor = build_keypoint_extractor(info.keypoints)
     sets = build_validation_sets(val_records, extractor, cache_dir=args.cache_dir, view_conf=val_view)
     if len(sets[0]) < 2:
         logger.error("the validation data gave %d object pairs; need at least 2", len(sets[0]))
         return 2
     pairs = training_pairs(records, extractor, view, views_per_image=args.views_per_image, seed=args.seed,
-                           cache_dir=args.cache_dir, progress=not args.no_progress)
+                           cache_dir=args.cache_dir, progress=not args.no_progress, deformation_conf=bend)
     if len(pairs) < 2:
         logger.error("the training data gave %d object pairs; need at least 2", len(pairs))
         return 2
@@ -263,6 +278,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
             "views_per_image": args.views_per_image,
             "seed": args.seed,
             "view": view,
+            **({"deformation": bend} if bend is not None else {}),  # absent = no bends
             "shrinkage": shrinkage,
             "candidates": candidates,
             "validation_input": base,
