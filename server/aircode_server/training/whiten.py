@@ -38,8 +38,8 @@ from tqdm import tqdm
 from ..encoder.aircode import AirCode
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import WeightsError, as_stored, load_weights, save_weights
-from .data import DatasetError, ImageRecord, load_datasets
 from .augment import check_deformation_conf
+from .data import DatasetError, ImageRecord, load_datasets
 from .train import (
     MODEL_DESCRIPTION,
     add_deformation_args,
