@@ -778,12 +778,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the whole frame's warped view is a random crop of LOW-HIGH of its width and height (default 1 1)")
     parser.add_argument("--whole-frame-crop-both", action="store_true", default=None,
                         help="crop the original view of a whole frame too; the warped crop overlaps it (needs --whole-frame-crop)")
-    parser.add_argument("--subsample-probability", type=float, default=None, metavar="P",
-                        help="chance an object pair is cut down to a small object: each view keeps a random subset of "
-                        "its key-points, sized by --subsample-keypoints (default 0)")
-    parser.add_argument("--subsample-keypoints", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
-                        help="that subset's size, drawn log-uniformly per view (default 8 40)")
-    add_deformation_args(parser, "warped view")
+    add_subsample_args(parser, "an object pair")
+    add_deformation_args(parser, "a warped view")
     parser.add_argument("--whole-frame-max-keypoints", type=int, default=None, metavar="N",
                         help="strongest key-points kept per whole frame (default: --max-keypoints-per-object; the service cuts frames at 512)")
     for name in ("positive", "negative", "sparse", "dense"):
@@ -838,15 +834,30 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def add_deformation_args(parser: argparse.ArgumentParser, what: str) -> None:
-    """--deform-probability / --deform-grid / --deform-amplitude (train and whiten)."""
+def _default(value: str, inherited: str | None) -> str:
+    return f"(default: {inherited}, else {value})" if inherited else f"(default {value})"
+
+
+def add_subsample_args(parser: argparse.ArgumentParser, what: str, inherited: str | None = None) -> None:
+    """--subsample-probability / --subsample-keypoints (train and whiten; ``inherited`` names
+    where an unset option's value comes from before the built-in default)."""
+    parser.add_argument("--subsample-probability", type=float, default=None, metavar="P",
+                        help=f"chance {what} is cut down to a small object: each view keeps a random subset of "
+                        f"its key-points, sized by --subsample-keypoints {_default('0', inherited)}")
+    parser.add_argument("--subsample-keypoints", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                        help=f"that subset's size, drawn log-uniformly per view {_default('8 40', inherited)}")
+
+
+def add_deformation_args(parser: argparse.ArgumentParser, what: str, inherited: str | None = None) -> None:
+    """--deform-probability / --deform-grid / --deform-amplitude (train and whiten; ``inherited``
+    as for add_subsample_args)."""
     parser.add_argument("--deform-probability", type=float, default=None, metavar="P",
-                        help=f"chance a {what} is also bent by a smooth random displacement field after the homography, "
-                        "its masks bent alike, as limbs and deforming objects move between frames (default 0)")
+                        help=f"chance {what} is also bent by a smooth random displacement field after the homography, "
+                        f"its masks bent alike, as limbs and deforming objects move between frames {_default('0', inherited)}")
     parser.add_argument("--deform-grid", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
-                        help="control cells per side of that field, drawn per view (default 3 8)")
+                        help=f"control cells per side of that field, drawn per view {_default('3 8', inherited)}")
     parser.add_argument("--deform-amplitude", type=float, default=None, metavar="A",
-                        help="control offsets' std as a fraction of a cell's size (default 0.07)")
+                        help=f"control offsets' std as a fraction of a cell's size {_default('0.07', inherited)}")
 
 
 def deformation_from_args(args: argparse.Namespace) -> dict[str, Any] | None:

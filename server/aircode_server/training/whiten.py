@@ -43,6 +43,7 @@ from .data import DatasetError, ImageRecord, load_datasets
 from .train import (
     MODEL_DESCRIPTION,
     add_deformation_args,
+    add_subsample_args,
     check_deformation_args,
     check_subsample_args,
     deformation_from_args,
@@ -156,12 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="key-point cap per object of the fitted views (default: the input's training view)")
     p.add_argument("--whole-frame-max-keypoints", type=int, default=None,
                    help="key-point cap per whole frame of the fitted views (default: the input's training view)")
-    p.add_argument("--subsample-probability", type=float, default=None, metavar="P",
-                   help="chance a fitted object pair is cut down to a small object, as aircode-db train's option "
-                   "(default: the input's training view)")
-    p.add_argument("--subsample-keypoints", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
-                   help="that subset's size per view (default: the input's training view, else 8 40)")
-    add_deformation_args(p, "fitted view (default: as the input's training bent its views, else 0)")
+    add_subsample_args(p, "a fitted object pair", "the input's training view")
+    add_deformation_args(p, "a fitted view", "as the input's training bent its views")
     p.add_argument("--seed", type=int, default=0, help="seed of the training views")
     p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
