@@ -515,6 +515,20 @@ def test_subsample_options_reach_the_view_conf_and_are_off_by_default():
     assert "subsample_probability" not in plain["view"] and "subsample_keypoints" not in plain["view"]
 
 
+def test_bent_views_train_and_the_card_says_how_they_were_bent(records, extractor, tmp_path):
+    torch.set_num_threads(1)
+    bend = {"probability": 1.0, "grid": [2, 4]}
+    trainer = Trainer(records[:2], extractor=extractor, conf=_conf(steps=2, deformation=bend), cache_dir=tmp_path / "c")
+    assert trainer.pool.deformation_conf == {"probability": 1.0, "grid": [2, 4], "amplitude": 0.07}
+    summary = trainer.fit(progress=False)
+    assert summary["steps"] == 2 and all(np.isfinite(h["total"]) for h in trainer.history)
+    ready = [v for slots in trainer.pool._slots for v in slots if v is not None]
+    assert ready and all(v.deformation is not None for v in ready)  # probability 1: every view bent
+    assert trainer.model_card(summary, exported="t")["deformation"] == trainer.pool.deformation_conf
+    plain = Trainer(records[:2], extractor=extractor, conf=_conf(steps=1), cache_dir=tmp_path / "c")
+    assert plain.pool.deformation_conf is None and "deformation" not in plain.model_card(summary, exported="t")
+
+
 def test_deform_options_reach_the_pool_and_are_off_by_default():
     conf = conf_from_args(build_parser().parse_args(["--data", "x", "--deform-probability", "0.5",
                                                      "--deform-grid", "2", "4", "--deform-amplitude", "0.1"]))

@@ -164,6 +164,16 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     assert "deformation" not in white
     assert bent["whitening"]["validation_input"]["selection"] == pytest.approx(white["validation_input"]["selection"])
     assert load_weights(tmp_path / "bent.pt")[1].id != info.id
+    # A bent-trained input's views are bent again by default; --deform-probability 0 turns it off.
+    save_weights(tmp_path / "in_bent.pt", _model(0), keypoints="sift", trained=True,
+                 model_card={**card, "deformation": {"probability": 1.0, "grid": [3, 5], "amplitude": 0.07}})
+    assert main(["whiten", str(tmp_path / "in_bent.pt"), "--out", str(tmp_path / "inherit.pt"), *common]) == 0
+    inherit = json.loads((tmp_path / "inherit.json").read_text())["whitening"]
+    assert inherit["deformation"] == {"probability": 1.0, "grid": [3, 5], "amplitude": 0.07}
+    assert load_weights(tmp_path / "inherit.pt")[1].id == load_weights(tmp_path / "bent.pt")[1].id  # the same views
+    assert main(["whiten", str(tmp_path / "in_bent.pt"), "--out", str(tmp_path / "unbent.pt"), *common,
+                 "--deform-probability", "0"]) == 0
+    assert "deformation" not in json.loads((tmp_path / "unbent.json").read_text())["whitening"]
 
 
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
