@@ -12,6 +12,7 @@ from aircode_server.training.augment import (
     deform_image,
     deform_mask,
     deform_points,
+    deformation_maps,
     mask_bbox,
     photometric,
     sample_deformation,
@@ -138,6 +139,7 @@ def test_a_bend_moves_pixels_masks_and_points_alike(seed):
     mask = _blob_mask()
     image = np.where(mask, 200, 20).astype(np.uint8)
     bent, bent_mask = deform_image(image, offsets), deform_mask(mask, offsets)
+    assert np.array_equal(deform_mask(mask, offsets, deformation_maps(offsets, *mask.shape)), bent_mask)
     assert bent.shape == image.shape and bent.dtype == image.dtype
     assert not np.array_equal(bent_mask, mask)  # really bent
     assert bent[bent_mask].mean() > 190  # the bright object lands where its bent mask lands

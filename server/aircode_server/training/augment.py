@@ -176,8 +176,9 @@ def sample_deformation(
     return (rng.standard_normal((cells + 1, cells + 1, 2)) * scale).astype(np.float32)
 
 
-def _deformation_field(offsets: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Backward maps of a bend: output pixel (x, y) samples its input at (map_x, map_y)."""
+def deformation_maps(offsets: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Backward maps of a bend: output pixel (x, y) samples its input at (map_x, map_y).
+    Computing them costs ~20x a mask's remap: compute once per view, pass to ``deform_mask``."""
     field = cv2.resize(np.asarray(offsets, np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
     xs, ys = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
     return xs + field[..., 0], ys + field[..., 1]
@@ -187,15 +188,18 @@ def deform_image(image: np.ndarray, offsets: np.ndarray | None) -> np.ndarray:
     """Bend an image by ``sample_deformation``'s offsets (None = unchanged); size kept."""
     if offsets is None:
         return image
-    map_x, map_y = _deformation_field(offsets, *image.shape[:2])
+    map_x, map_y = deformation_maps(offsets, *image.shape[:2])
     return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
-def deform_mask(mask: np.ndarray, offsets: np.ndarray | None) -> np.ndarray:
-    """Bend an (H, W) bool mask as ``deform_image`` bends its image (nearest neighbour)."""
+def deform_mask(
+    mask: np.ndarray, offsets: np.ndarray | None, maps: tuple[np.ndarray, np.ndarray] | None = None
+) -> np.ndarray:
+    """Bend an (H, W) bool mask as ``deform_image`` bends its image (nearest neighbour);
+    ``maps`` = ``deformation_maps(offsets, H, W)`` when the caller has them already."""
     if offsets is None:
         return mask
-    map_x, map_y = _deformation_field(offsets, *mask.shape)
+    map_x, map_y = maps if maps is not None else deformation_maps(offsets, *mask.shape)
     return cv2.remap(mask.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST, borderValue=0).astype(bool)
 
 

@@ -33,6 +33,7 @@ from .augment import (
     check_deformation_conf,
     deform_image,
     deform_mask,
+    deformation_maps,
     deform_points,
     photometric,
     sample_deformation,
@@ -558,8 +559,10 @@ def object_pairs(
         candidates.append((-(j + 1), _box_mask(box, record.height, record.width), inside, inside, box))
     pairs = []
     features_a, features_b = image.features, view.features
+    bend = view.deformation
+    maps = deformation_maps(bend, record.height, record.width) if bend is not None else None  # once per view
     for object_index, mask, mask_keypoints, box_keypoints, box_a in candidates:
-        warped = deform_mask(warp_mask(mask, view.homography), view.deformation)
+        warped = deform_mask(warp_mask(mask, view.homography), bend, maps)
         if conf["mask_augment"]:
             warped = augment_mask(warped, rng, mask_conf)
         spec = mask_spec = _mask_region(warped)
