@@ -176,10 +176,15 @@ def sample_deformation(
     return (rng.standard_normal((cells + 1, cells + 1, 2)) * scale).astype(np.float32)
 
 
+def _displacement(offsets: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(H, W, 2) [dx, dy] of a bend at every pixel: its control offsets upsampled bicubically."""
+    return cv2.resize(np.asarray(offsets, np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
+
+
 def deformation_maps(offsets: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     """Backward maps of a bend: output pixel (x, y) samples its input at (map_x, map_y).
     Computing them costs ~20x a mask's remap: compute once per view, pass to ``deform_mask``."""
-    field = cv2.resize(np.asarray(offsets, np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
+    field = _displacement(offsets, height, width)
     xs, ys = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
     return xs + field[..., 0], ys + field[..., 1]
 
@@ -209,7 +214,7 @@ def deform_points(offsets: np.ndarray | None, points: np.ndarray, height: int, w
     points = np.asarray(points, np.float64).reshape(-1, 2)
     if offsets is None:
         return points
-    field = cv2.resize(np.asarray(offsets, np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
+    field = _displacement(offsets, height, width)
     moved = points.copy()
     for _ in range(5):
         cols = np.clip(np.rint(moved[:, 0]), 0, width - 1).astype(int)
