@@ -554,6 +554,8 @@ def test_deform_options_reach_the_pool_and_are_off_by_default():
         (["--box-context-shift-range", "0.8", "0.2"], "--box-context-shift-range"),
         (["--whole-frame-crop-both"], "--whole-frame-crop-both"),
         (["--whole-frame-crop-both", "--whole-frame-crop", "1", "1"], "give LOW < 1"),
+        (["--whole-frame-unbent"], "--whole-frame-unbent"),
+        (["--whole-frame-unbent", "--deform-probability", "0"], "give --deform-probability P > 0"),
         (["--subsample-probability", "1.2"], "--subsample-probability"),
         (["--subsample-keypoints", "4", "40"], "--subsample-keypoints needs 5 <= LOW <= HIGH"),
         (["--subsample-keypoints", "30", "10"], "--subsample-keypoints needs 5 <= LOW <= HIGH"),

@@ -417,3 +417,20 @@ def test_bent_views_bend_their_masks_and_are_cached_with_the_bend(record, extrac
     unbent = object_pairs(0, image, WarpedView(view.homography, view.features), np.random.default_rng(0), conf)
     assert pairs
     assert sum(len(p.positions_b) for p in pairs) != sum(len(p.positions_b) for p in unbent)
+
+
+def test_whole_frame_unbent_leaves_out_only_the_frames_of_bent_views(record, extractor):
+    from aircode_server.training.views import WHOLE_FRAME_INDEX
+
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 128, "whole_frame_probability": 1.0, "whole_frame_unbent": True}
+    image = usable_objects(record, features, conf)
+    bent = WarpPool([record], extractor, seed=1, deformation_conf={"probability": 1.0}).refresh(0, 0)
+    plain = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    assert bent.deformation is not None and plain.deformation is None
+    bent_pairs = object_pairs(0, image, bent, np.random.default_rng(0), conf)
+    plain_pairs = object_pairs(0, image, plain, np.random.default_rng(0), conf)
+    assert bent_pairs and all(p.object_index != WHOLE_FRAME_INDEX for p in bent_pairs)  # objects still bend
+    assert [p.object_index for p in plain_pairs].count(WHOLE_FRAME_INDEX) == 1  # an unbent view keeps its frame
+    off = object_pairs(0, image, bent, np.random.default_rng(0), {**conf, "whole_frame_unbent": False})
+    assert [p.object_index for p in off].count(WHOLE_FRAME_INDEX) == 1  # off: the bent frame trains

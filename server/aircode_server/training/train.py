@@ -780,6 +780,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="crop the original view of a whole frame too; the warped crop overlaps it (needs --whole-frame-crop)")
     add_subsample_args(parser, "an object pair")
     add_deformation_args(parser, "a warped view")
+    parser.add_argument("--whole-frame-unbent", action="store_true", default=None,
+                        help="a bent view trains no whole-frame pair: frames train on unbent views only (needs --deform-probability)")
     parser.add_argument("--whole-frame-max-keypoints", type=int, default=None, metavar="N",
                         help="strongest key-points kept per whole frame (default: --max-keypoints-per-object; the service cuts frames at 512)")
     for name in ("positive", "negative", "sparse", "dense"):
@@ -803,6 +805,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "whole_frame_crop": list(args.whole_frame_crop) if args.whole_frame_crop else None,
         "whole_frame_max_keypoints": args.whole_frame_max_keypoints,
         "whole_frame_crop_both": args.whole_frame_crop_both,
+        "whole_frame_unbent": args.whole_frame_unbent,
         "subsample_probability": args.subsample_probability,
         "subsample_keypoints": list(args.subsample_keypoints) if args.subsample_keypoints else None,
     }
@@ -925,6 +928,8 @@ def train_main(argv: list[str] | None = None) -> int:
     check_deformation_args(parser, args)
     if args.whole_frame_crop_both and (args.whole_frame_crop is None or args.whole_frame_crop[0] >= 1.0):
         parser.error("--whole-frame-crop-both crops both views to --whole-frame-crop LOW HIGH; give LOW < 1")
+    if args.whole_frame_unbent and not (args.deform_probability or 0.0) > 0.0:
+        parser.error("--whole-frame-unbent leaves out the whole frames of bent views; give --deform-probability P > 0")
     if args.whole_frame_max_keypoints is not None and args.whole_frame_max_keypoints < 1:
         parser.error(f"--whole-frame-max-keypoints must be at least 1, got {args.whole_frame_max_keypoints}")
     if args.average_from is not None and args.average_from < 1:

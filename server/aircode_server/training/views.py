@@ -90,6 +90,10 @@ view_conf: dict[str, Any] = {
     # Strongest key-points kept per whole frame; None = max_keypoints_per_object. The service
     # and the relocalization eval cut a region-less frame at 512; objects train at fewer.
     "whole_frame_max_keypoints": None,
+    # A bent view (augment.deformation_conf) trains no whole-frame pair: objects deform between
+    # frames, a place does not, and bent frames cost whole-frame validation most. With bend
+    # probability P, a share 1 - P of the frames still trains, never bent.
+    "whole_frame_unbent": False,
     # Chance that an object pair (an instance or a random box, never a whole frame) is cut down
     # to a small object: each view keeps a random subset of its key-points, its size drawn
     # log-uniformly from subsample_keypoints on its own. A small or far object (a pedestrian
@@ -601,9 +605,10 @@ def object_pairs(
             )
         )
     if conf["whole_frame_probability"] > 0 and rng.random() < conf["whole_frame_probability"]:
-        frame = whole_frame_pair(image_index, image, view, conf, rng)
-        if frame is not None:
-            pairs.append(frame)
+        if not (conf["whole_frame_unbent"] and view.deformation is not None):
+            frame = whole_frame_pair(image_index, image, view, conf, rng)
+            if frame is not None:
+                pairs.append(frame)
     return pairs
 
 
