@@ -57,9 +57,12 @@ def test_average_states_is_the_element_wise_mean():
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
 def test_average_weights_cli_writes_the_mean_with_its_validation_figures(tmp_path, capsys):
     a, b = _model(0), _model(1)
-    card = {"view": {"max_keypoints_per_object": 32}, "training_stages": [{"steps": "0-10"}]}
+    view = {"max_keypoints_per_object": 32, "whole_frame_probability": 1.0}
+    bend = {"probability": 0.5, "grid": [3, 8], "amplitude": 0.07}
+    card = {"view": {**view, "box_probability": 0.4}, "deformation": bend, "training_stages": [{"steps": "0-10"}]}
     save_weights(tmp_path / "a.pt", a, keypoints="sift", trained=True, model_card=card)
-    save_weights(tmp_path / "b.pt", b, keypoints="sift", trained=True, model_card={**card, "training_stages": [{"steps": "10-20"}]})
+    save_weights(tmp_path / "b.pt", b, keypoints="sift", trained=True,
+                 model_card={**card, "view": {**view, "box_probability": 0.3}, "training_stages": [{"steps": "10-20"}]})
     inputs = ["average-weights", str(tmp_path / "a.pt"), str(tmp_path / "b.pt")]
     val = ["--val-data", f"{COCO128}::val2017", "--val-max-images", "3", "--cache-dir", str(tmp_path / "cache")]
     assert main([*inputs, "--out", str(tmp_path / "m.pt"), *val]) == 0
@@ -75,7 +78,8 @@ def test_average_weights_cli_writes_the_mean_with_its_validation_figures(tmp_pat
     assert side["weights_id"] == info.id and info.model_card["threshold"] == side["threshold"]
     assert [i["path"] for i in side["averaged_from"]] == [str(tmp_path / "a.pt"), str(tmp_path / "b.pt")]
     assert side["training_stages"] == [{"steps": "0-10"}, {"steps": "10-20"}]
-    assert side["view"] == {"max_keypoints_per_object": 32}  # validated as the inputs were trained
+    # The training views the inputs share, which whiten fits with; box_probability differs, so it is left out.
+    assert side["view"] == view and side["deformation"] == bend
     # The figures are the trainer's validation rule on the same images.
     records = load_datasets([f"{COCO128}::val2017"], split="val")[:3]
     from aircode_server.encoder.keypoints import build_keypoint_extractor
@@ -115,3 +119,13 @@ def test_average_weights_cli_refuses_what_it_cannot_average(tmp_path, capsys):
     assert main(["average-weights", str(tmp_path / "a.pt"), str(tmp_path / "b.pt"), "--out", str(tmp_path / "m.pt"),
                  "--val-data", str(tmp_path / "missing")]) == 2
     assert not (tmp_path / "m.pt").exists()
+
+
+def test_shared_options_keep_what_every_card_agrees_on():
+    from aircode_server.training.average import shared_options
+
+    cards = [{"view": {"a": 1, "b": [0.5, 1.0], "c": True}, "deformation": {"probability": 0.5}},
+             {"view": {"a": 1, "b": [0.5, 1.0], "c": False}}]
+    assert shared_options(cards, "view") == ({"a": 1, "b": [0.5, 1.0]}, ["c"])
+    assert shared_options(cards, "deformation") == ({}, ["probability"])  # one input unbent: no shared bend
+    assert shared_options([{}, {}], "view") == ({}, [])

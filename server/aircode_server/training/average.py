@@ -31,6 +31,15 @@ from .validate import build_validation_sets, score_validation, validation_card
 logger = logging.getLogger("aircode_server.training")
 
 
+def shared_options(cards: list[dict[str, Any]], key: str) -> tuple[dict[str, Any], list[str]]:
+    """The options under ``key`` (a card's training ``view`` or ``deformation``) that every card
+    gives the same value, and the names of those they do not (left out)."""
+    dicts = [dict(c.get(key) or {}) for c in cards]
+    names = sorted(set().union(*dicts)) if dicts else []
+    shared = {n: dicts[0][n] for n in names if all(n in d and d[n] == dicts[0][n] for d in dicts)}
+    return shared, [n for n in names if n not in shared]
+
+
 def average_states(models: list[AirCode]) -> dict[str, torch.Tensor]:
     """Element-wise mean of the models' state dicts: floating tensors summed in float32 in
     input order and divided (cast back to their dtype), integer ones (BatchNorm's
@@ -136,6 +145,14 @@ def average_main(argv: list[str] | None = None) -> int:
     best = max(inputs, key=lambda i: i["validation"]["selection"])
     logger.info("mean: validation selection %.4f (best input %.4f)", figures["selection"], best["validation"]["selection"])
 
+    # The card's view is the training views the inputs share (aircode-db whiten fits its views
+    # with them), with the cap validation used; options the inputs differ on are left out.
+    training_view, differing = shared_options(cards, "view")
+    deformation, bend_differs = shared_options(cards, "deformation")
+    if differing or bend_differs:
+        logger.warning("the inputs were trained with different %s; the card leaves them out (defaults)",
+                       ", ".join([*differing, *(f"deformation.{n}" for n in bend_differs)]))
+    training_view.update(view)
     stages: list[Any] = []
     for card in cards:
         for stage in card.get("training_stages") or []:
@@ -147,7 +164,8 @@ def average_main(argv: list[str] | None = None) -> int:
         "model_conf": dict(models[0].conf),
         "exported": "element-wise mean (BatchNorm statistics too) of " + ", ".join(i.id for i in infos),
         "averaged_from": inputs,
-        "view": view,
+        "view": training_view,
+        **({"deformation": deformation} if deformation and not bend_differs else {}),
         **validation_card(args.val_data, len(val_records), sets, figures),
     }
     if "keypoint_conf" in cards[0]:
