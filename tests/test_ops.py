@@ -355,3 +355,31 @@ def test_graceful_shutdown_finishes_in_flight_requests_and_saves_the_index(tmp_p
     log = srv.log.read_text()
     assert "index saved" in log
     srv.stop()
+
+
+def test_objects_of_other_weights_are_counted_and_warned_about(tmp_path):
+    """A store kept across a weights upgrade: /healthz and /v1/stats say how many stored
+    descriptors the loaded weights did not make, and the server warns at start."""
+    from aircode_server.store import FrameRecord, ObjectRecord, Store
+
+    rng = np.random.default_rng(0)
+    vectors = rng.standard_normal((3, DIM)).astype(np.float32)
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    with Store(tmp_path / "data", dim=DIM) as store:
+        store.add_frame(FrameRecord("r", "lab"), [
+            ObjectRecord(i, [0, 0, 10, 10], v, encoder_version="aircode-sift128-000000000000") for i, v in enumerate(vectors)
+        ])
+    srv = ServerProcess(tmp_path / "data", extra_env=ops_server_env()).start()
+    try:
+        with Client(srv.url, timeout=60) as db:
+            health = db.health()
+            assert health.objects == 3 and health.objects_other_encoders == 3
+            db.add_frame(encode_jpeg(render_scene(0).image), robot_id="r", map_id="lab", timestamp=1.0,
+                         regions=[{"bbox": b} for b in render_scene(0).boxes])
+            health, stats = db.health(), db.stats()
+            assert health.objects_other_encoders == 3 and health.objects > 3
+            assert stats.per_encoder == {"aircode-sift128-000000000000": 3, health.weights: health.objects - 3}
+    finally:
+        srv.stop()
+    log = srv.log.read_text()
+    assert "3 stored objects were encoded by other weights (aircode-sift128-000000000000: 3)" in log

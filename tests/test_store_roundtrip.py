@@ -101,9 +101,9 @@ def test_sqlite_settings(store):
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     assert conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
     assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
     names = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='index'")}
-    assert {"frames_map_id", "frames_robot_id", "frames_timestamp", "objects_frame_id"} <= names
+    assert {"frames_map_id", "frames_robot_id", "frames_timestamp", "objects_frame_id", "objects_encoder_version"} <= names
 
 
 @pytest.mark.parametrize(
@@ -192,6 +192,7 @@ def test_stats(store):
         "maps": 2, "frames": 2, "objects": 3, "index_size": 3, "index_type": "flat", "index_active": "flat",
         "index_switching": False, "index_tombstones": 0,
         "per_map": {"a": {"frames": 2, "objects": 3}, "b": {"frames": 0, "objects": 0}},
+        "per_encoder": {"test-v1": 3},
     }
 
 
@@ -308,3 +309,28 @@ def test_store_and_query_do_not_import_torch():
     env = {"PYTHONPATH": f"{root / 'schemas'}:{root / 'server'}", "PATH": "/usr/bin:/bin"}
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_a_version_1_store_migrates_and_counts_objects_per_encoder(tmp_path):
+    from aircode_server.store.schema import MIGRATIONS
+    from aircode_server.store.store import DB_FILENAME
+
+    rng = np.random.default_rng(3)
+    with Store(tmp_path / "data", dim=DIM) as s:
+        s.add_frame(FrameRecord("r"), objects(unit(rng, 2)))
+        s.add_frame(FrameRecord("r"), [ObjectRecord(0, [0, 0, 5, 5], unit(rng, 1)[0], encoder_version="old-v0")])
+    # Take the file back to version 1, as a server before the per-encoder index wrote it.
+    conn = sqlite3.connect(tmp_path / "data" / DB_FILENAME)
+    conn.execute("DROP INDEX objects_encoder_version")
+    conn.execute("PRAGMA user_version = 1")
+    conn.commit()
+    conn.close()
+    assert 1 in MIGRATIONS
+    with Store(tmp_path / "data", dim=DIM) as s:
+        conn = s._reader()
+        assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
+        assert s.stats()["per_encoder"] == {"test-v1": 2, "old-v0": 1}
+        plan = " ".join(str(r[-1]) for r in conn.execute(
+            "EXPLAIN QUERY PLAN SELECT encoder_version, COUNT(*) FROM objects GROUP BY encoder_version"))
+        assert "COVERING INDEX objects_encoder_version" in plan  # never reads the descriptor blobs
+        assert len(s.search(unit(rng, 1), 5)[0]) == 3  # the data is intact

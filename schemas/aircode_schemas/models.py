@@ -280,6 +280,9 @@ class Health(_Public):
     keypoints: str
     objects: int
     model_card: dict | None = None
+    # stored objects whose descriptors other weights made (their encoder is not ``weights``):
+    # their scores against this server's queries mean nothing; re-ingest their frames
+    objects_other_encoders: int = 0
 
 
 class IndexOpenStatus(_Public):
@@ -304,6 +307,7 @@ class Stats(_Public):
     index_switching: bool = False  # auto: an IVF is being trained in the background
     index_tombstones: int = 0  # deleted vectors not yet compacted away
     index_status: IndexOpenStatus | None = None
+    per_encoder: dict[str, int] = {}  # objects per encoder (weights id) that made their descriptors
 
 
 class ErrorDetail(_Public):

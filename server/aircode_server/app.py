@@ -37,6 +37,14 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
             "aircode-db ready: weights=%s keypoints=%s objects=%d data_dir=%s",
             svc.weights_id, svc.keypoints_name, svc.object_count(), settings.data_dir,
         )
+        other = svc.objects_of_other_encoders()
+        if other:
+            log.warning(
+                "%d stored objects were encoded by other weights (%s), not %s: their scores against "
+                "this server's queries mean nothing; re-ingest their frames, or serve the weights that "
+                "made them (AIRCODE_WEIGHTS_PATH)",
+                sum(other.values()), ", ".join(f"{v}: {n}" for v, n in sorted(other.items())), svc.weights_id,
+            )
         try:
             yield
         finally:

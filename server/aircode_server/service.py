@@ -98,6 +98,12 @@ class AirCodeService:
     def object_count(self) -> int:
         return int(self.store.stats()["objects"])
 
+    def objects_of_other_encoders(self, stats: dict | None = None) -> dict[str, int]:
+        """Stored objects per encoder other than this server's weights (bulk-imported rows
+        without one count as this server's)."""
+        per_encoder = (stats or self.store.stats()).get("per_encoder", {})
+        return {v: int(n) for v, n in per_encoder.items() if v and v != self.weights_id}
+
     def stats(self) -> dict:
         return self.store.stats()
 

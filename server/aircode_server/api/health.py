@@ -13,12 +13,14 @@ router = APIRouter(tags=["health"])
 
 @router.get("/healthz", response_model=Health)
 def healthz(service: Service) -> Health:
+    stats = service.stats()
     return Health(
         status="ok",
         weights=service.weights_id,
         keypoints=service.keypoints_name,
-        objects=service.object_count(),
+        objects=int(stats["objects"]),
         model_card=service.model_card,
+        objects_other_encoders=sum(service.objects_of_other_encoders(stats).values()),
     )
 
 

@@ -17,7 +17,7 @@ from .records import StoreSchemaError
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _V1 = """
 CREATE TABLE maps (
@@ -74,8 +74,15 @@ def _migrate_0_to_1(conn: sqlite3.Connection, dim: int) -> None:
     )
 
 
+def _migrate_1_to_2(conn: sqlite3.Connection, dim: int) -> None:
+    # Objects per encoder (Store.stats "per_encoder", /healthz) from the index alone: the
+    # column sits after the descriptor blob, so a table scan would read every descriptor.
+    conn.execute("CREATE INDEX objects_encoder_version ON objects(encoder_version)")
+
+
 MIGRATIONS: dict[int, Callable[[sqlite3.Connection, int], None]] = {
     0: _migrate_0_to_1,
+    1: _migrate_1_to_2,
 }
 
 

@@ -789,6 +789,7 @@ class Store:
                 "SELECT f.map_id, COUNT(*) FROM objects o JOIN frames f ON f.frame_id = o.frame_id GROUP BY f.map_id"
             ):
                 per_map.setdefault(m, {"frames": 0, "objects": 0})["objects"] = no
+            per_encoder = dict(conn.execute("SELECT encoder_version, COUNT(*) FROM objects GROUP BY encoder_version"))
         with self._index_lock.read():
             index_size = len(self.index)
             active = getattr(self.index, "active_kind", self.index.kind)
@@ -810,6 +811,9 @@ class Store:
             "index_tombstones": tombstones,
             "index_status": dict(self.index_status) if self.index_status else None,
             "per_map": per_map,
+            # objects per encoder (weights id) that made their descriptors: those of other
+            # weights than the server's cannot be compared with its queries
+            "per_encoder": per_encoder,
         }
 
     def __len__(self) -> int:
