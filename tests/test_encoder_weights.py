@@ -124,3 +124,16 @@ def test_default_path_is_inside_the_package():
     path = default_weights_path("sift")
     assert path.name == "aircode_sift.pt" and path.parent.name == "weights"
     assert path.parent.parent.name == "aircode_server"
+
+
+def test_card_training_option_follows_a_whitened_card_back_to_its_training():
+    from aircode_server.encoder.weights import card_training_option
+
+    trained = {"view": {"max_keypoints_per_object": 128}, "deformation": {"probability": 0.5}}
+    whitened = {"whitening": {"view": {"max_keypoints_per_object": 128}}, "whitened_from": {"model_card": trained}}
+    again = {"whitened_from": {"model_card": whitened}}
+    assert card_training_option(trained, "view") == {"max_keypoints_per_object": 128}
+    assert card_training_option(again, "view") == {"max_keypoints_per_object": 128}  # two whitenings back
+    assert card_training_option(whitened, "deformation") == {"probability": 0.5}
+    assert card_training_option({"view": {"a": 1}, "whitened_from": {"model_card": trained}}, "view") == {"a": 1}  # its own first
+    assert card_training_option(None, "view") == {} and card_training_option({}, "deformation") == {}

@@ -61,8 +61,10 @@ def test_average_weights_cli_writes_the_mean_with_its_validation_figures(tmp_pat
     bend = {"probability": 0.5, "grid": [3, 8], "amplitude": 0.07}
     card = {"view": {**view, "box_probability": 0.4}, "deformation": bend, "training_stages": [{"steps": "0-10"}]}
     save_weights(tmp_path / "a.pt", a, keypoints="sift", trained=True, model_card=card)
+    # b is a whitened file: its training options are in the card of the weights it was whitened from.
+    trained_b = {"view": {**view, "box_probability": 0.3}, "deformation": bend}
     save_weights(tmp_path / "b.pt", b, keypoints="sift", trained=True,
-                 model_card={**card, "view": {**view, "box_probability": 0.3}, "training_stages": [{"steps": "10-20"}]})
+                 model_card={"whitened_from": {"model_card": trained_b}, "training_stages": [{"steps": "10-20"}]})
     inputs = ["average-weights", str(tmp_path / "a.pt"), str(tmp_path / "b.pt")]
     val = ["--val-data", f"{COCO128}::val2017", "--val-max-images", "3", "--cache-dir", str(tmp_path / "cache")]
     assert main([*inputs, "--out", str(tmp_path / "m.pt"), *val]) == 0

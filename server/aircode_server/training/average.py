@@ -23,7 +23,13 @@ import torch
 
 from ..encoder.aircode import AirCode
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.weights import WeightsError, as_stored, load_weights, save_weights
+from ..encoder.weights import (
+    WeightsError,
+    as_stored,
+    card_training_option,
+    load_weights,
+    save_weights,
+)
 from .data import DatasetError, load_datasets
 from .train import MODEL_DESCRIPTION
 from .validate import build_validation_sets, score_validation, validation_card
@@ -116,9 +122,11 @@ def average_main(argv: list[str] | None = None) -> int:
     if args.val_max_images is not None:
         val_records = val_records[: int(args.val_max_images)]
 
-    cards = [dict(i.model_card or {}) for i in infos]
+    # Each input's training options (a whitened file's are those of the weights it was whitened from).
+    cards = [{**(i.model_card or {}), **{k: card_training_option(i.model_card, k) for k in ("view", "deformation")}}
+             for i in infos]
     # The one training view option validation takes: the key-point cap per object.
-    caps = {int(c["view"]["max_keypoints_per_object"]) for c in cards if "max_keypoints_per_object" in (c.get("view") or {})}
+    caps = {int(c["view"]["max_keypoints_per_object"]) for c in cards if "max_keypoints_per_object" in c["view"]}
     view: dict[str, Any] = {}
     if args.max_keypoints_per_object is not None:
         view["max_keypoints_per_object"] = args.max_keypoints_per_object

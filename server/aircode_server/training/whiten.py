@@ -37,7 +37,13 @@ from tqdm import tqdm
 
 from ..encoder.aircode import AirCode
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.weights import WeightsError, as_stored, load_weights, save_weights
+from ..encoder.weights import (
+    WeightsError,
+    as_stored,
+    card_training_option,
+    load_weights,
+    save_weights,
+)
 from .augment import check_deformation_conf
 from .data import DatasetError, ImageRecord, load_datasets
 from .train import (
@@ -203,7 +209,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
         records = records[: args.max_images]
 
     card_in = dict(info.model_card or {})
-    view = dict(card_in.get("view") or {})  # the views the input was trained on
+    view = card_training_option(card_in, "view")  # the views the input was trained on
     val_view = {k: view[k] for k in ("max_keypoints_per_object",) if k in view}  # as average-weights validates
     for key in ("max_keypoints_per_object", "whole_frame_max_keypoints"):
         if getattr(args, key) is not None:
@@ -212,7 +218,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
         view["subsample_probability"] = float(args.subsample_probability)
     if args.subsample_keypoints is not None:
         view["subsample_keypoints"] = [int(v) for v in args.subsample_keypoints]
-    bend = {**(card_in.get("deformation") or {}), **(deformation_from_args(args) or {})} or None
+    bend = {**card_training_option(card_in, "deformation"), **(deformation_from_args(args) or {})} or None
     if bend is not None and not check_deformation_conf(bend)["probability"] > 0:
         bend = None  # --deform-probability 0: no bends
     extractor = build_keypoint_extractor(info.keypoints)
