@@ -580,7 +580,9 @@ def test_init_weights_fine_tunes_from_a_weights_file(records, extractor, tmp_pat
         for p in source.parameters():
             p.normal_(0.0, 0.05)
     path = tmp_path / "start.pt"
-    weights_id = save_weights(path, source, keypoints="sift", trained=True)  # stored as float16
+    stages = [{"steps": "0-100"}, {"steps": "0 (learned whitening)"}]
+    weights_id = save_weights(path, source, keypoints="sift", trained=True,  # stored as float16
+                              model_card={"exported": "a whitened mean", "training_stages": stages})
     stored, _ = load_weights(path)
     trainer = Trainer(records, extractor=extractor, conf=_conf(steps=2, lr_warmup=10), cache_dir=tmp_path / "cache")
     random_init = {k: v.clone() for k, v in trainer.model.state_dict().items()}
@@ -589,7 +591,8 @@ def test_init_weights_fine_tunes_from_a_weights_file(records, extractor, tmp_pat
         torch.testing.assert_close(trainer.model.state_dict()[name], value)  # the file's weights, not the random init
     assert not torch.equal(trainer.model.state_dict()["output.weight"], random_init["output.weight"])
     assert trainer.model.training and trainer.step == 0
-    assert trainer.initialized_from == {"path": str(path), "weights_id": weights_id, "trained": True}
+    assert trainer.initialized_from == {"path": str(path), "weights_id": weights_id, "trained": True,
+                                        "exported": "a whitened mean", "training_stages": stages}  # its lineage
     # The warm-up raises lr linearly over the first steps of the new optimizer.
     assert trainer.learning_rate(0) == pytest.approx(1e-5)
     assert trainer.learning_rate(4) == pytest.approx(5e-5)

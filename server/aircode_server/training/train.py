@@ -445,12 +445,16 @@ class Trainer:
     def load_initial_weights(self, path: str | Path) -> None:
         """Start from a weights file (save_weights: e.g. the shipped default) instead of a
         random initialisation: fine-tuning. The optimizer and the step count start afresh;
-        the model card names the file in ``initialized_from``."""
+        the model card names the file in ``initialized_from`` (with its card's ``exported`` and
+        ``training_stages``, when it has them)."""
         model, info = load_weights(path, keypoints=self.keypoints)
         self._require_model_conf(path, dict(model.conf))
         self.model.load_state_dict(model.state_dict())  # float16 files load into the float32 model
         self.model.train()
         self.initialized_from = {"path": str(path), "weights_id": info.id, "trained": bool(info.trained)}
+        card = info.model_card or {}
+        # The start's own lineage travels with the fine-tune's card: how it was made, its stages.
+        self.initialized_from.update({k: card[k] for k in ("exported", "training_stages") if card.get(k)})
 
     def load_checkpoint(self, path: str | Path) -> None:
         state = torch.load(Path(path), map_location="cpu", weights_only=False)
