@@ -33,11 +33,12 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
 
         app.state.keys = KeyStore(settings.data_dir)
         mark_ready(app, svc)
+        stats = svc.stats()
         log.info(
             "aircode-db ready: weights=%s keypoints=%s objects=%d data_dir=%s",
-            svc.weights_id, svc.keypoints_name, svc.object_count(), settings.data_dir,
+            svc.weights_id, svc.keypoints_name, stats["objects"], settings.data_dir,
         )
-        other = svc.objects_of_other_encoders()
+        other = svc.objects_of_other_encoders(stats)
         if other:
             log.warning(
                 "%d stored objects were encoded by other weights (%s), not %s: their scores against "

@@ -95,9 +95,6 @@ class AirCodeService:
         thr = card.get("threshold")
         return float(thr) if thr is not None else FALLBACK_MIN_SCORE
 
-    def object_count(self) -> int:
-        return int(self.store.stats()["objects"])
-
     def objects_of_other_encoders(self, stats: dict | None = None) -> dict[str, int]:
         """Stored objects per encoder other than this server's weights (bulk-imported rows
         without one count as this server's)."""

@@ -89,12 +89,10 @@ def card_training_option(card: dict[str, Any] | None, key: str) -> dict[str, Any
     """A model card's training option ``key`` (``view``, ``deformation``): its own, else that of
     the weights it was whitened from (``whitened_from.model_card``; whitening trains no views of
     its own), followed back to a card that has one; {} when none does."""
-    seen = 0
-    while card and seen < 64:
+    while card:
         if card.get(key):
             return dict(card[key])
         card = (card.get("whitened_from") or {}).get("model_card")
-        seen += 1
     return {}
 
 
