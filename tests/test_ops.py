@@ -379,6 +379,16 @@ def test_objects_of_other_weights_are_counted_and_warned_about(tmp_path):
             health, stats = db.health(), db.stats()
             assert health.objects_other_encoders == 3 and health.objects > 3
             assert stats.per_encoder == {"aircode-sift128-000000000000": 3, health.weights: health.objects - 3}
+            # Queries search only this server's descriptors: an old one's own vector does
+            # not find it, and the k answers are all of this server's weights.
+            own = db.add_descriptors(vectors[:1], [{"robot_id": "r", "map_id": "lab", "regions": [{"bbox": [0, 0, 9, 9]}]}])
+            own_id = own.frames[0].objects[0].object_id
+            (found,) = db.search_descriptors(vectors, k=4, min_score=-1.0).results[:1]
+            assert found[0].object_id == own_id and found[0].score > 0.999
+            old_ids = {o.object_id for o in db.get_frame(1).objects}
+            results = db.search_descriptors(vectors, k=4, min_score=-1.0).results
+            assert all(len(r) == 4 for r in results)
+            assert not {m.object_id for r in results for m in r} & old_ids
     finally:
         srv.stop()
     log = srv.log.read_text()

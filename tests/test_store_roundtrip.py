@@ -334,3 +334,35 @@ def test_a_version_1_store_migrates_and_counts_objects_per_encoder(tmp_path):
             "EXPLAIN QUERY PLAN SELECT encoder_version, COUNT(*) FROM objects GROUP BY encoder_version"))
         assert "COVERING INDEX objects_encoder_version" in plan  # never reads the descriptor blobs
         assert len(s.search(unit(rng, 1), 5)[0]) == 3  # the data is intact
+
+
+def test_encoder_filter_keeps_other_weights_out_of_the_search(tmp_path):
+    """Descriptors of other weights are filtered inside the search (k still comes back),
+    across a reopen (the column is rebuilt from SQLite's index), and a filter that every
+    object passes is dropped so the unfiltered search path stays."""
+    rng = np.random.default_rng(12)
+    new_vecs, old_vecs = unit(rng, 6), unit(rng, 6)
+
+    def recs(vecs, version):
+        return [ObjectRecord(i, [0, 0, 5, 5], v, encoder_version=version) for i, v in enumerate(vecs)]
+
+    only_new = SearchFilters(encoder_versions=("new-v2",))
+    with Store(tmp_path / "data", dim=DIM) as s:
+        s.add_frame(FrameRecord("r"), recs(new_vecs[:3], "new-v2"))
+        old_frame, old_ids = s.add_frame(FrameRecord("r"), recs(old_vecs, "old-v1"))
+        s.add_frame(FrameRecord("r"), recs(new_vecs[3:], "new-v2"))
+    for reopen in range(2):
+        with Store(tmp_path / "data", dim=DIM) as s:
+            hits = s.search(old_vecs, 6, only_new)
+            assert all(len(h) == 6 for h in hits)
+            assert not {h.object_id for hs in hits for h in hs} & set(old_ids)
+            # Unfiltered, each old vector finds itself first.
+            assert [hs[0].object_id for hs in s.search(old_vecs, 1)] == old_ids
+            assert s.search(old_vecs[:1], 3, SearchFilters(encoder_versions=("unknown",))) == [[]]
+            both = s.search(old_vecs[:1], 12, SearchFilters(encoder_versions=("new-v2", "old-v1")))
+            assert len(both[0]) == 12
+            assert s._filter_mask(SearchFilters(encoder_versions=("new-v2", "old-v1"))) == (None, None)
+            if reopen:
+                s.delete_frames([old_frame])
+                assert s._filter_mask(only_new) == (None, None)  # every object passes now
+                assert len(s.search(old_vecs[:1], 20, only_new)[0]) == 6

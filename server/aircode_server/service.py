@@ -130,8 +130,11 @@ class AirCodeService:
         from aircode_server.store.records import SearchFilters
 
         # allowed_maps: the maps the caller's API key may read (None = all); applied
-        # inside the index search so a restricted key still gets k results.
+        # inside the index search so a restricted key still gets k results. Only
+        # descriptors of this server's weights are searched (objects stored without an
+        # id count as its own): others' cosines to a query mean nothing.
         return SearchFilters(
+            encoder_versions=(self.weights_id, ""),
             map_ids=None if allowed_maps is None else tuple(allowed_maps),
             map_id=req.map_id,
             robot_id=req.robot_id,

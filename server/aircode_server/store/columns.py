@@ -1,9 +1,9 @@
-"""In-memory filter columns: per object id, its frame, map, robot and timestamp.
+"""In-memory filter columns: per object id, its frame, map, robot, timestamp and encoder.
 
 A filtered search needs the set of allowed object ids. Asking SQLite for it costs a
 query that returns up to every row (seconds at 1M objects), then sorting / hashing the
 ids. These columns turn a filter into a bool mask over object ids with a few vectorised
-comparisons (~1 ms per condition at 1M objects, 25 bytes per object), and the index
+comparisons (~1 ms per condition at 1M objects, 27 bytes per object), and the index
 takes the mask as an ``IDSelectorBitmap``: no SQL, no id lists, no full vector scan.
 
 Object ids are SQLite AUTOINCREMENT ids (dense, never reused), so arrays indexed by id
@@ -29,13 +29,22 @@ class FilterColumns:
         self.map = np.zeros(0, dtype=np.int32)
         self.robot = np.zeros(0, dtype=np.int32)
         self.ts = np.zeros(0, dtype=np.float64)
+        # The weights id each descriptor was made with (a code into encoder_codes).
+        self.encoder = np.zeros(0, dtype=np.int16)
         self.map_codes: dict[str, int] = {}
         self.robot_codes: dict[str, int] = {}
+        self.encoder_codes: dict[str, int] = {}
+        # Live objects per encoder code: a filter that every live object passes is
+        # dropped, so a store of one weights id keeps its unfiltered search path.
+        self.encoder_counts = np.zeros(0, dtype=np.int64)
         self.count = 0
 
     @property
     def nbytes(self) -> int:
-        return int(self.alive.nbytes + self.frame.nbytes + self.map.nbytes + self.robot.nbytes + self.ts.nbytes)
+        return int(
+            self.alive.nbytes + self.frame.nbytes + self.map.nbytes + self.robot.nbytes + self.ts.nbytes
+            + self.encoder.nbytes
+        )
 
     def _reserve(self, size: int) -> None:
         if size <= self._cap:
@@ -49,11 +58,11 @@ class FilterColumns:
 
         # Build all new arrays first, then publish: a concurrent reader sees either the
         # old or the new arrays, each complete.
-        alive, frame, map_, robot, ts = (
+        alive, frame, map_, robot, ts, encoder = (
             grown(self.alive, False), grown(self.frame, -1), grown(self.map, -1),
-            grown(self.robot, -1), grown(self.ts, np.nan),
+            grown(self.robot, -1), grown(self.ts, np.nan), grown(self.encoder, -1),
         )
-        self.frame, self.map, self.robot, self.ts = frame, map_, robot, ts
+        self.frame, self.map, self.robot, self.ts, self.encoder = frame, map_, robot, ts, encoder
         self.alive = alive
         self._cap = cap
 
@@ -63,15 +72,40 @@ class FilterColumns:
             code = table[value] = len(table)
         return code
 
-    def add(self, object_ids, frame_id: int, map_id: str, robot_id: str, timestamp: float) -> None:
+    def _encoder_code(self, version: str) -> int:
+        code = self._code(self.encoder_codes, version)
+        if code >= np.iinfo(self.encoder.dtype).max:
+            raise OverflowError(f"more than {code} distinct encoder versions in one store")
+        if code >= self.encoder_counts.size:
+            self.encoder_counts = np.concatenate(
+                [self.encoder_counts, np.zeros(code + 1 - self.encoder_counts.size, np.int64)]
+            )
+        return code
+
+    def _count_encoders(self, codes: np.ndarray, sign: int) -> None:
+        if codes.size:
+            counts = np.bincount(codes.astype(np.int64), minlength=self.encoder_counts.size)
+            self.encoder_counts = self.encoder_counts + sign * counts
+
+    def add(
+        self, object_ids, frame_id: int, map_id: str, robot_id: str, timestamp: float, encoder_versions
+    ) -> None:
+        """``encoder_versions``: one weights id per object id (or one string for all)."""
         ids = np.asarray(object_ids, dtype=np.int64)
         if ids.size == 0:
             return
+        if isinstance(encoder_versions, str):
+            encoder_versions = [encoder_versions] * int(ids.size)
+        codes = np.fromiter((self._encoder_code(v) for v in encoder_versions), dtype=self.encoder.dtype)
+        if codes.size != ids.size:
+            raise ValueError(f"{codes.size} encoder versions for {ids.size} object ids")
         self._reserve(int(ids.max()) + 1)
         self.frame[ids] = frame_id
         self.map[ids] = self._code(self.map_codes, map_id)
         self.robot[ids] = self._code(self.robot_codes, robot_id)
         self.ts[ids] = timestamp
+        self.encoder[ids] = codes
+        self._count_encoders(codes, +1)
         self.alive[ids] = True
         self.count += int(ids.size)
 
@@ -80,7 +114,13 @@ class FilterColumns:
         ids = ids[ids < self._cap]
         ids = ids[self.alive[ids]]
         self.alive[ids] = False
+        self._count_encoders(self.encoder[ids], -1)
         self.count -= int(ids.size)
+
+    def all_of_encoders(self, versions) -> bool:
+        """True when every live object was made with one of ``versions``."""
+        wanted = [self.encoder_codes[v] for v in versions if v in self.encoder_codes]
+        return int(self.encoder_counts[wanted].sum()) == self.count
 
     def load(self, conn: sqlite3.Connection) -> None:
         """Fill from SQLite (the store's open)."""
@@ -100,9 +140,22 @@ class FilterColumns:
             self.ts[ids] = np.fromiter((r[4] for r in rows), dtype=np.float64, count=len(rows))
             self.alive[ids] = True
             self.count += len(rows)
+        # The encoder column sits after the descriptor blob: reading it per row would
+        # read every descriptor. Its index (objects_encoder_version) holds it with the id.
+        cur = conn.execute(
+            "SELECT encoder_version, object_id FROM objects INDEXED BY objects_encoder_version"
+        )
+        while True:
+            rows = cur.fetchmany(65536)
+            if not rows:
+                break
+            ids = np.fromiter((r[1] for r in rows), dtype=np.int64, count=len(rows))
+            codes = np.fromiter((self._encoder_code(r[0]) for r in rows), dtype=self.encoder.dtype, count=len(rows))
+            self.encoder[ids] = codes
+            self._count_encoders(codes, +1)
 
     def mask(self, filters: SearchFilters, excluded_object_ids: np.ndarray | None = None) -> np.ndarray:
-        """Bool mask over object ids that pass ``filters`` (map, map_ids, robot, time).
+        """Bool mask over object ids that pass ``filters`` (map, map_ids, robot, time, encoder).
 
         ``excluded_object_ids`` (the objects of ``exclude_frame_ids``, looked up by the
         caller through the indexed frame_id column) are cleared from the mask.
@@ -132,6 +185,11 @@ class FilterColumns:
             mask &= self.ts[:n] >= float(filters.time_min)
         if filters.time_max is not None:
             mask &= self.ts[:n] <= float(filters.time_max)
+        if filters.encoder_versions is not None and not self.all_of_encoders(filters.encoder_versions):
+            codes = [self.encoder_codes[v] for v in filters.encoder_versions if v in self.encoder_codes]
+            if not codes:
+                return np.zeros(n, dtype=bool)
+            mask &= np.isin(self.encoder[:n], np.asarray(codes, dtype=self.encoder.dtype))
         if excluded_object_ids is not None and excluded_object_ids.size:
             ex = excluded_object_ids[excluded_object_ids < n]
             mask[ex] = False

@@ -114,6 +114,9 @@ class SearchFilters:
     time_max: float | None = None
     # Maps the caller's API key may read (None = all). Empty tuple = nothing matches.
     map_ids: tuple[str, ...] | None = None
+    # Weights ids whose descriptors may be returned (None = any). Descriptors of other
+    # weights live in another space: their cosines to a query mean nothing.
+    encoder_versions: tuple[str, ...] | None = None
 
     def is_empty(self) -> bool:
         return (
@@ -123,6 +126,7 @@ class SearchFilters:
             and not self.exclude_frame_ids
             and self.time_min is None
             and self.time_max is None
+            and self.encoder_versions is None
         )
 
 

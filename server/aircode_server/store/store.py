@@ -22,6 +22,7 @@ the committed rows are deleted again so the caller's error means "nothing stored
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -481,8 +482,11 @@ class Store:
                 try:
                     with self._index_lock.write():
                         self.index.add(all_ids, vectors)
-                        for (frame_id, ids), (frame, _, _), ts in zip(results, prepared, timestamps):
-                            self._columns.add(ids, frame_id, frame.map_id, frame.robot_id, ts)
+                        for (frame_id, ids), (frame, objects, _), ts in zip(results, prepared, timestamps):
+                            self._columns.add(
+                                ids, frame_id, frame.map_id, frame.robot_id, ts,
+                                [o.encoder_version for o in objects],
+                            )
                 except BaseException:
                     logger.exception("index add failed; removing the frames just committed")
                     self._columns.remove(all_ids)
@@ -709,15 +713,21 @@ class Store:
     def _filter_mask(self, filters: SearchFilters | None) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(allowed_mask over object ids, excluded_ids) for the index search; None = no restriction.
 
-        Map / robot / time conditions come from the in-memory columns (no SQL, no id
-        lists); excluded frames are looked up through SQLite's frame_id index.
+        Map / robot / time / encoder conditions come from the in-memory columns (no SQL,
+        no id lists); excluded frames are looked up through SQLite's frame_id index. An
+        encoder condition that every stored object passes is dropped.
         """
+        if (
+            filters is not None and filters.encoder_versions is not None
+            and self._columns.all_of_encoders(filters.encoder_versions)
+        ):
+            filters = dataclasses.replace(filters, encoder_versions=None)
         if filters is None or filters.is_empty():
             return None, None
         excluded = self._excluded_objects(filters.exclude_frame_ids) if filters.exclude_frame_ids else None
         only_exclusions = (
             filters.map_id is None and filters.map_ids is None and filters.robot_id is None
-            and filters.time_min is None and filters.time_max is None
+            and filters.time_min is None and filters.time_max is None and filters.encoder_versions is None
         )
         if only_exclusions:
             return None, excluded
