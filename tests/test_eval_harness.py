@@ -141,6 +141,30 @@ def test_compare_weights_scores_another_file_in_the_same_run(tmp_path):
     assert "AirCode (copy)" in (out / "results.md").read_text()
 
 
+@needs_shared
+def test_precision_option_scores_with_the_servers_arithmetic(tmp_path):
+    """--precision bf16 runs AirCode as the server does on a bf16 CPU and says so in the
+    results; the default stays fp32."""
+    torch.manual_seed(0)
+    weights = tmp_path / "w.pt"
+    save_weights(weights, AirCode(descriptor_dim=128).eval(), keypoints="sift", model_card={"threshold": 0.5}, trained=True)
+    aps = {}
+    for precision in (None, "bf16"):
+        out = tmp_path / f"out-{precision}"
+        argv = [
+            "--weights", str(weights), "--datasets", "mot", "--data-root", str(SHARED), "--gaps", "1",
+            "--max-frames", "4", "--out", str(out), "--methods", "aircode", "--calibrate", "none",
+            "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--threads", "1",
+        ] + ([] if precision is None else ["--precision", precision])
+        assert eval_main(argv) == 0
+        results = json.loads((out / "results.json").read_text())
+        shown = precision or "fp32"
+        assert results["config"]["aircode_precision"] == shown
+        assert f"AirCode arithmetic: {shown}" in (out / "results.md").read_text()
+        aps[shown] = results["matching"]["mot"]["gaps"]["1"]["methods"]["aircode"]["ap"]
+    assert 0.0 <= aps["bf16"] <= 1.0 and 0.0 <= aps["fp32"] <= 1.0
+
+
 @pytest.mark.parametrize("spec, message", [
     ("nameonly", "NAME=PATH"), ("bad name=x.pt", "letters"), ("a=/no/such/file.pt", "no file"),
 ])

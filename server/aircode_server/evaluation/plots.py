@@ -26,7 +26,8 @@ def markdown_report(results: dict) -> str:
     """Tables: per matching dataset AP / F1@threshold per gap; relocalization recall@1/@5."""
     cfg = results.get("config", {})
     lines = ["# aircode-db evaluation", ""]
-    lines.append(f"- weights: `{cfg.get('weights_id')}` (trained: {cfg.get('trained')})")
+    precision = cfg.get("aircode_precision", "fp32")  # results written before the option: fp32
+    lines.append(f"- weights: `{cfg.get('weights_id')}` (trained: {cfg.get('trained')}); AirCode arithmetic: {precision}")
     lines.append(
         f"- key-points: `{cfg.get('keypoints')}`; gaps d = {cfg.get('gaps')}: frame t is paired with frame t+d "
         "(the paper's 'd-1 frames apart' read as d-1 frames between them; d=1 = consecutive frames)"

@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-cache", action="store_true", help="do not read or write the disk cache")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--batch-size", type=int, default=16, help="objects per AirCode forward pass")
+    p.add_argument("--precision", choices=("fp32", "bf16", "int8", "auto"), default="fp32",
+                   help="AirCode arithmetic: fp32 (default, the trained model's exact maths) or what the "
+                   "server runs (auto = the server's AIRCODE_ENCODER_PRECISION default: bf16 where the CPU has it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -234,6 +237,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         eval_images |= _dataset_images(ds)
 
     from aircode_server.encoder import EncoderPipeline, WeightsError
+    from aircode_server.encoder.aircode import resolve_precision
     from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, describe_frame_pooling
 
     t0 = time.perf_counter()
@@ -245,6 +249,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         min_keypoints=args.min_keypoints,
         num_threads=args.threads,
         frame_pooling=() if args.no_frame_pooling else FRAME_POOLING_GRIDS,
+        precision=resolve_precision(args.precision),
     )
     try:
         pipeline = EncoderPipeline(weights_path=args.weights, **pipeline_conf)
@@ -361,6 +366,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             "max_pairs": max_pairs,
             "max_keypoints_per_object": args.max_keypoints_per_object,
             "aircode_frame_pooling": describe_frame_pooling(pipeline_conf["frame_pooling"]),
+            "aircode_precision": pipeline_conf["precision"],
             "min_keypoints": args.min_keypoints,
             "seed": args.seed,
             "thresholds": {m.name: {"threshold": m.threshold, "source": m.threshold_source} for m in methods},
