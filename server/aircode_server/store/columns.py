@@ -21,6 +21,12 @@ import numpy as np
 from .records import SearchFilters
 
 
+def _batches(cur: sqlite3.Cursor, size: int = 65536):
+    """A cursor's rows in lists of up to ``size``."""
+    while rows := cur.fetchmany(size):
+        yield rows
+
+
 class FilterColumns:
     def __init__(self) -> None:
         self._cap = 0
@@ -128,10 +134,7 @@ class FilterColumns:
             "SELECT o.object_id, o.frame_id, f.map_id, f.robot_id, f.timestamp"
             " FROM objects o JOIN frames f ON f.frame_id = o.frame_id ORDER BY o.object_id"
         )
-        while True:
-            rows = cur.fetchmany(65536)
-            if not rows:
-                break
+        for rows in _batches(cur):
             ids = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
             self._reserve(int(ids.max()) + 1)
             self.frame[ids] = np.fromiter((r[1] for r in rows), dtype=np.int64, count=len(rows))
@@ -145,10 +148,7 @@ class FilterColumns:
         cur = conn.execute(
             "SELECT encoder_version, object_id FROM objects INDEXED BY objects_encoder_version"
         )
-        while True:
-            rows = cur.fetchmany(65536)
-            if not rows:
-                break
+        for rows in _batches(cur):
             ids = np.fromiter((r[1] for r in rows), dtype=np.int64, count=len(rows))
             codes = np.fromiter((self._encoder_code(r[0]) for r in rows), dtype=self.encoder.dtype, count=len(rows))
             self.encoder[ids] = codes
