@@ -77,3 +77,17 @@ def test_bench_small_objects_quick_json():
     assert result["keypoints"] == [8, 40] and result["objects"]["small_mask"] == result["objects"]["mask"] > 0
     for key in ("mask_ap", "box_ap", "small_mask_ap", "small_box_ap", "small_mean_ap"):
         assert 0.0 <= row[key] <= 1.0, key
+
+
+def test_bench_small_box_keypoints_quick_json():
+    """Re-detecting small boxes' key-points on an upscaled crop gives them more points; the
+    frame's key-points row is the eval's own cut."""
+    result = run_quick("small_box_keypoints.py")
+    assert result["gaps"] == [1] and next(iter(result["runs"])) == "frame key-points"
+    base, *upscaled = result["runs"].values()
+    assert base["stats"] is None and len(upscaled) == 2
+    for run in upscaled:
+        stats = run["stats"]
+        assert run["objects"] == base["objects"] > 0 and stats["boxes"] > 0
+        assert stats["after"] > stats["before"], "upscaled crops must find more key-points"
+        assert all(0.0 <= ap[0] <= 1.0 for ap in run["aps"].values())

@@ -17,13 +17,27 @@ threshold: the sum over query regions of the best similarity to the image's regi
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from tqdm import tqdm
 
 from ..query.relocalize import relocalize_dense
-from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
+from .datasets import (
+    MatchingDataset,
+    MatchingSequence,
+    ObjectAnnotation,
+    RetrievalDataset,
+)
 from .harness import FeatureCache, Method, ObjectSet, encode_all, object_set
-from .metrics import average_precision, best_f1_threshold, downsample_curve, precision_recall_curve, precision_recall_f1, recall_at_k
+from .metrics import (
+    average_precision,
+    best_f1_threshold,
+    downsample_curve,
+    precision_recall_curve,
+    precision_recall_f1,
+    recall_at_k,
+)
 
 
 def select_frames(
@@ -80,6 +94,12 @@ def region_of(obj: ObjectAnnotation) -> dict:
     return {"bbox": list(obj.bbox), "label": obj.label}
 
 
+def cut_annotation(obj: ObjectAnnotation, features: dict, *, min_keypoints: int, max_keypoints: int) -> ObjectSet | str:
+    """An annotation's key-point set from its frame's key-points, as the server cuts a region
+    (``evaluate_matching``'s default ``cut``; a diagnostic may pass another)."""
+    return object_set(features, region_of(obj), min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+
+
 def _method_metrics(scores: np.ndarray, labels: np.ndarray, method: Method) -> dict:
     precision, recall, _ = precision_recall_curve(scores, labels)
     out = {
@@ -106,8 +126,12 @@ def evaluate_matching(
     min_keypoints: int = 5,
     max_keypoints: int = 512,
     progress: bool = True,
+    cut: Callable[..., ObjectSet | str] = cut_annotation,
 ) -> dict:
     """Object matching over frame pairs (t, t+d); see the module docstring.
+
+    ``cut(obj, frame_features, min_keypoints=, max_keypoints=)`` gives an annotation's
+    key-point set or why it has none (default ``cut_annotation``).
 
     Returns {"gaps": {str(d): {"num_frame_pairs", "num_pairs", "num_positives",
     "methods": {name: {"ap", "at_threshold"?, "best_f1", "curve", ...}}}},
@@ -138,15 +162,15 @@ def evaluate_matching(
             rows = []
             for obj in seq.frames[t]:
                 feats = features(obj.image_path)
-                cut = object_set(feats, region_of(obj), min_keypoints=min_keypoints, max_keypoints=max_keypoints)
-                if isinstance(cut, str):
+                got = cut(obj, feats, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+                if isinstance(got, str):
                     skipped += 1
-                    reason = f"fewer than {min_keypoints} key-points" if cut.startswith("only") else cut
+                    reason = f"fewer than {min_keypoints} key-points" if got.startswith("only") else got
                     skip_reasons[reason] = skip_reasons.get(reason, 0) + 1
                     continue
                 rows.append(len(sets))
                 entries.append((si, t, obj.identity))
-                sets.append(cut)
+                sets.append(got)
             index[(si, t)] = rows
 
     descriptors = {}
