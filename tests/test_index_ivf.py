@@ -218,7 +218,10 @@ def fill(store, x, n_frames=100, per_frame=None):
     frame_ids = []
     for f in range(n_frames):
         rows = x[f * per_frame : (f + 1) * per_frame]
-        objs = [ObjectRecord(region_index=i, bbox=(0, 0, 1, 1), descriptor=d) for i, d in enumerate(rows)]
+        # Every fifth frame was encoded by other weights (the encoder filter's share to skip).
+        version = "old-weights" if f % 5 == 4 else "weights"
+        objs = [ObjectRecord(region_index=i, bbox=(0, 0, 1, 1), descriptor=d, encoder_version=version)
+                for i, d in enumerate(rows)]
         fid, _ = store.add_frame(
             FrameRecord(robot_id=f"r{f % 3}", map_id=f"m{f % 2}", timestamp=float(f)), objs
         )
@@ -270,6 +273,9 @@ def test_store_auto_reranks_to_exact_scores(stores, data):
         SearchFilters(exclude_frame_ids=tuple(range(1, 30))),
         SearchFilters(map_ids=()),
         SearchFilters(map_id="nowhere"),
+        SearchFilters(encoder_versions=("weights",)),
+        SearchFilters(encoder_versions=("old-weights",), map_id="m0"),
+        SearchFilters(encoder_versions=("unknown",)),
     ],
 )
 def test_store_filters_match_flat(stores, data, filters):
