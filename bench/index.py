@@ -57,6 +57,7 @@ for sub in ("schemas", "server", "client"):
     if str(ROOT / sub) not in sys.path:
         sys.path.insert(0, str(ROOT / sub))
 
+from _machine import cpu_model  # bench/ is the script's directory
 from _server import LocalServer  # noqa: E402  (bench/ is the script's directory)
 
 DIM = 2048
@@ -260,14 +261,7 @@ def pct(times: list[float], q: float) -> float:
 
 # ------------------------------------------------------------------ machine / process
 def machine() -> dict:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     mem_gb = None
     try:
         for line in Path("/proc/meminfo").read_text().splitlines():

@@ -23,21 +23,9 @@ import numpy as np
 from tqdm import tqdm
 
 from ..query.relocalize import relocalize_dense
-from .datasets import (
-    MatchingDataset,
-    MatchingSequence,
-    ObjectAnnotation,
-    RetrievalDataset,
-)
+from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
 from .harness import FeatureCache, Method, ObjectSet, encode_all, object_set
-from .metrics import (
-    average_precision,
-    best_f1_threshold,
-    downsample_curve,
-    precision_recall_curve,
-    precision_recall_f1,
-    recall_at_k,
-)
+from .metrics import average_precision, best_f1_threshold, downsample_curve, precision_recall_curve, precision_recall_f1, recall_at_k
 
 
 def select_frames(
