@@ -96,12 +96,10 @@ class FilterColumns:
     def add(
         self, object_ids, frame_id: int, map_id: str, robot_id: str, timestamp: float, encoder_versions
     ) -> None:
-        """``encoder_versions``: one weights id per object id (or one string for all)."""
+        """``encoder_versions``: one weights id per object id."""
         ids = np.asarray(object_ids, dtype=np.int64)
         if ids.size == 0:
             return
-        if isinstance(encoder_versions, str):
-            encoder_versions = [encoder_versions] * int(ids.size)
         codes = np.fromiter((self._encoder_code(v) for v in encoder_versions), dtype=self.encoder.dtype)
         if codes.size != ids.size:
             raise ValueError(f"{codes.size} encoder versions for {ids.size} object ids")
