@@ -45,7 +45,7 @@ from aircode_server.evaluation.harness import (
     vlad_encoder,
 )
 from aircode_server.evaluation.protocol import cut_annotation, evaluate_matching
-from aircode_server.evaluation.run import train_vlad
+from aircode_server.evaluation.run import build_parser, train_vlad
 
 MARGIN = 8  # px of context around the box in the crop
 MAX_FACTOR = 4.0
@@ -110,8 +110,11 @@ def main(argv: list[str] | None = None) -> dict:
         print(line, file=table, flush=True)
 
     features = FeatureCache(pipeline.extractor, args.cache_dir or default_cache_dir())
-    train_images = list_images(args.data_root / "coco128" / "images" / "train2017")[:128]
-    codebook = train_vlad(train_images, features, 64, 0, args.cache_dir or default_cache_dir(), progress=False)
+    # The eval's own VLAD defaults (codebook size, images, seed), so the VLAD row is the eval's.
+    defaults = build_parser()
+    train_images = list_images(args.data_root / "coco128" / "images" / "train2017")[: defaults.get_default("vlad_max_images")]
+    codebook = train_vlad(train_images, features, defaults.get_default("vlad_words"), defaults.get_default("seed"),
+                          args.cache_dir or default_cache_dir(), progress=False)
     methods = [
         Method("aircode", aircode_encoder(pipeline)), Method("meanpool", meanpool_encoder),
         Method("vlad", vlad_encoder(codebook)),
