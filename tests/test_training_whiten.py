@@ -19,9 +19,11 @@ from aircode_server.training.validate import (
     score_validation,
 )
 from aircode_server.training.whiten import (
+    discriminant_basis,
     fit_whitening,
     fold_whitening,
     output_features,
+    reduce_whitening,
 )
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
@@ -80,6 +82,38 @@ def test_whitening_raises_ap_when_views_move_along_a_nuisance_direction():
     plain = revisit_metrics(_normalize(a), _normalize(b))["ap"]
     whitened = revisit_metrics(_normalize((a - mean) @ projection), _normalize((b - mean) @ projection))["ap"]
     assert plain < 0.6 and whitened > 0.9, (plain, whitened)
+
+
+def test_discriminant_reduction_drops_directions_where_objects_do_not_differ():
+    """Objects differ along 4 of 64 directions; the other 60 carry only view noise, which
+    whitening scales up as much as the noise along the 4. Keeping the 4 directions the basis
+    ranks first lifts AP; keeping all 64 changes nothing."""
+    rng = np.random.default_rng(3)
+
+    def views(n: int) -> tuple[np.ndarray, np.ndarray]:
+        objects = np.zeros((n, 64))
+        objects[:, :4] = rng.normal(size=(n, 4))
+        return objects + 0.3 * rng.normal(size=(n, 64)), objects + 0.3 * rng.normal(size=(n, 64))
+
+    fit_a, fit_b = views(2000)
+    projection, mean = fit_whitening(fit_a, fit_b, shrinkage=0.01)
+    basis = discriminant_basis(fit_a, fit_b, projection, mean)
+    np.testing.assert_allclose(basis.T @ basis, np.eye(64), atol=1e-8)
+    # The first 4 columns span the 4 object directions (through P): nothing of them lies outside.
+    top = projection @ basis[:, :4]
+    assert np.abs(top[4:]).max() < 0.1 * np.abs(top[:4]).max()
+    a, b = views(100)
+
+    def ap(p: np.ndarray) -> float:
+        return revisit_metrics(_normalize((a - mean) @ p.T), _normalize((b - mean) @ p.T))["ap"]
+
+    reduced = reduce_whitening(projection, basis, 4)
+    assert np.linalg.matrix_rank(reduced) == 4
+    assert ap(reduced) > ap(projection) + 0.1, (ap(reduced), ap(projection))
+    assert reduce_whitening(projection, basis, 64) is projection
+    assert reduce_whitening(projection, basis, 99) is projection
+    with pytest.raises(ValueError, match="dims"):
+        reduce_whitening(projection, basis, 0)
 
 
 def test_fold_whitening_gives_the_whitened_descriptor_and_leaves_the_rest():
@@ -143,6 +177,23 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     assert white["validation_input"]["selection"] == pytest.approx(score_validation(source, *sets)["selection"])
     assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "again.pt"), *common]) == 0
     assert load_weights(tmp_path / "again.pt")[1].id == info.id  # seeded views: the same file again
+    # Discriminant reduction: every (shrinkage, dims) pair is scored; all 64 dims is the plain whitening.
+    assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "dims.pt"), *common,
+                 "--dims", "8", "64", "500"]) == 0
+    printed_dims = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    reduced = json.loads((tmp_path / "dims.json").read_text())["whitening"]
+    assert set(reduced["candidates"]) == {"0.1/8", "0.1/64", "1/8", "1/64"} and reduced["dims_candidates"] == [8, 64]
+    assert reduced["dims"] == printed_dims["dims"] in (8, 64)
+    chosen = f"{printed_dims['shrinkage']:g}/{printed_dims['dims']}"
+    assert reduced["candidates"][chosen] == max(reduced["candidates"].values()) == pytest.approx(printed_dims["selection"])
+    for value in ("0.1", "1"):
+        assert reduced["candidates"][f"{value}/64"] == pytest.approx(white["candidates"][value])
+    if reduced["dims"] == 64:
+        assert printed_dims["weights_id"] == info.id
+    else:
+        weight = load_weights(tmp_path / "dims.pt")[0].output.weight.detach().double().numpy()
+        singular = np.linalg.svd(weight, compute_uv=False)  # rank 8, up to the float16 storage
+        assert singular[8] < 0.01 * singular[7], singular[:10]
     # Other key-point caps for the fitted views only: validation is cut as the input was validated.
     assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "caps.pt"), *common,
                  "--max-keypoints-per-object", "16", "--whole-frame-max-keypoints", "64"]) == 0
@@ -188,6 +239,7 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
         (["raw.pt", *out, *data], "untrained"),
         (["junk.pt", *out, *data], "junk.pt"),
         (["in.pt", *out, *data, "--shrinkage", "0"], "--shrinkage"),
+        (["in.pt", *out, *data, "--dims", "0"], "--dims"),
         (["in.pt", *out, *data, "--views-per-image", "0"], "--views-per-image"),
         (["in.pt", *out, *data, "--max-images", "0"], "--max-images"),
         (["in.pt", *out, *data, "--max-keypoints-per-object", "4"], "--max-keypoints-per-object"),

@@ -93,6 +93,30 @@ def fit_whitening(a: np.ndarray, b: np.ndarray, shrinkage: float) -> tuple[np.nd
     return projection, np.concatenate([a, b]).mean(axis=0)
 
 
+def discriminant_basis(a: np.ndarray, b: np.ndarray, projection: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """(D, D) orthonormal columns, the eigenvectors of the covariance of the whitened rows
+    P (y - mu) of ``a`` and ``b``, largest eigenvalue first. After P the views of one object
+    vary alike in every direction, so a direction's variance ranks how much the objects
+    differ along it (the second step of Radenovic et al.'s learned whitening, as in LDA)."""
+    rows = np.concatenate([np.asarray(a, np.float64), np.asarray(b, np.float64)]) - mean
+    whitened = rows @ projection  # P is symmetric
+    _, vectors = np.linalg.eigh(whitened.T @ whitened / len(whitened))
+    return np.ascontiguousarray(vectors[:, ::-1])
+
+
+def reduce_whitening(projection: np.ndarray, basis: np.ndarray, dims: int) -> np.ndarray:
+    """U_k U_k^T P with U_k the first ``dims`` columns of ``basis`` (discriminant_basis): the
+    whitened output projected onto the k directions along which objects differ most, the
+    D - k others (where views of one object differ as much as two objects do) dropped. The
+    descriptor keeps its D entries; cosines are those of the k-d projection. dims >= D: P."""
+    if dims < 1:
+        raise ValueError(f"dims must be >= 1, got {dims}")
+    if dims >= len(projection):
+        return projection
+    kept = basis[:, :dims]
+    return kept @ (kept.T @ projection)
+
+
 def fold_whitening(model: AirCode, projection: np.ndarray, mean: np.ndarray) -> AirCode:
     """A copy of ``model`` whose output is P (y - mu) up to a positive scale (so the same
     descriptor D'): W_o <- P W_o / c, b_o <- P (b_o - mu) / c, with c keeping the largest
@@ -159,6 +183,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views-per-image", type=int, default=3, help="warped views per training image")
     p.add_argument("--shrinkage", type=float, nargs="+", default=list(DEFAULT_SHRINKAGE),
                    help="candidate shrinkages (times the mean eigenvalue); validation picks one")
+    p.add_argument("--dims", type=int, nargs="+", default=None, metavar="K",
+                   help="candidate numbers of whitened directions to keep, those along which the training objects "
+                   "differ most (discriminant_basis); validation picks one with the shrinkage (default: all, "
+                   "no reduction)")
     p.add_argument("--max-keypoints-per-object", type=int, default=None,
                    help="key-point cap per object of the fitted views (default: the input's training view)")
     p.add_argument("--whole-frame-max-keypoints", type=int, default=None,
@@ -190,6 +218,8 @@ def whiten_main(argv: list[str] | None = None) -> int:
         parser.error(f"--views-per-image must be >= 1, got {args.views_per_image}")
     if any(not s > 0 for s in args.shrinkage):
         parser.error(f"--shrinkage values must be > 0, got {args.shrinkage}")
+    if args.dims is not None and any(k < 1 for k in args.dims):
+        parser.error(f"--dims values must be >= 1, got {args.dims}")
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
@@ -238,18 +268,28 @@ def whiten_main(argv: list[str] | None = None) -> int:
 
     base = score_validation(stored, *sets)
     logger.info("input %s: validation selection %.4f", info.id, base["selection"])
-    candidates: dict[str, float] = {}  # shrinkage -> validation selection
-    chosen: tuple[float, float, AirCode, dict[str, Any]] | None = None  # (selection, shrinkage, model, figures)
+    full = int(model.output.bias.shape[0])
+    dims_candidates = sorted({min(int(k), full) for k in args.dims}) if args.dims else [full]
+    # shrinkage -> validation selection; "shrinkage/dims" when --dims is given
+    candidates: dict[str, float] = {}
+    # (selection, shrinkage, dims, model, figures)
+    chosen: tuple[float, float, int, AirCode, dict[str, Any]] | None = None
     for value in args.shrinkage:
-        whitened = as_stored(fold_whitening(model, *fit_whitening(a, b, value)))
-        scored = score_validation(whitened, *sets)
-        logger.info("shrinkage %g: validation selection %.4f", value, scored["selection"])
-        candidates[f"{value:g}"] = scored["selection"]
-        # Only the best so far is kept (each is a full model); ties go to the stronger shrinkage.
-        if chosen is None or (scored["selection"], value) > (chosen[0], chosen[1]):
-            chosen = (scored["selection"], value, whitened, scored)
+        projection, mean = fit_whitening(a, b, value)
+        basis = discriminant_basis(a, b, projection, mean) if min(dims_candidates) < full else None
+        for dims in dims_candidates:
+            reduced = projection if basis is None else reduce_whitening(projection, basis, dims)
+            whitened = as_stored(fold_whitening(model, reduced, mean))
+            scored = score_validation(whitened, *sets)
+            logger.info("shrinkage %g, %d dims: validation selection %.4f", value, dims, scored["selection"])
+            candidates[f"{value:g}/{dims}" if args.dims else f"{value:g}"] = scored["selection"]
+            # Only the best so far is kept (each is a full model); ties go to the stronger
+            # shrinkage, then to more directions.
+            if chosen is None or (scored["selection"], value, dims) > chosen[:3]:
+                chosen = (scored["selection"], value, dims, whitened, scored)
     assert chosen is not None  # argparse's nargs="+" gives at least one shrinkage
-    _, shrinkage, best, figures = chosen
+    _, shrinkage, dims, best, figures = chosen
+    reduction = f", the {dims} of {full} whitened directions along which objects differ most" if dims < full else ""
     if figures["selection"] <= base["selection"]:
         logger.warning("no whitening beat the input on validation (%.4f <= %.4f); writing the best anyway",
                        figures["selection"], base["selection"])
@@ -258,8 +298,9 @@ def whiten_main(argv: list[str] | None = None) -> int:
         "steps": f"0 (learned whitening of {info.id}, folded into W_o and b_o)",
         "note": (
             f"aircode-db whiten: P = (C_S + {shrinkage:g} * mean eigenvalue * I)^(-1/2) of the pair differences of "
-            f"{len(pairs)} positive pairs ({args.views_per_image} views of {len(records)} training images, the input's "
-            f"training views); shrinkage chosen on validation among {list(args.shrinkage)} "
+            f"{len(pairs)} positive pairs{reduction} ({args.views_per_image} views of {len(records)} training images, the input's "
+            f"training views); shrinkage{' and dims' if args.dims else ''} chosen on validation among "
+            f"{list(args.shrinkage)}{' x ' + str(dims_candidates) if args.dims else ''} "
             f"(selection {figures['selection']:.4f} vs {base['selection']:.4f} for the input)"
         ),
     }
@@ -267,7 +308,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
         "model": MODEL_DESCRIPTION,
         "keypoints": info.keypoints,
         "model_conf": dict(model.conf),
-        "exported": f"learned whitening of {info.id} (shrinkage {shrinkage:g}), folded into the output layer; "
+        "exported": f"learned whitening of {info.id} (shrinkage {shrinkage:g}{reduction}), folded into the output layer; "
         f"chosen on validation (selection {figures['selection']:.4f} vs {base['selection']:.4f})",
         # The input's own card (its training run) stays readable, without the stages listed below.
         "whitened_from": {"path": str(args.weights), "weights_id": info.id,
@@ -283,6 +324,9 @@ def whiten_main(argv: list[str] | None = None) -> int:
             "view": view,
             **({"deformation": bend} if bend is not None else {}),  # absent = no bends
             "shrinkage": shrinkage,
+            **({"dims": dims, "dims_candidates": dims_candidates,
+                "reduction": "P <- U_k U_k^T P, U_k the top-k eigenvectors of the covariance of the whitened "
+                "training outputs (the directions along which objects differ most)"} if args.dims else {}),
             "candidates": candidates,
             "validation_input": base,
         },
@@ -295,6 +339,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
     card = {"weights_id": weights_id, **card}
     args.out.with_suffix(".json").write_text(json.dumps(card, indent=2, default=float) + "\n")
     logger.info("wrote %s (%s)", args.out, weights_id)
-    print(json.dumps({"weights_id": weights_id, "shrinkage": shrinkage, "selection": figures["selection"],
+    print(json.dumps({"weights_id": weights_id, "shrinkage": shrinkage, **({"dims": dims} if args.dims else {}),
+                      "selection": figures["selection"],
                       "input_selection": base["selection"], "threshold": figures["threshold"]}))
     return 0
