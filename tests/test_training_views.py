@@ -15,6 +15,7 @@ from aircode_server.training.views import (
     FeatureCache,
     WarpPool,
     WarpedView,
+    neighbour_regions,
     object_pairs,
     random_regions,
     shift_box_context,
@@ -160,12 +161,54 @@ def test_random_regions_are_new_objects_with_few_shared_keypoints(record, extrac
     assert random_regions(image, np.random.default_rng(0), {**conf, "random_regions_per_image": 0}) == []
 
 
+def test_neighbour_regions_are_moved_copies_of_object_boxes_sharing_some_keypoints(record, extractor):
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 10_000, "neighbour_regions_per_image": 3, "random_region_min_keypoints": 8}
+    image = usable_objects(record, features, conf)
+    sources = [[100.0, 100.0, 220.0, 260.0], [300.0, 180.0, 420.0, 300.0]]  # this image's instances fill it
+    points = features["keypoints"]
+    taken = [np.flatnonzero((points[:, 0] >= x0) & (points[:, 0] <= x1) & (points[:, 1] >= y0) & (points[:, 1] <= y1))
+             for x0, y0, x1, y1 in sources]
+    regions = neighbour_regions(image, sources, taken, np.random.default_rng(0), conf)
+    assert 1 <= len(regions) <= 3
+    sets = [set(ids.tolist()) for ids in taken]
+    sizes = {(round(x1 - x0, 3), round(y1 - y0, 3)) for x0, y0, x1, y1 in sources}
+    for inside, (x0, y0, x1, y1) in regions:
+        assert inside.size >= 8 and x0 >= 0 and y0 >= 0 and x1 <= record.width - 1 and y1 <= record.height - 1
+        assert (round(x1 - x0, 3), round(y1 - y0, 3)) in sizes  # a source box's size, moved
+        assert np.all((points[inside, 0] >= x0) & (points[inside, 0] <= x1))
+        assert np.all((points[inside, 1] >= y0) & (points[inside, 1] <= y1))
+        ids = set(inside.tolist())
+        assert all(len(ids & other) <= 0.7 * min(len(ids), len(other)) for other in sets)
+        sets.append(ids)
+    # Moved by 30-70 % of the size, a box overlaps its source: some neighbour shares key-points.
+    shared = [max(len(set(inside.tolist()) & other) for other in sets[: len(sources)]) for inside, _ in regions]
+    assert max(shared) > 0
+    # The pairs: instances, then random boxes, then the neighbours, numbered on from the random boxes.
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    both = {**conf, "random_regions_per_image": 2, "random_region_width": [0.1, 0.2], "mask_augment": False}
+    for seed in range(20):  # this image's instance boxes are large: not every draw finds room
+        pairs = object_pairs(0, image, view, np.random.default_rng(seed), both)
+        plain = object_pairs(0, image, view, np.random.default_rng(seed), {**both, "neighbour_regions_per_image": 0})
+        extra = [p.object_index for p in pairs if p.object_index < 0]
+        if len(extra) > len([p for p in plain if p.object_index < 0]):
+            break
+    else:
+        pytest.fail("no neighbour box in 20 draws")
+    assert extra == list(range(-1, -len(extra) - 1, -1))
+    assert [p.object_index for p in pairs][: len(plain)] == [p.object_index for p in plain]
+    assert neighbour_regions(image, sources, [], np.random.default_rng(0), {**conf, "neighbour_regions_per_image": 0}) == []
+    assert neighbour_regions(image, [], [], np.random.default_rng(0), conf) == []
+
+
 def test_validation_pairs_never_take_the_random_training_boxes(record, extractor, tmp_path):
     from aircode_server.training.validate import build_validation_pairs
 
-    conf = {"max_keypoints_per_object": 128, "random_regions_per_image": 2, "random_region_min_keypoints": 8}
+    conf = {"max_keypoints_per_object": 128, "random_regions_per_image": 2, "random_region_min_keypoints": 8,
+            "neighbour_regions_per_image": 2}
     pairs = build_validation_pairs([record], extractor, cache_dir=tmp_path, view_conf=conf)
-    plain = build_validation_pairs([record], extractor, cache_dir=tmp_path, view_conf={**conf, "random_regions_per_image": 0})
+    plain = build_validation_pairs([record], extractor, cache_dir=tmp_path,
+                                   view_conf={**conf, "random_regions_per_image": 0, "neighbour_regions_per_image": 0})
     assert pairs and all(p.object_index >= 0 for p in pairs)
     assert [p.object_index for p in pairs] == [p.object_index for p in plain]
 

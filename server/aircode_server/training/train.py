@@ -776,6 +776,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also train on N random boxes per image as extra objects (default 0)")
     parser.add_argument("--random-region-width", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
                         help="random box width as a fraction of the image width (default 0.1 0.45)")
+    parser.add_argument("--neighbour-regions-per-image", type=int, default=None, metavar="N",
+                        help="also train on up to N boxes per image beside an object's box (moved by "
+                        "--neighbour-region-shift of its size), each that object's negative (default 0)")
+    parser.add_argument("--neighbour-region-shift", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                        help="a neighbour box is moved by LOW-HIGH of its width and height (default 0.3 0.7)")
     parser.add_argument("--whole-frame-probability", type=float, default=None, metavar="P",
                         help="chance an image also trains as one whole-frame object, the region relocalization sends (default 0)")
     parser.add_argument("--whole-frame-crop", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
@@ -805,6 +810,8 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "box_context_shift_range": list(args.box_context_shift_range) if args.box_context_shift_range else None,
         "random_regions_per_image": args.random_regions_per_image,
         "random_region_width": list(args.random_region_width) if args.random_region_width else None,
+        "neighbour_regions_per_image": args.neighbour_regions_per_image,
+        "neighbour_region_shift": list(args.neighbour_region_shift) if args.neighbour_region_shift else None,
         "whole_frame_probability": args.whole_frame_probability,
         "whole_frame_crop": list(args.whole_frame_crop) if args.whole_frame_crop else None,
         "whole_frame_max_keypoints": args.whole_frame_max_keypoints,
@@ -926,6 +933,10 @@ def train_main(argv: list[str] | None = None) -> int:
         value = getattr(args, name)
         if value is not None and not 0.0 < value[0] <= value[1] <= 1.0:
             parser.error(f"--{name.replace('_', '-')} needs 0 < LOW <= HIGH <= 1, got {value}")
+    if args.neighbour_regions_per_image is not None and args.neighbour_regions_per_image < 0:
+        parser.error(f"--neighbour-regions-per-image must be >= 0, got {args.neighbour_regions_per_image}")
+    if args.neighbour_region_shift is not None and not 0.0 < args.neighbour_region_shift[0] <= args.neighbour_region_shift[1]:
+        parser.error(f"--neighbour-region-shift needs 0 < LOW <= HIGH, got {args.neighbour_region_shift}")
     if args.box_context_shift_range is not None and not 0.0 <= args.box_context_shift_range[0] <= args.box_context_shift_range[1]:
         parser.error(f"--box-context-shift-range needs 0 <= LOW <= HIGH, got {args.box_context_shift_range}")
     check_subsample_args(parser, args)

@@ -81,10 +81,11 @@ def build_validation_pairs(
         "max_objects_per_image": None,
         "mask_augment": bool(conf["mask_augment"]),
         "box_probability": 1.0 if boxes else 0.0,
-        # Only the annotated instances, as they are: random training boxes, whole frames, moved box
+        # Only the annotated instances, as they are: random or neighbour training boxes, whole frames, moved box
         # backgrounds, key-point subsampling or two-sided frame crops would change the set with a
         # training option and make validation figures of two runs incomparable.
         "random_regions_per_image": 0,
+        "neighbour_regions_per_image": 0,
         "box_context_shift": 0.0,
         "subsample_probability": 0.0,
         "whole_frame_probability": 0.0,

@@ -72,6 +72,14 @@ view_conf: dict[str, Any] = {
     "random_region_max_overlap": 0.2,  # max shared key-points / the smaller set, vs each other object
     "random_region_width": [0.1, 0.45],  # box width as a fraction of the image width
     "random_region_aspect": [0.5, 3.0],  # height / width, drawn log-uniformly (pedestrians ~2-3)
+    # Neighbour boxes as extra objects: up to this many per image, each a copy of an object's
+    # box (an instance's, else a random box's) moved by neighbour_region_shift of its size in
+    # a random direction, so it shares part of that object's key-points and is its negative.
+    # Detector boxes of people walking side by side overlap: on MOT most negative pairs are
+    # such boxes, and random boxes (random_region_max_overlap) never train them.
+    "neighbour_regions_per_image": 0,
+    "neighbour_region_shift": [0.3, 0.7],
+    "neighbour_region_max_overlap": 0.7,  # max shared key-points / the smaller set, vs every object
     # Chance that an image also trains as one whole-frame object (all its key-points, the
     # strongest whole_frame_max_keypoints, positions normalised by the full frame; the warped
     # view may be cropped, below), the region relocalization queries send. The frame holds the
@@ -522,6 +530,57 @@ def random_regions(image: ImageObjects, rng: np.random.Generator, conf: dict[str
     return out
 
 
+def neighbour_regions(
+    image: ImageObjects,
+    sources: list[list[float]],
+    taken: list[np.ndarray],
+    rng: np.random.Generator,
+    conf: dict[str, Any] | None = None,
+) -> list[tuple[np.ndarray, list[float]]]:
+    """Boxes beside the ``sources`` boxes of ``image`` (original view) -> [(key-point
+    indices, box), ...], at most ``neighbour_regions_per_image``: each the same size as a
+    source box (taken in a random order), moved by a random fraction
+    ``neighbour_region_shift`` of its width and height along a random direction, inside the
+    image, with at least ``random_region_min_keypoints`` key-points, and sharing at most
+    ``neighbour_region_max_overlap`` of the smaller set with each of ``taken`` (the objects'
+    key-point indices) and with the boxes drawn before it."""
+    conf = _merge(view_conf, conf)
+    count = int(conf["neighbour_regions_per_image"])
+    if count <= 0 or not sources:
+        return []
+    record, features = image.record, image.features
+    height, width = record.height, record.width
+    low, high = (float(v) for v in conf["neighbour_region_shift"])
+    limit = int(conf["max_keypoints_per_object"])
+    share = float(conf["neighbour_region_max_overlap"])
+    sets = [set(np.asarray(ids).tolist()) for ids in taken]
+    out: list[tuple[np.ndarray, list[float]]] = []
+    order = rng.permutation(len(sources))
+    for attempt in range(4 * count):
+        if len(out) >= count:
+            break
+        x0, y0, x1, y1 = (float(v) for v in sources[order[attempt % len(order)]])
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        shift = rng.uniform(low, high)
+        dx, dy = shift * (x1 - x0) * np.cos(angle), shift * (y1 - y0) * np.sin(angle)
+        box = [x0 + dx, y0 + dy, x1 + dx, y1 + dy]
+        if box[0] < 0 or box[1] < 0 or box[2] > width - 1 or box[3] > height - 1:
+            continue
+        spec = _box_region(box, height, width)
+        if spec.skip_reason is not None:
+            continue
+        inside = keypoints_in_region(features["keypoints"], spec)
+        if inside.size < int(conf["random_region_min_keypoints"]):
+            continue
+        inside = _strongest(inside, features["scores"], limit)
+        ids = set(inside.tolist())
+        if any(len(ids & other) > share * min(len(ids), len(other)) for other in sets):
+            continue
+        sets.append(ids)
+        out.append((inside, list(spec.bbox)))
+    return out
+
+
 def _box_mask(box: list[float], height: int, width: int) -> np.ndarray:
     """Boolean (H, W) mask of the pixels whose centres lie in ``box`` (what a box region selects)."""
     cols = np.arange(width)
@@ -539,7 +598,8 @@ def object_pairs(
     mask_conf: dict[str, Any] | None = None,
 ) -> list[ObjectPair]:
     """Pairs for the usable objects of ``image`` that keep >= min_keypoints in the warped view,
-    then for ``random_regions_per_image`` random boxes (object_index -1, -2, ...), then, with
+    then for ``random_regions_per_image`` random boxes (object_index -1, -2, ...) and
+    ``neighbour_regions_per_image`` neighbour boxes (the next negative indices), then, with
     ``whole_frame_probability``, the whole frame (object_index WHOLE_FRAME_INDEX)."""
     conf = _merge(view_conf, conf)
     record = image.record
@@ -561,6 +621,12 @@ def object_pairs(
     ]
     for j, (inside, box) in enumerate(random_regions(image, rng, conf)):
         candidates.append((-(j + 1), _box_mask(box, record.height, record.width), inside, inside, box))
+    if int(conf["neighbour_regions_per_image"]) > 0:
+        sources = [list(c[4]) for c in candidates]
+        taken = [c[3] for c in candidates]
+        for inside, box in neighbour_regions(image, sources, taken, rng, conf):
+            candidates.append((-(len(candidates) - len(chosen) + 1), _box_mask(box, record.height, record.width),
+                               inside, inside, box))
     pairs = []
     features_a, features_b = image.features, view.features
     bend = view.deformation
