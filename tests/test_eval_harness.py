@@ -107,6 +107,11 @@ def test_end_to_end_tiny_run(tmp_path):
     for m in ("aircode", "meanpool", "vlad"):
         r = g1["methods"][m]
         assert 0.0 <= r["ap"] <= 1.0 and "at_threshold" in r
+    # PETS walks people side by side: some negative pairs' boxes overlap, reported apart.
+    overlap = g1["overlapping_negatives"]
+    assert overlap["iou"] == 0.2 and 0 < overlap["num_pairs"] <= g1["num_pairs"] - g1["num_positives"]
+    assert all(0.0 <= overlap["ap_without"][m] <= 1.0 for m in ("aircode", "meanpool", "vlad"))
+    assert "boxes overlap (IoU > 0.2" in md
     photo = results["relocalization"]["phototourism"]
     assert photo["num_queries"] == 13
     assert set(photo["methods"]["meanpool"]) >= {"recall@1", "recall@5"}

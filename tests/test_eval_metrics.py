@@ -102,3 +102,14 @@ def test_downsample_curve_keeps_ends():
     c = downsample_curve(p, r, max_points=50)
     assert len(c["precision"]) <= 51
     assert c["recall"][0] == 0.0 and c["recall"][-1] == 1.0
+
+
+def test_box_iou_on_hand_made_boxes():
+    from aircode_server.evaluation.protocol import box_iou
+
+    a = [[0, 0, 10, 10], [0, 0, 10, 20]]
+    b = [[0, 0, 10, 10], [5, 0, 15, 10], [20, 20, 30, 30], [2, 2, 2, 2]]
+    got = box_iou(a, b)
+    expected = np.array([[1.0, 50 / 150, 0.0, 0.0], [0.5, 50 / 250, 0.0, 0.0]])
+    np.testing.assert_allclose(got, expected)
+    assert box_iou(np.zeros((0, 4)), b).shape == (0, 4)

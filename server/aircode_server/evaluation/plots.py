@@ -73,6 +73,17 @@ def markdown_report(results: dict) -> str:
                 )
                 for name in per_seq
             ) + f" (d = {'/'.join(gaps)})")
+        overlap = [res["gaps"][d].get("overlapping_negatives") for d in gaps]
+        if gaps and all(o is not None for o in overlap) and any(o["num_pairs"] for o in overlap):
+            lines.append("")
+            lines.append(
+                f"Negative pairs whose boxes overlap (IoU > {overlap[0]['iou']:g}, e.g. people side by side): "
+                + "/".join(str(o["num_pairs"]) for o in overlap)
+                + " of " + "/".join(str(res["gaps"][d]["num_pairs"] - res["gaps"][d]["num_positives"]) for d in gaps)
+                + "; AP without them: " + ", ".join(
+                    f"{_label(m)} " + "/".join(_pct(o["ap_without"].get(m)) for o in overlap) for m in methods
+                ) + f" (d = {'/'.join(gaps)})"
+            )
         pairs = ", ".join(
             f"d={d}: {g['num_frame_pairs']} frame pairs, {g['num_pairs']} object pairs, {g['num_positives']} positive"
             for d, g in res["gaps"].items()

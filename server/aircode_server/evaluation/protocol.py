@@ -88,6 +88,26 @@ def cut_annotation(obj: ObjectAnnotation, features: dict, *, min_keypoints: int,
     return object_set(features, region_of(obj), min_keypoints=min_keypoints, max_keypoints=max_keypoints)
 
 
+OVERLAP_IOU = 0.2  # negative pairs whose boxes overlap more than this are counted apart (see box_iou)
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, 4) x (m, 4) boxes [x0, y0, x1, y1] (pixels) -> (n, m) intersection over union.
+
+    Two objects of two frames whose boxes overlap share key-points of the overlap (people
+    walking side by side); ``evaluate_matching`` reports how many negative pairs do and the AP
+    without them, so that a user sees how much of a method's loss is there."""
+    a = np.asarray(a, np.float64).reshape(-1, 4)
+    b = np.asarray(b, np.float64).reshape(-1, 4)
+    width = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
+    height = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
+    inter = width * height
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
 def _method_metrics(scores: np.ndarray, labels: np.ndarray, method: Method) -> dict:
     precision, recall, _ = precision_recall_curve(scores, labels)
     out = {
@@ -122,7 +142,8 @@ def evaluate_matching(
     key-point set or why it has none (default ``cut_annotation``).
 
     Returns {"gaps": {str(d): {"num_frame_pairs", "num_pairs", "num_positives",
-    "methods": {name: {"ap", "at_threshold"?, "best_f1", "curve", ...}}}},
+    "methods": {name: {"ap", "at_threshold"?, "best_f1", "curve", ...}},
+    "overlapping_negatives": {"iou", "num_pairs", "ap_without": {name: AP}}}},
     "objects_encoded", "objects_skipped", "skip_reasons", "frames_used", "sampling"}.
     """
     entries: list[tuple[int, int, str]] = []  # (sequence index, frame, identity) per encoded object
@@ -172,6 +193,7 @@ def evaluate_matching(
     for d in gaps:
         blocks = {m.name: [] for m in methods}
         labels = []
+        overlaps = []  # box IoU of each pair (same frame pair, so the same camera)
         block_sequence = []
         frame_pairs = 0
         for si, anchors in enumerate(anchors_per_seq):
@@ -181,6 +203,7 @@ def evaluate_matching(
                     continue
                 frame_pairs += 1
                 labels.append((identities[a][:, None] == identities[b][None, :]).reshape(-1))
+                overlaps.append(box_iou([sets[i].bbox for i in a], [sets[j].bbox for j in b]).reshape(-1))
                 block_sequence.append(np.full(len(a) * len(b), si))
                 for m in methods:
                     desc = descriptors[m.name]
@@ -190,11 +213,21 @@ def evaluate_matching(
         for m in methods:
             scores = np.concatenate(blocks[m.name]) if blocks[m.name] else np.zeros(0)
             per_method[m.name] = _method_metrics(scores, lab, m)
+        overlapping = (~lab) & ((np.concatenate(overlaps) if overlaps else np.zeros(0)) > OVERLAP_IOU)
         result_gaps[str(d)] = {
             "num_frame_pairs": frame_pairs,
             "num_pairs": int(lab.size),
             "num_positives": int(lab.sum()),
             "methods": per_method,
+            "overlapping_negatives": {
+                "iou": OVERLAP_IOU,
+                "num_pairs": int(overlapping.sum()),
+                "ap_without": {
+                    m.name: average_precision(np.concatenate(blocks[m.name])[~overlapping], lab[~overlapping])
+                    if blocks[m.name] else None
+                    for m in methods
+                },
+            },
         }
         if len(dataset.sequences) > 1:
             # Pooled numbers hide a sequence where a method fails; keep per-sequence AP too.
