@@ -73,10 +73,10 @@ view_conf: dict[str, Any] = {
     "random_region_width": [0.1, 0.45],  # box width as a fraction of the image width
     "random_region_aspect": [0.5, 3.0],  # height / width, drawn log-uniformly (pedestrians ~2-3)
     # Neighbour boxes as extra objects: up to this many per image, each a copy of an object's
-    # box (an instance's, else a random box's) moved by neighbour_region_shift of its size in
-    # a random direction, so it shares part of that object's key-points and is its negative.
-    # Detector boxes of people walking side by side overlap: on MOT most negative pairs are
-    # such boxes, and random boxes (random_region_max_overlap) never train them.
+    # box (an instance's or a random box's) moved by neighbour_region_shift of its size in a
+    # random direction, so it shares part of that object's key-points and is its negative.
+    # Detector boxes of people walking side by side overlap: on MOT about half of the negative
+    # pairs are such boxes, and random boxes (random_region_max_overlap) never train them.
     "neighbour_regions_per_image": 0,
     "neighbour_region_shift": [0.3, 0.7],
     "neighbour_region_max_overlap": 0.7,  # max shared key-points / the smaller set, vs every object
