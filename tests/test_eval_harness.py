@@ -122,6 +122,22 @@ def test_end_to_end_tiny_run(tmp_path):
 
 
 @needs_shared
+def test_overlapping_negatives_are_counted_within_one_video_only(tmp_path):
+    # DAVIS pairs objects of different videos as negatives: their boxes share no scene, so
+    # none of them counts as overlapping, however their boxes lie in the frame.
+    out = tmp_path / "out"
+    argv = ["--datasets", "davis", "--data-root", str(SHARED), "--gaps", "1", "--max-frames", "3", "--out", str(out),
+            "--methods", "meanpool", "--calibrate", "none", "--cache-dir", str(tmp_path / "cache"), "--no-progress",
+            "--threads", "1"]
+    assert eval_main(argv) == 0
+    g1 = json.loads((out / "results.json").read_text())["matching"]["davis"]["gaps"]["1"]
+    assert g1["num_pairs"] > g1["num_positives"] > 0
+    assert g1["overlapping_negatives"]["num_pairs"] == 0
+    assert g1["overlapping_negatives"]["ap_without"]["meanpool"] == g1["methods"]["meanpool"]["ap"]
+    assert "boxes overlap" not in (out / "results.md").read_text()
+
+
+@needs_shared
 def test_compare_weights_scores_another_file_in_the_same_run(tmp_path):
     """--compare-weights NAME=PATH: one more AirCode row (e.g. an ablation) on the same sets,
     with its own card's threshold; a copy of the main file scores exactly like it."""

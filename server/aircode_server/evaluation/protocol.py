@@ -18,6 +18,7 @@ threshold: the sum over query regions of the best similarity to the image's regi
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -94,9 +95,10 @@ OVERLAP_IOU = 0.2  # negative pairs whose boxes overlap more than this are count
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(n, 4) x (m, 4) boxes [x0, y0, x1, y1] (pixels) -> (n, m) intersection over union.
 
-    Two objects of two frames whose boxes overlap share key-points of the overlap (people
-    walking side by side); ``evaluate_matching`` reports how many negative pairs do and the AP
-    without them, so that a user sees how much of a method's loss is there."""
+    Two objects of two frames of one video whose boxes overlap share key-points of the
+    overlap (people walking side by side); ``evaluate_matching`` reports how many negative
+    pairs do and the AP without them, so that a user sees how much of a method's loss is
+    there."""
     a = np.asarray(a, np.float64).reshape(-1, 4)
     b = np.asarray(b, np.float64).reshape(-1, 4)
     width = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
@@ -147,6 +149,7 @@ def evaluate_matching(
     "objects_encoded", "objects_skipped", "skip_reasons", "frames_used", "sampling"}.
     """
     entries: list[tuple[int, int, str]] = []  # (sequence index, frame, identity) per encoded object
+    folders: list[str] = []  # the image's folder per encoded object: one video (a DAVIS frame holds 12)
     sets: list[ObjectSet] = []
     index: dict[tuple[int, int], list[int]] = {}  # (sequence, frame) -> rows of entries
     anchors_per_seq: list[dict[int, list[int]]] = []
@@ -179,6 +182,7 @@ def evaluate_matching(
                     continue
                 rows.append(len(sets))
                 entries.append((si, t, obj.identity))
+                folders.append(str(Path(obj.image_path).parent))
                 sets.append(got)
             index[(si, t)] = rows
 
@@ -189,6 +193,7 @@ def evaluate_matching(
         descriptors[method.name] = encode_all(method, sets)
 
     identities = np.array([e[2] for e in entries], dtype=object)
+    folder_of = np.array(folders, dtype=object)
     result_gaps = {}
     for d in gaps:
         blocks = {m.name: [] for m in methods}
@@ -203,7 +208,9 @@ def evaluate_matching(
                     continue
                 frame_pairs += 1
                 labels.append((identities[a][:, None] == identities[b][None, :]).reshape(-1))
-                overlaps.append(box_iou([sets[i].bbox for i in a], [sets[j].bbox for j in b]).reshape(-1))
+                same_video = folder_of[a][:, None] == folder_of[b][None, :]
+                iou = box_iou([sets[i].bbox for i in a], [sets[j].bbox for j in b])
+                overlaps.append(np.where(same_video, iou, 0.0).reshape(-1))
                 block_sequence.append(np.full(len(a) * len(b), si))
                 for m in methods:
                     desc = descriptors[m.name]
