@@ -198,7 +198,7 @@ def evaluate_matching(
     for d in gaps:
         blocks = {m.name: [] for m in methods}
         labels = []
-        overlaps = []  # box IoU of each pair (same frame pair, so the same camera)
+        overlaps = []  # box IoU of each pair of objects of one video; 0 across videos
         block_sequence = []
         frame_pairs = 0
         for si, anchors in enumerate(anchors_per_seq):

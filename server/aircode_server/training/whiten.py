@@ -281,7 +281,8 @@ def whiten_main(argv: list[str] | None = None) -> int:
             reduced = projection if basis is None else reduce_whitening(projection, basis, dims)
             whitened = as_stored(fold_whitening(model, reduced, mean))
             scored = score_validation(whitened, *sets)
-            logger.info("shrinkage %g, %d dims: validation selection %.4f", value, dims, scored["selection"])
+            logger.info("shrinkage %g%s: validation selection %.4f", value, f", {dims} dims" if args.dims else "",
+                        scored["selection"])
             candidates[f"{value:g}/{dims}" if args.dims else f"{value:g}"] = scored["selection"]
             # Only the best so far is kept (each is a full model); ties go to the stronger
             # shrinkage, then to more directions.
