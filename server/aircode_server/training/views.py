@@ -515,19 +515,38 @@ def random_regions(image: ImageObjects, rng: np.random.Generator, conf: dict[str
         box_h = min(box_w * float(np.exp(rng.uniform(low_a, high_a))), 0.9 * height)
         x0 = rng.uniform(0.0, max(width - box_w, 0.0))
         y0 = rng.uniform(0.0, max(height - box_h, 0.0))
-        spec = _box_region([x0, y0, x0 + box_w, y0 + box_h], height, width)
-        if spec.skip_reason is not None:
-            continue
-        inside = keypoints_in_region(features["keypoints"], spec)
-        if inside.size < int(conf["random_region_min_keypoints"]):
-            continue
-        inside = _strongest(inside, features["scores"], limit)
-        ids = set(inside.tolist())
-        if any(len(ids & other) > share * min(len(ids), len(other)) for other in taken):
-            continue
-        taken.append(ids)
-        out.append((inside, list(spec.bbox)))
+        kept = _take_box([x0, y0, x0 + box_w, y0 + box_h], features, height, width, taken, share, limit,
+                         int(conf["random_region_min_keypoints"]))
+        if kept is not None:
+            out.append(kept)
     return out
+
+
+def _take_box(
+    box: list[float],
+    features: Features,
+    height: int,
+    width: int,
+    taken: list[set[int]],
+    share: float,
+    limit: int,
+    min_keypoints: int,
+) -> tuple[np.ndarray, list[float]] | None:
+    """(the strongest ``limit`` key-point indices inside ``box``, its clipped bbox), or None when
+    the box is unusable, holds fewer than ``min_keypoints`` key-points, or shares more than
+    ``share`` of the smaller set with one of ``taken``; a taken box joins ``taken``."""
+    spec = _box_region(box, height, width)
+    if spec.skip_reason is not None:
+        return None
+    inside = keypoints_in_region(features["keypoints"], spec)
+    if inside.size < min_keypoints:
+        return None
+    inside = _strongest(inside, features["scores"], limit)
+    ids = set(inside.tolist())
+    if any(len(ids & other) > share * min(len(ids), len(other)) for other in taken):
+        return None
+    taken.append(ids)
+    return inside, list(spec.bbox)
 
 
 def neighbour_regions(
@@ -566,18 +585,9 @@ def neighbour_regions(
         box = [x0 + dx, y0 + dy, x1 + dx, y1 + dy]
         if box[0] < 0 or box[1] < 0 or box[2] > width - 1 or box[3] > height - 1:
             continue
-        spec = _box_region(box, height, width)
-        if spec.skip_reason is not None:
-            continue
-        inside = keypoints_in_region(features["keypoints"], spec)
-        if inside.size < int(conf["random_region_min_keypoints"]):
-            continue
-        inside = _strongest(inside, features["scores"], limit)
-        ids = set(inside.tolist())
-        if any(len(ids & other) > share * min(len(ids), len(other)) for other in sets):
-            continue
-        sets.append(ids)
-        out.append((inside, list(spec.bbox)))
+        kept = _take_box(box, features, height, width, sets, share, limit, int(conf["random_region_min_keypoints"]))
+        if kept is not None:
+            out.append(kept)
     return out
 
 
