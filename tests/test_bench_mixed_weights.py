@@ -16,7 +16,7 @@ def test_bench_mixed_weights_quick_json():
     env["PYTHONPATH"] = os.pathsep.join(str(ROOT / p) for p in ("schemas", "server", "client"))
     proc = subprocess.run(
         [sys.executable, str(ROOT / "bench" / "mixed_weights.py"), "--quick", "--json"],
-        capture_output=True, text=True, timeout=600, env=env, cwd=ROOT,
+        check=False, capture_output=True, text=True, timeout=600, env=env, cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)
