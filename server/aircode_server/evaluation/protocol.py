@@ -216,10 +216,8 @@ def evaluate_matching(
                     desc = descriptors[m.name]
                     blocks[m.name].append((desc[a] @ desc[b].T).reshape(-1))
         lab = np.concatenate(labels) if labels else np.zeros(0, bool)
-        per_method = {}
-        for m in methods:
-            scores = np.concatenate(blocks[m.name]) if blocks[m.name] else np.zeros(0)
-            per_method[m.name] = _method_metrics(scores, lab, m)
+        all_scores = {m.name: np.concatenate(blocks[m.name]) if blocks[m.name] else np.zeros(0) for m in methods}
+        per_method = {m.name: _method_metrics(all_scores[m.name], lab, m) for m in methods}
         overlapping = (~lab) & ((np.concatenate(overlaps) if overlaps else np.zeros(0)) > OVERLAP_IOU)
         result_gaps[str(d)] = {
             "num_frame_pairs": frame_pairs,
@@ -230,7 +228,7 @@ def evaluate_matching(
                 "iou": OVERLAP_IOU,
                 "num_pairs": int(overlapping.sum()),
                 "ap_without": {
-                    m.name: average_precision(np.concatenate(blocks[m.name])[~overlapping], lab[~overlapping])
+                    m.name: average_precision(all_scores[m.name][~overlapping], lab[~overlapping])
                     if blocks[m.name] else None
                     for m in methods
                 },
@@ -239,7 +237,6 @@ def evaluate_matching(
         if len(dataset.sequences) > 1:
             # Pooled numbers hide a sequence where a method fails; keep per-sequence AP too.
             seq_of = np.concatenate(block_sequence) if block_sequence else np.zeros(0, int)
-            all_scores = {m.name: np.concatenate(blocks[m.name]) if blocks[m.name] else np.zeros(0) for m in methods}
             result_gaps[str(d)]["per_sequence"] = {
                 seq.name: {
                     "num_pairs": int((seq_of == si).sum()),
