@@ -35,63 +35,59 @@ for sub in ("schemas", "server", "client"):
 
 from _machine import machine_line  # bench/ is the script's directory
 from aircode_server.store import FrameRecord, ObjectRecord, SearchFilters, Store
-from index import Synth, pct, recall_at_k
+from index import RunningTopK, Synth, pct, recall_at_k
 from tqdm import tqdm
 
 DIM = 2048
 VERSIONS = [f"aircode-sift128-v{i}" for i in range(10)]
 PER_FRAME = 8
+ALLOWED = (10, 9, 5, 1)  # weights ids a query may return: 10 = all (one-id store) ... 1 = 90 % old
 
 
 def build_store(
-    path: Path, kind: str, n: int, synth: Synth, *, progress: bool
-) -> tuple[Store, np.ndarray, np.ndarray, np.ndarray]:
-    """A store of n synthetic objects -> (store, vectors (n, DIM), each row's version index,
-    each row's object id)."""
+    path: Path, kind: str, n: int, synth: Synth, queries: np.ndarray, k: int, *, progress: bool
+) -> tuple[Store, dict[int, RunningTopK], dict[int, int]]:
+    """A store of n synthetic objects -> (store, for each of ALLOWED the exact top-k of the
+    queries among the objects of that many weights ids, and how many objects those are); the
+    truth is kept chunk by chunk as the rows go in, so no copy of the vectors is kept."""
     options = {"nlist": 0, "nprobe": 16} if kind == "ivf" else None
     store = Store(path, dim=DIM, index_kind=kind, index_options=options)
-    vectors = np.empty((n, DIM), np.float32)
-    version_of = np.empty(n, np.int16)
-    object_ids = np.empty(n, np.int64)
+    truths = {j: RunningTopK(queries, k) for j in ALLOWED}
+    counts = dict.fromkeys(ALLOWED, 0)
     rng = np.random.default_rng(7)
     bar = tqdm(total=n, desc=f"{kind}: insert", unit="obj", disable=not progress)
     for start, rows in synth.iter_chunks(n):
-        vectors[start : start + len(rows)] = rows
         batch = []
+        version_of = np.empty(len(rows), np.int16)
         for f0 in range(0, len(rows), PER_FRAME):
             v = int(rng.integers(len(VERSIONS)))
             part = rows[f0 : f0 + PER_FRAME]
-            version_of[start + f0 : start + f0 + len(part)] = v
+            version_of[f0 : f0 + len(part)] = v
             objects = [ObjectRecord(i, [0, 0, 10, 10], row, encoder_version=VERSIONS[v]) for i, row in enumerate(part)]
             batch.append((FrameRecord("r0", "m0", timestamp=float(start + f0)), objects))
-        added = [i for _, frame_ids in store.add_frames(batch) for i in frame_ids]
-        object_ids[start : start + len(rows)] = added
+        ids = np.array([i for _, frame_ids in store.add_frames(batch) for i in frame_ids], np.int64)
+        for j in ALLOWED:
+            truths[j].update(rows, ids, version_of < j)
+            counts[j] += int((version_of < j).sum())
         bar.update(len(rows))
     bar.close()
     if kind == "ivf":
         store.rebuild_index()  # train the lists on all the data, as the auto switch does
-    return store, vectors, version_of, object_ids
-
-
-def exact_top(vectors: np.ndarray, allowed: np.ndarray, queries: np.ndarray, k: int, ids: np.ndarray) -> np.ndarray:
-    rows = np.flatnonzero(allowed)
-    scores = queries @ vectors[rows].T
-    top = np.argsort(-scores, axis=1)[:, :k]
-    return ids[rows][top]
+    return store, truths, counts
 
 
 def run_kind(kind: str, args, workdir: Path) -> dict:
     synth = Synth(seed=args.seed)
-    store, vectors, version_of, ids = build_store(workdir / kind, kind, args.objects, synth, progress=not args.json)
+    queries, _ = synth.queries(args.objects, args.queries)
+    store, truths, counts = build_store(workdir / kind, kind, args.objects, synth, queries, args.k,
+                                        progress=not args.json)
     try:
-        queries, _ = synth.queries(args.objects, args.queries)
         rows = []
         baseline = None
-        for allowed_versions in (10, 9, 5, 1):
-            allowed = version_of < allowed_versions
+        for allowed_versions in ALLOWED:
             filters = None if allowed_versions == len(VERSIONS) else SearchFilters(
                 encoder_versions=tuple(VERSIONS[:allowed_versions]))
-            truth = exact_top(vectors, allowed, queries, args.k, ids)
+            truth = truths[allowed_versions].ids
             times, got = [], []
             for i in range(-min(5, len(queries)), len(queries)):  # 5 warm-up queries
                 q = queries[i][None]
@@ -103,7 +99,7 @@ def run_kind(kind: str, args, workdir: Path) -> dict:
                     got.append([h.object_id for h in hits[0]])
             row = {
                 "old_fraction": round(1 - allowed_versions / len(VERSIONS), 2),
-                "allowed_objects": int(allowed.sum()),
+                "allowed_objects": counts[allowed_versions],
                 "p50_ms": pct(times, 50),
                 "p99_ms": pct(times, 99),
                 "recall": recall_at_k(truth, got, args.k),
