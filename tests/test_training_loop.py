@@ -536,6 +536,29 @@ def test_deform_options_reach_the_pool_and_are_off_by_default():
     assert conf_from_args(build_parser().parse_args(["--data", "x"]))["deformation"] is None
 
 
+def test_frozen_modules_keep_their_weights_while_the_rest_trains(records, extractor, tmp_path):
+    torch.set_num_threads(1)
+    trainer = Trainer(records, extractor=extractor, conf=_conf(steps=3, frozen=["output", "position_encoder"]),
+                      cache_dir=tmp_path / "cache")
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    optimised = {id(p) for group in trainer.optimizer.param_groups for p in group["params"]}
+    for name, param in trainer.model.named_parameters():
+        frozen = name.startswith(("output.", "position_encoder."))
+        assert (id(param) in optimised) is not frozen and param.requires_grad is not frozen, name
+    summary = trainer.fit(progress=False)
+    after = trainer.model.state_dict()
+    for name, value in before.items():
+        if name.startswith(("output.", "position_encoder.")):
+            assert torch.equal(after[name], value), name  # not even weight decay moves them
+    assert not torch.equal(after["content_2.weight"], before["content_2.weight"])
+    assert trainer.model_card(summary, exported="last")["frozen"] == ["output", "position_encoder"]
+    assert "frozen" not in Trainer(records, extractor=extractor, conf=_conf(steps=1), cache_dir=tmp_path / "cache").model_card(
+        summary, exported="last")  # earlier cards keep their bytes
+    with pytest.raises(ValueError, match="unknown AirCode modules"):
+        Trainer(records, extractor=extractor, conf=_conf(frozen=["whitening"]), cache_dir=tmp_path / "cache")
+    assert conf_from_args(build_parser().parse_args(["--data", "x", "--freeze", "output"]))["frozen"] == ["output"]
+
+
 @pytest.mark.parametrize(
     "options, message",
     [
@@ -550,6 +573,7 @@ def test_deform_options_reach_the_pool_and_are_off_by_default():
         (["--average-from", "0", "--val-data", str(COCO128)], "--average-from must be"),
         (["--average-from", "10"], "it needs --val-data"),
         (["--negative-memory", "-1"], "--negative-memory"),
+        (["--freeze", "whitening"], "--freeze whitening: not an AirCode module"),
         (["--box-context-shift", "2"], "--box-context-shift"),
         (["--box-context-shift-range", "0.8", "0.2"], "--box-context-shift-range"),
         (["--whole-frame-crop-both"], "--whole-frame-crop-both"),

@@ -83,6 +83,10 @@ train_conf: dict[str, Any] = {
     # extra negatives in the hardest-negative search (rows of the same image excluded: an earlier
     # view of the same object is no negative). 0 = off; the memory starts empty after --resume.
     "negative_memory": 0,
+    # Top-level AirCode modules (e.g. "output") that keep their weights: no gradient, not in the
+    # optimizer. Fine-tuning a whitened file with "output" frozen trains the layers before the
+    # whitening through it, so the loss sees the descriptors the server will store. [] = train all.
+    "frozen": [],
     "bn_batches": 8,  # forward-only batches that re-estimate BatchNorm statistics before validation / export
     "min_objects": 2,  # a step needs at least this many object pairs (negatives need 2)
     "model": {},  # AirCode conf overrides (descriptor_dim is set from the key-point backend)
@@ -150,9 +154,17 @@ class Trainer:
         descriptor_dim = int(getattr(extractor, "descriptor_dim", 128))
         self.model = AirCode({**conf["model"], "descriptor_dim": descriptor_dim})
         self.model.train()
-        self.optimizer = torch.optim.RMSprop(
-            self.model.parameters(), lr=float(conf["lr"]), weight_decay=float(conf["weight_decay"])
-        )
+        modules = dict(self.model.named_children())
+        unknown_frozen = sorted(set(conf["frozen"]) - set(modules))
+        if unknown_frozen:
+            raise ValueError(f"frozen names unknown AirCode modules {unknown_frozen}; known: {sorted(modules)}")
+        for name in conf["frozen"]:
+            modules[name].requires_grad_(False)
+        trainable = [p for p in self.model.parameters() if p.requires_grad]
+        if not trainable:
+            raise ValueError(f"frozen {sorted(conf['frozen'])} leaves no weights to train")
+        self.optimizer = torch.optim.RMSprop(trainable, lr=float(conf["lr"]), weight_decay=float(conf["weight_decay"]))
+        self._train_mode()
 
         started = time.perf_counter()
         features = FeatureCache(extractor, self.cache_dir)
@@ -203,6 +215,12 @@ class Trainer:
         # [(descriptors (2n, D) detached, image index per row (2n,)), ...]; see conf negative_memory.
         self._memory: list[tuple[torch.Tensor, torch.Tensor]] = []
 
+    def _train_mode(self) -> None:
+        """Train mode, except frozen modules: their BatchNorm statistics stay as loaded too."""
+        self.model.train()
+        for name in self.conf["frozen"]:
+            getattr(self.model, name).eval()
+
     # ------------------------------------------------------------------ batches
     def _next_image(self) -> int:
         if self._cursor >= len(self._order):
@@ -244,7 +262,7 @@ class Trainer:
         batch = AirCode.pad(sets)
         data_seconds = time.perf_counter() - started
 
-        self.model.train()
+        self._train_mode()
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate(self.step)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.autocast):
@@ -262,7 +280,9 @@ class Trainer:
         parts["total"].backward()
         grad_norm = None
         if float(self.conf["grad_clip"]) > 0:
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), float(self.conf["grad_clip"])))
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(
+                [p for p in self.model.parameters() if p.requires_grad], float(self.conf["grad_clip"])
+            ))
         self.optimizer.step()
         self.step += 1
         if int(self.conf["negative_memory"]) > 0:
@@ -315,7 +335,8 @@ class Trainer:
         plain average over a few forward-only batches with the final weights fixes that.
         """
         num_batches = int(self.conf["bn_batches"] if num_batches is None else num_batches)
-        norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+        frozen = {id(m) for name in self.conf["frozen"] for m in getattr(self.model, name).modules()}
+        norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and id(m) not in frozen]
         if num_batches <= 0 or not norms or self.step == 0:
             return
         # Own generator: calibration must not shift the training batch order (resume == straight run).
@@ -325,7 +346,7 @@ class Trainer:
             m.reset_running_stats()
             m.momentum = None  # cumulative average over the calibration batches
         was_training = self.model.training
-        self.model.train()
+        self._train_mode()
         try:
             with torch.no_grad():
                 for _ in range(num_batches):
@@ -342,7 +363,10 @@ class Trainer:
         finally:
             for m, momentum in zip(norms, momenta):
                 m.momentum = momentum
-            self.model.train(was_training)
+            if was_training:
+                self._train_mode()
+            else:
+                self.model.eval()
 
     def score(self, model: AirCode) -> dict[str, Any]:
         """Validation figures of ``model`` as it is (no BatchNorm recalibration, nothing kept)."""
@@ -450,7 +474,7 @@ class Trainer:
         model, info = load_weights(path, keypoints=self.keypoints)
         self._require_model_conf(path, dict(model.conf))
         self.model.load_state_dict(model.state_dict())  # float16 files load into the float32 model
-        self.model.train()
+        self._train_mode()
         self.initialized_from = {"path": str(path), "weights_id": info.id, "trained": bool(info.trained)}
         card = info.model_card or {}
         # The start's own lineage travels with the fine-tune's card: how it was made, its stages.
@@ -673,6 +697,8 @@ class Trainer:
                 "lr_warmup": self.conf["lr_warmup"],
                 "average_from": self.conf["average_from"],
                 "negative_memory": self.conf["negative_memory"],
+                # absent = every module trained, so earlier cards keep their bytes
+                **({"frozen": list(self.conf["frozen"])} if self.conf["frozen"] else {}),
                 "precision": "bf16 autocast" if self.autocast else "fp32",
                 "weight_decay": self.conf["weight_decay"],
                 "optimizer": "RMSprop",
@@ -754,6 +780,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "--export ships the average when validation prefers it")
     parser.add_argument("--negative-memory", type=int, default=train_conf["negative_memory"], metavar="STEPS",
                         help="also search the hardest negative among the descriptors of this many earlier steps (cross-batch memory)")
+    parser.add_argument("--freeze", action="append", default=[], metavar="MODULE",
+                        help="keep this AirCode module's weights fixed (repeatable), e.g. 'output' to fine-tune a "
+                        "whitened file through its whitening; modules: position_encoder, layers, graph_out, "
+                        "location_1, location_2, content_1, content_2, output")
     parser.add_argument("--val-every", type=int, default=train_conf["val_every"])
     parser.add_argument("--val-max-images", type=int, default=None)
     parser.add_argument("--checkpoint-every", type=int, default=train_conf["checkpoint_every"])
@@ -840,6 +870,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "max_minutes": args.max_minutes,
         "average_from": args.average_from,
         "negative_memory": args.negative_memory,
+        "frozen": list(args.freeze),
         "model": json.loads(args.model_conf) if args.model_conf else {},
         "loss": {k: v for k, v in loss.items() if v is not None},
         "view": {k: v for k, v in view.items() if v is not None},
@@ -953,6 +984,10 @@ def train_main(argv: list[str] | None = None) -> int:
         parser.error("--average-from averages the weights of each validation; it needs --val-data")
     if args.negative_memory < 0:
         parser.error(f"--negative-memory must be >= 0, got {args.negative_memory}")
+    known_modules = list(AirCode().named_children()) if args.freeze else []
+    for name in args.freeze:
+        if name not in dict(known_modules):
+            parser.error(f"--freeze {name}: not an AirCode module; modules: {', '.join(n for n, _ in known_modules)}")
     if args.lr_warmup < 0:
         parser.error(f"--lr-warmup must be >= 0, got {args.lr_warmup}")
     if args.init_weights is not None and not Path(args.init_weights).is_file():
