@@ -556,7 +556,8 @@ def test_frozen_modules_keep_their_weights_while_the_rest_trains(records, extrac
         summary, exported="last")  # earlier cards keep their bytes
     with pytest.raises(ValueError, match="unknown AirCode modules"):
         Trainer(records, extractor=extractor, conf=_conf(frozen=["whitening"]), cache_dir=tmp_path / "cache")
-    assert conf_from_args(build_parser().parse_args(["--data", "x", "--freeze", "output"]))["frozen"] == ["output"]
+    conf = conf_from_args(build_parser().parse_args(["--data", "x", "--freeze", "output", "--negative-margin", "0.05"]))
+    assert conf["frozen"] == ["output"] and conf["loss"] == {"negative_margin": 0.05}
 
 
 @pytest.mark.parametrize(
@@ -574,6 +575,7 @@ def test_frozen_modules_keep_their_weights_while_the_rest_trains(records, extrac
         (["--average-from", "10"], "it needs --val-data"),
         (["--negative-memory", "-1"], "--negative-memory"),
         (["--freeze", "whitening"], "--freeze whitening: not an AirCode module"),
+        (["--negative-margin", "1.5"], "--negative-margin is a cosine similarity"),
         (["--box-context-shift", "2"], "--box-context-shift"),
         (["--box-context-shift-range", "0.8", "0.2"], "--box-context-shift-range"),
         (["--whole-frame-crop-both"], "--whole-frame-crop-both"),

@@ -825,6 +825,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="strongest key-points kept per whole frame (default: --max-keypoints-per-object; the service cuts frames at 512)")
     for name in ("positive", "negative", "sparse", "dense"):
         parser.add_argument(f"--{name}-weight", type=float, default=None, help=f"loss weight (default {loss_defaults[name + '_weight']})")
+    for name in ("positive", "negative"):
+        parser.add_argument(f"--{name}-margin", type=float, default=None, metavar="S",
+                            help=f"cosine margin of the {name} term (default {loss_defaults[name + '_margin']}; a whitened "
+                            "file's similarities sit lower: see README stage 19)")
     parser.add_argument("--model-conf", default=None, help="JSON AirCode conf overrides, e.g. '{\"head_dim\": 64}'")
     parser.add_argument("--no-progress", action="store_true")
     return parser
@@ -832,6 +836,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
     loss = {f"{n}_weight": getattr(args, f"{n}_weight") for n in ("positive", "negative", "sparse", "dense")}
+    loss.update({f"{n}_margin": getattr(args, f"{n}_margin") for n in ("positive", "negative")})
     view = {
         "max_keypoints_per_object": args.max_keypoints_per_object,
         "max_objects_per_image": args.max_objects_per_image,
@@ -988,6 +993,10 @@ def train_main(argv: list[str] | None = None) -> int:
     for name in args.freeze:
         if name not in dict(known_modules):
             parser.error(f"--freeze {name}: not an AirCode module; modules: {', '.join(n for n, _ in known_modules)}")
+    for name in ("positive_margin", "negative_margin"):
+        value = getattr(args, name)
+        if value is not None and not -1.0 <= value <= 1.0:
+            parser.error(f"--{name.replace('_', '-')} is a cosine similarity: it must lie in [-1, 1], got {value}")
     if args.lr_warmup < 0:
         parser.error(f"--lr-warmup must be >= 0, got {args.lr_warmup}")
     if args.init_weights is not None and not Path(args.init_weights).is_file():
