@@ -250,6 +250,34 @@ def test_fused_inference_copy_equals_eval_model(sizes):
         assert torch.equal(value, state_before[key]), key
 
 
+def test_pool_power_normalises_the_pooled_sum_before_the_output_layer():
+    torch.manual_seed(3)
+    plain = _model_with_bn_statistics()
+    powered = AirCode({**dict(plain.conf), "pool_power": 0.5}).eval()
+    powered.load_state_dict(plain.state_dict())
+    assert "pool_power" not in plain.conf and powered.conf["pool_power"] == 0.5  # 1 stays out of conf
+    batch = AirCode.pad(_sets([5, 40, 17], 128, seed=2))
+    captured = {}
+    hook = plain.output.register_forward_hook(lambda module, args, out: captured.setdefault("pooled", args[0]))
+    with torch.inference_mode():
+        reference = plain(batch)
+        hook.remove()
+        out = powered(batch)
+        expected = F.normalize(plain.output(captured["pooled"].clamp_min(0).add(1e-6).sqrt() - 1e-3), dim=-1)
+        fused = powered.optimize_for_inference("fp32")(batch)["descriptor"]
+    assert captured["pooled"].min() >= 0  # sums of ReLU products: the power is defined everywhere
+    torch.testing.assert_close(out["descriptor"], expected, atol=1e-5, rtol=1e-4)
+    assert (out["descriptor"] - reference["descriptor"]).abs().max() > 1e-2  # it changes the descriptor
+    assert (fused - out["descriptor"]).abs().max() < 1e-5  # the served copy applies it too
+    # Finite gradients, also where a pooled entry is 0.
+    train = AirCode({**SMALL, "pool_power": 0.5})
+    train(AirCode.pad(_sets([3, 9], 32)))["descriptor"].sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in train.parameters() if p.grad is not None)
+    for bad in (0.0, 1.5, -0.5):
+        with pytest.raises(ValueError, match="pool_power must lie in"):
+            AirCode(SMALL, pool_power=bad)
+
+
 def test_fused_copy_folds_batchnorm_not_ignores_it():
     """Changing BN statistics after the snapshot changes the model but not the copy."""
     model = _model_with_bn_statistics()

@@ -7,7 +7,7 @@ import torch
 
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.errors import WeightsError
-from aircode_server.encoder.weights import FORMAT, as_stored, default_weights_path, load_weights, save_weights
+from aircode_server.encoder.weights import FORMAT, as_stored, default_weights_path, load_weights, save_weights, weights_id_for
 
 
 @pytest.fixture(autouse=True)
@@ -78,6 +78,21 @@ def test_id_depends_on_tensors_and_trained_flag(tmp_path):
     assert save_weights(tmp_path / "c.pt", model, keypoints="sift", trained=True) != first
     _, info = load_weights(tmp_path / "b.pt")
     assert info.trained is False
+
+
+def test_pool_power_is_part_of_the_file_and_its_id(tmp_path):
+    model = _trained_like()
+    plain = save_weights(tmp_path / "plain.pt", model, keypoints="sift", trained=True)
+    powered_model = AirCode({**dict(model.conf), "pool_power": 0.5})
+    powered_model.load_state_dict(model.state_dict())
+    powered_model.eval()
+    powered = save_weights(tmp_path / "powered.pt", powered_model, keypoints="sift", trained=True)
+    assert powered != plain  # the same tensors with another pooling are other descriptors
+    assert weights_id_for(powered_model, keypoints="sift", trained=True) == powered
+    loaded, info = load_weights(tmp_path / "powered.pt")
+    assert info.id == powered and loaded.pool_power == 0.5 and loaded.conf["pool_power"] == 0.5
+    with torch.inference_mode():
+        assert (loaded(_batch())["descriptor"] * powered_model(_batch())["descriptor"]).sum(-1).min() > 0.9999
 
 
 def test_backend_mismatch_is_refused(tmp_path):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 from aircode_server.cli import main
-from aircode_server.encoder.aircode import AirCode
+from aircode_server.encoder.aircode import AirCode, power_normalise
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.weights import load_weights, save_weights
 from aircode_server.training.data import load_datasets
@@ -23,6 +23,7 @@ from aircode_server.training.whiten import (
     fit_whitening,
     fold_whitening,
     output_features,
+    pooled_input,
     reduce_whitening,
 )
 
@@ -116,6 +117,24 @@ def test_discriminant_reduction_drops_directions_where_objects_do_not_differ():
         reduce_whitening(projection, basis, 0)
 
 
+def test_pooled_input_outputs_the_power_normalised_pooled_sum():
+    model = _model(0)
+    rng = np.random.default_rng(4)
+    sets = [(rng.uniform(-1, 1, (n, 2)).astype(np.float32), rng.random((n, 128)).astype(np.float32)) for n in (5, 9, 30)]
+    plain = output_features(pooled_input(model), sets)
+    assert plain.min() >= 0  # sums of ReLU products
+    captured = {}
+    hook = model.output.register_forward_hook(lambda module, args, out: captured.setdefault("pooled", args[0]))
+    output_features(model, sets)
+    hook.remove()
+    np.testing.assert_allclose(plain, captured["pooled"].double().numpy(), rtol=1e-5, atol=1e-6)
+    powered = output_features(pooled_input(model, 0.5), sets)
+    np.testing.assert_allclose(powered, power_normalise(torch.from_numpy(plain), 0.5).numpy(), rtol=1e-4, atol=1e-6)
+    for name, value in model.state_dict().items():
+        if not name.startswith("output."):
+            assert pooled_input(model, 0.5).state_dict()[name].equal(value), name
+
+
 def test_fold_whitening_gives_the_whitened_descriptor_and_leaves_the_rest():
     model = _model(0)
     rng = np.random.default_rng(2)
@@ -194,6 +213,20 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
         weight = load_weights(tmp_path / "dims.pt")[0].output.weight.detach().double().numpy()
         singular = np.linalg.svd(weight, compute_uv=False)  # rank 8, up to the float16 storage
         assert singular[8] < 0.01 * singular[7], singular[:10]
+    # Whitening fitted on the pooled sum under each --pool-power (W_o replaced); validation picks it.
+    assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "pow.pt"), *common,
+                 "--pool-power", "0.5", "1"]) == 0
+    printed_pow = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    powered = json.loads((tmp_path / "pow.json").read_text())
+    assert set(powered["whitening"]["candidates"]) == {"0.5/0.1", "0.5/1", "1/0.1", "1/1"}
+    assert powered["whitening"]["pool_power"] == printed_pow["pool_power"] in (0.5, 1.0)
+    chosen = f"{printed_pow['pool_power']:g}/{printed_pow['shrinkage']:g}"
+    assert powered["whitening"]["candidates"][chosen] == max(powered["whitening"]["candidates"].values())
+    pow_model, pow_info = load_weights(tmp_path / "pow.pt")
+    assert pow_model.pool_power == printed_pow["pool_power"] and pow_info.id == printed_pow["weights_id"]
+    assert powered["model_conf"] == dict(pow_model.conf)
+    assert score_validation(pow_model, *sets)["selection"] == pytest.approx(printed_pow["selection"])
+    assert powered["whitening"]["validation_input"]["selection"] == pytest.approx(white["validation_input"]["selection"])
     # Other key-point caps for the fitted views only: validation is cut as the input was validated.
     assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "caps.pt"), *common,
                  "--max-keypoints-per-object", "16", "--whole-frame-max-keypoints", "64"]) == 0
@@ -232,6 +265,9 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
     save_weights(tmp_path / "in.pt", _model(0), keypoints="sift", trained=True)
     save_weights(tmp_path / "raw.pt", _model(1), keypoints="sift", trained=False)
     (tmp_path / "junk.pt").write_bytes(b"not weights")
+    powered = AirCode({**dict(_model(0).conf), "pool_power": 0.5})
+    powered.load_state_dict(_model(0).state_dict())
+    save_weights(tmp_path / "pow.pt", powered, keypoints="sift", trained=True)
     data = ["--data", f"{COCO128}", "--max-images", "2", "--val-data", f"{COCO128}::val2017", "--val-max-images", "2"]
     out = ["--out", str(tmp_path / "w.pt")]
     cases = [
@@ -240,6 +276,9 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
         (["junk.pt", *out, *data], "junk.pt"),
         (["in.pt", *out, *data, "--shrinkage", "0"], "--shrinkage"),
         (["in.pt", *out, *data, "--dims", "0"], "--dims"),
+        (["in.pt", *out, *data, "--pool-power", "0"], "--pool-power"),
+        (["in.pt", *out, *data, "--pool-power", "1.5"], "--pool-power"),
+        (["pow.pt", *out, *data, "--pool-power", "0.5"], "pools plainly"),
         (["in.pt", *out, *data, "--views-per-image", "0"], "--views-per-image"),
         (["in.pt", *out, *data, "--max-images", "0"], "--max-images"),
         (["in.pt", *out, *data, "--max-keypoints-per-object", "4"], "--max-keypoints-per-object"),
@@ -249,7 +288,7 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
         (["in.pt", *out, *data, "--deform-grid", "0", "3"], "deformation grid"),
     ]
     for argv, message in cases:
-        if argv[0] in {"in.pt", "raw.pt", "junk.pt"}:
+        if argv[0] in {"in.pt", "raw.pt", "junk.pt", "pow.pt"}:
             argv = [str(tmp_path / argv[0]), *argv[1:]]
         with pytest.raises(SystemExit) as exc:
             main(["whiten", *argv])

@@ -56,6 +56,16 @@ def _check_shape(name: str, tensor: torch.Tensor, expected: tuple[int | None, ..
         raise ValueError(f"{name} has shape {actual}, expected {shown}")
 
 
+POWER_EPSILON = 1e-6  # keeps the gradient of s^p finite at s = 0 (the sum is >= 0: ReLU products)
+
+
+def power_normalise(pooled: torch.Tensor, power: float) -> torch.Tensor:
+    """(s + eps)^p - eps^p per entry of the non-negative pooled sum; ``power`` 1 returns it as is."""
+    if power == 1.0:
+        return pooled
+    return (pooled.clamp_min(0.0) + POWER_EPSILON).pow(power) - POWER_EPSILON**power
+
+
 def _mlp(widths: list[int], *, last_activation: bool) -> nn.Sequential:
     """Linear layers with BatchNorm + ReLU in between (and after the last one if asked)."""
     layers: list[nn.Module] = []
@@ -138,6 +148,10 @@ class AirCode(nn.Module):
         "head_dim": 512,  # q/k/v width per head, also the merged message width
         "num_layers": 2,  # graph attention layers
         "output_dim": 2048,  # N_o: object descriptor size (must equal the store's dim)
+        # Power-law normalisation of the pooled sum before W_o, each entry s -> s^p (Perronnin et
+        # al., ECCV 2010; what VLAD and Fisher vectors do against bursty features). 1 = the paper's
+        # plain sum, and then the key is left out of ``conf`` so earlier files keep their bytes.
+        "pool_power": 1.0,
     }
 
     def __init__(self, conf: dict[str, Any] | None = None, **kwargs: Any):
@@ -147,7 +161,11 @@ class AirCode(nn.Module):
         if unknown:
             raise ValueError(f"unknown AirCode conf keys {sorted(unknown)}; known: {sorted(self.default_conf)}")
         merged["position_widths"] = [int(w) for w in merged["position_widths"]]
-        self.conf = merged
+        pool_power = float(merged.pop("pool_power"))
+        if not 0.0 < pool_power <= 1.0:
+            raise ValueError(f"pool_power must lie in (0, 1], got {pool_power}")
+        self.pool_power = pool_power
+        self.conf = merged if pool_power == 1.0 else {**merged, "pool_power": pool_power}
         descriptor_dim = int(merged["descriptor_dim"])
         position_dim = merged["position_widths"][-1]
         node_dim = descriptor_dim + position_dim  # N_n
@@ -200,7 +218,7 @@ class AirCode(nn.Module):
         # hundreds of key-points would lose the small contributions.
         products = location.float() * content.float()
         pooled = products.new_zeros(batch, self.output_dim).index_add_(0, object_index, products)
-        output = self.output(pooled)
+        output = self.output(power_normalise(pooled, self.pool_power))
         descriptor = F.normalize(output, p=2, dim=-1)
 
         location_padded = location.new_zeros(batch, length, self.output_dim)
@@ -400,6 +418,7 @@ class AirCodeInference(nn.Module):
         self.node_dim = model.node_dim
         self.output_dim = model.output_dim
         self.conf = dict(model.conf)
+        self.pool_power = model.pool_power
         position = _fold_mlp(model.position_encoder)
         self.position_encoder = nn.ModuleList(linear for linear, _ in position)
         self._position_relu = [relu for _, relu in position]
@@ -476,7 +495,7 @@ class AirCodeInference(nn.Module):
             pooled = products.view(len(counts), counts[0], -1).sum(dim=1)
         else:
             pooled = torch.stack([chunk.sum(dim=0) for chunk in torch.split(products, counts)])
-        pooled = pooled.float()
+        pooled = power_normalise(pooled.float(), self.pool_power)
         # The sum runs before W_o, so the 2048 x 2048 matmul happens once per object, not per key-point.
         return F.normalize(self.output(pooled), p=2, dim=-1)
 

@@ -61,8 +61,12 @@ def _storable_state(model: AirCode) -> dict[str, torch.Tensor]:
     return state
 
 
-def _tensor_hash(state: dict[str, torch.Tensor]) -> str:
+def _tensor_hash(state: dict[str, torch.Tensor], conf: dict[str, Any] | None = None) -> str:
     digest = hashlib.sha256()
+    # Conf that changes the maths without a tensor of its own joins the hash (only when set, so
+    # files made before it keep their ids): the same tensors with another pool_power are other weights.
+    if conf and float(conf.get("pool_power", 1.0)) != 1.0:
+        digest.update(f"pool_power={float(conf['pool_power'])!r}".encode())
     for key in sorted(state):
         tensor = state[key]
         digest.update(key.encode())
@@ -72,9 +76,11 @@ def _tensor_hash(state: dict[str, torch.Tensor]) -> str:
     return digest.hexdigest()[:12]
 
 
-def _make_id(keypoints: str, descriptor_dim: int, state: dict[str, torch.Tensor], trained: bool) -> str:
+def _make_id(
+    keypoints: str, descriptor_dim: int, state: dict[str, torch.Tensor], trained: bool, conf: dict[str, Any] | None = None
+) -> str:
     suffix = "" if trained else "-untrained"
-    return f"aircode-{keypoints}{descriptor_dim}-{_tensor_hash(state)}{suffix}"
+    return f"aircode-{keypoints}{descriptor_dim}-{_tensor_hash(state, conf)}{suffix}"
 
 
 def as_stored(model: AirCode) -> AirCode:
@@ -98,7 +104,7 @@ def card_training_option(card: dict[str, Any] | None, key: str) -> dict[str, Any
 
 def weights_id_for(model: AirCode, *, keypoints: str, trained: bool) -> str:
     """The id save_weights would give this model (used for in-memory untrained models too)."""
-    return _make_id(keypoints, model.descriptor_dim, _storable_state(model), trained)
+    return _make_id(keypoints, model.descriptor_dim, _storable_state(model), trained, dict(model.conf))
 
 
 def _check_backend(keypoints: str, descriptor_dim: int) -> None:
@@ -116,7 +122,7 @@ def save_weights(
     """Write the model to ``path`` (parents created) and return its weights id."""
     _check_backend(keypoints, model.descriptor_dim)
     state = _storable_state(model)
-    weights_id = _make_id(keypoints, model.descriptor_dim, state, trained)
+    weights_id = _make_id(keypoints, model.descriptor_dim, state, trained, dict(model.conf))
     payload = {
         "format": FORMAT,
         "weights_id": weights_id,
@@ -166,7 +172,7 @@ def load_weights(path: str | Path, *, keypoints: str | None = None) -> tuple[Air
             f"weights {path} were made for key-points '{file_keypoints}' (N_p={descriptor_dim}) but the server is "
             f"configured for '{keypoints}' (N_p={KEYPOINT_DIMS.get(keypoints, '?')})"
         )
-    actual_id = _make_id(file_keypoints, descriptor_dim, state, trained)
+    actual_id = _make_id(file_keypoints, descriptor_dim, state, trained, conf)
     if actual_id != stored_id:
         raise WeightsError(f"weights file {path} is corrupt: its tensors hash to {actual_id}, the file says {stored_id}")
     try:

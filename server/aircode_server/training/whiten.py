@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..encoder.aircode import AirCode
+from ..encoder.aircode import AirCode, power_normalise
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import (
     WeightsError,
@@ -136,6 +136,19 @@ def fold_whitening(model: AirCode, projection: np.ndarray, mean: np.ndarray) -> 
     return copy.eval()
 
 
+def pooled_input(model: AirCode, pool_power: float = 1.0) -> AirCode:
+    """A copy of ``model`` whose output is its pooled sum, power-normalised by ``pool_power``:
+    W_o = I, b_o = 0. Whitening fitted on that output and folded in gives W_o = P / c, so the
+    trained W_o drops out (with no shrinkage, whitening W_o s + b_o gives the same cosines as
+    whitening s itself, W_o being invertible), and a power can come before it."""
+    copy = AirCode({**dict(model.conf), "pool_power": float(pool_power)})
+    copy.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        copy.output.weight.copy_(torch.eye(copy.output_dim))
+        copy.output.bias.zero_()
+    return copy.eval()
+
+
 def training_pairs(
     records: list[ImageRecord],
     extractor: Callable[[np.ndarray], dict[str, np.ndarray]],
@@ -187,6 +200,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="candidate numbers of whitened directions to keep, those along which the training objects "
                    "differ most (discriminant_basis); validation picks one with the shrinkage (default: all, "
                    "no reduction)")
+    p.add_argument("--pool-power", type=float, nargs="+", default=None, metavar="P",
+                   help="fit the whitening on the pooled sum itself, each entry raised to the power P (the input's W_o "
+                   "replaced: see pooled_input); validation picks P with the shrinkage (default: whiten the input's "
+                   "output, W_o kept)")
     p.add_argument("--max-keypoints-per-object", type=int, default=None,
                    help="key-point cap per object of the fitted views (default: the input's training view)")
     p.add_argument("--whole-frame-max-keypoints", type=int, default=None,
@@ -220,6 +237,8 @@ def whiten_main(argv: list[str] | None = None) -> int:
         parser.error(f"--shrinkage values must be > 0, got {args.shrinkage}")
     if args.dims is not None and any(k < 1 for k in args.dims):
         parser.error(f"--dims values must be >= 1, got {args.dims}")
+    if args.pool_power is not None and any(not 0.0 < v <= 1.0 for v in args.pool_power):
+        parser.error(f"--pool-power values must lie in (0, 1], got {args.pool_power}")
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
@@ -228,6 +247,8 @@ def whiten_main(argv: list[str] | None = None) -> int:
         parser.error(f"{args.weights}: {exc}")
     if not info.trained:
         parser.error(f"{args.weights} is marked untrained; whitening random weights gives nothing to ship")
+    if args.pool_power is not None and model.pool_power != 1.0:
+        parser.error(f"--pool-power refits the pooling of an input that pools plainly; {args.weights} has pool_power {model.pool_power:g}")
     try:
         records = load_datasets(args.data, split="train")
         val_records = load_datasets(args.val_data, split="val")
@@ -261,36 +282,47 @@ def whiten_main(argv: list[str] | None = None) -> int:
     if len(pairs) < 2:
         logger.error("the training data gave %d object pairs; need at least 2", len(pairs))
         return 2
-    stored = as_stored(model)
-    a = output_features(stored, [(p.positions_a, p.descriptors_a) for p in pairs])
-    b = output_features(stored, [(p.positions_b, p.descriptors_b) for p in pairs])
+    # The fitted output: the input's (W_o kept), or its pooled sum under each --pool-power.
+    powers = [None] if args.pool_power is None else list(dict.fromkeys(float(v) for v in args.pool_power))
+    stored = as_stored(model if powers == [None] else pooled_input(model))
+    a_in = output_features(stored, [(p.positions_a, p.descriptors_a) for p in pairs])
+    b_in = output_features(stored, [(p.positions_b, p.descriptors_b) for p in pairs])
     logger.info("fitting on %d positive pairs of %d training images", len(pairs), len(records))
 
-    base = score_validation(stored, *sets)
+    base = score_validation(as_stored(model), *sets)
     logger.info("input %s: validation selection %.4f", info.id, base["selection"])
     full = int(model.output.bias.shape[0])
     dims_candidates = sorted({min(int(k), full) for k in args.dims}) if args.dims else [full]
-    # shrinkage -> validation selection; "shrinkage/dims" when --dims is given
+    # "shrinkage" -> validation selection; "shrinkage/dims" with --dims; "pool_power/..." with --pool-power
     candidates: dict[str, float] = {}
-    # (selection, shrinkage, dims, model, figures)
-    chosen: tuple[float, float, int, AirCode, dict[str, Any]] | None = None
-    for value in args.shrinkage:
-        projection, mean = fit_whitening(a, b, value)
-        basis = discriminant_basis(a, b, projection, mean) if min(dims_candidates) < full else None
-        for dims in dims_candidates:
-            reduced = projection if basis is None else reduce_whitening(projection, basis, dims)
-            whitened = as_stored(fold_whitening(model, reduced, mean))
-            scored = score_validation(whitened, *sets)
-            logger.info("shrinkage %g%s: validation selection %.4f", value, f", {dims} dims" if args.dims else "",
-                        scored["selection"])
-            candidates[f"{value:g}/{dims}" if args.dims else f"{value:g}"] = scored["selection"]
-            # Only the best so far is kept (each is a full model); ties go to the stronger
-            # shrinkage, then to more directions.
-            if chosen is None or (scored["selection"], value, dims) > chosen[:3]:
-                chosen = (scored["selection"], value, dims, whitened, scored)
+    # (selection, shrinkage, dims, pool power, model, figures)
+    chosen: tuple[float, float, int, float, AirCode, dict[str, Any]] | None = None
+    candidate_label = "/".join([*(["pool power"] if args.pool_power else []), "shrinkage", *(["dims"] if args.dims else [])])
+    for power in powers:
+        start = model if power is None else pooled_input(model, power)
+        a = a_in if power is None else power_normalise(torch.from_numpy(a_in), power).numpy()
+        b = b_in if power is None else power_normalise(torch.from_numpy(b_in), power).numpy()
+        for value in args.shrinkage:
+            projection, mean = fit_whitening(a, b, value)
+            basis = discriminant_basis(a, b, projection, mean) if min(dims_candidates) < full else None
+            for dims in dims_candidates:
+                reduced = projection if basis is None else reduce_whitening(projection, basis, dims)
+                whitened = as_stored(fold_whitening(start, reduced, mean))
+                scored = score_validation(whitened, *sets)
+                key = "/".join([*([f"{power:g}"] if power is not None else []), f"{value:g}",
+                                *([str(dims)] if args.dims else [])])
+                logger.info("%s %s: validation selection %.4f", candidate_label, key, scored["selection"])
+                candidates[key] = scored["selection"]
+                # Only the best so far is kept (each is a full model); ties go to the stronger
+                # shrinkage, then to more directions, then to the milder power.
+                rank = (scored["selection"], value, dims, 1.0 if power is None else power)
+                if chosen is None or rank > chosen[:4]:
+                    chosen = (*rank, whitened, scored)
     assert chosen is not None  # argparse's nargs="+" gives at least one shrinkage
-    _, shrinkage, dims, best, figures = chosen
+    _, shrinkage, dims, pool_power, best, figures = chosen
     reduction = f", the {dims} of {full} whitened directions along which objects differ most" if dims < full else ""
+    if args.pool_power is not None:
+        reduction += f"; fitted on the pooled sum to the power {pool_power:g} (W_o replaced)"
     if figures["selection"] <= base["selection"]:
         logger.warning("no whitening beat the input on validation (%.4f <= %.4f); writing the best anyway",
                        figures["selection"], base["selection"])
@@ -300,15 +332,15 @@ def whiten_main(argv: list[str] | None = None) -> int:
         "note": (
             f"aircode-db whiten: P = (C_S + {shrinkage:g} * mean eigenvalue * I)^(-1/2) of the pair differences of "
             f"{len(pairs)} positive pairs{reduction} ({args.views_per_image} views of {len(records)} training images, the input's "
-            f"training views); shrinkage{' and dims' if args.dims else ''} chosen on validation among "
-            f"{list(args.shrinkage)}{' x ' + str(dims_candidates) if args.dims else ''} "
+            f"training views); {'pool power, ' if args.pool_power else ''}shrinkage{' and dims' if args.dims else ''} chosen on validation among "
+            f"{str(powers) + ' x ' if args.pool_power else ''}{list(args.shrinkage)}{' x ' + str(dims_candidates) if args.dims else ''} "
             f"(selection {figures['selection']:.4f} vs {base['selection']:.4f} for the input)"
         ),
     }
     card = {
         "model": MODEL_DESCRIPTION,
         "keypoints": info.keypoints,
-        "model_conf": dict(model.conf),
+        "model_conf": dict(best.conf),
         "exported": f"learned whitening of {info.id} (shrinkage {shrinkage:g}{reduction}), folded into the output layer; "
         f"chosen on validation (selection {figures['selection']:.4f} vs {base['selection']:.4f})",
         # The input's own card (its training run) stays readable, without the stages listed below.
@@ -328,6 +360,9 @@ def whiten_main(argv: list[str] | None = None) -> int:
             **({"dims": dims, "dims_candidates": dims_candidates,
                 "reduction": "P <- U_k U_k^T P, U_k the top-k eigenvectors of the covariance of the whitened "
                 "training outputs (the directions along which objects differ most)"} if args.dims else {}),
+            **({"pool_power": pool_power, "pool_power_candidates": powers,
+                "fitted_on": "the pooled sum to the power pool_power (W_o replaced by P / c); candidates keyed "
+                "pool_power/shrinkage" + ("/dims" if args.dims else "")} if args.pool_power else {}),
             "candidates": candidates,
             "validation_input": base,
         },
@@ -341,6 +376,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
     args.out.with_suffix(".json").write_text(json.dumps(card, indent=2, default=float) + "\n")
     logger.info("wrote %s (%s)", args.out, weights_id)
     print(json.dumps({"weights_id": weights_id, "shrinkage": shrinkage, **({"dims": dims} if args.dims else {}),
+                      **({"pool_power": pool_power} if args.pool_power else {}),
                       "selection": figures["selection"],
                       "input_selection": base["selection"], "threshold": figures["threshold"]}))
     return 0
