@@ -160,10 +160,10 @@ class Trainer:
             raise ValueError(f"frozen names unknown AirCode modules {unknown_frozen}; known: {sorted(modules)}")
         for name in conf["frozen"]:
             modules[name].requires_grad_(False)
-        trainable = [p for p in self.model.parameters() if p.requires_grad]
-        if not trainable:
+        self.trainable = [p for p in self.model.parameters() if p.requires_grad]  # all but the frozen modules
+        if not self.trainable:
             raise ValueError(f"frozen {sorted(conf['frozen'])} leaves no weights to train")
-        self.optimizer = torch.optim.RMSprop(trainable, lr=float(conf["lr"]), weight_decay=float(conf["weight_decay"]))
+        self.optimizer = torch.optim.RMSprop(self.trainable, lr=float(conf["lr"]), weight_decay=float(conf["weight_decay"]))
         self._train_mode()
 
         started = time.perf_counter()
@@ -280,9 +280,7 @@ class Trainer:
         parts["total"].backward()
         grad_norm = None
         if float(self.conf["grad_clip"]) > 0:
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(
-                [p for p in self.model.parameters() if p.requires_grad], float(self.conf["grad_clip"])
-            ))
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.trainable, float(self.conf["grad_clip"])))
         self.optimizer.step()
         self.step += 1
         if int(self.conf["negative_memory"]) > 0:
