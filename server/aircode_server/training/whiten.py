@@ -284,12 +284,13 @@ def whiten_main(argv: list[str] | None = None) -> int:
         return 2
     # The fitted output: the input's (W_o kept), or its pooled sum under each --pool-power.
     powers = [None] if args.pool_power is None else list(dict.fromkeys(float(v) for v in args.pool_power))
-    stored = as_stored(model if powers == [None] else pooled_input(model))
+    stored_input = as_stored(model)
+    stored = stored_input if powers == [None] else as_stored(pooled_input(model))
     a_in = output_features(stored, [(p.positions_a, p.descriptors_a) for p in pairs])
     b_in = output_features(stored, [(p.positions_b, p.descriptors_b) for p in pairs])
     logger.info("fitting on %d positive pairs of %d training images", len(pairs), len(records))
 
-    base = score_validation(as_stored(model), *sets)
+    base = score_validation(stored_input, *sets)
     logger.info("input %s: validation selection %.4f", info.id, base["selection"])
     full = int(model.output.bias.shape[0])
     dims_candidates = sorted({min(int(k), full) for k in args.dims}) if args.dims else [full]
