@@ -278,6 +278,37 @@ def test_pool_power_normalises_the_pooled_sum_before_the_output_layer():
             AirCode(SMALL, pool_power=bad)
 
 
+def test_output_power_takes_the_signed_power_of_the_output_before_normalisation():
+    torch.manual_seed(5)
+    plain = _model_with_bn_statistics()
+    powered = AirCode({**dict(plain.conf), "output_power": 0.5}).eval()
+    powered.load_state_dict(plain.state_dict())
+    assert "output_power" not in plain.conf and powered.conf["output_power"] == 0.5  # 1 stays out of conf
+    batch = AirCode.pad(_sets([5, 40, 17], 128, seed=6))
+    with torch.inference_mode():
+        reference = plain(batch)
+        out = powered(batch)
+        y = reference["output"]
+        expected = F.normalize(y.sign() * ((y.abs() + 1e-6).sqrt() - 1e-3), dim=-1)
+        fused = powered.optimize_for_inference("fp32")(batch)["descriptor"]
+    assert (y < 0).any() and (y > 0).any()  # a signed power: both signs occur and keep their sign
+    torch.testing.assert_close(out["output"], y)  # "output" stays the value before the power (whiten fits it)
+    torch.testing.assert_close(out["descriptor"], expected, atol=1e-5, rtol=1e-4)
+    assert torch.equal(torch.sign(out["descriptor"]), torch.sign(reference["descriptor"]))
+    assert (out["descriptor"] - reference["descriptor"]).abs().max() > 1e-2  # it changes the descriptor
+    assert (fused - out["descriptor"]).abs().max() < 1e-5  # the served copy applies it too
+    # Finite gradients, also where an output entry is exactly 0.
+    train = AirCode({**SMALL, "output_power": 0.5})
+    with torch.no_grad():
+        train.output.weight[:3].zero_()
+        train.output.bias[:3].zero_()
+    train(AirCode.pad(_sets([3, 9], 32)))["descriptor"].sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in train.parameters() if p.grad is not None)
+    for bad in (0.0, 1.5, -0.5):
+        with pytest.raises(ValueError, match="output_power must lie in"):
+            AirCode(SMALL, output_power=bad)
+
+
 def test_fused_copy_folds_batchnorm_not_ignores_it():
     """Changing BN statistics after the snapshot changes the model but not the copy."""
     model = _model_with_bn_statistics()

@@ -95,6 +95,23 @@ def test_pool_power_is_part_of_the_file_and_its_id(tmp_path):
         assert (loaded(_batch())["descriptor"] * powered_model(_batch())["descriptor"]).sum(-1).min() > 0.9999
 
 
+def test_output_power_is_part_of_the_file_and_its_id(tmp_path):
+    model = _trained_like()
+    ids = {}
+    for name, conf in {"plain": {}, "pool": {"pool_power": 0.5}, "out": {"output_power": 0.5},
+                       "both": {"pool_power": 0.5, "output_power": 0.5}, "out6": {"output_power": 0.6}}.items():
+        copy = AirCode({**dict(model.conf), **conf})
+        copy.load_state_dict(model.state_dict())
+        copy.eval()
+        ids[name] = save_weights(tmp_path / f"{name}.pt", copy, keypoints="sift", trained=True)
+        loaded, info = load_weights(tmp_path / f"{name}.pt")
+        assert info.id == ids[name] == weights_id_for(copy, keypoints="sift", trained=True)
+        assert loaded.output_power == conf.get("output_power", 1.0) and dict(loaded.conf) == dict(copy.conf)
+        with torch.inference_mode():
+            assert (loaded(_batch())["descriptor"] * copy(_batch())["descriptor"]).sum(-1).min() > 0.9999
+    assert len(set(ids.values())) == len(ids)  # the same tensors under other powers are other weights
+
+
 def test_backend_mismatch_is_refused(tmp_path):
     path = tmp_path / "sp.pt"
     save_weights(path, AirCode(descriptor_dim=256, head_dim=32, output_dim=64), keypoints="superpoint", trained=True)

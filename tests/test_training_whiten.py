@@ -227,6 +227,21 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     assert powered["model_conf"] == dict(pow_model.conf)
     assert score_validation(pow_model, *sets)["selection"] == pytest.approx(printed_pow["selection"])
     assert powered["whitening"]["validation_input"]["selection"] == pytest.approx(white["validation_input"]["selection"])
+    # A signed power of the whitened output under each --output-power; validation picks it with the rest.
+    assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "opow.pt"), *common,
+                 "--pool-power", "0.5", "--output-power", "1", "0.5"]) == 0
+    printed_opow = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    opow = json.loads((tmp_path / "opow.json").read_text())
+    assert set(opow["whitening"]["candidates"]) == {"0.5/0.1/1", "0.5/0.1/0.5", "0.5/1/1", "0.5/1/0.5"}
+    assert opow["whitening"]["output_power_candidates"] == [1.0, 0.5]
+    for value in ("0.1", "1"):  # no power = the --pool-power file's candidate
+        assert opow["whitening"]["candidates"][f"0.5/{value}/1"] == pytest.approx(powered["whitening"]["candidates"][f"0.5/{value}"])
+    chosen = f"0.5/{printed_opow['shrinkage']:g}/{printed_opow['output_power']:g}"
+    assert opow["whitening"]["candidates"][chosen] == max(opow["whitening"]["candidates"].values())
+    opow_model, opow_info = load_weights(tmp_path / "opow.pt")
+    assert opow_model.output_power == opow["whitening"]["output_power"] == printed_opow["output_power"]
+    assert opow_info.id == printed_opow["weights_id"] and opow["model_conf"] == dict(opow_model.conf)
+    assert score_validation(opow_model, *sets)["selection"] == pytest.approx(printed_opow["selection"])
     # Other key-point caps for the fitted views only: validation is cut as the input was validated.
     assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "caps.pt"), *common,
                  "--max-keypoints-per-object", "16", "--whole-frame-max-keypoints", "64"]) == 0
@@ -268,6 +283,9 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
     powered = AirCode({**dict(_model(0).conf), "pool_power": 0.5})
     powered.load_state_dict(_model(0).state_dict())
     save_weights(tmp_path / "pow.pt", powered, keypoints="sift", trained=True)
+    signed = AirCode({**dict(_model(0).conf), "output_power": 0.5})
+    signed.load_state_dict(_model(0).state_dict())
+    save_weights(tmp_path / "opow.pt", signed, keypoints="sift", trained=True)
     data = ["--data", f"{COCO128}", "--max-images", "2", "--val-data", f"{COCO128}::val2017", "--val-max-images", "2"]
     out = ["--out", str(tmp_path / "w.pt")]
     cases = [
@@ -279,6 +297,9 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
         (["in.pt", *out, *data, "--pool-power", "0"], "--pool-power"),
         (["in.pt", *out, *data, "--pool-power", "1.5"], "--pool-power"),
         (["pow.pt", *out, *data, "--pool-power", "0.5"], "pools plainly"),
+        (["in.pt", *out, *data, "--output-power", "0"], "--output-power"),
+        (["in.pt", *out, *data, "--output-power", "2"], "--output-power"),
+        (["opow.pt", *out, *data], "has output_power 0.5"),
         (["in.pt", *out, *data, "--views-per-image", "0"], "--views-per-image"),
         (["in.pt", *out, *data, "--max-images", "0"], "--max-images"),
         (["in.pt", *out, *data, "--max-keypoints-per-object", "4"], "--max-keypoints-per-object"),

@@ -66,6 +66,20 @@ def power_normalise(pooled: torch.Tensor, power: float) -> torch.Tensor:
     return (pooled.clamp_min(0.0) + POWER_EPSILON).pow(power) - POWER_EPSILON**power
 
 
+def signed_power(output: torch.Tensor, power: float) -> torch.Tensor:
+    """sign(y) * ((|y| + eps)^a - eps^a) per entry of the output y before normalisation (the
+    signed power after whitening of Jegou & Chum, ECCV 2012); ``power`` 1 returns it as is."""
+    if power == 1.0:
+        return output
+    return output.sign() * ((output.abs() + POWER_EPSILON).pow(power) - POWER_EPSILON**power)
+
+
+# Conf keys that change the maths without a tensor of their own, with their neutral values: at
+# the neutral value a key is left out of ``conf`` (files made before it keep their bytes and
+# ids); set, it joins the weights id's hash (weights._tensor_hash), in this order.
+TENSORLESS_CONF = {"pool_power": 1.0, "output_power": 1.0}
+
+
 def _mlp(widths: list[int], *, last_activation: bool) -> nn.Sequential:
     """Linear layers with BatchNorm + ReLU in between (and after the last one if asked)."""
     layers: list[nn.Module] = []
@@ -135,8 +149,8 @@ class AirCode(nn.Module):
         mask:        (B, N) bool, True = real key-point (optional; default all real)
     returns:
         descriptor:  (B, output_dim) L2-normalised object descriptors D
-        output:      (B, output_dim) W_o * sum_i (x^L_i * x^C_i) + b_o, D before normalisation
-                     (training/whiten.py fits a whitening of it)
+        output:      (B, output_dim) W_o * sum_i (x^L_i * x^C_i) + b_o, D before the output power
+                     and normalisation (training/whiten.py fits a whitening of it)
         location:    (B, N, output_dim) location features x^L (zeros at padding), for the
                      sparse / dense training losses
     """
@@ -152,6 +166,10 @@ class AirCode(nn.Module):
         # al., ECCV 2010; what VLAD and Fisher vectors do against bursty features). 1 = the paper's
         # plain sum, and then the key is left out of ``conf`` so earlier files keep their bytes.
         "pool_power": 1.0,
+        # Signed power of the output y = W_o s + b_o before normalisation, each entry y ->
+        # sign(y) |y|^a: after a learned whitening it evens out the whitened directions' weights
+        # (Jegou & Chum, ECCV 2012). 1 = none, and then the key is left out of ``conf``.
+        "output_power": 1.0,
     }
 
     def __init__(self, conf: dict[str, Any] | None = None, **kwargs: Any):
@@ -161,11 +179,13 @@ class AirCode(nn.Module):
         if unknown:
             raise ValueError(f"unknown AirCode conf keys {sorted(unknown)}; known: {sorted(self.default_conf)}")
         merged["position_widths"] = [int(w) for w in merged["position_widths"]]
-        pool_power = float(merged.pop("pool_power"))
-        if not 0.0 < pool_power <= 1.0:
-            raise ValueError(f"pool_power must lie in (0, 1], got {pool_power}")
-        self.pool_power = pool_power
-        self.conf = merged if pool_power == 1.0 else {**merged, "pool_power": pool_power}
+        powers = {key: float(merged.pop(key)) for key in TENSORLESS_CONF}
+        for key, value in powers.items():
+            if not 0.0 < value <= 1.0:
+                raise ValueError(f"{key} must lie in (0, 1], got {value}")
+        self.pool_power = powers["pool_power"]
+        self.output_power = powers["output_power"]
+        self.conf = {**merged, **{k: v for k, v in powers.items() if v != TENSORLESS_CONF[k]}}
         descriptor_dim = int(merged["descriptor_dim"])
         position_dim = merged["position_widths"][-1]
         node_dim = descriptor_dim + position_dim  # N_n
@@ -219,7 +239,7 @@ class AirCode(nn.Module):
         products = location.float() * content.float()
         pooled = products.new_zeros(batch, self.output_dim).index_add_(0, object_index, products)
         output = self.output(power_normalise(pooled, self.pool_power))
-        descriptor = F.normalize(output, p=2, dim=-1)
+        descriptor = F.normalize(signed_power(output, self.output_power), p=2, dim=-1)
 
         location_padded = location.new_zeros(batch, length, self.output_dim)
         location_padded[mask] = location
@@ -419,6 +439,7 @@ class AirCodeInference(nn.Module):
         self.output_dim = model.output_dim
         self.conf = dict(model.conf)
         self.pool_power = model.pool_power
+        self.output_power = model.output_power
         position = _fold_mlp(model.position_encoder)
         self.position_encoder = nn.ModuleList(linear for linear, _ in position)
         self._position_relu = [relu for _, relu in position]
@@ -497,7 +518,7 @@ class AirCodeInference(nn.Module):
             pooled = torch.stack([chunk.sum(dim=0) for chunk in torch.split(products, counts)])
         pooled = power_normalise(pooled.float(), self.pool_power)
         # The sum runs before W_o, so the 2048 x 2048 matmul happens once per object, not per key-point.
-        return F.normalize(self.output(pooled), p=2, dim=-1)
+        return F.normalize(signed_power(self.output(pooled), self.output_power), p=2, dim=-1)
 
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         descriptors, positions, mask = _check_inputs(data, self.descriptor_dim)

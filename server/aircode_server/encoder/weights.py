@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from .aircode import AirCode
+from .aircode import TENSORLESS_CONF, AirCode
 from .errors import WeightsError
 from .keypoints import KEYPOINT_DIMS
 
@@ -64,9 +64,10 @@ def _storable_state(model: AirCode) -> dict[str, torch.Tensor]:
 def _tensor_hash(state: dict[str, torch.Tensor], conf: dict[str, Any] | None = None) -> str:
     digest = hashlib.sha256()
     # Conf that changes the maths without a tensor of its own joins the hash (only when set, so
-    # files made before it keep their ids): the same tensors with another pool_power are other weights.
-    if conf and float(conf.get("pool_power", 1.0)) != 1.0:
-        digest.update(f"pool_power={float(conf['pool_power'])!r}".encode())
+    # files made before it keep their ids): the same tensors with another power are other weights.
+    for key, neutral in TENSORLESS_CONF.items():
+        if conf and float(conf.get(key, neutral)) != neutral:
+            digest.update(f"{key}={float(conf[key])!r}".encode())
     for key in sorted(state):
         tensor = state[key]
         digest.update(key.encode())

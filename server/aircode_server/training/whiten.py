@@ -12,6 +12,12 @@ with the shrinkage s chosen on validation. P (y - mu) = (P W_o) sum + P (b_o - m
 whitened encoder is the same AirCode network with a new W_o and b_o: the architecture, the
 sparsity of x^L and the service's code are unchanged.
 
+Two options are chosen on validation with s: ``--pool-power`` fits P on the pooled sum itself
+raised to a power (W_o replaced, conf ``pool_power``), and ``--output-power`` takes the signed
+power sign(y') |y'|^a of the whitened output y' before normalisation (conf ``output_power``):
+whitening gives the weak directions as much weight as the strong ones, and the power damps the
+few large entries that would otherwise dominate a cosine (Jegou & Chum, ECCV 2012).
+
 The positive pairs are views of the training images made as the input was trained (the view
 options in its model card: homography warps, photometric and mask noise, boxes, moved box
 backgrounds, random boxes, whole-frame crops), never of the validation images. The output's
@@ -149,6 +155,14 @@ def pooled_input(model: AirCode, pool_power: float = 1.0) -> AirCode:
     return copy.eval()
 
 
+def with_output_power(model: AirCode, output_power: float) -> AirCode:
+    """A copy of ``model`` (same tensors) whose descriptor takes the signed power ``output_power``
+    of its output before normalisation (AirCode conf ``output_power``)."""
+    copy = AirCode({**dict(model.conf), "output_power": float(output_power)})
+    copy.load_state_dict(model.state_dict())
+    return copy.eval()
+
+
 def training_pairs(
     records: list[ImageRecord],
     extractor: Callable[[np.ndarray], dict[str, np.ndarray]],
@@ -204,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fit the whitening on the pooled sum itself, each entry raised to the power P (the input's W_o "
                    "replaced: see pooled_input); validation picks P with the shrinkage (default: whiten the input's "
                    "output, W_o kept)")
+    p.add_argument("--output-power", type=float, nargs="+", default=None, metavar="A",
+                   help="candidate signed powers of the whitened output before normalisation, y -> sign(y) |y|^A "
+                   "(AirCode conf output_power); validation picks A with the rest (default: none, A = 1)")
     p.add_argument("--max-keypoints-per-object", type=int, default=None,
                    help="key-point cap per object of the fitted views (default: the input's training view)")
     p.add_argument("--whole-frame-max-keypoints", type=int, default=None,
@@ -239,6 +256,8 @@ def whiten_main(argv: list[str] | None = None) -> int:
         parser.error(f"--dims values must be >= 1, got {args.dims}")
     if args.pool_power is not None and any(not 0.0 < v <= 1.0 for v in args.pool_power):
         parser.error(f"--pool-power values must lie in (0, 1], got {args.pool_power}")
+    if args.output_power is not None and any(not 0.0 < v <= 1.0 for v in args.output_power):
+        parser.error(f"--output-power values must lie in (0, 1], got {args.output_power}")
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
@@ -249,6 +268,9 @@ def whiten_main(argv: list[str] | None = None) -> int:
         parser.error(f"{args.weights} is marked untrained; whitening random weights gives nothing to ship")
     if args.pool_power is not None and model.pool_power != 1.0:
         parser.error(f"--pool-power refits the pooling of an input that pools plainly; {args.weights} has pool_power {model.pool_power:g}")
+    if model.output_power != 1.0:
+        # A new whitening changes the output the power acts on: its power is chosen afresh (--output-power).
+        parser.error(f"{args.weights} has output_power {model.output_power:g}; whiten the weights it was made from")
     try:
         records = load_datasets(args.data, split="train")
         val_records = load_datasets(args.val_data, split="val")
@@ -294,11 +316,14 @@ def whiten_main(argv: list[str] | None = None) -> int:
     logger.info("input %s: validation selection %.4f", info.id, base["selection"])
     full = int(model.output.bias.shape[0])
     dims_candidates = sorted({min(int(k), full) for k in args.dims}) if args.dims else [full]
-    # "shrinkage" -> validation selection; "shrinkage/dims" with --dims; "pool_power/..." with --pool-power
+    output_powers = [1.0] if args.output_power is None else list(dict.fromkeys(float(v) for v in args.output_power))
+    # "shrinkage" -> validation selection; "shrinkage/dims" with --dims; "pool_power/..." with
+    # --pool-power; ".../output_power" with --output-power
     candidates: dict[str, float] = {}
-    # (selection, shrinkage, dims, pool power, model, figures)
-    chosen: tuple[float, float, int, float, AirCode, dict[str, Any]] | None = None
-    candidate_label = "/".join([*(["pool power"] if args.pool_power else []), "shrinkage", *(["dims"] if args.dims else [])])
+    # (selection, shrinkage, dims, pool power, output power, model, figures)
+    chosen: tuple[float, float, int, float, float, AirCode, dict[str, Any]] | None = None
+    candidate_label = "/".join([*(["pool power"] if args.pool_power else []), "shrinkage", *(["dims"] if args.dims else []),
+                                *(["output power"] if args.output_power else [])])
     for power in powers:
         start = model if power is None else pooled_input(model, power)
         a = a_in if power is None else power_normalise(torch.from_numpy(a_in), power).numpy()
@@ -308,22 +333,26 @@ def whiten_main(argv: list[str] | None = None) -> int:
             basis = discriminant_basis(a, b, projection, mean) if min(dims_candidates) < full else None
             for dims in dims_candidates:
                 reduced = projection if basis is None else reduce_whitening(projection, basis, dims)
-                whitened = as_stored(fold_whitening(start, reduced, mean))
-                scored = score_validation(whitened, *sets)
-                key = "/".join([*([f"{power:g}"] if power is not None else []), f"{value:g}",
-                                *([str(dims)] if args.dims else [])])
-                logger.info("%s %s: validation selection %.4f", candidate_label, key, scored["selection"])
-                candidates[key] = scored["selection"]
-                # Only the best so far is kept (each is a full model); ties go to the stronger
-                # shrinkage, then to more directions, then to the milder power.
-                rank = (scored["selection"], value, dims, 1.0 if power is None else power)
-                if chosen is None or rank > chosen[:4]:
-                    chosen = (*rank, whitened, scored)
+                folded = as_stored(fold_whitening(start, reduced, mean))
+                for output_power in output_powers:
+                    whitened = folded if output_power == 1.0 else with_output_power(folded, output_power)
+                    scored = score_validation(whitened, *sets)
+                    key = "/".join([*([f"{power:g}"] if power is not None else []), f"{value:g}",
+                                    *([str(dims)] if args.dims else []), *([f"{output_power:g}"] if args.output_power else [])])
+                    logger.info("%s %s: validation selection %.4f", candidate_label, key, scored["selection"])
+                    candidates[key] = scored["selection"]
+                    # Only the best so far is kept (each is a full model); ties go to the stronger
+                    # shrinkage, then to more directions, then to the milder powers.
+                    rank = (scored["selection"], value, dims, 1.0 if power is None else power, output_power)
+                    if chosen is None or rank > chosen[:5]:
+                        chosen = (*rank, whitened, scored)
     assert chosen is not None  # argparse's nargs="+" gives at least one shrinkage
-    _, shrinkage, dims, pool_power, best, figures = chosen
+    _, shrinkage, dims, pool_power, output_power, best, figures = chosen
     reduction = f", the {dims} of {full} whitened directions along which objects differ most" if dims < full else ""
     if args.pool_power is not None:
         reduction += f"; fitted on the pooled sum to the power {pool_power:g} (W_o replaced)"
+    if args.output_power is not None:
+        reduction += f"; whitened output to the signed power {output_power:g}"
     if figures["selection"] <= base["selection"]:
         logger.warning("no whitening beat the input on validation (%.4f <= %.4f); writing the best anyway",
                        figures["selection"], base["selection"])
@@ -333,8 +362,10 @@ def whiten_main(argv: list[str] | None = None) -> int:
         "note": (
             f"aircode-db whiten: P = (C_S + {shrinkage:g} * mean eigenvalue * I)^(-1/2) of the pair differences of "
             f"{len(pairs)} positive pairs{reduction} ({args.views_per_image} views of {len(records)} training images, the input's "
-            f"training views); {'pool power, ' if args.pool_power else ''}shrinkage{' and dims' if args.dims else ''} chosen on validation among "
-            f"{str(powers) + ' x ' if args.pool_power else ''}{list(args.shrinkage)}{' x ' + str(dims_candidates) if args.dims else ''} "
+            f"training views); {'pool power, ' if args.pool_power else ''}shrinkage{', dims' if args.dims else ''}"
+            f"{', output power' if args.output_power else ''} chosen on validation among "
+            f"{str(powers) + ' x ' if args.pool_power else ''}{list(args.shrinkage)}{' x ' + str(dims_candidates) if args.dims else ''}"
+            f"{' x ' + str(output_powers) if args.output_power else ''} "
             f"(selection {figures['selection']:.4f} vs {base['selection']:.4f} for the input)"
         ),
     }
@@ -363,7 +394,11 @@ def whiten_main(argv: list[str] | None = None) -> int:
                 "training outputs (the directions along which objects differ most)"} if args.dims else {}),
             **({"pool_power": pool_power, "pool_power_candidates": powers,
                 "fitted_on": "the pooled sum to the power pool_power (W_o replaced by P / c); candidates keyed "
-                "pool_power/shrinkage" + ("/dims" if args.dims else "")} if args.pool_power else {}),
+                "pool_power/shrinkage" + ("/dims" if args.dims else "") + ("/output_power" if args.output_power else "")}
+               if args.pool_power else {}),
+            **({"output_power": output_power, "output_power_candidates": output_powers,
+                "output_power_method": "y -> sign(y) |y|^output_power after the whitening, before normalisation "
+                "(Jegou & Chum 2012; AirCode conf output_power)"} if args.output_power else {}),
             "candidates": candidates,
             "validation_input": base,
         },
@@ -378,6 +413,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
     logger.info("wrote %s (%s)", args.out, weights_id)
     print(json.dumps({"weights_id": weights_id, "shrinkage": shrinkage, **({"dims": dims} if args.dims else {}),
                       **({"pool_power": pool_power} if args.pool_power else {}),
+                      **({"output_power": output_power} if args.output_power else {}),
                       "selection": figures["selection"],
                       "input_selection": base["selection"], "threshold": figures["threshold"]}))
     return 0
