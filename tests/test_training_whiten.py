@@ -309,7 +309,7 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
         (["in.pt", *out, *data, "--deform-grid", "0", "3"], "deformation grid"),
     ]
     for argv, message in cases:
-        if argv[0] in {"in.pt", "raw.pt", "junk.pt", "pow.pt"}:
+        if argv[0] in {"in.pt", "raw.pt", "junk.pt", "pow.pt", "opow.pt"}:
             argv = [str(tmp_path / argv[0]), *argv[1:]]
         with pytest.raises(SystemExit) as exc:
             main(["whiten", *argv])
