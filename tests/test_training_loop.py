@@ -381,6 +381,31 @@ def test_validation_images_are_held_out_of_training_and_the_rest_of_their_split_
     assert len(val) == 4 and [r.path.name for r in kept] == ["a.jpg", "x.jpg"]
 
 
+def test_cli_fine_tune_keeps_its_starts_powers_unless_model_conf_sets_them(tmp_path):
+    from aircode_server.encoder.weights import save_weights
+
+    torch.set_num_threads(1)
+    data = _tiny_coco(tmp_path / "tiny", "train2017", TINY_IMAGES[:3])
+    _tiny_coco(tmp_path / "tiny", "val2017", [TINY_IMAGES[3], "000000000036.jpg"])
+    start = AirCode({**TINY_MODEL, "descriptor_dim": 128, "pool_power": 0.5, "output_power": 0.6})
+    save_weights(tmp_path / "start.pt", start, keypoints="sift", trained=True)
+    common = ["--data", str(data), "--val-data", str(data), "--steps", "1", "--batch-images", "3", "--no-warp-worker",
+              "--refresh-per-step", "1", "--views-per-image", "1", "--val-every", "1", "--threads", "1",
+              "--max-keypoints-per-object", "32", "--no-progress", "--export-last", "--init-weights", str(tmp_path / "start.pt")]
+    # --model-conf gives the shapes only: the start's powers carry over.
+    assert train_main([*common, "--model-conf", json.dumps(TINY_MODEL), "--export", str(tmp_path / "kept.pt")]) == 0
+    kept, _ = load_weights(tmp_path / "kept.pt")
+    assert kept.pool_power == 0.5 and kept.output_power == 0.6
+    # A power --model-conf sets wins: the same tensors fine-tune under the plain sum.
+    assert train_main([*common, "--model-conf", json.dumps({**TINY_MODEL, "pool_power": 1.0}),
+                       "--export", str(tmp_path / "plain.pt")]) == 0
+    plain, _ = load_weights(tmp_path / "plain.pt")
+    assert plain.pool_power == 1.0 and "pool_power" not in plain.conf and plain.output_power == 0.6
+    # Shapes must still agree.
+    assert train_main([*common, "--model-conf", json.dumps({**TINY_MODEL, "output_dim": 32}),
+                       "--export", str(tmp_path / "other.pt")]) == 2
+
+
 def test_cli_refuses_a_run_whose_every_training_image_is_a_validation_image(tmp_path):
     data = _tiny_coco(tmp_path / "tiny", "val2017", TINY_IMAGES[:2])
     code = train_main(["--data", f"{data}::val2017", "--val-data", str(data), "--steps", "1", "--no-progress"])

@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..encoder.aircode import AirCode, resolve_precision
+from ..encoder.aircode import TENSORLESS_CONF, AirCode, resolve_precision
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.regions import describe_frame_pooling
 from ..encoder.weights import WeightsError, load_weights, save_weights
@@ -459,18 +459,25 @@ class Trainer:
         tmp.replace(path)
         return path
 
-    def _require_model_conf(self, path: str | Path, conf: dict[str, Any]) -> None:
-        """Weights of another architecture cannot load into this run's model: say which differs."""
-        if conf != dict(self.model.conf):
-            raise ValueError(f"{path} has model conf {conf}, this run builds {dict(self.model.conf)}")
+    def _require_model_conf(self, path: str | Path, conf: dict[str, Any], *, tensorless_may_differ: bool = False) -> None:
+        """Weights of another architecture cannot load into this run's model: say which differs.
+        ``tensorless_may_differ``: the keys without tensors (TENSORLESS_CONF: the pooling and
+        output powers) may differ, as when fine-tuning a file under another power."""
+        ours = dict(self.model.conf)
+        if tensorless_may_differ:
+            conf = {k: v for k, v in conf.items() if k not in TENSORLESS_CONF}
+            ours = {k: v for k, v in ours.items() if k not in TENSORLESS_CONF}
+        if conf != ours:
+            raise ValueError(f"{path} has model conf {conf}, this run builds {ours}")
 
     def load_initial_weights(self, path: str | Path) -> None:
         """Start from a weights file (save_weights: e.g. the shipped default) instead of a
         random initialisation: fine-tuning. The optimizer and the step count start afresh;
         the model card names the file in ``initialized_from`` (with its card's ``exported`` and
-        ``training_stages``, when it has them)."""
+        ``training_stages``, when it has them). The run's own pooling and output powers apply
+        (train_main takes the file's unless ``--model-conf`` sets them)."""
         model, info = load_weights(path, keypoints=self.keypoints)
-        self._require_model_conf(path, dict(model.conf))
+        self._require_model_conf(path, dict(model.conf), tensorless_may_differ=True)
         self.model.load_state_dict(model.state_dict())  # float16 files load into the float32 model
         self._train_mode()
         self.initialized_from = {"path": str(path), "weights_id": info.id, "trained": bool(info.trained)}
@@ -1032,6 +1039,18 @@ def train_main(argv: list[str] | None = None) -> int:
         return 2
     logger.info("training images: %d, validation images: %d", len(records), len(val_records))
 
+    conf = conf_from_args(args)
+    if args.init_weights and not args.resume:
+        # A fine-tune keeps its start's pooling and output powers unless --model-conf sets them.
+        try:
+            start_conf = dict(load_weights(args.init_weights, keypoints=args.keypoints)[0].conf)
+        except (WeightsError, ValueError) as exc:
+            logger.error("--init-weights: %s", exc)
+            return 2
+        inherited = {k: start_conf[k] for k in TENSORLESS_CONF if k in start_conf and k not in conf["model"]}
+        if inherited:
+            logger.info("model conf from --init-weights: %s", inherited)
+        conf["model"].update(inherited)
     extractor_conf = {"weights_path": args.superpoint_weights} if args.keypoints == "superpoint" else {}
     extractor = build_keypoint_extractor(args.keypoints, **extractor_conf)
     trainer = Trainer(
@@ -1039,7 +1058,7 @@ def train_main(argv: list[str] | None = None) -> int:
         extractor=extractor,
         keypoints=args.keypoints,
         val_records=val_records,
-        conf=conf_from_args(args),
+        conf=conf,
         out_dir=out_dir,
         cache_dir=cache_dir,
         data_specs={"train": args.data, "val": args.val_data},
