@@ -250,12 +250,33 @@ def test_fused_inference_copy_equals_eval_model(sizes):
         assert torch.equal(value, state_before[key]), key
 
 
-def test_pool_power_normalises_the_pooled_sum_before_the_output_layer():
-    torch.manual_seed(3)
+def _plain_and_powered(key: str, seed: int):
+    """A model with BN statistics and a copy of its tensors with conf ``key`` (a power) 0.5."""
+    torch.manual_seed(seed)
     plain = _model_with_bn_statistics()
-    powered = AirCode({**dict(plain.conf), "pool_power": 0.5}).eval()
+    powered = AirCode({**dict(plain.conf), key: 0.5}).eval()
     powered.load_state_dict(plain.state_dict())
-    assert "pool_power" not in plain.conf and powered.conf["pool_power"] == 0.5  # 1 stays out of conf
+    assert key not in plain.conf and powered.conf[key] == 0.5  # 1 stays out of conf
+    return plain, powered
+
+
+def _check_power_gradients_and_range(key: str, zero_outputs: bool = False) -> None:
+    """Finite gradients under conf ``key`` 0.5 (also where the powered value is 0), and a
+    ValueError for powers outside (0, 1]."""
+    train = AirCode({**SMALL, key: 0.5})
+    if zero_outputs:
+        with torch.no_grad():
+            train.output.weight[:3].zero_()
+            train.output.bias[:3].zero_()
+    train(AirCode.pad(_sets([3, 9], 32)))["descriptor"].sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in train.parameters() if p.grad is not None)
+    for bad in (0.0, 1.5, -0.5):
+        with pytest.raises(ValueError, match=f"{key} must lie in"):
+            AirCode(SMALL, **{key: bad})
+
+
+def test_pool_power_normalises_the_pooled_sum_before_the_output_layer():
+    plain, powered = _plain_and_powered("pool_power", seed=3)
     batch = AirCode.pad(_sets([5, 40, 17], 128, seed=2))
     captured = {}
     hook = plain.output.register_forward_hook(lambda module, args, out: captured.setdefault("pooled", args[0]))
@@ -269,21 +290,11 @@ def test_pool_power_normalises_the_pooled_sum_before_the_output_layer():
     torch.testing.assert_close(out["descriptor"], expected, atol=1e-5, rtol=1e-4)
     assert (out["descriptor"] - reference["descriptor"]).abs().max() > 1e-2  # it changes the descriptor
     assert (fused - out["descriptor"]).abs().max() < 1e-5  # the served copy applies it too
-    # Finite gradients, also where a pooled entry is 0.
-    train = AirCode({**SMALL, "pool_power": 0.5})
-    train(AirCode.pad(_sets([3, 9], 32)))["descriptor"].sum().backward()
-    assert all(torch.isfinite(p.grad).all() for p in train.parameters() if p.grad is not None)
-    for bad in (0.0, 1.5, -0.5):
-        with pytest.raises(ValueError, match="pool_power must lie in"):
-            AirCode(SMALL, pool_power=bad)
+    _check_power_gradients_and_range("pool_power")  # pooled sums of ReLU products are often 0
 
 
 def test_output_power_takes_the_signed_power_of_the_output_before_normalisation():
-    torch.manual_seed(5)
-    plain = _model_with_bn_statistics()
-    powered = AirCode({**dict(plain.conf), "output_power": 0.5}).eval()
-    powered.load_state_dict(plain.state_dict())
-    assert "output_power" not in plain.conf and powered.conf["output_power"] == 0.5  # 1 stays out of conf
+    plain, powered = _plain_and_powered("output_power", seed=5)
     batch = AirCode.pad(_sets([5, 40, 17], 128, seed=6))
     with torch.inference_mode():
         reference = plain(batch)
@@ -297,16 +308,7 @@ def test_output_power_takes_the_signed_power_of_the_output_before_normalisation(
     assert torch.equal(torch.sign(out["descriptor"]), torch.sign(reference["descriptor"]))
     assert (out["descriptor"] - reference["descriptor"]).abs().max() > 1e-2  # it changes the descriptor
     assert (fused - out["descriptor"]).abs().max() < 1e-5  # the served copy applies it too
-    # Finite gradients, also where an output entry is exactly 0.
-    train = AirCode({**SMALL, "output_power": 0.5})
-    with torch.no_grad():
-        train.output.weight[:3].zero_()
-        train.output.bias[:3].zero_()
-    train(AirCode.pad(_sets([3, 9], 32)))["descriptor"].sum().backward()
-    assert all(torch.isfinite(p.grad).all() for p in train.parameters() if p.grad is not None)
-    for bad in (0.0, 1.5, -0.5):
-        with pytest.raises(ValueError, match="output_power must lie in"):
-            AirCode(SMALL, output_power=bad)
+    _check_power_gradients_and_range("output_power", zero_outputs=True)  # output entries exactly 0
 
 
 def test_fused_copy_folds_batchnorm_not_ignores_it():
