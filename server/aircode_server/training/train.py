@@ -470,13 +470,14 @@ class Trainer:
         if conf != ours:
             raise ValueError(f"{path} has model conf {conf}, this run builds {ours}")
 
-    def load_initial_weights(self, path: str | Path) -> None:
+    def load_initial_weights(self, path: str | Path, loaded: tuple[AirCode, Any] | None = None) -> None:
         """Start from a weights file (save_weights: e.g. the shipped default) instead of a
         random initialisation: fine-tuning. The optimizer and the step count start afresh;
         the model card names the file in ``initialized_from`` (with its card's ``exported`` and
         ``training_stages``, when it has them). The run's own pooling and output powers apply
-        (train_main takes the file's unless ``--model-conf`` sets them)."""
-        model, info = load_weights(path, keypoints=self.keypoints)
+        (train_main takes the file's unless ``--model-conf`` sets them). ``loaded``: what
+        ``load_weights(path)`` returned, when the caller has already read the file."""
+        model, info = loaded if loaded is not None else load_weights(path, keypoints=self.keypoints)
         self._require_model_conf(path, dict(model.conf), tensorless_may_differ=True)
         self.model.load_state_dict(model.state_dict())  # float16 files load into the float32 model
         self._train_mode()
@@ -1040,13 +1041,15 @@ def train_main(argv: list[str] | None = None) -> int:
     logger.info("training images: %d, validation images: %d", len(records), len(val_records))
 
     conf = conf_from_args(args)
+    start = None  # --init-weights, read once
     if args.init_weights and not args.resume:
-        # A fine-tune keeps its start's pooling and output powers unless --model-conf sets them.
         try:
-            start_conf = dict(load_weights(args.init_weights, keypoints=args.keypoints)[0].conf)
+            start = load_weights(args.init_weights, keypoints=args.keypoints)
         except (WeightsError, ValueError) as exc:
             logger.error("--init-weights: %s", exc)
             return 2
+        # A fine-tune keeps its start's pooling and output powers unless --model-conf sets them.
+        start_conf = dict(start[0].conf)
         inherited = {k: start_conf[k] for k in TENSORLESS_CONF if k in start_conf and k not in conf["model"]}
         if inherited:
             logger.info("model conf from --init-weights: %s", inherited)
@@ -1072,8 +1075,8 @@ def train_main(argv: list[str] | None = None) -> int:
         logger.info("resumed at step %d", trainer.step)
     elif args.init_weights:
         try:
-            trainer.load_initial_weights(args.init_weights)
-        except (WeightsError, ValueError) as exc:
+            trainer.load_initial_weights(args.init_weights, loaded=start)
+        except ValueError as exc:
             logger.error("--init-weights: %s", exc)
             return 2
         logger.info("starting from weights %s", trainer.initialized_from["weights_id"])
