@@ -123,6 +123,14 @@ def reduce_whitening(projection: np.ndarray, basis: np.ndarray, dims: int) -> np
     return kept @ (kept.T @ projection)
 
 
+def _copy(model: AirCode, **conf: Any) -> AirCode:
+    """A new AirCode with ``model``'s tensors and its conf changed by ``conf`` (a power: the
+    tensors stay valid)."""
+    copy = AirCode({**dict(model.conf), **conf})
+    copy.load_state_dict(model.state_dict())
+    return copy
+
+
 def fold_whitening(model: AirCode, projection: np.ndarray, mean: np.ndarray) -> AirCode:
     """A copy of ``model`` whose output is P (y - mu) up to a positive scale (so the same
     descriptor D'): W_o <- P W_o / c, b_o <- P (b_o - mu) / c, with c keeping the largest
@@ -134,8 +142,7 @@ def fold_whitening(model: AirCode, projection: np.ndarray, mean: np.ndarray) -> 
     new_weight = projection @ weight
     new_bias = projection @ (bias - mean)
     scale = np.abs(new_weight).max() / max(np.abs(weight).max(), 1e-12)
-    copy = AirCode(dict(model.conf))
-    copy.load_state_dict(model.state_dict())
+    copy = _copy(model)
     with torch.no_grad():
         copy.output.weight.copy_(torch.from_numpy(new_weight / scale))
         copy.output.bias.copy_(torch.from_numpy(new_bias / scale))
@@ -147,8 +154,7 @@ def pooled_input(model: AirCode, pool_power: float = 1.0) -> AirCode:
     W_o = I, b_o = 0. Whitening fitted on that output and folded in gives W_o = P / c, so the
     trained W_o drops out (with no shrinkage, whitening W_o s + b_o gives the same cosines as
     whitening s itself, W_o being invertible), and a power can come before it."""
-    copy = AirCode({**dict(model.conf), "pool_power": float(pool_power)})
-    copy.load_state_dict(model.state_dict())
+    copy = _copy(model, pool_power=float(pool_power))
     with torch.no_grad():
         copy.output.weight.copy_(torch.eye(copy.output_dim))
         copy.output.bias.zero_()
@@ -158,9 +164,7 @@ def pooled_input(model: AirCode, pool_power: float = 1.0) -> AirCode:
 def with_output_power(model: AirCode, output_power: float) -> AirCode:
     """A copy of ``model`` (same tensors) whose descriptor takes the signed power ``output_power``
     of its output before normalisation (AirCode conf ``output_power``)."""
-    copy = AirCode({**dict(model.conf), "output_power": float(output_power)})
-    copy.load_state_dict(model.state_dict())
-    return copy.eval()
+    return _copy(model, output_power=float(output_power)).eval()
 
 
 def training_pairs(
