@@ -240,7 +240,7 @@ def test_best_validation_weights_are_kept_and_exported(records, extractor, tmp_p
         return {"ap": next(aps), "threshold": 0.5, "positive_mean": 0.0, "negative_mean": 0.0, "recall_at_1": 0.0}
 
     monkeypatch.setattr(validate_module, "evaluate_model", fake_evaluate)
-    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False, "frame_regions": False}),
+    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False, "frame_regions": False, "bent_regions": False}),
                       cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     summary = trainer.fit(progress=False)
     assert [v["step"] for v in trainer.validations] == [0, 2, 4]
@@ -274,7 +274,7 @@ def test_a_resumed_run_whose_best_is_its_start_exports_weights_its_card_describe
     seen = []
 
     monkeypatch.setattr(validate_module, "evaluate_model", _recording_evaluate(aps, seen))
-    conf = _conf(steps=2, val_every=2, checkpoint_every=2, validation={"box_regions": False, "frame_regions": False})
+    conf = _conf(steps=2, val_every=2, checkpoint_every=2, validation={"box_regions": False, "frame_regions": False, "bent_regions": False})
     first = Trainer(records[:3], extractor=extractor, val_records=records, conf=conf, cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     first.fit(progress=False)
     assert first.best["step"] == 0 and (tmp_path / "run" / "checkpoint_best.pt").is_file()
@@ -420,7 +420,7 @@ def test_export_mean_ships_the_mean_of_best_and_last_only_when_validation_prefer
     seen = []
 
     monkeypatch.setattr(validate_module, "evaluate_model", _recording_evaluate(aps, seen))
-    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False, "frame_regions": False}),
+    trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=4, val_every=2, validation={"box_regions": False, "frame_regions": False, "bent_regions": False}),
                       cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     summary = trainer.fit(progress=False)
     trainer.export(tmp_path / "w.pt", summary=summary, try_mean=True)
@@ -450,7 +450,7 @@ def test_weight_averaging_ships_the_average_of_the_validated_steps_only_when_val
     seen = []
 
     monkeypatch.setattr(validate_module, "evaluate_model", _recording_evaluate(aps, seen))
-    conf = _conf(steps=6, val_every=2, average_from=2, validation={"box_regions": False, "frame_regions": False})
+    conf = _conf(steps=6, val_every=2, average_from=2, validation={"box_regions": False, "frame_regions": False, "bent_regions": False})
     trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=conf, cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
     summary = trainer.fit(progress=False)
     assert trainer.average["steps"] == [2, 4, 6]
@@ -473,7 +473,7 @@ def test_weight_averaging_ships_the_average_of_the_validated_steps_only_when_val
 
 
 def test_weight_average_survives_resume(records, extractor, tmp_path):
-    conf = dict(steps=4, val_every=2, checkpoint_every=2, average_from=2, validation={"box_regions": False, "frame_regions": False})
+    conf = dict(steps=4, val_every=2, checkpoint_every=2, average_from=2, validation={"box_regions": False, "frame_regions": False, "bent_regions": False})
     straight = Trainer(records[:3], extractor=extractor, val_records=records[:2], conf=_conf(**conf), cache_dir=tmp_path / "c")
     straight.fit(progress=False)
     first = Trainer(records[:3], extractor=extractor, val_records=records[:2], conf=_conf(**{**conf, "steps": 2}),
@@ -669,13 +669,21 @@ def test_init_weights_fine_tunes_from_a_weights_file(records, extractor, tmp_pat
 
 
 
-def test_selection_is_the_mean_ap_over_masks_boxes_and_whole_frames(records, extractor, tmp_path, monkeypatch):
+def test_selection_is_the_mean_ap_over_masks_boxes_whole_frames_and_bent_objects(records, extractor, tmp_path, monkeypatch):
     import aircode_server.training.validate as validate_module
 
     trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=1), cache_dir=tmp_path / "c")
     assert trainer.val_pairs and trainer.val_box_pairs
     assert len(trainer.val_frame_pairs) == len(records) and all(p.whole_frame for p in trainer.val_frame_pairs)
-    by_set = {id(trainer.val_pairs): 0.9, id(trainer.val_box_pairs): 0.6, id(trainer.val_frame_pairs): 0.3}
+    # The bent sets: the same objects (by mask, then by box), their warped views bent as well.
+    assert [(p.image_index, p.object_index) for p in trainer.val_bent_pairs] == [(p.image_index, p.object_index) for p in trainer.val_pairs]
+    assert [(p.image_index, p.object_index) for p in trainer.val_bent_box_pairs] == [
+        (p.image_index, p.object_index) for p in trainer.val_box_pairs]
+    assert all(np.array_equal(p.positions_a, q.positions_a) for p, q in zip(trainer.val_pairs, trainer.val_bent_pairs))
+    assert any(len(p.positions_b) != len(q.positions_b) or not np.array_equal(p.positions_b, q.positions_b)
+               for p, q in zip(trainer.val_pairs, trainer.val_bent_pairs))
+    by_set = {id(trainer.val_pairs): 0.9, id(trainer.val_box_pairs): 0.6, id(trainer.val_frame_pairs): 0.3,
+              id(trainer.val_bent_pairs): 0.8, id(trainer.val_bent_box_pairs): 0.4}
 
     def fake_evaluate(model, pairs, batch_objects=64):
         return {"ap": by_set[id(pairs)], "threshold": 0.5, "recall_at_1": 1.0, "num_objects": len(pairs)}
@@ -683,12 +691,14 @@ def test_selection_is_the_mean_ap_over_masks_boxes_and_whole_frames(records, ext
     monkeypatch.setattr(validate_module, "evaluate_model", fake_evaluate)
     figures = trainer.score(trainer.model)
     assert figures["box_ap"] == 0.6 and figures["frame_ap"] == 0.3 and figures["frame_num_objects"] == len(records)
+    assert figures["bent_ap"] == 0.8 and figures["bent_box_ap"] == 0.4
     assert figures["selection"] == pytest.approx(0.6)
     only_objects = Trainer(records[:3], extractor=extractor, val_records=records, cache_dir=tmp_path / "c",
-                           conf=_conf(steps=1, validation={"frame_regions": False}))
-    assert only_objects.val_frame_pairs == []
+                           conf=_conf(steps=1, validation={"frame_regions": False, "bent_regions": False}))
+    assert only_objects.val_frame_pairs == [] and only_objects.val_bent_pairs == only_objects.val_bent_box_pairs == []
     assert only_objects.validation_signature() != trainer.validation_signature()  # frames change the validation set
     by_set = {id(only_objects.val_pairs): 0.9, id(only_objects.val_box_pairs): 0.6}
     assert only_objects.score(only_objects.model)["selection"] == pytest.approx(0.75)
     card = trainer.model_card(trainer.summary(), exported="last")
     assert card["num_val_frames"] == len(records) and "frame_ap" in card["validation_protocol"]
+    assert card["num_val_bent"] == len(trainer.val_bent_pairs) and "bent_ap" in card["validation_protocol"]

@@ -25,6 +25,7 @@ from aircode_server.training.whiten import (
     output_features,
     pooled_input,
     reduce_whitening,
+    with_position_scale,
 )
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
@@ -43,6 +44,27 @@ def _model(seed: int) -> AirCode:
 
 def _normalize(x: np.ndarray) -> np.ndarray:
     return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def test_a_position_scale_reads_the_positions_times_it():
+    torch.manual_seed(0)
+    model = AirCode(TINY_MODEL).eval()  # PyTorch's initialisation: the output depends on its input
+    rng = np.random.default_rng(0)
+    sets = [(rng.uniform(-1, 1, (n, 2)).astype(np.float32), _normalize(rng.normal(size=(n, 128))).astype(np.float32))
+            for n in (6, 11)]
+    scaled_model = with_position_scale(model, 1.5)
+    scaled = output_features(scaled_model, sets)
+    np.testing.assert_allclose(scaled, output_features(model, [(1.5 * p, d) for p, d in sets]), rtol=1e-4, atol=1e-6)
+    positions = torch.from_numpy(sets[1][0])
+    with torch.no_grad():
+        codes = scaled_model.position_encoder(positions)
+        torch.testing.assert_close(codes, model.position_encoder(1.5 * positions))
+        assert not torch.allclose(codes, model.position_encoder(positions), atol=1e-3)
+    before = model.position_encoder[0].weight.clone()
+    with_position_scale(model, 2.0)
+    assert model.position_encoder[0].weight.equal(before)  # the input is left as it was
+    with pytest.raises(ValueError, match="position scale"):
+        with_position_scale(model, 0.0)
 
 
 def test_fit_whitening_makes_the_pair_differences_white():
@@ -242,6 +264,20 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     assert opow_model.output_power == opow["whitening"]["output_power"] == printed_opow["output_power"]
     assert opow_info.id == printed_opow["weights_id"] and opow["model_conf"] == dict(opow_model.conf)
     assert score_validation(opow_model, *sets)["selection"] == pytest.approx(printed_opow["selection"])
+    # The positions read under each --position-scale, whitened afresh under each; validation picks it.
+    assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "pos.pt"), *common,
+                 "--position-scale", "1", "2"]) == 0
+    printed_pos = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    pos = json.loads((tmp_path / "pos.json").read_text())["whitening"]
+    assert set(pos["candidates"]) == {"1/0.1", "1/1", "2/0.1", "2/1"} and pos["position_scale_candidates"] == [1.0, 2.0]
+    for value in ("0.1", "1"):  # scale 1 = the plain whitening's candidates
+        assert pos["candidates"][f"1/{value}"] == pytest.approx(white["candidates"][value])
+    chosen = f"{printed_pos['position_scale']:g}/{printed_pos['shrinkage']:g}"
+    assert pos["position_scale"] == printed_pos["position_scale"] and pos["candidates"][chosen] == max(pos["candidates"].values())
+    pos_model = load_weights(tmp_path / "pos.pt")[0]
+    np.testing.assert_allclose(pos_model.position_encoder[0].weight.detach().numpy(),
+                               printed_pos["position_scale"] * source.position_encoder[0].weight.detach().numpy(), rtol=2e-3)
+    assert score_validation(pos_model, *sets)["selection"] == pytest.approx(printed_pos["selection"])
     # Other key-point caps for the fitted views only: validation is cut as the input was validated.
     assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "caps.pt"), *common,
                  "--max-keypoints-per-object", "16", "--whole-frame-max-keypoints", "64"]) == 0
@@ -300,6 +336,7 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
         (["in.pt", *out, *data, "--output-power", "0"], "--output-power"),
         (["in.pt", *out, *data, "--output-power", "2"], "--output-power"),
         (["opow.pt", *out, *data], "has output_power 0.5"),
+        (["in.pt", *out, *data, "--position-scale", "0"], "--position-scale"),
         (["in.pt", *out, *data, "--views-per-image", "0"], "--views-per-image"),
         (["in.pt", *out, *data, "--max-images", "0"], "--max-images"),
         (["in.pt", *out, *data, "--max-keypoints-per-object", "4"], "--max-keypoints-per-object"),

@@ -37,14 +37,19 @@ import torch
 
 from ..encoder.aircode import TENSORLESS_CONF, AirCode, resolve_precision
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.regions import describe_frame_pooling
 from ..encoder.weights import WeightsError, load_weights, save_weights
 from ..process_lock import FolderInUseError, lock_folder
 from .augment import check_deformation_conf
 from .data import DatasetError, ImageRecord, load_datasets
 from .losses import aircode_loss
 from .losses import default_conf as loss_defaults
-from .validate import build_validation_sets, mean_descriptor_baseline, score_validation, validation_conf
+from .validate import (
+    build_validation_sets,
+    mean_descriptor_baseline,
+    score_validation,
+    validation_conf,
+    validation_protocol,
+)
 from .views import FeatureCache, ImageObjects, ObjectPair, WarpPool, object_pairs, usable_objects
 
 logger = logging.getLogger("aircode_server.training")
@@ -189,10 +194,13 @@ class Trainer:
         self.val_pairs: list[ObjectPair] = []
         self.val_box_pairs: list[ObjectPair] = []
         self.val_frame_pairs: list[ObjectPair] = []
+        self.val_bent_pairs: list[ObjectPair] = []
+        self.val_bent_box_pairs: list[ObjectPair] = []
         self.num_val_images = 0
         if val_records:
             self.num_val_images = len(val_records)
-            self.val_pairs, self.val_box_pairs, self.val_frame_pairs = build_validation_sets(
+            (self.val_pairs, self.val_box_pairs, self.val_frame_pairs, self.val_bent_pairs,
+             self.val_bent_box_pairs) = build_validation_sets(
                 val_records, extractor, cache_dir=self.cache_dir, view_conf=conf["view"], conf=conf["validation"]
             )
             if len(self.val_pairs) < 2:
@@ -369,7 +377,8 @@ class Trainer:
     def score(self, model: AirCode) -> dict[str, Any]:
         """Validation figures of ``model`` as it is (no BatchNorm recalibration, nothing kept)."""
         batch_objects = int({**validation_conf, **self.conf["validation"]}["batch_objects"])
-        return score_validation(model, self.val_pairs, self.val_box_pairs, self.val_frame_pairs, batch_objects)
+        return score_validation(model, self.val_pairs, self.val_box_pairs, self.val_frame_pairs, self.val_bent_pairs,
+                                self.val_bent_box_pairs, batch_objects)
 
     def validate(self) -> dict[str, Any] | None:
         """Revisit AP etc. on the validation pairs; keeps checkpoint_best.pt on a new best AP."""
@@ -448,7 +457,7 @@ class Trainer:
         """What makes two runs' validation figures comparable: the same objects and key-point sets."""
         return [
             [p.image_index, p.object_index, len(p.positions_a), len(p.positions_b)]
-            for p in [*self.val_pairs, *self.val_box_pairs, *self.val_frame_pairs]
+            for p in [*self.val_pairs, *self.val_box_pairs, *self.val_frame_pairs, *self.val_bent_pairs, *self.val_bent_box_pairs]
         ]
 
     def save_checkpoint(self, path: str | Path) -> Path:
@@ -694,6 +703,7 @@ class Trainer:
                 "num_val_images": self.num_val_images,
                 "num_val_objects": len(self.val_pairs),
                 "num_val_frames": len(self.val_frame_pairs),
+                "num_val_bent": len(self.val_bent_pairs),
                 "initialized_from": self.initialized_from,  # None = a random initialisation
                 "seed": self.conf["seed"],
                 "batch_images": self.conf["batch_images"],
@@ -717,14 +727,7 @@ class Trainer:
                 # Operating point for revisit matching, read by evaluation/ and the server docs.
                 "threshold": (self.best or {}).get("threshold"),
                 "box_threshold": (self.best or {}).get("box_threshold"),
-                "validation_protocol": (
-                    "revisit AP over all object pairs between each validation image and a fixed seeded "
-                    "warped view (homography + photometric + mask noise); positive = same object; "
-                    "objects by mask (ap), by box (box_ap) and whole frames against a seeded crop of the "
-                    "warped view (frame_ap, when num_val_frames > 0; a frame's descriptor is "
-                    f"{describe_frame_pooling(tuple(validation_conf['frame_pooling']))}, as served); "
-                    "selection = the mean of these APs"
-                ),
+                "validation_protocol": validation_protocol(),
                 "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                 "host": {"python": platform.python_version(), "torch": str(torch.__version__), "threads": torch.get_num_threads()},
                 **summary,

@@ -12,7 +12,7 @@ import platform
 from collections.abc import Sequence
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -51,7 +51,24 @@ validation_conf: dict[str, Any] = {
     # Whole frames are scored pooled over these grids of boxes, as the service encodes a
     # region-less frame (EncoderPipeline.frame_pooling); () = one set per frame.
     "frame_pooling": FRAME_POOLING_GRIDS,
+    # Also measure the objects against warped views that are bent as well (bent_ap by mask,
+    # bent_box_ap by box): a smooth random displacement field on top of the homography
+    # (augment.deformation_conf, here on every view), as a walking person or a deforming object
+    # moves between two frames of a track, which a homography cannot show. Whole frames are not
+    # bent: a place does not deform between two visits.
+    "bent_regions": True,
+    "bent_deformation": {"probability": 1.0},
 }
+
+
+class ValidationSets(NamedTuple):
+    """The validation pairs by kind of region; ``score_validation(model, *sets)`` scores them."""
+
+    masks: list[ObjectPair]
+    boxes: list[ObjectPair]
+    frames: list[ObjectPair]
+    bent_masks: list[ObjectPair]
+    bent_boxes: list[ObjectPair]
 
 
 def build_validation_pairs(
@@ -63,6 +80,7 @@ def build_validation_pairs(
     conf: dict[str, Any] | None = None,
     boxes: bool = False,
     frames: bool = False,
+    bent: bool = False,
 ) -> list[ObjectPair]:
     """Object pairs (original view, fixed warped view) of every usable validation object.
 
@@ -70,9 +88,12 @@ def build_validation_pairs(
     and noise are the same, so the two sets differ only in the region type. frames=True
     gives one whole-frame pair per image instead (views.whole_frame_pair with the
     ``frame_max_keypoints`` and ``frame_crop`` of ``conf``), also for images without objects.
+    bent=True bends the warped views as well (``conf["bent_deformation"]``), objects only.
     """
     if boxes and frames:
         raise ValueError("give boxes=True or frames=True, not both")
+    if bent and frames:
+        raise ValueError("whole frames are validated unbent; give bent=True with objects only")
     conf = {**validation_conf, **(conf or {})}
     if conf["max_images"] is not None:
         records = records[: int(conf["max_images"])]
@@ -94,7 +115,8 @@ def build_validation_pairs(
         "whole_frame_crop_both": False,
     }
     features = FeatureCache(extractor, cache_dir)
-    pool = WarpPool(records, extractor, views_per_image=int(conf["views_per_image"]), seed=int(conf["seed"]), cache_dir=cache_dir)
+    pool = WarpPool(records, extractor, views_per_image=int(conf["views_per_image"]), seed=int(conf["seed"]), cache_dir=cache_dir,
+                    deformation_conf=dict(conf["bent_deformation"]) if bent else None)
     pairs: list[ObjectPair] = []
     for index, record in enumerate(records):
         image = usable_objects(record, features(record), view_conf)
@@ -118,18 +140,22 @@ def build_validation_sets(
     cache_dir: str | Path | None = None,
     view_conf: dict[str, Any] | None = None,
     conf: dict[str, Any] | None = None,
-) -> tuple[list[ObjectPair], list[ObjectPair], list[ObjectPair]]:
-    """(mask pairs, box pairs, whole-frame pairs) of the validation images, the last two
-    empty where ``conf`` turns them off (``box_regions``, ``frame_regions``) or when there
-    are fewer than 2 mask pairs (no validation)."""
+) -> ValidationSets:
+    """The mask, box, whole-frame, bent-mask and bent-box pairs of the validation images; all
+    but the masks empty where ``conf`` turns them off (``box_regions``, ``frame_regions``,
+    ``bent_regions``: bent boxes need both) or when there are fewer than 2 mask pairs (no
+    validation)."""
     full = {**validation_conf, **(conf or {})}
     build = {"cache_dir": cache_dir, "view_conf": view_conf, "conf": conf}
     pairs = build_validation_pairs(records, extractor, **build)
     if len(pairs) < 2:
-        return pairs, [], []
+        return ValidationSets(pairs, [], [], [], [])
     boxes = build_validation_pairs(records, extractor, boxes=True, **build) if full["box_regions"] else []
     frames = build_validation_pairs(records, extractor, frames=True, **build) if full["frame_regions"] else []
-    return pairs, boxes, frames
+    bent = build_validation_pairs(records, extractor, bent=True, **build) if full["bent_regions"] else []
+    bent_boxes = (build_validation_pairs(records, extractor, boxes=True, bent=True, **build)
+                  if full["bent_regions"] and full["box_regions"] else [])
+    return ValidationSets(pairs, boxes, frames, bent, bent_boxes)
 
 
 def score_validation(
@@ -137,14 +163,18 @@ def score_validation(
     pairs: list[ObjectPair],
     box_pairs: Sequence[ObjectPair] = (),
     frame_pairs: Sequence[ObjectPair] = (),
+    bent_pairs: Sequence[ObjectPair] = (),
+    bent_box_pairs: Sequence[ObjectPair] = (),
     batch_objects: int = 64,
 ) -> dict[str, Any]:
-    """Validation figures of ``model`` as it is: the mask pairs' metrics, ``box_*`` and
-    ``frame_*`` ones, and ``selection``, the mean AP over the kinds of region the server
-    receives (masks, boxes, whole frames), so weights are picked for all of them."""
+    """Validation figures of ``model`` as it is: the mask pairs' metrics, ``box_*``,
+    ``frame_*``, ``bent_*`` and ``bent_box_*`` ones, and ``selection``, the mean AP over the
+    kinds of region the server receives (masks, boxes, whole frames; objects also bent), so
+    weights are picked for all of them."""
     metrics: dict[str, Any] = evaluate_model(model, pairs, batch_objects)
     aps = [metrics["ap"]]
-    for kind, extra_pairs in (("box", box_pairs), ("frame", frame_pairs)):
+    kinds = (("box", box_pairs), ("frame", frame_pairs), ("bent", bent_pairs), ("bent_box", bent_box_pairs))
+    for kind, extra_pairs in kinds:
         if len(extra_pairs) >= 2:
             extra = evaluate_model(model, extra_pairs, batch_objects)
             kept = ("ap", "best_f1", "threshold", "recall_at_1", "num_objects")
@@ -154,7 +184,21 @@ def score_validation(
     return metrics
 
 
-def validation_card(val_data: Sequence[str], num_images: int, sets: tuple[list, list, list], figures: dict[str, Any]) -> dict[str, Any]:
+def validation_protocol() -> str:
+    """Words for model cards: what the validation figures measure."""
+    return (
+        "revisit AP over all object pairs between each validation image and a fixed seeded warped view "
+        f"(seed {validation_conf['seed']}; homography + photometric + mask noise); positive = same object; "
+        "objects by mask (ap), by box (box_ap), by mask and by box against the warped view bent as well "
+        "(bent_ap, bent_box_ap, when num_val_bent > 0: a smooth random displacement field, as a deforming "
+        "object moves) and whole frames against a seeded crop of the warped view (frame_ap, when "
+        "num_val_frames > 0; a frame's descriptor is "
+        f"{describe_frame_pooling(tuple(validation_conf['frame_pooling']))}, as served); "
+        "selection = the mean of these APs"
+    )
+
+
+def validation_card(val_data: Sequence[str], num_images: int, sets: ValidationSets, figures: dict[str, Any]) -> dict[str, Any]:
     """Model-card keys of weights chosen on validation outside the trainer (average-weights,
     whiten): the data, the set sizes, ``figures`` (score_validation of the written weights) with
     their thresholds (the service's default ``min_score`` is ``threshold``), the protocol, and
@@ -163,17 +207,12 @@ def validation_card(val_data: Sequence[str], num_images: int, sets: tuple[list, 
         "val_data": list(val_data),
         "num_val_images": int(num_images),
         "num_val_objects": len(sets[0]),
-        "num_val_frames": len(sets[2]),
+        "num_val_frames": len(sets.frames),
+        "num_val_bent": len(sets.bent_masks),
         "threshold": figures["threshold"],  # best-F1 mask threshold on validation: the service's min_score
         "box_threshold": figures.get("box_threshold"),
         "validation_best": figures,
-        "validation_protocol": (
-            "aircode-db train's: revisit AP over all object pairs between each validation image and a fixed "
-            f"seeded warped view (seed {validation_conf['seed']}), by mask (ap), by box (box_ap) and whole frames "
-            "against a seeded crop of the warped view (frame_ap; a frame's descriptor is "
-            f"{describe_frame_pooling(tuple(validation_conf['frame_pooling']))}, as served); "
-            "selection = the mean of these APs"
-        ),
+        "validation_protocol": "aircode-db train's: " + validation_protocol(),
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "host": {"python": platform.python_version(), "torch": str(torch.__version__), "threads": torch.get_num_threads()},
     }

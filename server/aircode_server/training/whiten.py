@@ -31,8 +31,10 @@ card keeps the input's training stages, adds this one, and takes its threshold (
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -167,6 +169,18 @@ def with_output_power(model: AirCode, output_power: float) -> AirCode:
     return _copy(model, output_power=float(output_power)).eval()
 
 
+def with_position_scale(model: AirCode, scale: float) -> AirCode:
+    """A copy of ``model`` whose position encoder reads its key-point positions times ``scale``
+    (its first layer's weight times ``scale``): the same positions give codes that differ more
+    (``scale`` > 1) or less from place to place. A tensor change, so the weights id changes."""
+    if not scale > 0:
+        raise ValueError(f"position scale must be > 0, got {scale}")
+    copy = _copy(model)
+    with torch.no_grad():
+        copy.position_encoder[0].weight.mul_(float(scale))
+    return copy.eval()
+
+
 def training_pairs(
     records: list[ImageRecord],
     extractor: Callable[[np.ndarray], dict[str, np.ndarray]],
@@ -225,6 +239,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output-power", type=float, nargs="+", default=None, metavar="A",
                    help="candidate signed powers of the whitened output before normalisation, y -> sign(y) |y|^A "
                    "(AirCode conf output_power); validation picks A with the rest (default: none, A = 1)")
+    p.add_argument("--position-scale", type=float, nargs="+", default=None, metavar="S",
+                   help="candidate scales of the key-point positions the position encoder reads (its first layer's "
+                   "weight times S, see with_position_scale); each is whitened afresh and validation picks S with "
+                   "the rest (default: none, S = 1)")
     p.add_argument("--max-keypoints-per-object", type=int, default=None,
                    help="key-point cap per object of the fitted views (default: the input's training view)")
     p.add_argument("--whole-frame-max-keypoints", type=int, default=None,
@@ -262,6 +280,8 @@ def whiten_main(argv: list[str] | None = None) -> int:
         parser.error(f"--pool-power values must lie in (0, 1], got {args.pool_power}")
     if args.output_power is not None and any(not 0.0 < v <= 1.0 for v in args.output_power):
         parser.error(f"--output-power values must lie in (0, 1], got {args.output_power}")
+    if args.position_scale is not None and any(not v > 0 for v in args.position_scale):
+        parser.error(f"--position-scale values must be > 0, got {args.position_scale}")
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
@@ -308,12 +328,11 @@ def whiten_main(argv: list[str] | None = None) -> int:
     if len(pairs) < 2:
         logger.error("the training data gave %d object pairs; need at least 2", len(pairs))
         return 2
-    # The fitted output: the input's (W_o kept), or its pooled sum under each --pool-power.
+    # The fitted output: the input's (W_o kept), or its pooled sum under each --pool-power, with
+    # the positions under each --position-scale.
     powers = [None] if args.pool_power is None else list(dict.fromkeys(float(v) for v in args.pool_power))
+    scales = [1.0] if args.position_scale is None else list(dict.fromkeys(float(v) for v in args.position_scale))
     stored_input = as_stored(model)
-    stored = stored_input if powers == [None] else as_stored(pooled_input(model))
-    a_in = output_features(stored, [(p.positions_a, p.descriptors_a) for p in pairs])
-    b_in = output_features(stored, [(p.positions_b, p.descriptors_b) for p in pairs])
     logger.info("fitting on %d positive pairs of %d training images", len(pairs), len(records))
 
     base = score_validation(stored_input, *sets)
@@ -322,14 +341,19 @@ def whiten_main(argv: list[str] | None = None) -> int:
     dims_candidates = sorted({min(int(k), full) for k in args.dims}) if args.dims else [full]
     output_powers = [1.0] if args.output_power is None else list(dict.fromkeys(float(v) for v in args.output_power))
     # "shrinkage" -> validation selection; "shrinkage/dims" with --dims; "pool_power/..." with
-    # --pool-power; ".../output_power" with --output-power
+    # --pool-power; ".../output_power" with --output-power; "position_scale/..." with --position-scale
     candidates: dict[str, float] = {}
-    # (selection, shrinkage, dims, pool power, output power, model, figures)
-    chosen: tuple[float, float, int, float, float, AirCode, dict[str, Any]] | None = None
-    candidate_label = "/".join([*(["pool power"] if args.pool_power else []), "shrinkage", *(["dims"] if args.dims else []),
-                                *(["output power"] if args.output_power else [])])
-    for power in powers:
-        start = model if power is None else pooled_input(model, power)
+    # (selection, shrinkage, dims, pool power, output power, -|log position scale|, position scale, model, figures)
+    chosen: tuple[float, float, int, float, float, float, float, AirCode, dict[str, Any]] | None = None
+    candidate_label = "/".join([*(["position scale"] if args.position_scale else []), *(["pool power"] if args.pool_power else []),
+                                "shrinkage", *(["dims"] if args.dims else []), *(["output power"] if args.output_power else [])])
+    for scale, power in itertools.product(scales, powers):
+        scaled = model if scale == 1.0 else with_position_scale(model, scale)
+        if power == powers[0]:  # the pooled sum (or the output) under this scale, for every power
+            fitted = as_stored(scaled if powers == [None] else pooled_input(scaled))
+            a_in = output_features(fitted, [(p.positions_a, p.descriptors_a) for p in pairs])
+            b_in = output_features(fitted, [(p.positions_b, p.descriptors_b) for p in pairs])
+        start = scaled if power is None else pooled_input(scaled, power)
         a = a_in if power is None else power_normalise(torch.from_numpy(a_in), power).numpy()
         b = b_in if power is None else power_normalise(torch.from_numpy(b_in), power).numpy()
         for value in args.shrinkage:
@@ -341,22 +365,26 @@ def whiten_main(argv: list[str] | None = None) -> int:
                 for output_power in output_powers:
                     whitened = folded if output_power == 1.0 else with_output_power(folded, output_power)
                     scored = score_validation(whitened, *sets)
-                    key = "/".join([*([f"{power:g}"] if power is not None else []), f"{value:g}",
+                    key = "/".join([*([f"{scale:g}"] if args.position_scale else []),
+                                    *([f"{power:g}"] if power is not None else []), f"{value:g}",
                                     *([str(dims)] if args.dims else []), *([f"{output_power:g}"] if args.output_power else [])])
                     logger.info("%s %s: validation selection %.4f", candidate_label, key, scored["selection"])
                     candidates[key] = scored["selection"]
                     # Only the best so far is kept (each is a full model); ties go to the stronger
-                    # shrinkage, then to more directions, then to the milder powers.
-                    rank = (scored["selection"], value, dims, 1.0 if power is None else power, output_power)
-                    if chosen is None or rank > chosen[:5]:
-                        chosen = (*rank, whitened, scored)
+                    # shrinkage, then to more directions, then to the milder powers, then to the
+                    # scale nearest 1.
+                    rank = (scored["selection"], value, dims, 1.0 if power is None else power, output_power, -abs(math.log(scale)))
+                    if chosen is None or rank > chosen[:6]:
+                        chosen = (*rank, scale, whitened, scored)
     assert chosen is not None  # argparse's nargs="+" gives at least one shrinkage
-    _, shrinkage, dims, pool_power, output_power, best, figures = chosen
+    _, shrinkage, dims, pool_power, output_power, _, position_scale, best, figures = chosen
     reduction = f", the {dims} of {full} whitened directions along which objects differ most" if dims < full else ""
     if args.pool_power is not None:
         reduction += f"; fitted on the pooled sum to the power {pool_power:g} (W_o replaced)"
     if args.output_power is not None:
         reduction += f"; whitened output to the signed power {output_power:g}"
+    if args.position_scale is not None:
+        reduction += f"; key-point positions read times {position_scale:g}"
     if figures["selection"] <= base["selection"]:
         logger.warning("no whitening beat the input on validation (%.4f <= %.4f); writing the best anyway",
                        figures["selection"], base["selection"])
@@ -366,9 +394,9 @@ def whiten_main(argv: list[str] | None = None) -> int:
         "note": (
             f"aircode-db whiten: P = (C_S + {shrinkage:g} * mean eigenvalue * I)^(-1/2) of the pair differences of "
             f"{len(pairs)} positive pairs{reduction} ({args.views_per_image} views of {len(records)} training images, the input's "
-            f"training views); {'pool power, ' if args.pool_power else ''}shrinkage{', dims' if args.dims else ''}"
+            f"training views); {'position scale, ' if args.position_scale else ''}{'pool power, ' if args.pool_power else ''}shrinkage{', dims' if args.dims else ''}"
             f"{', output power' if args.output_power else ''} chosen on validation among "
-            f"{str(powers) + ' x ' if args.pool_power else ''}{list(args.shrinkage)}{' x ' + str(dims_candidates) if args.dims else ''}"
+            f"{str(scales) + ' x ' if args.position_scale else ''}{str(powers) + ' x ' if args.pool_power else ''}{list(args.shrinkage)}{' x ' + str(dims_candidates) if args.dims else ''}"
             f"{' x ' + str(output_powers) if args.output_power else ''} "
             f"(selection {figures['selection']:.4f} vs {base['selection']:.4f} for the input)"
         ),
@@ -403,6 +431,10 @@ def whiten_main(argv: list[str] | None = None) -> int:
             **({"output_power": output_power, "output_power_candidates": output_powers,
                 "output_power_method": "y -> sign(y) |y|^output_power after the whitening, before normalisation "
                 "(Jegou & Chum 2012; AirCode conf output_power)"} if args.output_power else {}),
+            **({"position_scale": position_scale, "position_scale_candidates": scales,
+                "position_scale_method": "the position encoder's first layer weight times position_scale "
+                "(positions read times it), whitened afresh under each; candidates keyed position_scale/..."}
+               if args.position_scale else {}),
             "candidates": candidates,
             "validation_input": base,
         },
@@ -418,6 +450,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
     print(json.dumps({"weights_id": weights_id, "shrinkage": shrinkage, **({"dims": dims} if args.dims else {}),
                       **({"pool_power": pool_power} if args.pool_power else {}),
                       **({"output_power": output_power} if args.output_power else {}),
+                      **({"position_scale": position_scale} if args.position_scale else {}),
                       "selection": figures["selection"],
                       "input_selection": base["selection"], "threshold": figures["threshold"]}))
     return 0
