@@ -59,6 +59,12 @@ def _whiten(argv: list[str]) -> int:
     return whiten_main(argv)
 
 
+def _scale_positions(argv: list[str]) -> int:
+    from aircode_server.training.positions import scale_positions_main
+
+    return scale_positions_main(argv)
+
+
 def _eval(argv: list[str]) -> int:
     from aircode_server.evaluation.run import eval_main
 
@@ -98,6 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(see 'aircode-db average-weights --help')", add_help=False)
     sub.add_parser("whiten", help="learned whitening of trained weights, folded into the output layer "
                    "(see 'aircode-db whiten --help')", add_help=False)
+    sub.add_parser("scale-positions", help="scale the key-point positions trained weights read, chosen on validation "
+                   "(see 'aircode-db scale-positions --help')", add_help=False)
     return parser
 
 
@@ -106,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     # slower encoder with the default policy); must be set before torch is imported.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     argv = list(sys.argv[1:] if argv is None else argv)
-    # train/eval/average-weights/whiten own their argument parsers.
+    # train/eval/average-weights/whiten/scale-positions own their argument parsers.
     if argv and argv[0] == "train":
         return _train(argv[1:])
     if argv and argv[0] == "eval":
@@ -115,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         return _average(argv[1:])
     if argv and argv[0] == "whiten":
         return _whiten(argv[1:])
+    if argv and argv[0] == "scale-positions":
+        return _scale_positions(argv[1:])
     args = build_parser().parse_args(argv)
     return args.func(args)
 

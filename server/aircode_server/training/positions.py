@@ -1,0 +1,128 @@
+"""``aircode-db scale-positions``: read a trained encoder's key-point positions at another scale.
+
+The position encoder maps a key-point's position in its object's box ([-1, 1] per axis) to a
+16-d code; its first layer is linear, so a scale s on the positions is a scale s on that
+layer's weight (``whiten.with_position_scale``). s > 1 makes the codes of two places in the box
+differ more, s < 1 less. Each ``--scale`` is scored by the trainer's validation rule
+(validate.score_validation) and the best one is written, with its best-F1 mask threshold as its
+card's ``threshold`` (the service's default ``min_score``); nothing else changes.
+
+    aircode-db scale-positions in.pt --out out.pt --scale 1 1.25 1.5 \\
+        --val-data ../shared/datasets/coco128::val2017 --val-max-images 40
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..encoder.keypoints import build_keypoint_extractor
+from ..encoder.weights import WeightsError, as_stored, card_training_option, load_weights, save_weights
+from .data import DatasetError, load_datasets
+from .validate import build_validation_sets, score_validation, validation_card
+from .whiten import with_position_scale
+
+logger = logging.getLogger("aircode_server.training")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="aircode-db scale-positions",
+        description="scale the key-point positions a trained encoder reads (its position encoder's first layer), "
+        "the scale chosen on validation",
+    )
+    p.add_argument("weights", type=Path, help="trained weights file (save_weights)")
+    p.add_argument("--out", type=Path, required=True, help="the rescaled weights file (+ .json model card beside it)")
+    p.add_argument("--scale", type=float, nargs="+", required=True, metavar="S",
+                   help="candidate scales (> 0; 1 = the input as it is); validation picks one")
+    p.add_argument("--val-data", action="append", required=True, metavar="PATH[::SPLIT]",
+                   help="validation images (as aircode-db train --val-data)")
+    p.add_argument("--val-max-images", type=int, default=None)
+    p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    return p
+
+
+def scale_positions_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``aircode-db scale-positions``; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if args.out.resolve() == args.weights.resolve():
+        parser.error(f"--out {args.out} is the input; write the rescaled weights elsewhere")
+    if any(not s > 0 for s in args.scale):
+        parser.error(f"--scale values must be > 0, got {args.scale}")
+    if args.val_max_images is not None and args.val_max_images < 1:
+        parser.error(f"--val-max-images must be >= 1, got {args.val_max_images}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        model, info = load_weights(args.weights)
+    except (OSError, WeightsError) as exc:
+        parser.error(f"{args.weights}: {exc}")
+    if not info.trained:
+        parser.error(f"{args.weights} is marked untrained; rescaling random weights gives nothing to ship")
+    try:
+        val_records = load_datasets(args.val_data, split="val")
+    except DatasetError as exc:
+        logger.error("%s", exc)
+        return 2
+    if args.val_max_images is not None:
+        val_records = val_records[: args.val_max_images]
+    card_in = dict(info.model_card or {})
+    view = card_training_option(card_in, "view")
+    val_view = {k: view[k] for k in ("max_keypoints_per_object",) if k in view}  # as whiten validates
+    sets = build_validation_sets(val_records, build_keypoint_extractor(info.keypoints), cache_dir=args.cache_dir,
+                                 view_conf=val_view)
+    if len(sets.masks) < 2:
+        logger.error("the validation data gave %d object pairs; need at least 2", len(sets.masks))
+        return 2
+
+    candidates: dict[str, float] = {}
+    chosen: tuple[float, float, float, Any, dict[str, Any]] | None = None  # (selection, -|log s|, s, model, figures)
+    for scale in dict.fromkeys(float(v) for v in args.scale):
+        scaled = as_stored(with_position_scale(model, scale))  # score what ships: float16 storage
+        figures = score_validation(scaled, *sets)
+        logger.info("position scale %g: validation selection %.4f", scale, figures["selection"])
+        candidates[f"{scale:g}"] = figures["selection"]
+        rank = (figures["selection"], -abs(math.log(scale)))  # ties go to the scale nearest 1
+        if chosen is None or rank > chosen[:2]:
+            chosen = (*rank, scale, scaled, figures)
+    assert chosen is not None  # argparse's nargs="+" gives at least one scale
+    _, _, scale, best, figures = chosen
+
+    stage = {
+        "steps": f"0 (positions of {info.id} read times {scale:g})",
+        "note": f"aircode-db scale-positions: the position encoder's first layer weight times {scale:g}, chosen on "
+        f"validation among {list(candidates)} (selection {figures['selection']:.4f}; "
+        f"{candidates.get('1', float('nan')):.4f} at 1)",
+    }
+    card = {
+        **card_in,
+        "model_conf": dict(best.conf),
+        "exported": f"{info.id} with its key-point positions read times {scale:g} (the position encoder's first layer "
+        f"weight times it), chosen on validation (selection {figures['selection']:.4f})",
+        "position_scale": {
+            "scale": scale,
+            "candidates": candidates,
+            "input": {"path": str(args.weights), "weights_id": info.id},
+            "method": "the position encoder's first linear layer weight times scale: the positions ([-1, 1] in the "
+            "object's box) are read times scale",
+        },
+        **validation_card(args.val_data, len(val_records), sets, figures),
+        "training_stages": [*(card_in.get("training_stages") or []), stage],
+    }
+    card.pop("weights_id", None)
+    weights_id = save_weights(args.out, best, keypoints=info.keypoints, model_card=card, trained=True)
+    card = {"weights_id": weights_id, **card}
+    args.out.with_suffix(".json").write_text(json.dumps(card, indent=2, default=float) + "\n")
+    logger.info("wrote %s (%s)", args.out, weights_id)
+    print(json.dumps({"weights_id": weights_id, "position_scale": scale, "selection": figures["selection"],
+                      "threshold": figures["threshold"], "candidates": candidates}))
+    return 0
