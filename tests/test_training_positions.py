@@ -75,7 +75,7 @@ def test_scale_positions_cli_refuses_what_it_cannot_scale(tmp_path, capsys):
     ]
     for argv, message in cases:
         with pytest.raises(SystemExit) as exc:
-            main(["scale-positions", str(tmp_path / argv[0]), *argv[1:], *val])
+            main(["scale-positions", str(tmp_path / argv[0]), *val, *argv[1:]])
         assert exc.value.code == 2 and message in capsys.readouterr().err, message
     assert main(["scale-positions", str(tmp_path / "in.pt"), "--out", str(tmp_path / "o.pt"), "--scale", "2",
                  "--val-data", str(tmp_path / "missing")]) == 2
