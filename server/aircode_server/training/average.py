@@ -28,11 +28,10 @@ from ..encoder.weights import (
     as_stored,
     card_training_option,
     load_weights,
-    save_weights,
 )
 from .data import DatasetError, load_datasets
 from .train import MODEL_DESCRIPTION
-from .validate import build_validation_sets, score_validation, validation_card
+from .validate import build_validation_sets, score_validation, validation_card, write_chosen_weights
 
 logger = logging.getLogger("aircode_server.training")
 
@@ -180,10 +179,7 @@ def average_main(argv: list[str] | None = None) -> int:
         card["keypoint_conf"] = cards[0]["keypoint_conf"]
     if stages:
         card["training_stages"] = stages
-    weights_id = save_weights(args.out, mean, keypoints=infos[0].keypoints, model_card=card, trained=True)
-    card = {"weights_id": weights_id, **card}
-    args.out.with_suffix(".json").write_text(json.dumps(card, indent=2, default=float) + "\n")
-    logger.info("wrote %s (%s)", args.out, weights_id)
+    weights_id = write_chosen_weights(args.out, mean, keypoints=infos[0].keypoints, card=card)
     print(json.dumps({"weights_id": weights_id, "selection": figures["selection"], "threshold": figures["threshold"],
                       "inputs": {i["weights_id"]: i["validation"]["selection"] for i in inputs}}))
     return 0

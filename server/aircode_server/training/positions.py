@@ -23,9 +23,9 @@ from typing import Any
 import torch
 
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.weights import WeightsError, as_stored, card_training_option, load_weights, save_weights
+from ..encoder.weights import WeightsError, as_stored, card_training_option, load_weights
 from .data import DatasetError, load_datasets
-from .validate import build_validation_sets, score_validation, validation_card
+from .validate import build_validation_sets, score_validation, validation_card, write_chosen_weights
 from .whiten import with_position_scale
 
 logger = logging.getLogger("aircode_server.training")
@@ -119,10 +119,7 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
         "training_stages": [*(card_in.get("training_stages") or []), stage],
     }
     card.pop("weights_id", None)
-    weights_id = save_weights(args.out, best, keypoints=info.keypoints, model_card=card, trained=True)
-    card = {"weights_id": weights_id, **card}
-    args.out.with_suffix(".json").write_text(json.dumps(card, indent=2, default=float) + "\n")
-    logger.info("wrote %s (%s)", args.out, weights_id)
+    weights_id = write_chosen_weights(args.out, best, keypoints=info.keypoints, card=card)
     print(json.dumps({"weights_id": weights_id, "position_scale": scale, "selection": figures["selection"],
                       "threshold": figures["threshold"], "candidates": candidates}))
     return 0

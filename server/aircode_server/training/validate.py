@@ -8,6 +8,8 @@ the warped-view ones; the pair (i, j) is positive when i == j (the same object).
 
 from __future__ import annotations
 
+import json
+import logging
 import platform
 from collections.abc import Sequence
 from datetime import datetime, timezone
@@ -18,6 +20,7 @@ import numpy as np
 import torch
 
 from ..encoder.aircode import AirCode
+from ..encoder.weights import save_weights
 from ..encoder.regions import (
     FRAME_POOLING_GRIDS,
     MAX_KEYPOINTS_PER_OBJECT,
@@ -34,6 +37,8 @@ from .views import (
     usable_objects,
     whole_frame_pair,
 )
+
+logger = logging.getLogger("aircode_server.training")
 
 validation_conf: dict[str, Any] = {
     "seed": 1234,  # fixes the validation warps; keep it apart from the training seed
@@ -182,6 +187,16 @@ def score_validation(
             aps.append(metrics[f"{kind}_ap"])
     metrics["selection"] = float(np.mean(aps))
     return metrics
+
+
+def write_chosen_weights(out: Path, model: AirCode, *, keypoints: str, card: dict[str, Any]) -> str:
+    """Save trained weights chosen on validation outside the trainer (average-weights, whiten,
+    scale-positions) with ``card``, and the card with its weights id as JSON beside them
+    (``out`` with .json); returns the weights id."""
+    weights_id = save_weights(out, model, keypoints=keypoints, model_card=card, trained=True)
+    out.with_suffix(".json").write_text(json.dumps({"weights_id": weights_id, **card}, indent=2, default=float) + "\n")
+    logger.info("wrote %s (%s)", out, weights_id)
+    return weights_id
 
 
 def validation_protocol() -> str:

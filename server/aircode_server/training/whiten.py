@@ -50,7 +50,6 @@ from ..encoder.weights import (
     as_stored,
     card_training_option,
     load_weights,
-    save_weights,
 )
 from .augment import check_deformation_conf
 from .data import DatasetError, ImageRecord, load_datasets
@@ -68,6 +67,7 @@ from .validate import (
     encode_sets,
     score_validation,
     validation_card,
+    write_chosen_weights,
 )
 from .views import FeatureCache, ObjectPair, WarpPool, object_pairs, usable_objects
 
@@ -443,10 +443,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
     }
     if "keypoint_conf" in card_in:
         card["keypoint_conf"] = card_in["keypoint_conf"]
-    weights_id = save_weights(args.out, best, keypoints=info.keypoints, model_card=card, trained=True)
-    card = {"weights_id": weights_id, **card}
-    args.out.with_suffix(".json").write_text(json.dumps(card, indent=2, default=float) + "\n")
-    logger.info("wrote %s (%s)", args.out, weights_id)
+    weights_id = write_chosen_weights(args.out, best, keypoints=info.keypoints, card=card)
     print(json.dumps({"weights_id": weights_id, "shrinkage": shrinkage, **({"dims": dims} if args.dims else {}),
                       **({"pool_power": pool_power} if args.pool_power else {}),
                       **({"output_power": output_power} if args.output_power else {}),
