@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from aircode_server.cli import main
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.keypoints import build_keypoint_extractor

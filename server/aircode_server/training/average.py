@@ -31,7 +31,12 @@ from ..encoder.weights import (
 )
 from .data import DatasetError, load_datasets
 from .train import MODEL_DESCRIPTION
-from .validate import build_validation_sets, score_validation, validation_card, write_chosen_weights
+from .validate import (
+    build_validation_sets,
+    score_validation,
+    validation_card,
+    write_chosen_weights,
+)
 
 logger = logging.getLogger("aircode_server.training")
 

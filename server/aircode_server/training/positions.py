@@ -23,9 +23,19 @@ from typing import Any
 import torch
 
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.weights import WeightsError, as_stored, card_training_option, load_weights
+from ..encoder.weights import (
+    WeightsError,
+    as_stored,
+    card_training_option,
+    load_weights,
+)
 from .data import DatasetError, load_datasets
-from .validate import build_validation_sets, score_validation, validation_card, write_chosen_weights
+from .validate import (
+    build_validation_sets,
+    score_validation,
+    validation_card,
+    write_chosen_weights,
+)
 from .whiten import with_position_scale
 
 logger = logging.getLogger("aircode_server.training")

@@ -20,7 +20,6 @@ import numpy as np
 import torch
 
 from ..encoder.aircode import AirCode
-from ..encoder.weights import save_weights
 from ..encoder.regions import (
     FRAME_POOLING_GRIDS,
     MAX_KEYPOINTS_PER_OBJECT,
@@ -28,6 +27,7 @@ from ..encoder.regions import (
     frame_pooling_parts,
     pool_descriptors,
 )
+from ..encoder.weights import save_weights
 from .data import ImageRecord
 from .views import (
     FeatureCache,
