@@ -23,12 +23,7 @@ from typing import Any
 import torch
 
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.weights import (
-    WeightsError,
-    as_stored,
-    card_training_option,
-    load_weights,
-)
+from ..encoder.weights import as_stored, card_training_option
 from .data import DatasetError, load_datasets
 from .validate import (
     build_validation_sets,
@@ -36,7 +31,7 @@ from .validate import (
     validation_card,
     write_chosen_weights,
 )
-from .whiten import with_position_scale
+from .whiten import load_trained_input, validation_view, with_position_scale
 
 logger = logging.getLogger("aircode_server.training")
 
@@ -72,12 +67,7 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
         parser.error(f"--val-max-images must be >= 1, got {args.val_max_images}")
     if args.threads:
         torch.set_num_threads(args.threads)
-    try:
-        model, info = load_weights(args.weights)
-    except (OSError, WeightsError) as exc:
-        parser.error(f"{args.weights}: {exc}")
-    if not info.trained:
-        parser.error(f"{args.weights} is marked untrained; rescaling random weights gives nothing to ship")
+    model, info = load_trained_input(parser, args.weights, "rescaling")
     try:
         val_records = load_datasets(args.val_data, split="val")
     except DatasetError as exc:
@@ -86,10 +76,8 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
     if args.val_max_images is not None:
         val_records = val_records[: args.val_max_images]
     card_in = dict(info.model_card or {})
-    view = card_training_option(card_in, "view")
-    val_view = {k: view[k] for k in ("max_keypoints_per_object",) if k in view}  # as whiten validates
     sets = build_validation_sets(val_records, build_keypoint_extractor(info.keypoints), cache_dir=args.cache_dir,
-                                 view_conf=val_view)
+                                 view_conf=validation_view(card_training_option(card_in, "view")))
     if len(sets.masks) < 2:
         logger.error("the validation data gave %d object pairs; need at least 2", len(sets.masks))
         return 2

@@ -181,6 +181,24 @@ def with_position_scale(model: AirCode, scale: float) -> AirCode:
     return copy.eval()
 
 
+def load_trained_input(parser: argparse.ArgumentParser, path: Path, doing: str) -> tuple[AirCode, Any]:
+    """The trained weights a tool changes, (model, WeightsInfo); exits 2 through ``parser`` when
+    ``path`` is unreadable or marked untrained (``doing`` them would ship random weights)."""
+    try:
+        model, info = load_weights(path)
+    except (OSError, WeightsError) as exc:
+        parser.error(f"{path}: {exc}")
+    if not info.trained:
+        parser.error(f"{path} is marked untrained; {doing} random weights gives nothing to ship")
+    return model, info
+
+
+def validation_view(view: dict[str, Any]) -> dict[str, Any]:
+    """The one training view option a tool validates a file with: its key-point cap per object
+    (as average-weights validates)."""
+    return {k: view[k] for k in ("max_keypoints_per_object",) if k in view}
+
+
 def training_pairs(
     records: list[ImageRecord],
     extractor: Callable[[np.ndarray], dict[str, np.ndarray]],
@@ -284,12 +302,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
         parser.error(f"--position-scale values must be > 0, got {args.position_scale}")
     if args.threads:
         torch.set_num_threads(args.threads)
-    try:
-        model, info = load_weights(args.weights)
-    except (OSError, WeightsError) as exc:
-        parser.error(f"{args.weights}: {exc}")
-    if not info.trained:
-        parser.error(f"{args.weights} is marked untrained; whitening random weights gives nothing to ship")
+    model, info = load_trained_input(parser, args.weights, "whitening")
     if args.pool_power is not None and model.pool_power != 1.0:
         parser.error(f"--pool-power refits the pooling of an input that pools plainly; {args.weights} has pool_power {model.pool_power:g}")
     if model.output_power != 1.0:
@@ -307,7 +320,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
 
     card_in = dict(info.model_card or {})
     view = card_training_option(card_in, "view")  # the views the input was trained on
-    val_view = {k: view[k] for k in ("max_keypoints_per_object",) if k in view}  # as average-weights validates
+    val_view = validation_view(view)
     for key in ("max_keypoints_per_object", "whole_frame_max_keypoints"):
         if getattr(args, key) is not None:
             view[key] = int(getattr(args, key))  # the fit only; validation stays as the input was validated
