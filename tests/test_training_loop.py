@@ -585,6 +585,29 @@ def test_frozen_modules_keep_their_weights_while_the_rest_trains(records, extrac
     assert conf["frozen"] == ["output"] and conf["loss"] == {"negative_margin": 0.05}
 
 
+def test_freeze_batchnorm_keeps_every_running_statistic_while_the_weights_train(records, extractor, tmp_path):
+    torch.set_num_threads(1)
+    trainer = Trainer(records, extractor=extractor, conf=_conf(steps=3, val_every=2, freeze_batchnorm=True),
+                      val_records=records[:2], cache_dir=tmp_path / "cache")
+    stats = ("running_mean", "running_var", "num_batches_tracked")
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    summary = trainer.fit(progress=False)  # validates at steps 2 and 3: no recalibration either
+    after = trainer.model.state_dict()
+    for name, value in before.items():
+        if name.endswith(stats):
+            assert torch.equal(after[name], value), name
+    assert not torch.equal(after["position_encoder.0.weight"], before["position_encoder.0.weight"])
+    assert trainer.model_card(summary, exported="last")["freeze_batchnorm"] is True
+    # Without it the statistics move, and the card says nothing (earlier cards keep their bytes).
+    plain = Trainer(records, extractor=extractor, conf=_conf(steps=1), cache_dir=tmp_path / "cache")
+    plain_before = plain.model.state_dict()["position_encoder.1.running_mean"].clone()
+    plain_summary = plain.fit(progress=False)
+    assert not torch.equal(plain.model.state_dict()["position_encoder.1.running_mean"], plain_before)
+    assert "freeze_batchnorm" not in plain.model_card(plain_summary, exported="last")
+    assert conf_from_args(build_parser().parse_args(["--data", "x", "--freeze-batchnorm"]))["freeze_batchnorm"] is True
+    assert conf_from_args(build_parser().parse_args(["--data", "x"]))["freeze_batchnorm"] is False
+
+
 @pytest.mark.parametrize(
     "options, message",
     [

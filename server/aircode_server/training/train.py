@@ -92,6 +92,11 @@ train_conf: dict[str, Any] = {
     # optimizer. Fine-tuning a whitened file with "output" frozen trains the layers before the
     # whitening through it, so the loss sees the descriptors the server will store. [] = train all.
     "frozen": [],
+    # Keep every BatchNorm's running statistics as loaded: its layers normalise with them in
+    # training too, and no recalibration runs. A fine-tune of a file whose statistics encode a
+    # calibration (stage 22's position scale: the first position layer's weight times 1.25 against
+    # statistics taken at 1) would otherwise renormalise it away at its first step.
+    "freeze_batchnorm": False,
     "bn_batches": 8,  # forward-only batches that re-estimate BatchNorm statistics before validation / export
     "min_objects": 2,  # a step needs at least this many object pairs (negatives need 2)
     "model": {},  # AirCode conf overrides (descriptor_dim is set from the key-point backend)
@@ -224,10 +229,15 @@ class Trainer:
         self._memory: list[tuple[torch.Tensor, torch.Tensor]] = []
 
     def _train_mode(self) -> None:
-        """Train mode, except frozen modules: their BatchNorm statistics stay as loaded too."""
+        """Train mode, except frozen modules (and every BatchNorm under ``freeze_batchnorm``):
+        their BatchNorm statistics stay as loaded."""
         self.model.train()
         for name in self.conf["frozen"]:
             getattr(self.model, name).eval()
+        if self.conf["freeze_batchnorm"]:
+            for module in self.model.modules():
+                if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                    module.eval()
 
     # ------------------------------------------------------------------ batches
     def _next_image(self) -> int:
@@ -343,7 +353,7 @@ class Trainer:
         num_batches = int(self.conf["bn_batches"] if num_batches is None else num_batches)
         frozen = {id(m) for name in self.conf["frozen"] for m in getattr(self.model, name).modules()}
         norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and id(m) not in frozen]
-        if num_batches <= 0 or not norms or self.step == 0:
+        if num_batches <= 0 or not norms or self.step == 0 or self.conf["freeze_batchnorm"]:
             return
         # Own generator: calibration must not shift the training batch order (resume == straight run).
         rng = np.random.default_rng([int(self.conf["seed"]), 7919, self.step])
@@ -715,6 +725,7 @@ class Trainer:
                 "negative_memory": self.conf["negative_memory"],
                 # absent = every module trained, so earlier cards keep their bytes
                 **({"frozen": list(self.conf["frozen"])} if self.conf["frozen"] else {}),
+                **({"freeze_batchnorm": True} if self.conf["freeze_batchnorm"] else {}),
                 "precision": "bf16 autocast" if self.autocast else "fp32",
                 "weight_decay": self.conf["weight_decay"],
                 "optimizer": "RMSprop",
@@ -793,6 +804,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="keep this AirCode module's weights fixed (repeatable), e.g. 'output' to fine-tune a "
                         "whitened file through its whitening; modules: position_encoder, layers, graph_out, "
                         "location_1, location_2, content_1, content_2, output")
+    parser.add_argument("--freeze-batchnorm", action="store_true",
+                        help="keep every BatchNorm's running statistics as loaded (no update in training, no "
+                        "recalibration before validation): fine-tune a file whose statistics are part of its calibration")
     parser.add_argument("--val-every", type=int, default=train_conf["val_every"])
     parser.add_argument("--val-max-images", type=int, default=None)
     parser.add_argument("--checkpoint-every", type=int, default=train_conf["checkpoint_every"])
@@ -885,6 +899,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "average_from": args.average_from,
         "negative_memory": args.negative_memory,
         "frozen": list(args.freeze),
+        "freeze_batchnorm": args.freeze_batchnorm,
         "model": json.loads(args.model_conf) if args.model_conf else {},
         "loss": {k: v for k, v in loss.items() if v is not None},
         "view": {k: v for k, v in view.items() if v is not None},
