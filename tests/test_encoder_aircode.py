@@ -8,6 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+import aircode_server.encoder.aircode as aircode_module
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.weights import default_weights_path, load_weights
 
@@ -242,8 +243,12 @@ def test_fused_inference_copy_equals_eval_model(sizes):
         out = fused(batch)["descriptor"]
         mask = batch["mask"]
         packed = fused.encode_packed(batch["positions"][mask], batch["descriptors"][mask], mask.sum(1).tolist())
+        output = fused.encode_packed(batch["positions"][mask], batch["descriptors"][mask], mask.sum(1).tolist(), key="output")
+        reference_output = model(batch)["output"]
     assert (out - reference).abs().max() < 1e-5
     assert torch.equal(out, packed)
+    # "output" is W_o's output before the power and the normalisation, as AirCode.forward's (whiten fits it).
+    assert (output - reference_output).abs().max() < 1e-4 * reference_output.abs().max()
     # Building the copy must not touch the model the trainer keeps training.
     assert model.state_dict().keys() == state_before.keys()
     for key, value in model.state_dict().items():
@@ -356,6 +361,8 @@ def test_inference_copy_rejects_bad_input_and_training():
         fused.encode_packed(torch.zeros(9, 2), torch.zeros(9, 32), [4, 4])
     with pytest.raises(ValueError, match=r"objects \[1\] have no key-points"):
         fused.encode_packed(torch.zeros(4, 2), torch.zeros(4, 32), [4, 0])
+    with pytest.raises(ValueError, match="key must be 'descriptor' or 'output'"):
+        fused.encode_packed(torch.zeros(4, 2), torch.zeros(4, 32), [4], key="location")
     with pytest.raises(RuntimeError, match="inference-only"):
         fused.train()
     assert not any(p.requires_grad for p in fused.parameters())
@@ -388,3 +395,15 @@ def test_pipeline_serves_the_fused_copy_and_follows_model_changes():
     bf16 = EncoderPipeline(allow_untrained=True, precision="bf16")
     assert bf16.inference_model.precision == "bf16"
     assert (bf16.encode_sets(sets) * encoded).sum(-1).min() > 0.99
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_precision_auto_follows_the_cpu_and_a_forced_emulated_bf16_warns(native, monkeypatch, caplog):
+    monkeypatch.setattr(aircode_module, "native_bf16", lambda: native)
+    with caplog.at_level("WARNING", logger="aircode_server"):
+        assert aircode_module.resolve_precision("auto") == ("bf16" if native else "fp32")
+        assert aircode_module.resolve_precision("fp32") == "fp32"
+        assert not caplog.records
+        assert aircode_module.resolve_precision("bf16") == "bf16"  # what the user asked for, kept
+    warned = [r.getMessage() for r in caplog.records]
+    assert (warned == []) if native else ("without native bfloat16" in warned[0] and "'auto' picks fp32" in warned[0])

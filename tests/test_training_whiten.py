@@ -147,7 +147,8 @@ def test_pooled_input_outputs_the_power_normalised_pooled_sum():
     assert plain.min() >= 0  # sums of ReLU products
     captured = {}
     hook = model.output.register_forward_hook(lambda module, args, out: captured.setdefault("pooled", args[0]))
-    output_features(model, sets)
+    with torch.no_grad():  # the training module's own forward (output_features runs the fused inference copy)
+        model.eval()(AirCode.pad([(torch.from_numpy(p), torch.from_numpy(d)) for p, d in sets]))
     hook.remove()
     np.testing.assert_allclose(plain, captured["pooled"].double().numpy(), rtol=1e-5, atol=1e-6)
     powered = output_features(pooled_input(model, 0.5), sets)

@@ -11,6 +11,8 @@ encoding the objects one by one, and padding never enters the BatchNorm statisti
 
 from __future__ import annotations
 
+import functools
+import logging
 from typing import Any
 
 import torch
@@ -18,16 +20,29 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def resolve_precision(setting: str) -> str:
-    """``auto`` picks bf16 only where the CPU computes it natively; emulated bf16 is slower than fp32."""
-    if setting != "auto":
-        return setting
+@functools.lru_cache(maxsize=1)
+def native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 matmuls natively (AVX512-BF16 or AMX) through oneDNN."""
     try:
         flags = open("/proc/cpuinfo").read()
     except OSError:
         flags = ""
-    native = ("avx512_bf16" in flags or "amx_bf16" in flags) and torch.backends.mkldnn.is_available()
-    return "bf16" if native else "fp32"
+    return ("avx512_bf16" in flags or "amx_bf16" in flags) and torch.backends.mkldnn.is_available()
+
+
+def resolve_precision(setting: str) -> str:
+    """``auto`` picks bf16 only where the CPU computes it natively; emulated bf16 is slower than fp32.
+
+    An explicit "bf16" is kept, with a warning where the CPU emulates it: on an AVX2-only CPU
+    (measured on a 2-core AMD EPYC) a bf16 autocast training step of the shipped model took
+    ~35 s against 0.85 s in float32."""
+    if setting != "auto":
+        if setting == "bf16" and not native_bf16():
+            logging.getLogger("aircode_server").warning(
+                "precision bf16 on a CPU without native bfloat16 (no avx512_bf16 / amx_bf16 in /proc/cpuinfo): "
+                "emulated, many times slower than fp32 (a training step ~40x); 'auto' picks fp32 here")
+        return setting
+    return "bf16" if native_bf16() else "fp32"
 
 
 def _check_inputs(data: dict, descriptor_dim: int):
@@ -486,8 +501,15 @@ class AirCodeInference(nn.Module):
             raise RuntimeError("AirCodeInference is inference-only; train the AirCode it was built from")
         return super().train(False)
 
-    def encode_packed(self, positions: torch.Tensor, descriptors: torch.Tensor, counts: list[int]) -> torch.Tensor:
-        """positions (M, 2), descriptors (M, N_p) of all objects back to back; counts (B,) -> (B, N_o)."""
+    def encode_packed(
+        self, positions: torch.Tensor, descriptors: torch.Tensor, counts: list[int], key: str = "descriptor"
+    ) -> torch.Tensor:
+        """positions (M, 2), descriptors (M, N_p) of all objects back to back; counts (B,) -> (B, N_o).
+
+        ``key``: "descriptor" (the stored descriptor), or "output", W_o's output before the
+        output power and the normalisation (``AirCode.forward``'s "output", what whitening fits)."""
+        if key not in ("descriptor", "output"):
+            raise ValueError(f"key must be 'descriptor' or 'output', got {key!r}")
         total = sum(counts)
         _check_shape("positions", positions, (total, 2))
         _check_shape("descriptors", descriptors, (total, self.descriptor_dim))
@@ -518,7 +540,10 @@ class AirCodeInference(nn.Module):
             pooled = torch.stack([chunk.sum(dim=0) for chunk in torch.split(products, counts)])
         pooled = power_normalise(pooled.float(), self.pool_power)
         # The sum runs before W_o, so the 2048 x 2048 matmul happens once per object, not per key-point.
-        return F.normalize(signed_power(self.output(pooled), self.output_power), p=2, dim=-1)
+        output = self.output(pooled)
+        if key == "output":
+            return output
+        return F.normalize(signed_power(output, self.output_power), p=2, dim=-1)
 
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         descriptors, positions, mask = _check_inputs(data, self.descriptor_dim)

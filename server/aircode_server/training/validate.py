@@ -76,6 +76,16 @@ class ValidationSets(NamedTuple):
     bent_boxes: list[ObjectPair]
 
 
+class _SharedViews:
+    """The key-points and the fixed warped views (generation 0 of each slot) of validation
+    images, computed once and handed to every set built from them: the mask, box and frame
+    sets read the same views, as do the bent masks and the bent boxes."""
+
+    def __init__(self) -> None:
+        self.features: dict[int, Any] = {}
+        self.views: dict[tuple[int, int], Any] = {}
+
+
 def build_validation_pairs(
     records: list[ImageRecord],
     extractor: Callable[[np.ndarray], dict[str, np.ndarray]],
@@ -86,6 +96,7 @@ def build_validation_pairs(
     boxes: bool = False,
     frames: bool = False,
     bent: bool = False,
+    shared: _SharedViews | None = None,
 ) -> list[ObjectPair]:
     """Object pairs (original view, fixed warped view) of every usable validation object.
 
@@ -94,6 +105,8 @@ def build_validation_pairs(
     gives one whole-frame pair per image instead (views.whole_frame_pair with the
     ``frame_max_keypoints`` and ``frame_crop`` of ``conf``), also for images without objects.
     bent=True bends the warped views as well (``conf["bent_deformation"]``), objects only.
+    ``shared`` (build_validation_sets) reuses the key-points and views of an earlier call with
+    the same records, conf and ``bent``: the same pairs, computed once.
     """
     if boxes and frames:
         raise ValueError("give boxes=True or frames=True, not both")
@@ -122,13 +135,18 @@ def build_validation_pairs(
     features = FeatureCache(extractor, cache_dir)
     pool = WarpPool(records, extractor, views_per_image=int(conf["views_per_image"]), seed=int(conf["seed"]), cache_dir=cache_dir,
                     deformation_conf=dict(conf["bent_deformation"]) if bent else None)
+    shared = shared if shared is not None else _SharedViews()
     pairs: list[ObjectPair] = []
     for index, record in enumerate(records):
-        image = usable_objects(record, features(record), view_conf)
+        if index not in shared.features:
+            shared.features[index] = features(record)
+        image = usable_objects(record, shared.features[index], view_conf)
         if not image.object_indices and not frames:
             continue
         for slot in range(int(conf["views_per_image"])):
-            view = pool.refresh(index, slot)
+            if (index, slot) not in shared.views:
+                shared.views[(index, slot)] = pool.refresh(index, slot)  # generation 0: every build's view
+            view = shared.views[(index, slot)]
             rng = np.random.default_rng([int(conf["seed"]), index, slot])
             if frames:
                 frame = whole_frame_pair(index, image, view, view_conf, rng)
@@ -151,14 +169,18 @@ def build_validation_sets(
     ``bent_regions``: bent boxes need both) or when there are fewer than 2 mask pairs (no
     validation)."""
     full = {**validation_conf, **(conf or {})}
+    # Each set is built as build_validation_pairs builds it alone; the unbent sets share their
+    # key-points and views, as do the two bent ones (their originals are the unbent ones').
+    unbent_views, bent_views = _SharedViews(), _SharedViews()
+    bent_views.features = unbent_views.features
     build = {"cache_dir": cache_dir, "view_conf": view_conf, "conf": conf}
-    pairs = build_validation_pairs(records, extractor, **build)
+    pairs = build_validation_pairs(records, extractor, shared=unbent_views, **build)
     if len(pairs) < 2:
         return ValidationSets(pairs, [], [], [], [])
-    boxes = build_validation_pairs(records, extractor, boxes=True, **build) if full["box_regions"] else []
-    frames = build_validation_pairs(records, extractor, frames=True, **build) if full["frame_regions"] else []
-    bent = build_validation_pairs(records, extractor, bent=True, **build) if full["bent_regions"] else []
-    bent_boxes = (build_validation_pairs(records, extractor, boxes=True, bent=True, **build)
+    boxes = build_validation_pairs(records, extractor, boxes=True, shared=unbent_views, **build) if full["box_regions"] else []
+    frames = build_validation_pairs(records, extractor, frames=True, shared=unbent_views, **build) if full["frame_regions"] else []
+    bent = build_validation_pairs(records, extractor, bent=True, shared=bent_views, **build) if full["bent_regions"] else []
+    bent_boxes = (build_validation_pairs(records, extractor, boxes=True, bent=True, shared=bent_views, **build)
                   if full["bent_regions"] and full["box_regions"] else [])
     return ValidationSets(pairs, boxes, frames, bent, bent_boxes)
 
@@ -236,23 +258,26 @@ def validation_card(val_data: Sequence[str], num_images: int, sets: ValidationSe
 def encode_sets(
     model: AirCode, sets: list[tuple[np.ndarray, np.ndarray]], batch_objects: int = 64, key: str = "descriptor"
 ) -> np.ndarray:
-    """[(positions (n,2), descriptors (n,Dp))] -> (M, output_dim) float32, in eval mode, no grad.
+    """[(positions (n,2), descriptors (n,Dp))] -> (M, output_dim) float32, the eval-mode maths, no grad.
 
-    ``key``: which (B, output_dim) result of AirCode.forward, the descriptor D or its ``output``
-    before normalisation (whiten.py fits on that)."""
-    was_training = model.training
-    model.eval()
+    Runs the fused float32 inference copy (``AirCode.optimize_for_inference("fp32")``: BatchNorm
+    folded, no padding; the same maths as ``model.eval()`` within float32 rounding, ~1.7x faster
+    on the CPU), built afresh from the model's current weights and statistics; ``model`` is left
+    as it was. ``key``: the descriptor D, or its ``output`` before the output power and the
+    normalisation (whiten.py fits on that)."""
+    if not sets:
+        return np.zeros((0, model.output_dim), np.float32)
+    inference = model.optimize_for_inference("fp32")
     device = next(model.parameters()).device
     out = []
-    try:
-        with torch.no_grad():
-            for start in range(0, len(sets), batch_objects):
-                chunk = [(torch.from_numpy(p), torch.from_numpy(d)) for p, d in sets[start : start + batch_objects]]
-                batch = {k: v.to(device) for k, v in AirCode.pad(chunk).items()}
-                out.append(model(batch)[key].float().cpu().numpy())
-    finally:
-        model.train(was_training)
-    return np.concatenate(out, axis=0) if out else np.zeros((0, model.output_dim), np.float32)
+    with torch.no_grad():
+        for start in range(0, len(sets), batch_objects):
+            chunk = sets[start : start + batch_objects]
+            positions = torch.from_numpy(np.concatenate([p for p, _ in chunk])).to(device)
+            descriptors = torch.from_numpy(np.concatenate([d for _, d in chunk])).to(device)
+            counts = [len(p) for p, _ in chunk]
+            out.append(inference.encode_packed(positions, descriptors, counts, key=key).float().cpu().numpy())
+    return np.concatenate(out, axis=0)
 
 
 def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
