@@ -91,3 +91,12 @@ def test_bench_small_box_keypoints_quick_json():
         assert run["objects"] == base["objects"] > 0 and stats["boxes"] > 0
         assert stats["after"] > stats["before"], "upscaled crops must find more key-points"
         assert all(0.0 <= ap[0] <= 1.0 for ap in run["aps"].values())
+
+
+def test_bench_validation_speed_quick_json():
+    """The fused copy scores validation as the plain eval-mode forward did (same selection)."""
+    result = run_quick("validation_speed.py")
+    assert result["quick"] is True and result["images"] == 3 and result["weights_id"].startswith("aircode-sift128-")
+    assert result["sets"]["masks"] > 0 and result["sets"]["bent_masks"] > 0
+    assert result["fused"]["selection"] == pytest.approx(result["plain"]["selection"], abs=1e-6)
+    assert result["plain"]["seconds"] > 0 and result["fused"]["seconds"] > 0 and result["speedup"] > 0
