@@ -100,3 +100,12 @@ def test_bench_validation_speed_quick_json():
     assert result["sets"]["masks"] > 0 and result["sets"]["bent_masks"] > 0
     assert result["fused"]["selection"] == pytest.approx(result["plain"]["selection"], abs=1e-6)
     assert result["plain"]["seconds"] > 0 and result["fused"]["seconds"] > 0 and result["speedup"] > 0
+
+
+def test_bench_train_precision_quick_json():
+    """Both precisions time a training step of the shipped model, all modules and positions only."""
+    result = run_quick("train_precision.py")
+    assert result["quick"] is True and result["objects"] == 4 and isinstance(result["native_bf16"], bool)
+    assert set(result["runs"]) == {"all", "position encoder only"}
+    for run in result["runs"].values():
+        assert run["fp32"] > 0 and run["bf16"] > 0 and run["ratio"] == pytest.approx(run["bf16"] / run["fp32"])

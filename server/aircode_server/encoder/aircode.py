@@ -34,13 +34,13 @@ def resolve_precision(setting: str) -> str:
     """``auto`` picks bf16 only where the CPU computes it natively; emulated bf16 is slower than fp32.
 
     An explicit "bf16" is kept, with a warning where the CPU emulates it: on an AVX2-only CPU
-    (measured on a 2-core AMD EPYC) a bf16 autocast training step of the shipped model took
-    ~35 s against 0.85 s in float32."""
+    (a 2-core AMD EPYC, ``python bench/train_precision.py``) a bf16 autocast training step of
+    the shipped model on 24 objects took 31 s against 1.0 s in float32 (30-47x)."""
     if setting != "auto":
         if setting == "bf16" and not native_bf16():
             logging.getLogger("aircode_server").warning(
                 "precision bf16 on a CPU without native bfloat16 (no avx512_bf16 / amx_bf16 in /proc/cpuinfo): "
-                "emulated, many times slower than fp32 (a training step ~40x); 'auto' picks fp32 here")
+                "emulated, many times slower than fp32 (a training step 30-47x, bench/train_precision.py); 'auto' picks fp32 here")
         return setting
     return "bf16" if native_bf16() else "fp32"
 
