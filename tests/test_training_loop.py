@@ -15,7 +15,13 @@ from aircode_server.encoder.weights import load_weights
 from aircode_server.training.data import ImageRecord, load_dataset
 from aircode_server.training.losses import aircode_loss
 from aircode_server.training.train import Trainer, build_parser, conf_from_args, hold_out_validation, train_main
-from aircode_server.training.validate import average_precision, revisit_metrics
+from aircode_server.training.validate import (
+    average_precision,
+    build_validation_pairs,
+    build_validation_sets,
+    encode_sets,
+    revisit_metrics,
+)
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 COCO128 = DATASETS / "coco128"
@@ -725,3 +731,29 @@ def test_selection_is_the_mean_ap_over_masks_boxes_whole_frames_and_bent_objects
     card = trainer.model_card(trainer.summary(), exported="last")
     assert card["num_val_frames"] == len(records) and "frame_ap" in card["validation_protocol"]
     assert card["num_val_bent"] == len(trainer.val_bent_pairs) and "bent_ap" in card["validation_protocol"]
+
+
+def test_validation_sets_read_shared_views_and_encode_as_the_eval_model_does(records, extractor):
+    """The five sets built together (key-points and warped views computed once) are the sets
+    built one by one, and encode_sets (the fused copy) gives the eval-mode forward's output."""
+    together = build_validation_sets(records, extractor)
+    alone = [build_validation_pairs(records, extractor), build_validation_pairs(records, extractor, boxes=True),
+             build_validation_pairs(records, extractor, frames=True), build_validation_pairs(records, extractor, bent=True),
+             build_validation_pairs(records, extractor, boxes=True, bent=True)]
+    for name, built, single in zip(together._fields, together, alone):
+        assert len(built) == len(single) > 0, name
+        for a, b in zip(built, single):
+            for field in ("positions_a", "descriptors_a", "positions_b", "descriptors_b"):
+                assert np.array_equal(getattr(a, field), getattr(b, field)), (name, field)
+    torch.manual_seed(0)
+    model = AirCode({**TINY_MODEL, "descriptor_dim": 128})
+    model.train()
+    sets = [(p.positions_a, p.descriptors_a) for p in together.masks]
+    for key in ("descriptor", "output"):
+        model.eval()
+        with torch.no_grad():
+            reference = model(AirCode.pad([(torch.from_numpy(p), torch.from_numpy(d)) for p, d in sets]))[key].numpy()
+        model.train()
+        got = encode_sets(model, sets, batch_objects=3, key=key)
+        np.testing.assert_allclose(got, reference, atol=1e-5 * max(1.0, float(np.abs(reference).max())))
+        assert model.training  # left as it was

@@ -76,7 +76,7 @@ class ValidationSets(NamedTuple):
     bent_boxes: list[ObjectPair]
 
 
-class _SharedViews:
+class SharedViews:
     """The key-points and the fixed warped views (generation 0 of each slot) of validation
     images, computed once and handed to every set built from them: the mask, box and frame
     sets read the same views, as do the bent masks and the bent boxes."""
@@ -96,7 +96,7 @@ def build_validation_pairs(
     boxes: bool = False,
     frames: bool = False,
     bent: bool = False,
-    shared: _SharedViews | None = None,
+    shared: SharedViews | None = None,
 ) -> list[ObjectPair]:
     """Object pairs (original view, fixed warped view) of every usable validation object.
 
@@ -135,7 +135,7 @@ def build_validation_pairs(
     features = FeatureCache(extractor, cache_dir)
     pool = WarpPool(records, extractor, views_per_image=int(conf["views_per_image"]), seed=int(conf["seed"]), cache_dir=cache_dir,
                     deformation_conf=dict(conf["bent_deformation"]) if bent else None)
-    shared = shared if shared is not None else _SharedViews()
+    shared = shared if shared is not None else SharedViews()
     pairs: list[ObjectPair] = []
     for index, record in enumerate(records):
         if index not in shared.features:
@@ -171,7 +171,7 @@ def build_validation_sets(
     full = {**validation_conf, **(conf or {})}
     # Each set is built as build_validation_pairs builds it alone; the unbent sets share their
     # key-points and views, as do the two bent ones (their originals are the unbent ones').
-    unbent_views, bent_views = _SharedViews(), _SharedViews()
+    unbent_views, bent_views = SharedViews(), SharedViews()
     bent_views.features = unbent_views.features
     build = {"cache_dir": cache_dir, "view_conf": view_conf, "conf": conf}
     pairs = build_validation_pairs(records, extractor, shared=unbent_views, **build)
@@ -261,8 +261,8 @@ def encode_sets(
     """[(positions (n,2), descriptors (n,Dp))] -> (M, output_dim) float32, the eval-mode maths, no grad.
 
     Runs the fused float32 inference copy (``AirCode.optimize_for_inference("fp32")``: BatchNorm
-    folded, no padding; the same maths as ``model.eval()`` within float32 rounding, ~1.7x faster
-    on the CPU), built afresh from the model's current weights and statistics; ``model`` is left
+    folded, no padding; the same maths as ``model.eval()`` within float32 rounding, 1.45x faster
+    on the five validation sets, ``bench/validation_speed.py``), built afresh from the model's current weights and statistics; ``model`` is left
     as it was. ``key``: the descriptor D, or its ``output`` before the output power and the
     normalisation (whiten.py fits on that)."""
     if not sets:
