@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 import time
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from unittest import mock
 
@@ -52,6 +52,14 @@ def plain_encode_sets(model: AirCode, sets, batch_objects: int = 64, key: str = 
     return np.concatenate(out, axis=0)
 
 
+@contextmanager
+def plain_path():
+    """Validation as it ran before the fused copy: no copy is built, every encoding is plain."""
+    with mock.patch.object(AirCode, "optimize_for_inference", lambda self, precision="fp32": self), \
+            mock.patch.object(validate, "encode_sets", plain_encode_sets):
+        yield
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", default=VALIDATION)
@@ -73,14 +81,14 @@ def main(argv: list[str] | None = None) -> dict:
     build_seconds = time.perf_counter() - started
     result: dict = {"machine": machine_line(), "weights_id": info.id, "images": len(records), "quick": args.quick,
                     "sets": {name: len(pairs) for name, pairs in sets._asdict().items()}, "build_seconds": build_seconds}
-    for name in ("plain", "fused"):
-        seconds = []
-        for _ in range(args.repeats):
-            with mock.patch.object(validate, "encode_sets", plain_encode_sets) if name == "plain" else nullcontext():
+    seconds: dict[str, list[float]] = {"plain": [], "fused": []}
+    for _ in range(args.repeats):  # interleaved, so a slower moment of the machine hits both
+        for name in ("plain", "fused"):
+            with plain_path() if name == "plain" else nullcontext():
                 started = time.perf_counter()
                 figures = validate.score_validation(model, *sets)
-                seconds.append(time.perf_counter() - started)
-        result[name] = {"seconds": min(seconds), "selection": figures["selection"]}
+                seconds[name].append(time.perf_counter() - started)
+            result[name] = {"seconds": min(seconds[name]), "all_seconds": seconds[name], "selection": figures["selection"]}
     result["speedup"] = result["plain"]["seconds"] / result["fused"]["seconds"]
     print(f"machine: {result['machine']}", file=sys.stderr if args.json else sys.stdout)
     line = (f"{len(records)} images, {sum(result['sets'].values())} pairs (built in {build_seconds:.1f} s); "

@@ -757,3 +757,5 @@ def test_validation_sets_read_shared_views_and_encode_as_the_eval_model_does(rec
         got = encode_sets(model, sets, batch_objects=3, key=key)
         np.testing.assert_allclose(got, reference, atol=1e-5 * max(1.0, float(np.abs(reference).max())))
         assert model.training  # left as it was
+        # A given inference copy is used as it is (evaluate_model builds one for both sides).
+        assert np.array_equal(encode_sets(model.optimize_for_inference("fp32"), sets, batch_objects=3, key=key), got)

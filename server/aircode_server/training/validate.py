@@ -19,7 +19,7 @@ from typing import Any, Callable, NamedTuple
 import numpy as np
 import torch
 
-from ..encoder.aircode import AirCode
+from ..encoder.aircode import AirCode, AirCodeInference
 from ..encoder.regions import (
     FRAME_POOLING_GRIDS,
     MAX_KEYPOINTS_PER_OBJECT,
@@ -256,18 +256,20 @@ def validation_card(val_data: Sequence[str], num_images: int, sets: ValidationSe
 
 
 def encode_sets(
-    model: AirCode, sets: list[tuple[np.ndarray, np.ndarray]], batch_objects: int = 64, key: str = "descriptor"
+    model: AirCode | AirCodeInference, sets: list[tuple[np.ndarray, np.ndarray]], batch_objects: int = 64,
+    key: str = "descriptor",
 ) -> np.ndarray:
     """[(positions (n,2), descriptors (n,Dp))] -> (M, output_dim) float32, the eval-mode maths, no grad.
 
     Runs the fused float32 inference copy (``AirCode.optimize_for_inference("fp32")``: BatchNorm
-    folded, no padding; the same maths as ``model.eval()`` within float32 rounding, 1.45x faster
-    on the five validation sets, ``bench/validation_speed.py``), built afresh from the model's current weights and statistics; ``model`` is left
-    as it was. ``key``: the descriptor D, or its ``output`` before the output power and the
-    normalisation (whiten.py fits on that)."""
+    folded, no padding; the same maths as ``model.eval()`` within float32 rounding, faster on
+    the CPU: ``bench/validation_speed.py``), built afresh from the model's current weights and
+    statistics, ``model`` left as it was; an inference copy given instead is used as it is
+    (evaluate_model builds one for both sides). ``key``: the descriptor D, or its ``output``
+    before the output power and the normalisation (whiten.py fits on that)."""
     if not sets:
         return np.zeros((0, model.output_dim), np.float32)
-    inference = model.optimize_for_inference("fp32")
+    inference = model if isinstance(model, AirCodeInference) else model.optimize_for_inference("fp32")
     device = next(model.parameters()).device
     out = []
     with torch.no_grad():
@@ -337,16 +339,17 @@ def revisit_metrics(descriptors_a: np.ndarray, descriptors_b: np.ndarray) -> dic
     }
 
 
-def evaluate_model(model: AirCode, pairs: list[ObjectPair], batch_objects: int = 64) -> dict[str, float]:
+def evaluate_model(model: AirCode | AirCodeInference, pairs: list[ObjectPair], batch_objects: int = 64) -> dict[str, float]:
     """Revisit metrics of a model over validation pairs; whole frames pooled as the service pools
-    them (``validation_conf["frame_pooling"]``)."""
-    a = encode_pair_side(model, pairs, "a", batch_objects)
-    b = encode_pair_side(model, pairs, "b", batch_objects)
+    them (``validation_conf["frame_pooling"]``). Both sides read one fused inference copy."""
+    encoder = model if isinstance(model, AirCodeInference) else model.optimize_for_inference("fp32")
+    a = encode_pair_side(encoder, pairs, "a", batch_objects)
+    b = encode_pair_side(encoder, pairs, "b", batch_objects)
     return revisit_metrics(a, b)
 
 
 def encode_pair_side(
-    model: AirCode, pairs: Sequence[ObjectPair], side: str, batch_objects: int = 64, grids: Sequence | None = None
+    model: AirCode | AirCodeInference, pairs: Sequence[ObjectPair], side: str, batch_objects: int = 64, grids: Sequence | None = None
 ) -> np.ndarray:
     """Descriptors of view ``side`` ("a" or "b") of each pair: one set per object, the pooled
     frame descriptor (encoder.regions.frame_pooling_sets) for a whole-frame pair, pooled over
