@@ -1,4 +1,4 @@
-"""Five-set validation of the shipped weights: the fused float32 inference copy (what
+"""Six-set validation of the shipped weights: the fused float32 inference copy (what
 ``validate.encode_sets`` runs) against the plain ``AirCode.eval()`` forward it replaced, same
 sets, same run. Prints the machine, the seconds of each and the selection of each.
 

@@ -15,6 +15,7 @@ from aircode_server.encoder.weights import load_weights
 from aircode_server.training.data import ImageRecord, load_dataset
 from aircode_server.training.losses import aircode_loss
 from aircode_server.training.train import Trainer, build_parser, conf_from_args, hold_out_validation, train_main
+from aircode_server.training.views import WHOLE_FRAME_INDEX
 from aircode_server.training.validate import (
     average_precision,
     build_validation_pairs,
@@ -187,7 +188,7 @@ def test_validation_pools_whole_frames_as_the_service_does():
     from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, frame_pooling_sets, pool_descriptors
     from aircode_server.training import validate
     from aircode_server.training.validate import encode_pair_side, encode_sets
-    from aircode_server.training.views import WHOLE_FRAME_INDEX, ObjectPair
+    from aircode_server.training.views import ObjectPair
 
     torch.manual_seed(0)
     model = AirCode().eval()
@@ -698,7 +699,8 @@ def test_init_weights_fine_tunes_from_a_weights_file(records, extractor, tmp_pat
 
 
 
-def test_selection_is_the_mean_ap_over_masks_boxes_whole_frames_and_bent_objects(records, extractor, tmp_path, monkeypatch):
+def test_selection_is_the_mean_ap_over_masks_boxes_whole_frames_bent_objects_and_neighbour_boxes(
+        records, extractor, tmp_path, monkeypatch):
     import aircode_server.training.validate as validate_module
 
     trainer = Trainer(records[:3], extractor=extractor, val_records=records, conf=_conf(steps=1), cache_dir=tmp_path / "c")
@@ -711,8 +713,21 @@ def test_selection_is_the_mean_ap_over_masks_boxes_whole_frames_and_bent_objects
     assert all(np.array_equal(p.positions_a, q.positions_a) for p, q in zip(trainer.val_pairs, trainer.val_bent_pairs))
     assert any(len(p.positions_b) != len(q.positions_b) or not np.array_equal(p.positions_b, q.positions_b)
                for p, q in zip(trainer.val_pairs, trainer.val_bent_pairs))
+    # The neighbour set: every box of the box set, then boxes beside them (their own objects, negatives
+    # of the box they were moved from) that share key-points with it.
+    boxes = [(p.image_index, p.object_index) for p in trainer.val_box_pairs]
+    assert [(p.image_index, p.object_index) for p in trainer.val_neighbour_box_pairs if p.object_index >= 0] == boxes
+    neighbours = [p for p in trainer.val_neighbour_box_pairs if p.object_index < 0]
+    assert neighbours and all(p.object_index > WHOLE_FRAME_INDEX for p in neighbours)
+
+    def shares_keypoints(neighbour):
+        rows = {tuple(r) for r in neighbour.descriptors_a.round(5).tolist()}
+        return any(rows & {tuple(r) for r in p.descriptors_a.round(5).tolist()}
+                   for p in trainer.val_box_pairs if p.image_index == neighbour.image_index)
+
+    assert any(shares_keypoints(n) for n in neighbours)
     by_set = {id(trainer.val_pairs): 0.9, id(trainer.val_box_pairs): 0.6, id(trainer.val_frame_pairs): 0.3,
-              id(trainer.val_bent_pairs): 0.8, id(trainer.val_bent_box_pairs): 0.4}
+              id(trainer.val_bent_pairs): 0.8, id(trainer.val_bent_box_pairs): 0.4, id(trainer.val_neighbour_box_pairs): 0.6}
 
     def fake_evaluate(model, pairs, batch_objects=64):
         return {"ap": by_set[id(pairs)], "threshold": 0.5, "recall_at_1": 1.0, "num_objects": len(pairs)}
@@ -720,26 +735,31 @@ def test_selection_is_the_mean_ap_over_masks_boxes_whole_frames_and_bent_objects
     monkeypatch.setattr(validate_module, "evaluate_model", fake_evaluate)
     figures = trainer.score(trainer.model)
     assert figures["box_ap"] == 0.6 and figures["frame_ap"] == 0.3 and figures["frame_num_objects"] == len(records)
-    assert figures["bent_ap"] == 0.8 and figures["bent_box_ap"] == 0.4
+    assert figures["bent_ap"] == 0.8 and figures["bent_box_ap"] == 0.4 and figures["neighbour_box_ap"] == 0.6
     assert figures["selection"] == pytest.approx(0.6)
     only_objects = Trainer(records[:3], extractor=extractor, val_records=records, cache_dir=tmp_path / "c",
-                           conf=_conf(steps=1, validation={"frame_regions": False, "bent_regions": False}))
+                           conf=_conf(steps=1, validation={"frame_regions": False, "bent_regions": False,
+                                                           "neighbour_regions": False}))
     assert only_objects.val_frame_pairs == [] and only_objects.val_bent_pairs == only_objects.val_bent_box_pairs == []
+    assert only_objects.val_neighbour_box_pairs == []
     assert only_objects.validation_signature() != trainer.validation_signature()  # frames change the validation set
     by_set = {id(only_objects.val_pairs): 0.9, id(only_objects.val_box_pairs): 0.6}
     assert only_objects.score(only_objects.model)["selection"] == pytest.approx(0.75)
     card = trainer.model_card(trainer.summary(), exported="last")
     assert card["num_val_frames"] == len(records) and "frame_ap" in card["validation_protocol"]
     assert card["num_val_bent"] == len(trainer.val_bent_pairs) and "bent_ap" in card["validation_protocol"]
+    assert card["num_val_neighbours"] == len(trainer.val_neighbour_box_pairs) and "neighbour_box_ap" in card["validation_protocol"]
 
 
 def test_validation_sets_read_shared_views_and_encode_as_the_eval_model_does(records, extractor):
-    """The five sets built together (key-points and warped views computed once) are the sets
+    """The six sets built together (key-points and warped views computed once) are the sets
     built one by one, and encode_sets (the fused copy) gives the eval-mode forward's output."""
     together = build_validation_sets(records, extractor)
     alone = [build_validation_pairs(records, extractor), build_validation_pairs(records, extractor, boxes=True),
              build_validation_pairs(records, extractor, frames=True), build_validation_pairs(records, extractor, bent=True),
-             build_validation_pairs(records, extractor, boxes=True, bent=True)]
+             build_validation_pairs(records, extractor, boxes=True, bent=True),
+             build_validation_pairs(records, extractor, neighbours=True)]
+    assert len(alone) == len(together._fields)
     for name, built, single in zip(together._fields, together, alone):
         assert len(built) == len(single) > 0, name
         for a, b in zip(built, single):

@@ -201,11 +201,12 @@ class Trainer:
         self.val_frame_pairs: list[ObjectPair] = []
         self.val_bent_pairs: list[ObjectPair] = []
         self.val_bent_box_pairs: list[ObjectPair] = []
+        self.val_neighbour_box_pairs: list[ObjectPair] = []
         self.num_val_images = 0
         if val_records:
             self.num_val_images = len(val_records)
             (self.val_pairs, self.val_box_pairs, self.val_frame_pairs, self.val_bent_pairs,
-             self.val_bent_box_pairs) = build_validation_sets(
+             self.val_bent_box_pairs, self.val_neighbour_box_pairs) = build_validation_sets(
                 val_records, extractor, cache_dir=self.cache_dir, view_conf=conf["view"], conf=conf["validation"]
             )
             if len(self.val_pairs) < 2:
@@ -388,7 +389,7 @@ class Trainer:
         """Validation figures of ``model`` as it is (no BatchNorm recalibration, nothing kept)."""
         batch_objects = int({**validation_conf, **self.conf["validation"]}["batch_objects"])
         return score_validation(model, self.val_pairs, self.val_box_pairs, self.val_frame_pairs, self.val_bent_pairs,
-                                self.val_bent_box_pairs, batch_objects)
+                                self.val_bent_box_pairs, self.val_neighbour_box_pairs, batch_objects)
 
     def validate(self) -> dict[str, Any] | None:
         """Revisit AP etc. on the validation pairs; keeps checkpoint_best.pt on a new best AP."""
@@ -467,7 +468,8 @@ class Trainer:
         """What makes two runs' validation figures comparable: the same objects and key-point sets."""
         return [
             [p.image_index, p.object_index, len(p.positions_a), len(p.positions_b)]
-            for p in [*self.val_pairs, *self.val_box_pairs, *self.val_frame_pairs, *self.val_bent_pairs, *self.val_bent_box_pairs]
+            for p in [*self.val_pairs, *self.val_box_pairs, *self.val_frame_pairs, *self.val_bent_pairs, *self.val_bent_box_pairs,
+                      *self.val_neighbour_box_pairs]
         ]
 
     def save_checkpoint(self, path: str | Path) -> Path:
@@ -714,6 +716,7 @@ class Trainer:
                 "num_val_objects": len(self.val_pairs),
                 "num_val_frames": len(self.val_frame_pairs),
                 "num_val_bent": len(self.val_bent_pairs),
+                "num_val_neighbours": len(self.val_neighbour_box_pairs),
                 "initialized_from": self.initialized_from,  # None = a random initialisation
                 "seed": self.conf["seed"],
                 "batch_images": self.conf["batch_images"],

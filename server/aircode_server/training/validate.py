@@ -63,6 +63,13 @@ validation_conf: dict[str, Any] = {
     # bent: a place does not deform between two visits.
     "bent_regions": True,
     "bent_deformation": {"probability": 1.0},
+    # Also measure the boxes beside their neighbours (neighbour_box_ap): every object by its box
+    # and up to neighbour_boxes_per_image boxes of an object's size moved by 30-70 % of it, sharing
+    # up to 70 % of their key-points with any object (the training neighbour boxes,
+    # views.neighbour_regions), each its own object in both views, so a box and its neighbour are
+    # a negative pair that shares key-points, as the detector boxes of two people side by side.
+    "neighbour_regions": True,
+    "neighbour_boxes_per_image": 3,
 }
 
 
@@ -74,6 +81,7 @@ class ValidationSets(NamedTuple):
     frames: list[ObjectPair]
     bent_masks: list[ObjectPair]
     bent_boxes: list[ObjectPair]
+    neighbour_boxes: list[ObjectPair]
 
 
 class SharedViews:
@@ -96,6 +104,7 @@ def build_validation_pairs(
     boxes: bool = False,
     frames: bool = False,
     bent: bool = False,
+    neighbours: bool = False,
     shared: SharedViews | None = None,
 ) -> list[ObjectPair]:
     """Object pairs (original view, fixed warped view) of every usable validation object.
@@ -105,6 +114,8 @@ def build_validation_pairs(
     gives one whole-frame pair per image instead (views.whole_frame_pair with the
     ``frame_max_keypoints`` and ``frame_crop`` of ``conf``), also for images without objects.
     bent=True bends the warped views as well (``conf["bent_deformation"]``), objects only.
+    neighbours=True gives every object by its box followed by up to ``neighbour_boxes_per_image``
+    neighbour boxes per image (views.neighbour_regions; object_index -1, -2, ...), unbent.
     ``shared`` (build_validation_sets) reuses the key-points and views of an earlier call with
     the same records, conf and ``bent``: the same pairs, computed once.
     """
@@ -112,6 +123,8 @@ def build_validation_pairs(
         raise ValueError("give boxes=True or frames=True, not both")
     if bent and frames:
         raise ValueError("whole frames are validated unbent; give bent=True with objects only")
+    if neighbours and (frames or bent):
+        raise ValueError("neighbour boxes are validated unbent and beside objects; give neighbours=True alone or with boxes=True")
     conf = {**validation_conf, **(conf or {})}
     if conf["max_images"] is not None:
         records = records[: int(conf["max_images"])]
@@ -119,12 +132,12 @@ def build_validation_pairs(
         **(view_conf or {}),
         "max_objects_per_image": None,
         "mask_augment": bool(conf["mask_augment"]),
-        "box_probability": 1.0 if boxes else 0.0,
+        "box_probability": 1.0 if boxes or neighbours else 0.0,
         # Only the annotated instances, as they are: random or neighbour training boxes, whole frames, moved box
         # backgrounds, key-point subsampling or two-sided frame crops would change the set with a
         # training option and make validation figures of two runs incomparable.
         "random_regions_per_image": 0,
-        "neighbour_regions_per_image": 0,
+        "neighbour_regions_per_image": int(conf["neighbour_boxes_per_image"]) if neighbours else 0,
         "box_context_shift": 0.0,
         "subsample_probability": 0.0,
         "whole_frame_probability": 0.0,
@@ -164,10 +177,10 @@ def build_validation_sets(
     view_conf: dict[str, Any] | None = None,
     conf: dict[str, Any] | None = None,
 ) -> ValidationSets:
-    """The mask, box, whole-frame, bent-mask and bent-box pairs of the validation images; all
-    but the masks empty where ``conf`` turns them off (``box_regions``, ``frame_regions``,
-    ``bent_regions``: bent boxes need both) or when there are fewer than 2 mask pairs (no
-    validation)."""
+    """The mask, box, whole-frame, bent-mask, bent-box and neighbour-box pairs of the validation
+    images; all but the masks empty where ``conf`` turns them off (``box_regions``,
+    ``frame_regions``, ``bent_regions``: bent boxes need both, ``neighbour_regions``: neighbour
+    boxes need boxes) or when there are fewer than 2 mask pairs (no validation)."""
     full = {**validation_conf, **(conf or {})}
     # Each set is built as build_validation_pairs builds it alone; the unbent sets share their
     # key-points and views, as do the two bent ones (their originals are the unbent ones').
@@ -176,13 +189,15 @@ def build_validation_sets(
     build = {"cache_dir": cache_dir, "view_conf": view_conf, "conf": conf}
     pairs = build_validation_pairs(records, extractor, shared=unbent_views, **build)
     if len(pairs) < 2:
-        return ValidationSets(pairs, [], [], [], [])
+        return ValidationSets(pairs, [], [], [], [], [])
     boxes = build_validation_pairs(records, extractor, boxes=True, shared=unbent_views, **build) if full["box_regions"] else []
     frames = build_validation_pairs(records, extractor, frames=True, shared=unbent_views, **build) if full["frame_regions"] else []
     bent = build_validation_pairs(records, extractor, bent=True, shared=bent_views, **build) if full["bent_regions"] else []
     bent_boxes = (build_validation_pairs(records, extractor, boxes=True, bent=True, shared=bent_views, **build)
                   if full["bent_regions"] and full["box_regions"] else [])
-    return ValidationSets(pairs, boxes, frames, bent, bent_boxes)
+    neighbour_boxes = (build_validation_pairs(records, extractor, neighbours=True, shared=unbent_views, **build)
+                       if full["neighbour_regions"] and full["box_regions"] else [])
+    return ValidationSets(pairs, boxes, frames, bent, bent_boxes, neighbour_boxes)
 
 
 def score_validation(
@@ -192,15 +207,18 @@ def score_validation(
     frame_pairs: Sequence[ObjectPair] = (),
     bent_pairs: Sequence[ObjectPair] = (),
     bent_box_pairs: Sequence[ObjectPair] = (),
+    neighbour_box_pairs: Sequence[ObjectPair] = (),
     batch_objects: int = 64,
 ) -> dict[str, Any]:
     """Validation figures of ``model`` as it is: the mask pairs' metrics, ``box_*``,
-    ``frame_*``, ``bent_*`` and ``bent_box_*`` ones, and ``selection``, the mean AP over the
-    kinds of region the server receives (masks, boxes, whole frames; objects also bent), so
-    weights are picked for all of them."""
+    ``frame_*``, ``bent_*``, ``bent_box_*`` and ``neighbour_box_*`` ones, and ``selection``,
+    the mean AP over the kinds of region the server receives (masks, boxes, whole frames;
+    objects also bent, boxes also beside overlapping neighbours), so weights are picked for all
+    of them."""
     metrics: dict[str, Any] = evaluate_model(model, pairs, batch_objects)
     aps = [metrics["ap"]]
-    kinds = (("box", box_pairs), ("frame", frame_pairs), ("bent", bent_pairs), ("bent_box", bent_box_pairs))
+    kinds = (("box", box_pairs), ("frame", frame_pairs), ("bent", bent_pairs), ("bent_box", bent_box_pairs),
+             ("neighbour_box", neighbour_box_pairs))
     for kind, extra_pairs in kinds:
         if len(extra_pairs) >= 2:
             extra = evaluate_model(model, extra_pairs, batch_objects)
@@ -228,7 +246,9 @@ def validation_protocol() -> str:
         f"(seed {validation_conf['seed']}; homography + photometric + mask noise); positive = same object; "
         "objects by mask (ap), by box (box_ap), by mask and by box against the warped view bent as well "
         "(bent_ap, bent_box_ap, when num_val_bent > 0: a smooth random displacement field, as a deforming "
-        "object moves) and whole frames against a seeded crop of the warped view (frame_ap, when "
+        "object moves), by box beside up to "
+        f"{validation_conf['neighbour_boxes_per_image']} moved boxes per image that share key-points with them "
+        "(neighbour_box_ap, when num_val_neighbours > 0: two people side by side) and whole frames against a seeded crop of the warped view (frame_ap, when "
         "num_val_frames > 0; a frame's descriptor is "
         f"{describe_frame_pooling(tuple(validation_conf['frame_pooling']))}, as served); "
         "selection = the mean of these APs"
@@ -246,6 +266,7 @@ def validation_card(val_data: Sequence[str], num_images: int, sets: ValidationSe
         "num_val_objects": len(sets[0]),
         "num_val_frames": len(sets.frames),
         "num_val_bent": len(sets.bent_masks),
+        "num_val_neighbours": len(sets.neighbour_boxes),
         "threshold": figures["threshold"],  # best-F1 mask threshold on validation: the service's min_score
         "box_threshold": figures.get("box_threshold"),
         "validation_best": figures,
