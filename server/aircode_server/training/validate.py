@@ -86,8 +86,8 @@ class ValidationSets(NamedTuple):
 
 class SharedViews:
     """The key-points and the fixed warped views (generation 0 of each slot) of validation
-    images, computed once and handed to every set built from them: the mask, box and frame
-    sets read the same views, as do the bent masks and the bent boxes."""
+    images, computed once and handed to every set built from them: the mask, box, frame and
+    neighbour-box sets read the same views, as do the bent masks and the bent boxes."""
 
     def __init__(self) -> None:
         self.features: dict[int, Any] = {}
