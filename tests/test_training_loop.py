@@ -373,6 +373,37 @@ def test_resume_drops_a_best_measured_on_another_validation_set(records, extract
     assert other.best is None
 
 
+def test_cli_mirror_images_trains_on_a_mirrored_copy_of_each_training_image_but_never_of_validation(tmp_path, monkeypatch):
+    import aircode_server.training.train as train_module
+
+    torch.set_num_threads(1)
+    data = _tiny_coco(tmp_path / "tiny", "train2017", TINY_IMAGES[:3])
+    _tiny_coco(tmp_path / "tiny", "val2017", [TINY_IMAGES[3], "000000000036.jpg"])
+    seen = {}
+
+    class Recording(train_module.Trainer):
+        def __init__(self, records, **kwargs):
+            seen["records"] = list(records)
+            super().__init__(records, **kwargs)
+
+    monkeypatch.setattr(train_module, "Trainer", Recording)
+    export = tmp_path / "mirrored.pt"
+    code = train_main([
+        "--data", str(data), "--data", f"{data}::val2017", "--val-data", str(data), "--val-max-images", "1",
+        "--mirror-images", "--steps", "1", "--batch-images", "3", "--no-warp-worker", "--refresh-per-step", "1",
+        "--views-per-image", "1", "--val-every", "0", "--threads", "1", "--model-conf", json.dumps(TINY_MODEL),
+        "--max-keypoints-per-object", "32", "--no-progress", "--export-last", "--export", str(export),
+        "--cache-dir", str(tmp_path / "cache"),
+    ])
+    assert code == 0
+    names = sorted((r.path.name, r.mirrored) for r in seen["records"])
+    trained = [*TINY_IMAGES[:3], "000000000036.jpg"]  # the rest of the val split trains, TINY_IMAGES[3] validates
+    assert names == sorted((name, mirrored) for name in trained for mirrored in (False, True))
+    card = json.loads(export.with_suffix(".json").read_text())
+    assert card["num_train_images"] == 8 and card["num_train_images_mirrored"] == 4
+    assert list((tmp_path / "cache" / "original").glob("*-mirrored-*.npz"))
+
+
 def test_validation_images_are_held_out_of_training_and_the_rest_of_their_split_trains():
     def rec(folder, name):
         return ImageRecord(path=Path(folder) / name, width=64, height=48)

@@ -10,7 +10,7 @@ import pytest
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.regions import prepare_regions
 from aircode_server.training.augment import apply_homography
-from aircode_server.training.data import ImageRecord, ObjectAnnotation, load_dataset
+from aircode_server.training.data import ImageRecord, ObjectAnnotation, load_dataset, mirror_record
 from aircode_server.training.views import (
     FeatureCache,
     WarpPool,
@@ -57,6 +57,31 @@ def test_feature_cache_reuses_disk_files(record, extractor, tmp_path):
     for key in ("keypoints", "descriptors", "scores"):
         assert np.array_equal(first[key], again[key])
     assert first["descriptors"].shape == (len(first["keypoints"]), 128)
+
+
+def test_a_mirrored_image_is_detected_afresh_and_cached_as_its_own_image(record, extractor, tmp_path):
+    counting = CountingExtractor(extractor)
+    original = FeatureCache(counting, tmp_path)(record)
+    mirrored = FeatureCache(counting, tmp_path)(mirror_record(record))
+    assert counting.calls == 2  # not the original's cache file
+    assert len(list((tmp_path / "original").glob("*-mirrored-*.npz"))) == 1
+    assert len(list((tmp_path / "original").glob("*.npz"))) == 2
+    FeatureCache(counting, tmp_path)(mirror_record(record))
+    assert counting.calls == 2  # the mirrored copy's own file is reused
+    # Detected on the flipped pixels: most points come back at x -> width - 1 - x, and the
+    # descriptors there differ (SIFT is not mirror-invariant), so it is a new key-point set.
+    flipped = original["keypoints"].copy()
+    flipped[:, 0] = record.width - 1 - flipped[:, 0]
+    distances = np.linalg.norm(flipped[:, None, :] - mirrored["keypoints"][None, :, :], axis=-1)
+    nearest = distances.argmin(axis=1)
+    close = distances.min(axis=1) < 1.0
+    assert close.mean() > 0.5
+    similarity = (original["descriptors"][close] * mirrored["descriptors"][nearest[close]]).sum(axis=1)
+    assert np.median(similarity) < 0.9
+    # Its warped views are seeded by its own key: not the original's warps.
+    view = WarpPool([record], extractor, seed=3).refresh(0, 0)
+    mirrored_view = WarpPool([mirror_record(record)], extractor, seed=3).refresh(0, 0)
+    assert not np.allclose(view.homography, mirrored_view.homography)
 
 
 def test_warped_views_are_redetected_and_seeded(record, extractor, tmp_path):

@@ -310,6 +310,14 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     assert main(["whiten", str(tmp_path / "in_bent.pt"), "--out", str(tmp_path / "unbent.pt"), *common,
                  "--deform-probability", "0"]) == 0
     assert "deformation" not in json.loads((tmp_path / "unbent.json").read_text())["whitening"]
+    # --mirror-images: the 4 images kept and a mirrored copy of each (new key-point sets), fitted together.
+    assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "mirror.pt"), *common, "--mirror-images"]) == 0
+    mirrored = json.loads((tmp_path / "mirror.json").read_text())["whitening"]
+    assert mirrored["num_train_images"] == 8 and mirrored["num_train_images_mirrored"] == 4
+    assert white["num_train_images_mirrored"] == 0
+    assert mirrored["num_pairs"] > white["num_pairs"]
+    assert mirrored["validation_input"]["selection"] == pytest.approx(white["validation_input"]["selection"])
+    assert load_weights(tmp_path / "mirror.pt")[1].id != info.id
 
 
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")

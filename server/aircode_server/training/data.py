@@ -13,12 +13,17 @@ Accepted ``--data`` forms (``load_dataset``):
     normalised to [0, 1]) whose images live in the matching ``images/<split>/`` folder,
     or a root holding ``instance_segmentation/labels/<split>/`` or ``labels/<split>/``.
 A ``PATH::SPLIT`` suffix picks a split explicitly (e.g. ``coco128::val2017``).
+
+``mirror_records`` adds left-right mirrored copies (``ImageRecord.mirrored``: the pixels are
+flipped when read, ``read_record_gray``, and the polygons and RLE masks are flipped with them).
+SIFT is not mirror-invariant, so a mirrored image is a new key-point set of the same objects:
+more training images where there are few.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -52,11 +57,14 @@ class ImageRecord:
     height: int
     objects: list[ObjectAnnotation] = field(default_factory=list)
     image_id: str = ""
+    # The image flipped left to right (mirror_record): read_record_gray flips its pixels, its
+    # objects are already flipped. It is its own image for caches and seeds (key).
+    mirrored: bool = False
 
     @property
     def key(self) -> str:
-        """Stable identity used for caches and seeds (absolute path)."""
-        return str(self.path.resolve())
+        """Stable identity used for caches and seeds (absolute path; ``#mirrored`` for a mirrored copy)."""
+        return str(self.path.resolve()) + ("#mirrored" if self.mirrored else "")
 
 
 # ----------------------------------------------------------------------------- masks
@@ -95,6 +103,43 @@ def object_mask(obj: ObjectAnnotation, height: int, width: int) -> np.ndarray:
         # Several polygons of one COCO instance are parts of one object (occlusion splits it).
         cv2.fillPoly(canvas, polygons, 1)
     return canvas.astype(bool)
+
+
+def encode_uncompressed_rle(mask: np.ndarray) -> dict:
+    """(H, W) bool mask -> COCO uncompressed RLE (the inverse of decode_uncompressed_rle)."""
+    height, width = mask.shape
+    flat = np.asarray(mask, dtype=bool).T.reshape(-1)  # column-major
+    changes = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    bounds = np.concatenate([[0], changes, [flat.size]])
+    counts = np.diff(bounds).tolist()
+    if flat.size and flat[0]:
+        counts = [0, *counts]  # the runs start with zeros
+    return {"size": [int(height), int(width)], "counts": [int(c) for c in counts]}
+
+
+def mirror_record(record: ImageRecord) -> ImageRecord:
+    """The left-right mirror image of an (unmirrored) record: x -> width - 1 - x for every
+    polygon point (object_mask fills pixel i around x = i, as OpenCV's key-points place it, so
+    the mirrored polygon rasterises to the flipped mask), RLE masks flipped column for column."""
+    if record.mirrored:
+        raise ValueError(f"{record.path} is already a mirrored copy")
+    last_column = float(record.width - 1)
+    objects = []
+    for obj in record.objects:
+        polygons = [np.stack([last_column - p[:, 0], p[:, 1]], axis=1).astype(np.float32) for p in obj.polygons]
+        rle = None
+        if obj.rle is not None:
+            rle = encode_uncompressed_rle(decode_uncompressed_rle(obj.rle)[:, ::-1])
+        objects.append(replace(obj, polygons=polygons, rle=rle))
+    return replace(record, objects=objects, mirrored=True)
+
+
+def mirror_records(records: list[ImageRecord]) -> list[ImageRecord]:
+    """The records followed by a mirrored copy of each that has none among them (the training
+    images; never validation's)."""
+    have = {r.key for r in records}
+    copies = [mirror_record(r) for r in records if not r.mirrored]
+    return [*records, *(c for c in copies if c.key not in have)]
 
 
 def polygon_bbox(obj: ObjectAnnotation) -> np.ndarray:
@@ -309,3 +354,9 @@ def read_gray(path: str | Path) -> np.ndarray:
     if image is None:
         raise DatasetError(f"cannot read image {path}")
     return image
+
+
+def read_record_gray(record: ImageRecord) -> np.ndarray:
+    """A record's image as gray uint8, flipped left to right for a mirrored copy."""
+    image = read_gray(record.path)
+    return np.ascontiguousarray(image[:, ::-1]) if record.mirrored else image

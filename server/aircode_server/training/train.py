@@ -40,7 +40,7 @@ from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import WeightsError, load_weights, save_weights
 from ..process_lock import FolderInUseError, lock_folder
 from .augment import check_deformation_conf
-from .data import DatasetError, ImageRecord, load_datasets
+from .data import DatasetError, ImageRecord, load_datasets, mirror_records
 from .losses import aircode_loss
 from .losses import default_conf as loss_defaults
 from .validate import (
@@ -184,6 +184,7 @@ class Trainer:
             raise ValueError(f"none of the {len(records)} training images has an object with enough key-points")
         self.images: list[ImageObjects] = [images[i] for i in keep]
         self.num_train_images = len(records)
+        self.num_train_images_mirrored = sum(1 for r in records if r.mirrored)
         self.pool = WarpPool(
             [image.record for image in self.images],
             extractor,
@@ -711,6 +712,7 @@ class Trainer:
                 "data": self.data_specs.get("train", []),
                 "val_data": self.data_specs.get("val", []),
                 "num_train_images": self.num_train_images,
+                "num_train_images_mirrored": self.num_train_images_mirrored,  # of num_train_images (--mirror-images)
                 "num_train_images_with_objects": len(self.images),
                 "num_val_images": self.num_val_images,
                 "num_val_objects": len(self.val_pairs),
@@ -814,6 +816,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--val-max-images", type=int, default=None)
     parser.add_argument("--checkpoint-every", type=int, default=train_conf["checkpoint_every"])
     parser.add_argument("--cache-dir", default=None, help="key-point cache (default OUT/../.cache/keypoints or none)")
+    add_mirror_arg(parser, "train")
     parser.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget from start-up; stops cleanly (validate, save, export) within it")
     parser.add_argument("--threads", type=int, default=None, help="torch / OpenCV CPU threads (the warp-view worker is one more thread)")
     parser.add_argument("--views-per-image", type=int, default=train_conf["views_per_image"])
@@ -976,6 +979,14 @@ def hold_out_validation(
     return kept, val_records
 
 
+def add_mirror_arg(parser: argparse.ArgumentParser, verb: str) -> None:
+    """--mirror-images (train and whiten)."""
+    parser.add_argument("--mirror-images", action="store_true",
+                        help=f"also {verb} on a left-right mirrored copy of every training image (polygons flipped with it): "
+                        "SIFT is not mirror-invariant, so each is a new key-point set of the same objects; the validation "
+                        "images are held out before, so neither they nor their mirrors are among them")
+
+
 def check_subsample_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """--subsample-probability in [0, 1], --subsample-keypoints 5 <= LOW <= HIGH (train and whiten)."""
     if args.subsample_probability is not None and not 0.0 <= args.subsample_probability <= 1.0:
@@ -1056,6 +1067,9 @@ def train_main(argv: list[str] | None = None) -> int:
         logger.error("%s", exc)
         return 2
     records, val_records = hold_out_validation(records, val_records, args.val_max_images)
+    if args.mirror_images:
+        records = mirror_records(records)  # after the hold-out: no validation image nor its mirror trains
+        logger.info("added a mirrored copy of each of the %d training images", len(records) // 2)
     if not records:
         logger.error("no training images are left once the validation images are held out")
         return 2

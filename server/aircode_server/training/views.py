@@ -41,7 +41,7 @@ from .augment import (
     warp_image,
     warp_mask,
 )
-from .data import ImageRecord, object_mask, read_gray
+from .data import ImageRecord, object_mask, read_record_gray
 
 Features = dict[str, np.ndarray]
 logger = logging.getLogger("aircode_server.training")
@@ -133,6 +133,16 @@ def _file_stamp(path: Path) -> list:
     return [str(path.resolve()), stat.st_size, stat.st_mtime_ns]
 
 
+def _record_stamp(record: ImageRecord) -> list:
+    """What the key-points of a record's pixels depend on: its file, and whether it is mirrored
+    (an unmirrored record's stamp is its file's, so caches written before mirroring still hold)."""
+    return [*_file_stamp(record.path), *(["mirrored"] if record.mirrored else [])]
+
+
+def _cache_stem(record: ImageRecord) -> str:
+    return record.path.stem + ("-mirrored" if record.mirrored else "")
+
+
 def extractor_signature(extractor: Any) -> list:
     """What makes two extractors give the same key-points: name + conf."""
     return [getattr(extractor, "name", type(extractor).__name__), getattr(extractor, "conf", {})]
@@ -178,13 +188,13 @@ class FeatureCache:
         path = None
         features = None
         if self.cache_dir is not None:
-            name = _stable_hash("original", _file_stamp(record.path), extractor_signature(self.extractor))
-            path = self.cache_dir / "original" / f"{record.path.stem}-{name}.npz"
+            name = _stable_hash("original", _record_stamp(record), extractor_signature(self.extractor))
+            path = self.cache_dir / "original" / f"{_cache_stem(record)}-{name}.npz"
             if path.is_file():
                 features = _load_features(path)
         if features is None:
             self.misses += 1
-            features = self.extractor(read_gray(record.path))
+            features = self.extractor(read_record_gray(record))
             if path is not None:
                 _save_features(path, features)
             # Same precision whether or not it came from disk, so runs do not depend on the cache.
@@ -273,7 +283,7 @@ class WarpPool:
         if self.cache_dir is not None:
             stamp = [
                 "warped",
-                _file_stamp(record.path),
+                _record_stamp(record),
                 extractor_signature(self.extractor),
                 self.homography_conf,
                 self.photometric_conf,
@@ -284,7 +294,7 @@ class WarpPool:
             if self.deformation_conf is not None:
                 stamp.append(self.deformation_conf)
             name = _stable_hash(*stamp)
-            path = self.cache_dir / "warped" / f"{record.path.stem}-{name}.npz"
+            path = self.cache_dir / "warped" / f"{_cache_stem(record)}-{name}.npz"
             if path.is_file():
                 cached = _load_features(path)
                 if cached is not None and "homography" in cached:
@@ -294,7 +304,7 @@ class WarpPool:
                     return WarpedView(cached["homography"].astype(np.float64), features, generation, slot, bend)
         rng = np.random.default_rng(self._view_seed(index, slot, generation))
         homography, features, _, bend = make_warped_view(
-            read_gray(record.path), self.extractor, rng, self.homography_conf, self.photometric_conf,
+            read_record_gray(record), self.extractor, rng, self.homography_conf, self.photometric_conf,
             self.deformation_conf,
         )
         if path is not None:

@@ -52,10 +52,11 @@ from ..encoder.weights import (
     load_weights,
 )
 from .augment import check_deformation_conf
-from .data import DatasetError, ImageRecord, load_datasets
+from .data import DatasetError, ImageRecord, load_datasets, mirror_records
 from .train import (
     MODEL_DESCRIPTION,
     add_deformation_args,
+    add_mirror_arg,
     add_subsample_args,
     check_deformation_args,
     check_subsample_args,
@@ -269,6 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_deformation_args(p, "a fitted view", "as the input's training bent its views")
     p.add_argument("--seed", type=int, default=0, help="seed of the training views")
     p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
+    add_mirror_arg(p, "fit the whitening")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -317,6 +319,8 @@ def whiten_main(argv: list[str] | None = None) -> int:
     records, val_records = hold_out_validation(records, val_records, args.val_max_images)
     if args.max_images is not None:
         records = records[: args.max_images]
+    if args.mirror_images:
+        records = mirror_records(records)  # of the --max-images kept
 
     card_in = dict(info.model_card or {})
     view = card_training_option(card_in, "view")  # the views the input was trained on
@@ -428,6 +432,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
             "P = (C_S + shrinkage * mean eigenvalue * I)^(-1/2), y -> P (y - mu)",
             "data": list(args.data),
             "num_train_images": len(records),
+            "num_train_images_mirrored": sum(1 for r in records if r.mirrored),  # of num_train_images (--mirror-images)
             "num_pairs": len(pairs),
             "views_per_image": args.views_per_image,
             "seed": args.seed,
