@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -105,7 +104,6 @@ def test_coco_crowd_rle_decodes():
     assert abs(mask.sum() - obj.area) <= 0.1 * obj.area
 
 
-@needs_datasets
 def test_uncompressed_rle_is_column_major():
     rle = {"size": [2, 3], "counts": [1, 2, 3]}  # column-major: one 0, two 1s, three 0s
     mask = decode_uncompressed_rle(rle)
@@ -134,7 +132,6 @@ def test_yolo_seg_file_parses_to_pixel_polygons():
     assert iou > 0.9
 
 
-@needs_datasets
 def test_yolo_seg_line_splits_merged_parts():
     # Two closed triangles merged on one line, as converters write multi-part polygons.
     line = "3 0.1 0.1 0.3 0.1 0.2 0.3 0.1 0.1 0.6 0.6 0.9 0.6 0.8 0.9 0.6 0.6"
@@ -161,14 +158,12 @@ def test_yolo_seg_line_splits_merged_parts():
         (COCO_TINY / "annotations" / "instances_val2017.json", "train", 80, "val2017"),
     ],
 )
-@needs_datasets
 def test_load_dataset_layouts(spec, split, count, folder):
     records = load_dataset(spec, split=split)
     assert len(records) == count
     assert all(r.path.parent.name == folder and r.path.is_file() for r in records)
 
 
-@needs_datasets
 def test_load_dataset_errors_name_the_path(tmp_path):
     with pytest.raises(DatasetError, match="does not exist"):
         load_dataset(tmp_path / "nope")
