@@ -13,6 +13,7 @@ from aircode_server.encoder.aircode import AirCode, power_normalise
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.weights import load_weights, save_weights
 from aircode_server.training.data import load_datasets
+from aircode_server.training.train import whitened_start_warning
 from aircode_server.training.validate import (
     build_validation_sets,
     revisit_metrics,
@@ -204,7 +205,12 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     assert side["training_stages"][0] == {"steps": "0-10"} and len(side["training_stages"]) == 2
     assert "learned whitening" in side["training_stages"][1]["steps"]
     assert side["whitened_from"]["model_card"]["view"] == view and side["keypoint_conf"] == card["keypoint_conf"]
-    source = load_weights(tmp_path / "in.pt")[0]
+    # train --init-weights warns about fine-tuning this file's output layer, naming the input to start from.
+    source, source_info = load_weights(tmp_path / "in.pt")
+    warning = whitened_start_warning(info, [])
+    assert warning and info.id in warning and source_info.id in warning
+    assert whitened_start_warning(info, ["output"]) is None
+    assert whitened_start_warning(source_info, []) is None
     for name, value in source.state_dict().items():
         if not name.startswith("output."):
             assert model.state_dict()[name].equal(value), name  # only W_o and b_o change

@@ -37,7 +37,7 @@ import torch
 
 from ..encoder.aircode import TENSORLESS_CONF, AirCode, resolve_precision
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.weights import WeightsError, load_weights, save_weights
+from ..encoder.weights import WeightsError, WeightsInfo, load_weights, save_weights
 from ..process_lock import FolderInUseError, lock_folder
 from .augment import check_deformation_conf
 from .data import DatasetError, ImageRecord, load_datasets, mirror_records
@@ -995,6 +995,26 @@ def check_subsample_args(parser: argparse.ArgumentParser, args: argparse.Namespa
         parser.error(f"--subsample-keypoints needs 5 <= LOW <= HIGH (objects need 5 key-points), got {args.subsample_keypoints}")
 
 
+def whitened_start_warning(start: WeightsInfo, frozen: list[str]) -> str | None:
+    """The warning for a fine-tune that starts from a whitened file and trains its output layer.
+
+    ``aircode-db whiten`` folds the whitening into the output layer; training that layer again
+    (README stage 19, and a fine-tune of stage 16's whitened file) collapsed whole-frame AP within
+    ~100 steps. Start from the unwhitened input (``whitened_from``) or keep ``output`` frozen.
+    None when the start's card names no whitening or ``output`` is frozen."""
+    card = start.model_card
+    if "output" in frozen or not card.get("whitening"):
+        return None
+    source = card.get("whitened_from")
+    source_id = source.get("weights_id") if isinstance(source, dict) else source
+    named = f"its unwhitened input {source_id}" if source_id else "the unwhitened file"
+    return (
+        f"--init-weights {start.id} is a whitened file; fine-tuning its output layer trains "
+        f"through the folded whitening, which has collapsed frame AP before: start from {named} "
+        "and whiten afterwards, or pass --freeze output"
+    )
+
+
 def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``aircode-db train``; returns the process exit code."""
     parser = build_parser()
@@ -1083,6 +1103,9 @@ def train_main(argv: list[str] | None = None) -> int:
         except (WeightsError, ValueError) as exc:
             logger.error("--init-weights: %s", exc)
             return 2
+        warning = whitened_start_warning(start[1], list(args.freeze))
+        if warning:
+            logger.warning(warning)
         # A fine-tune keeps its start's pooling and output powers unless --model-conf sets them.
         start_conf = dict(start[0].conf)
         inherited = {k: start_conf[k] for k in TENSORLESS_CONF if k in start_conf and k not in conf["model"]}
