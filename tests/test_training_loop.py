@@ -444,6 +444,34 @@ def test_cli_fine_tune_keeps_its_starts_powers_unless_model_conf_sets_them(tmp_p
                        "--export", str(tmp_path / "other.pt")]) == 2
 
 
+def test_cli_warns_when_the_start_is_a_whitened_file_and_its_output_trains(tmp_path, caplog):
+    import logging
+
+    from aircode_server.encoder.weights import save_weights
+
+    torch.set_num_threads(1)
+    data = _tiny_coco(tmp_path / "tiny", "train2017", TINY_IMAGES[:3])
+    _tiny_coco(tmp_path / "tiny", "val2017", [TINY_IMAGES[3], "000000000036.jpg"])
+    start = AirCode({**TINY_MODEL, "descriptor_dim": 128})
+    save_weights(tmp_path / "plain.pt", start, keypoints="sift", trained=True)
+    card = {"whitening": {"shrinkage": 0.03}, "whitened_from": {"weights_id": "aircode-sift128-0123456789ab"}}
+    save_weights(tmp_path / "white.pt", start, keypoints="sift", trained=True, model_card=card)
+    common = ["--data", str(data), "--val-data", str(data), "--steps", "1", "--batch-images", "3", "--no-warp-worker",
+              "--refresh-per-step", "1", "--views-per-image", "1", "--val-every", "1", "--threads", "1",
+              "--max-keypoints-per-object", "32", "--no-progress", "--model-conf", json.dumps(TINY_MODEL)]
+    runs = {"plain": ["--init-weights", str(tmp_path / "plain.pt")],
+            "white": ["--init-weights", str(tmp_path / "white.pt")],
+            "frozen": ["--init-weights", str(tmp_path / "white.pt"), "--freeze", "output"]}
+    warned = {}
+    for name, options in runs.items():
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="aircode_server"):
+            assert train_main([*common, *options, "--out", str(tmp_path / name)]) == 0
+        warned[name] = [r.getMessage() for r in caplog.records if "is a whitened file" in r.getMessage()]
+    assert not warned["plain"] and not warned["frozen"]
+    assert len(warned["white"]) == 1 and "aircode-sift128-0123456789ab" in warned["white"][0]
+
+
 def test_cli_refuses_a_run_whose_every_training_image_is_a_validation_image(tmp_path):
     data = _tiny_coco(tmp_path / "tiny", "val2017", TINY_IMAGES[:2])
     code = train_main(["--data", f"{data}::val2017", "--val-data", str(data), "--steps", "1", "--no-progress"])
