@@ -419,17 +419,22 @@ def test_validation_images_are_held_out_of_training_and_the_rest_of_their_split_
     assert len(val) == 4 and [r.path.name for r in kept] == ["a.jpg", "x.jpg"]
 
 
-def test_cli_fine_tune_keeps_its_starts_powers_unless_model_conf_sets_them(tmp_path):
-    from aircode_server.encoder.weights import save_weights
-
+def _one_step_fine_tune_args(tmp_path: Path) -> list[str]:
+    """train options for a 1-step run on 3 tiny training images (2 validation images); add --init-weights."""
     torch.set_num_threads(1)
     data = _tiny_coco(tmp_path / "tiny", "train2017", TINY_IMAGES[:3])
     _tiny_coco(tmp_path / "tiny", "val2017", [TINY_IMAGES[3], "000000000036.jpg"])
+    return ["--data", str(data), "--val-data", str(data), "--steps", "1", "--batch-images", "3", "--no-warp-worker",
+            "--refresh-per-step", "1", "--views-per-image", "1", "--val-every", "1", "--threads", "1",
+            "--max-keypoints-per-object", "32", "--no-progress"]
+
+
+def test_cli_fine_tune_keeps_its_starts_powers_unless_model_conf_sets_them(tmp_path):
+    from aircode_server.encoder.weights import save_weights
+
+    common = [*_one_step_fine_tune_args(tmp_path), "--export-last", "--init-weights", str(tmp_path / "start.pt")]
     start = AirCode({**TINY_MODEL, "descriptor_dim": 128, "pool_power": 0.5, "output_power": 0.6})
     save_weights(tmp_path / "start.pt", start, keypoints="sift", trained=True)
-    common = ["--data", str(data), "--val-data", str(data), "--steps", "1", "--batch-images", "3", "--no-warp-worker",
-              "--refresh-per-step", "1", "--views-per-image", "1", "--val-every", "1", "--threads", "1",
-              "--max-keypoints-per-object", "32", "--no-progress", "--export-last", "--init-weights", str(tmp_path / "start.pt")]
     # --model-conf gives the shapes only: the start's powers carry over.
     assert train_main([*common, "--model-conf", json.dumps(TINY_MODEL), "--export", str(tmp_path / "kept.pt")]) == 0
     kept, _ = load_weights(tmp_path / "kept.pt")
@@ -449,16 +454,11 @@ def test_cli_warns_when_the_start_is_a_whitened_file_and_its_output_trains(tmp_p
 
     from aircode_server.encoder.weights import save_weights
 
-    torch.set_num_threads(1)
-    data = _tiny_coco(tmp_path / "tiny", "train2017", TINY_IMAGES[:3])
-    _tiny_coco(tmp_path / "tiny", "val2017", [TINY_IMAGES[3], "000000000036.jpg"])
+    common = [*_one_step_fine_tune_args(tmp_path), "--model-conf", json.dumps(TINY_MODEL)]
     start = AirCode({**TINY_MODEL, "descriptor_dim": 128})
     save_weights(tmp_path / "plain.pt", start, keypoints="sift", trained=True)
     card = {"whitening": {"shrinkage": 0.03}, "whitened_from": {"weights_id": "aircode-sift128-0123456789ab"}}
     save_weights(tmp_path / "white.pt", start, keypoints="sift", trained=True, model_card=card)
-    common = ["--data", str(data), "--val-data", str(data), "--steps", "1", "--batch-images", "3", "--no-warp-worker",
-              "--refresh-per-step", "1", "--views-per-image", "1", "--val-every", "1", "--threads", "1",
-              "--max-keypoints-per-object", "32", "--no-progress", "--model-conf", json.dumps(TINY_MODEL)]
     runs = {"plain": ["--init-weights", str(tmp_path / "plain.pt")],
             "white": ["--init-weights", str(tmp_path / "white.pt")],
             "frozen": ["--init-weights", str(tmp_path / "white.pt"), "--freeze", "output"]}
