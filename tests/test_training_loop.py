@@ -606,6 +606,19 @@ def test_subsample_options_reach_the_view_conf_and_are_off_by_default():
     assert "subsample_probability" not in plain["view"] and "subsample_keypoints" not in plain["view"]
 
 
+def test_occlusion_options_reach_the_view_conf_are_off_by_default_and_are_checked(capsys):
+    conf = conf_from_args(build_parser().parse_args(["--data", "x", "--occlusion-probability", "0.5",
+                                                     "--occlusion-size", "0.25", "0.6"]))
+    assert conf["view"]["occlusion_probability"] == 0.5 and conf["view"]["occlusion_size"] == [0.25, 0.6]
+    plain = conf_from_args(build_parser().parse_args(["--data", "x"]))
+    assert "occlusion_probability" not in plain["view"] and "occlusion_size" not in plain["view"]
+    for bad in (["--occlusion-probability", "1.5"], ["--occlusion-size", "0.6", "0.3"], ["--occlusion-size", "0", "0.5"]):
+        with pytest.raises(SystemExit) as exc:
+            train_main(["--data", "x", *bad])
+        assert exc.value.code == 2
+        assert "--occlusion-" in capsys.readouterr().err
+
+
 def test_bent_views_train_and_the_card_says_how_they_were_bent(records, extractor, tmp_path):
     torch.set_num_threads(1)
     bend = {"probability": 1.0, "grid": [2, 4]}

@@ -17,6 +17,7 @@ from aircode_server.training.views import (
     WarpedView,
     neighbour_regions,
     object_pairs,
+    occlude_box,
     random_regions,
     shift_box_context,
     subsample_keypoints,
@@ -405,6 +406,77 @@ def test_object_pairs_move_box_backgrounds_only_when_asked(record, extractor):
     changed = [not (len(a.positions_b) == len(b.positions_b) and np.array_equal(a.descriptors_b, b.descriptors_b))
                for a, b in zip(plain, shifted)]
     assert any(changed)
+
+
+def test_occlude_box_replaces_one_rectangle_of_the_box_by_points_from_elsewhere():
+    features = _grid_features()  # every descriptor holds its key-point's own position
+    box = [80.0, 80.0, 120.0, 120.0]
+    inside = features["keypoints"][:, 0] >= 80
+    inside &= (features["keypoints"][:, 0] <= 120) & (features["keypoints"][:, 1] >= 80) & (features["keypoints"][:, 1] <= 120)
+    points, descriptors = features["keypoints"][inside], features["descriptors"][inside]
+    for seed in range(20):
+        xy, desc = occlude_box(points, descriptors, box, features, np.random.default_rng(seed), (0.25, 0.6), 10_000,
+                               height=200, width=200)
+        source = desc[:, :2]
+        stayed = np.all(source == xy, axis=1)  # the box's own points keep their place
+        moved = ~stayed
+        assert moved.any() and stayed.any()
+        assert (xy >= 80).all() and (xy <= 120).all()  # everything lies in the box
+        shift = source[moved] - xy[moved]  # the occluder: one displacement for all its points
+        assert np.allclose(shift, shift[0])
+        lo, hi = xy[moved].min(axis=0), xy[moved].max(axis=0)
+        assert (hi - lo <= 0.6 * 40 + 1e-3).all()  # at most 0.6 of the box each way
+        # No original point survives under the occluder, and its points come from outside the box
+        # (at most a quarter of its source rectangle lies in it).
+        under = np.all((xy[stayed] >= lo) & (xy[stayed] <= hi), axis=1)
+        assert not under.any()
+        in_box = np.all((source[moved] >= 80) & (source[moved] <= 120), axis=1)
+        assert in_box.mean() <= 0.25 + 0.1
+
+
+def test_occlude_box_caps_the_set_and_gives_up_when_no_source_lies_apart():
+    features = _grid_features()
+    whole = [0.0, 0.0, 199.0, 199.0]
+    assert occlude_box(features["keypoints"], features["descriptors"], whole, features, np.random.default_rng(0),
+                       (0.5, 0.5), 10_000, height=200, width=200) is None  # the box is the whole view
+    box = [80.0, 80.0, 120.0, 120.0]
+    xy, desc = occlude_box(features["keypoints"][:10], features["descriptors"][:10], box, features,
+                           np.random.default_rng(0), (0.5, 0.5), 12, height=200, width=200)
+    assert len(xy) == 12 and len(desc) == 12
+
+
+def test_object_pairs_occlude_box_pairs_only_when_asked_never_masks_nor_frames(record, extractor):
+    from aircode_server.training.views import WHOLE_FRAME_INDEX
+
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 10_000, "mask_augment": False, "random_regions_per_image": 2,
+            "random_region_min_keypoints": 8, "whole_frame_probability": 1.0}
+    image = usable_objects(record, features, conf)
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+
+    def sizes(pairs):
+        return [(p.object_index, len(p.positions_a), len(p.positions_b)) for p in pairs]
+
+    plain = object_pairs(0, image, view, np.random.default_rng(0), conf)
+    off = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "occlusion_probability": 0.0})
+    assert sizes(plain) == sizes(off)  # off: no extra draw, the pairs of a run without the option
+    masks = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "box_probability": 0.0})
+    occluded_masks = object_pairs(0, image, view, np.random.default_rng(0),
+                                  {**conf, "box_probability": 0.0, "occlusion_probability": 1.0})
+    for a, b in zip(masks, occluded_masks):  # masks and frames: never occluded
+        if a.object_index >= 0 or a.object_index == WHOLE_FRAME_INDEX:
+            assert np.array_equal(a.descriptors_b, b.descriptors_b)
+    boxes = {**conf, "box_probability": 1.0}
+    before = object_pairs(0, image, view, np.random.default_rng(0), boxes)
+    after = object_pairs(0, image, view, np.random.default_rng(0), {**boxes, "occlusion_probability": 1.0})
+    objects = [(a, b) for a, b in zip(before, after) if a.object_index != WHOLE_FRAME_INDEX]
+    assert [a.object_index for a, _ in objects] == [b.object_index for _, b in objects]
+    changed = [not (len(a.descriptors_b) == len(b.descriptors_b) and np.array_equal(a.descriptors_b, b.descriptors_b))
+               for a, b in objects]
+    assert sum(changed) >= len(objects) - 1  # (an occluder may land on a textureless patch of a box)
+    for a, b in objects:
+        assert np.array_equal(a.descriptors_a, b.descriptors_a)  # the original view is untouched
+        assert np.abs(b.positions_b).max() <= 1.0 + 1e-5
 
 
 def test_subsample_keypoints_keeps_a_random_subset_of_the_drawn_size():

@@ -847,6 +847,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--whole-frame-crop-both", action="store_true", default=None,
                         help="crop the original view of a whole frame too; the warped crop overlaps it (needs --whole-frame-crop)")
     add_subsample_args(parser, "an object pair")
+    parser.add_argument("--occlusion-probability", type=float, default=None, metavar="P",
+                        help="chance a pair given by a box has an occluder in front of part of its warped view: a "
+                        "rectangle of --occlusion-size of the box takes the key-points of another part of the view (default 0)")
+    parser.add_argument("--occlusion-size", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                        help="the occluder's width and height as fractions of the box's, each drawn in LOW-HIGH (default 0.25 0.6)")
     add_deformation_args(parser, "a warped view")
     parser.add_argument("--whole-frame-unbent", action="store_true", default=None,
                         help="a bent view trains no whole-frame pair: frames train on unbent views only (needs --deform-probability)")
@@ -883,6 +888,8 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "whole_frame_unbent": args.whole_frame_unbent,
         "subsample_probability": args.subsample_probability,
         "subsample_keypoints": list(args.subsample_keypoints) if args.subsample_keypoints else None,
+        "occlusion_probability": args.occlusion_probability,
+        "occlusion_size": list(args.occlusion_size) if args.occlusion_size else None,
     }
     return {
         "steps": args.steps,
@@ -1019,7 +1026,7 @@ def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``aircode-db train``; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("box_probability", "box_context_shift", "whole_frame_probability"):
+    for name in ("box_probability", "box_context_shift", "whole_frame_probability", "occlusion_probability"):
         value = getattr(args, name)
         if value is not None and not 0.0 <= value <= 1.0:
             parser.error(f"--{name.replace('_', '-')} must lie in [0, 1], got {value}")
@@ -1034,6 +1041,8 @@ def train_main(argv: list[str] | None = None) -> int:
     if args.box_context_shift_range is not None and not 0.0 <= args.box_context_shift_range[0] <= args.box_context_shift_range[1]:
         parser.error(f"--box-context-shift-range needs 0 <= LOW <= HIGH, got {args.box_context_shift_range}")
     check_subsample_args(parser, args)
+    if args.occlusion_size is not None and not 0.0 < args.occlusion_size[0] <= args.occlusion_size[1] < 1.0:
+        parser.error(f"--occlusion-size needs 0 < LOW <= HIGH < 1, got {args.occlusion_size}")
     check_deformation_args(parser, args)
     if args.whole_frame_crop_both and (args.whole_frame_crop is None or args.whole_frame_crop[0] >= 1.0):
         parser.error("--whole-frame-crop-both crops both views to --whole-frame-crop LOW HIGH; give LOW < 1")

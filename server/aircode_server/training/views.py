@@ -109,6 +109,15 @@ view_conf: dict[str, Any] = {
     # of them; the training instances (min_area 32 x 32, random boxes >= 16 points) rarely are.
     "subsample_probability": 0.0,
     "subsample_keypoints": [8, 40],
+    # Chance that a pair given by a box (an instance's box or a random or neighbour box, never
+    # a mask nor a whole frame) has something pass in front of part of its warped view: a
+    # rectangle of occlusion_size [low, high] of the box's width and of its height (each drawn
+    # on its own), placed at random inside the box, loses its key-points and takes those of a
+    # same-size rectangle elsewhere in the view, moved onto it (occlude_box). People walking
+    # past each other, a cart in front of a shelf: a detector box keeps its extent while part
+    # of what it holds is another thing; a mask would cut the occluder out instead.
+    "occlusion_probability": 0.0,
+    "occlusion_size": [0.25, 0.6],
 }
 
 
@@ -675,6 +684,12 @@ def object_pairs(
         if points_b is None:
             inside_b = _strongest(inside_b, features_b["scores"], limit)
             points_b, descriptors_b = features_b["keypoints"][inside_b], features_b["descriptors"][inside_b]
+        boxed = use_box or object_index < 0  # random and neighbour boxes are boxes in both views
+        if boxed and conf["occlusion_probability"] > 0 and rng.random() < conf["occlusion_probability"]:
+            hidden = occlude_box(points_b, descriptors_b, spec.bbox, features_b, rng, conf["occlusion_size"], limit,
+                                 height=record.height, width=record.width)
+            if hidden is not None and hidden[0].shape[0] >= conf["min_keypoints"]:
+                points_b, descriptors_b = hidden
         inside_a = box_keypoints if use_box else mask_keypoints
         points_a, descriptors_a = features_a["keypoints"][inside_a], features_a["descriptors"][inside_a]
         if conf["subsample_probability"] > 0 and rng.random() < conf["subsample_probability"]:
@@ -710,6 +725,58 @@ def subsample_keypoints(
         return points, descriptors
     keep = np.sort(rng.choice(points.shape[0], size=size, replace=False))
     return points[keep], descriptors[keep]
+
+
+def occlude_box(
+    points: np.ndarray,
+    descriptors: np.ndarray,
+    box: list[float],
+    features: Features,
+    rng: np.random.Generator,
+    size_range: tuple[float, float] | list[float],
+    limit: int,
+    *,
+    height: int,
+    width: int,
+    tries: int = 4,
+    max_source_overlap: float = 0.25,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """One view's key-points of a box (pixel [x, y] ``points``, ``descriptors``) with an
+    occluder in front of part of it: (points, descriptors).
+
+    The occluder is a rectangle of a fraction in ``size_range`` of the box's width and of its
+    height (drawn on their own), placed uniformly inside ``box``. The key-points under it are
+    dropped and replaced by the view's key-points (``features``, the whole ``height`` x
+    ``width`` view) inside a same-size source rectangle drawn uniformly in the view, of which
+    at most ``max_source_overlap`` lies in the box, moved by the offset between the two (a
+    source without key-points is a textureless occluder). Over ``limit`` key-points, a
+    random subset of ``limit`` is kept in order. None when no source within ``tries`` is
+    apart enough from the box."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    low, high = (float(v) for v in size_range)
+    occ_w, occ_h = rng.uniform(low, high) * (x1 - x0), rng.uniform(low, high) * (y1 - y0)
+    occ_x, occ_y = rng.uniform(x0, x1 - occ_w), rng.uniform(y0, y1 - occ_h)
+    all_points = features["keypoints"]
+
+    def inside(xy: np.ndarray, left: float, top: float) -> np.ndarray:
+        return ((xy[:, 0] >= left) & (xy[:, 0] <= left + occ_w) & (xy[:, 1] >= top) & (xy[:, 1] <= top + occ_h))
+
+    for _ in range(tries):
+        src_x = rng.uniform(0.0, max(width - 1 - occ_w, 0.0))
+        src_y = rng.uniform(0.0, max(height - 1 - occ_h, 0.0))
+        overlap_w = max(0.0, min(src_x + occ_w, x1) - max(src_x, x0))
+        overlap_h = max(0.0, min(src_y + occ_h, y1) - max(src_y, y0))
+        if overlap_w * overlap_h > max_source_overlap * occ_w * occ_h:
+            continue
+        source = np.flatnonzero(inside(all_points, src_x, src_y))
+        kept = ~inside(points, occ_x, occ_y)
+        xy = np.concatenate([points[kept], all_points[source] + np.array([occ_x - src_x, occ_y - src_y], np.float32)])
+        desc = np.concatenate([descriptors[kept], features["descriptors"][source]])
+        if xy.shape[0] > limit:
+            keep = np.sort(rng.choice(xy.shape[0], size=limit, replace=False))
+            xy, desc = xy[keep], desc[keep]
+        return xy.astype(np.float32), desc
+    return None
 
 
 def shift_box_context(
