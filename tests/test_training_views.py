@@ -526,14 +526,15 @@ def test_object_pairs_subsample_both_views_only_when_asked_and_never_whole_frame
         assert all(np.any(np.all(rows == row, axis=1)) for row in cut)
 
 
-def test_validation_pairs_are_not_subsampled(record, extractor, tmp_path):
+def test_validation_pairs_are_neither_subsampled_nor_occluded(record, extractor, tmp_path):
     from aircode_server.training.validate import build_validation_pairs
 
     conf = {"max_keypoints_per_object": 128}
-    plain = build_validation_pairs([record], extractor, cache_dir=tmp_path, view_conf=conf)
-    asked = build_validation_pairs([record], extractor, cache_dir=tmp_path,
-                                   view_conf={**conf, "subsample_probability": 1.0, "subsample_keypoints": [8, 12]})
-    assert plain and [len(p.positions_b) for p in plain] == [len(p.positions_b) for p in asked]
+    for boxes in (False, True):
+        plain = build_validation_pairs([record], extractor, cache_dir=tmp_path, view_conf=conf, boxes=boxes)
+        for option in ({"subsample_probability": 1.0, "subsample_keypoints": [8, 12]}, {"occlusion_probability": 1.0}):
+            asked = build_validation_pairs([record], extractor, cache_dir=tmp_path, view_conf={**conf, **option}, boxes=boxes)
+            assert plain and [p.descriptors_b.tolist() for p in plain] == [p.descriptors_b.tolist() for p in asked]
 
 
 def test_bent_views_bend_their_masks_and_are_cached_with_the_bend(record, extractor, tmp_path):

@@ -134,12 +134,13 @@ def build_validation_pairs(
         "mask_augment": bool(conf["mask_augment"]),
         "box_probability": 1.0 if boxes or neighbours else 0.0,
         # Only the annotated instances, as they are: random or neighbour training boxes, whole frames, moved box
-        # backgrounds, key-point subsampling or two-sided frame crops would change the set with a
-        # training option and make validation figures of two runs incomparable.
+        # backgrounds, key-point subsampling, occluders or two-sided frame crops would change the set
+        # with a training option and make validation figures of two runs incomparable.
         "random_regions_per_image": 0,
         "neighbour_regions_per_image": int(conf["neighbour_boxes_per_image"]) if neighbours else 0,
         "box_context_shift": 0.0,
         "subsample_probability": 0.0,
+        "occlusion_probability": 0.0,
         "whole_frame_probability": 0.0,
         "whole_frame_max_keypoints": int(conf["frame_max_keypoints"]),
         "whole_frame_crop": [float(v) for v in conf["frame_crop"]],
