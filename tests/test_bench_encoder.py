@@ -13,12 +13,12 @@ ROOT = Path(__file__).resolve().parents[1]
 IMAGES = ROOT.parent / "shared" / "datasets" / "coco128" / "images" / "val2017"  # ../shared beside the checkout
 
 
-def run_quick(script: str) -> dict:
-    """``bench/<script> --quick --json --threads 1`` -> its JSON; skipped without the dataset images."""
+def run_quick(script: str, *extra: str) -> dict:
+    """``bench/<script> --quick --json --threads 1 [extra]`` -> its JSON; skipped without the dataset images."""
     if not any(IMAGES.glob("*.jpg")):
         pytest.skip(f"no dataset images in {IMAGES}")
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / script), "--quick", "--json", "--threads", "1"],
+        [sys.executable, str(ROOT / "bench" / script), "--quick", "--json", "--threads", "1", *extra],
         capture_output=True,
         text=True,
         timeout=300,
@@ -69,6 +69,16 @@ def test_bench_frame_pooling_validation_quick_json():
     assert result["seeds"] == [1234] and result["frames"] == 3
     assert [r["config"] for r in result["rows"]] == ["none", "2x2@0.6+3x3@0.4"]
     assert all(0.0 <= r["frame_ap"] <= 1.0 and 0.0 <= r["frame_recall_at_1"] <= 1.0 for r in result["rows"])
+    assert result["frame_crop"] == [0.5, 1.0] and {r["frame_max_keypoints"] for r in result["rows"]} == {512}
+
+
+def test_bench_frame_pooling_validation_takes_harder_crops_and_key_point_caps():
+    result = run_quick("frame_pooling_validation.py", "--frame-crop", "0.3", "0.6", "--frame-max-keypoints", "64", "512")
+    assert result["frame_crop"] == [0.3, 0.6]
+    assert [(r["config"], r["frame_max_keypoints"]) for r in result["rows"]] == [
+        ("none", 64), ("2x2@0.6+3x3@0.4", 64), ("none", 512), ("2x2@0.6+3x3@0.4", 512)]
+    # 64 key-points per frame is a different (smaller) set than 512, so its scores are its own.
+    assert all(0.0 <= r["frame_ap"] <= 1.0 for r in result["rows"])
 
 
 def test_bench_small_objects_quick_json():
