@@ -138,5 +138,5 @@ def test_describe_frame_pooling():
         describe_frame_pooling,
     )
 
-    assert "2x2 boxes of 0.6 and 3x3 boxes of 0.4" in describe_frame_pooling(FRAME_POOLING_GRIDS)
+    assert "2x2 boxes of 0.7 and 3x3 boxes of 0.4" in describe_frame_pooling(FRAME_POOLING_GRIDS)
     assert "no pooling" in describe_frame_pooling(())

@@ -40,7 +40,8 @@ class Settings(BaseSettings):
     frame_pooling: bool = Field(
         True,
         description="a frame posted without regions gets the normalised sum of the descriptors of the frame and of its "
-        "2x2 and 3x3 grids of boxes (encoder.regions.FRAME_POOLING_GRIDS; whole-frame validation AP 0.897 -> 0.965, "
+        "2x2 and 3x3 grids of boxes, 70 % and 40 % of the frame (encoder.regions.FRAME_POOLING_GRIDS; chosen on "
+        "validation frames, README 'Frame pooling' and stage 27, "
         "about 4x the frame's AirCode time, bench/frame_pooling.py); False = one set per frame, as before. Regions a "
         "client sends are never pooled",
     )

@@ -24,8 +24,9 @@ MAX_KEYPOINTS_PER_OBJECT = 512
 # frame's key-point set and its subsets in n x n grids of boxes are encoded alone, and the frame's
 # descriptor is the normalised sum. A place seen from elsewhere shares parts of the frame, not all
 # of it, and a part's descriptor survives what the rest of the frame changes. (n, box size as a
-# fraction of the frame's width and height); chosen on validation frames (training/validate.py).
-FRAME_POOLING_GRIDS: tuple[tuple[int, float], ...] = ((2, 0.6), (3, 0.4))
+# fraction of the frame's width and height); chosen on validation frames against crops of their
+# warped views of 0.5-1 and of 0.3-0.6 of their size (bench/frame_pooling_validation.py, README).
+FRAME_POOLING_GRIDS: tuple[tuple[int, float], ...] = ((2, 0.7), (3, 0.4))
 
 OUTSIDE_IMAGE = "region lies outside the image"
 EMPTY_MASK = "region mask covers no pixel of the image"
