@@ -445,14 +445,18 @@ def test_occlude_box_caps_the_set_and_gives_up_when_no_source_lies_apart():
     assert len(xy) == 12 and len(desc) == 12
 
 
-def test_object_pairs_occlude_box_pairs_only_when_asked_never_masks_nor_frames(record, extractor):
-    from aircode_server.training.views import WHOLE_FRAME_INDEX
-
+def _objects_boxes_and_frame(record, extractor):
+    """(conf, image, view, original features): every instance uncut, 2 random boxes and the whole frame."""
     features = FeatureCache(extractor)(record)
     conf = {"max_keypoints_per_object": 10_000, "mask_augment": False, "random_regions_per_image": 2,
             "random_region_min_keypoints": 8, "whole_frame_probability": 1.0}
-    image = usable_objects(record, features, conf)
-    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    return conf, usable_objects(record, features, conf), WarpPool([record], extractor, seed=1).refresh(0, 0), features
+
+
+def test_object_pairs_occlude_box_pairs_only_when_asked_never_masks_nor_frames(record, extractor):
+    from aircode_server.training.views import WHOLE_FRAME_INDEX
+
+    conf, image, view, _ = _objects_boxes_and_frame(record, extractor)
 
     def sizes(pairs):
         return [(p.object_index, len(p.positions_a), len(p.positions_b)) for p in pairs]
@@ -503,11 +507,7 @@ def test_subsample_keypoints_keeps_a_random_subset_of_the_drawn_size():
 def test_object_pairs_subsample_both_views_only_when_asked_and_never_whole_frames(record, extractor):
     from aircode_server.training.views import WHOLE_FRAME_INDEX
 
-    features = FeatureCache(extractor)(record)
-    conf = {"max_keypoints_per_object": 10_000, "mask_augment": False, "random_regions_per_image": 2,
-            "random_region_min_keypoints": 8, "whole_frame_probability": 1.0}
-    image = usable_objects(record, features, conf)
-    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    conf, image, view, features = _objects_boxes_and_frame(record, extractor)
     plain = object_pairs(0, image, view, np.random.default_rng(0), conf)
     again = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "subsample_probability": 0.0})
     # Off: no extra draw, so the pairs are those of a run without the option.
