@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from aircode_server.encoder.keypoints import build_keypoint_extractor
-from aircode_server.encoder.regions import prepare_regions
+from aircode_server.encoder.regions import keypoints_in_region, prepare_regions
 from aircode_server.training.augment import apply_homography
 from aircode_server.training.data import ImageRecord, ObjectAnnotation, load_dataset, mirror_record
 from aircode_server.training.views import (
@@ -411,8 +411,7 @@ def test_object_pairs_move_box_backgrounds_only_when_asked(record, extractor):
 def test_occlude_box_replaces_one_rectangle_of_the_box_by_points_from_elsewhere():
     features = _grid_features()  # every descriptor holds its key-point's own position
     box = [80.0, 80.0, 120.0, 120.0]
-    inside = features["keypoints"][:, 0] >= 80
-    inside &= (features["keypoints"][:, 0] <= 120) & (features["keypoints"][:, 1] >= 80) & (features["keypoints"][:, 1] <= 120)
+    inside = keypoints_in_region(features["keypoints"], _box(box))
     points, descriptors = features["keypoints"][inside], features["descriptors"][inside]
     for seed in range(20):
         xy, desc = occlude_box(points, descriptors, box, features, np.random.default_rng(seed), (0.25, 0.6), 10_000,
