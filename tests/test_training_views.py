@@ -452,10 +452,22 @@ def _objects_boxes_and_frame(record, extractor):
     return conf, usable_objects(record, features, conf), WarpPool([record], extractor, seed=1).refresh(0, 0), features
 
 
-def test_object_pairs_occlude_box_pairs_only_when_asked_never_masks_nor_frames(record, extractor):
+def test_object_pairs_occlude_box_pairs_only_when_asked_never_masks_nor_frames(record, extractor, monkeypatch):
+    # Whether an occluder finds a source apart from a large box depends on the detector's
+    # key-points, which differ between CPUs; so a spy on occlude_box checks the hook itself:
+    # called for every box pair and nothing else, and what it returns is the pair's view b.
+    from aircode_server.training import views
     from aircode_server.training.views import WHOLE_FRAME_INDEX
 
     conf, image, view, _ = _objects_boxes_and_frame(record, extractor)
+    calls = []
+
+    def spy(*args, **kwargs):
+        out = occlude_box(*args, **kwargs)
+        calls.append(out)
+        return out
+
+    monkeypatch.setattr(views, "occlude_box", spy)
 
     def sizes(pairs):
         return [(p.object_index, len(p.positions_a), len(p.positions_b)) for p in pairs]
@@ -463,23 +475,33 @@ def test_object_pairs_occlude_box_pairs_only_when_asked_never_masks_nor_frames(r
     plain = object_pairs(0, image, view, np.random.default_rng(0), conf)
     off = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "occlusion_probability": 0.0})
     assert sizes(plain) == sizes(off)  # off: no extra draw, the pairs of a run without the option
+    assert not calls
     masks = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "box_probability": 0.0})
     occluded_masks = object_pairs(0, image, view, np.random.default_rng(0),
                                   {**conf, "box_probability": 0.0, "occlusion_probability": 1.0})
+    assert len(calls) == sum(p.object_index < 0 and p.object_index != WHOLE_FRAME_INDEX for p in occluded_masks)
     for a, b in zip(masks, occluded_masks):  # masks and frames: never occluded
         if a.object_index >= 0 or a.object_index == WHOLE_FRAME_INDEX:
             assert np.array_equal(a.descriptors_b, b.descriptors_b)
     boxes = {**conf, "box_probability": 1.0}
-    before = object_pairs(0, image, view, np.random.default_rng(0), boxes)
-    after = object_pairs(0, image, view, np.random.default_rng(0), {**boxes, "occlusion_probability": 1.0})
-    objects = [(a, b) for a, b in zip(before, after) if a.object_index != WHOLE_FRAME_INDEX]
-    assert [a.object_index for a, _ in objects] == [b.object_index for _, b in objects]
-    changed = [not (len(a.descriptors_b) == len(b.descriptors_b) and np.array_equal(a.descriptors_b, b.descriptors_b))
-               for a, b in objects]
-    assert sum(changed) >= len(objects) - 1  # (an occluder may land on a textureless patch of a box)
-    for a, b in objects:
-        assert np.array_equal(a.descriptors_a, b.descriptors_a)  # the original view is untouched
-        assert np.abs(b.positions_b).max() <= 1.0 + 1e-5
+    occluded = 0
+    for seed in range(5):
+        before = object_pairs(0, image, view, np.random.default_rng(seed), boxes)
+        calls.clear()
+        after = object_pairs(0, image, view, np.random.default_rng(seed), {**boxes, "occlusion_probability": 1.0})
+        objects = [(a, b) for a, b in zip(before, after) if a.object_index != WHOLE_FRAME_INDEX]
+        assert [a.object_index for a, _ in objects] == [b.object_index for _, b in objects]
+        assert len(calls) == len(objects)  # one draw per box pair, none for the frame
+        for (a, b), hidden in zip(objects, calls):
+            assert np.array_equal(a.descriptors_a, b.descriptors_a)  # the original view is untouched
+            assert np.abs(b.positions_b).max() <= 1.0 + 1e-5
+            if hidden is not None and len(hidden[0]) >= views.view_conf["min_keypoints"]:
+                assert np.array_equal(b.descriptors_b, hidden[1])  # the occluded set is view b
+                occluded += not (len(a.descriptors_b) == len(b.descriptors_b)
+                                 and np.array_equal(a.descriptors_b, b.descriptors_b))
+            else:
+                assert np.array_equal(a.descriptors_b, b.descriptors_b)  # gave up: the plain pair
+    assert occluded > 0
 
 
 def test_subsample_keypoints_keeps_a_random_subset_of_the_drawn_size():
