@@ -255,13 +255,14 @@ def test_fused_inference_copy_equals_eval_model(sizes):
         assert torch.equal(value, state_before[key]), key
 
 
-def _plain_and_powered(key: str, seed: int):
-    """A model with BN statistics and a copy of its tensors with conf ``key`` (a power) 0.5."""
+def _plain_and_powered(key: str, seed: int, value: float = 0.5):
+    """A model with BN statistics and a copy of its tensors with conf ``key`` (a tensorless
+    key: a power, the centre weight) ``value``."""
     torch.manual_seed(seed)
     plain = _model_with_bn_statistics()
-    powered = AirCode({**dict(plain.conf), key: 0.5}).eval()
+    powered = AirCode({**dict(plain.conf), key: value}).eval()
     powered.load_state_dict(plain.state_dict())
-    assert key not in plain.conf and powered.conf[key] == 0.5  # 1 stays out of conf
+    assert key not in plain.conf and powered.conf[key] == value  # the neutral value stays out of conf
     return plain, powered
 
 
@@ -314,6 +315,51 @@ def test_output_power_takes_the_signed_power_of_the_output_before_normalisation(
     assert (out["descriptor"] - reference["descriptor"]).abs().max() > 1e-2  # it changes the descriptor
     assert (fused - out["descriptor"]).abs().max() < 1e-5  # the served copy applies it too
     _check_power_gradients_and_range("output_power", zero_outputs=True)  # output entries exactly 0
+
+
+def test_centre_weights_favour_the_box_centre_and_keep_each_sets_total():
+    from aircode_server.encoder.aircode import centre_weights
+
+    positions = torch.tensor([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.5, -0.5], [0.5, -0.5]])
+    owner, counts = torch.tensor([0, 0, 0, 1, 1]), torch.tensor([3, 2])
+    weights = centre_weights(positions, owner, counts, 1.0)
+    raw = torch.exp(-torch.tensor([0.0, 1.0, 2.0]) / 2)  # exp(-|p|^2 / (2 sigma^2)), sigma 1
+    torch.testing.assert_close(weights[:3], 3 * raw / raw.sum())  # each set sums to its count
+    assert weights[0] > weights[1] > weights[2]  # the farther from the centre, the less
+    torch.testing.assert_close(weights[3:], torch.ones(2))  # one place: the plain sum
+
+
+def test_centre_sigma_weights_the_pooled_sum_in_training_and_served_maths_alike():
+    # The shipped file: its key-points' products differ (a random model's are nearly equal, so
+    # any weighting of them sums to about the same).
+    plain = load_weights(default_weights_path("sift"))[0]
+    weighted = AirCode({**dict(plain.conf), "centre_sigma": 0.8}).eval()
+    weighted.load_state_dict(plain.state_dict())
+    assert "centre_sigma" not in plain.conf and weighted.conf["centre_sigma"] == 0.8
+    batch = AirCode.pad(_sets([5, 40, 17], 128, seed=9))
+    pooled = []
+    hooks = [m.output.register_forward_hook(lambda module, args, out: pooled.append(args[0])) for m in (plain, weighted)]
+    with torch.inference_mode():
+        reference = plain(batch)["descriptor"]
+        out = weighted(batch)["descriptor"]
+        for hook in hooks:
+            hook.remove()
+        fused = weighted.optimize_for_inference("fp32")(batch)["descriptor"]
+        plain_fused = plain.optimize_for_inference("fp32")(batch)["descriptor"]
+        # Every key-point of a set at one place: equal weights, the plain sum.
+        same = dict(batch, positions=torch.full_like(batch["positions"], 0.4))
+        torch.testing.assert_close(weighted(same)["descriptor"], plain(same)["descriptor"])
+    change = (pooled[1] - pooled[0]).norm(dim=-1) / pooled[0].norm(dim=-1)
+    assert (change > 0.01).all()  # it changes every set's pooled sum
+    assert (out - reference).abs().max() > 1e-3  # and so the descriptor
+    assert (fused - out).abs().max() < 1e-5  # the served copy weights as training does
+    assert (plain_fused - reference).abs().max() < 1e-5
+    train = AirCode({**SMALL, "centre_sigma": 0.5})
+    train(AirCode.pad(_sets([3, 9], 32)))["descriptor"].sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in train.parameters() if p.grad is not None)
+    for bad in (0.1, -1.0, float("inf")):
+        with pytest.raises(ValueError, match="centre_sigma must be 0"):
+            AirCode(SMALL, centre_sigma=bad)
 
 
 def test_fused_copy_folds_batchnorm_not_ignores_it():

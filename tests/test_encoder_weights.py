@@ -99,7 +99,8 @@ def test_output_power_is_part_of_the_file_and_its_id(tmp_path):
     model = _trained_like()
     ids = {}
     for name, conf in {"plain": {}, "pool": {"pool_power": 0.5}, "out": {"output_power": 0.5},
-                       "both": {"pool_power": 0.5, "output_power": 0.5}, "out6": {"output_power": 0.6}}.items():
+                       "both": {"pool_power": 0.5, "output_power": 0.5}, "out6": {"output_power": 0.6},
+                       "centre": {"centre_sigma": 1.0}, "centre0": {"centre_sigma": 0.0}}.items():
         copy = AirCode({**dict(model.conf), **conf})
         copy.load_state_dict(model.state_dict())
         copy.eval()
@@ -107,8 +108,10 @@ def test_output_power_is_part_of_the_file_and_its_id(tmp_path):
         loaded, info = load_weights(tmp_path / f"{name}.pt")
         assert info.id == ids[name] == weights_id_for(copy, keypoints="sift", trained=True)
         assert loaded.output_power == conf.get("output_power", 1.0) and dict(loaded.conf) == dict(copy.conf)
+        assert loaded.centre_sigma == conf.get("centre_sigma", 0.0)
         with torch.inference_mode():
             assert (loaded(_batch())["descriptor"] * copy(_batch())["descriptor"]).sum(-1).min() > 0.9999
+    assert ids.pop("centre0") == ids["plain"]  # no centre weight: the plain file, byte for byte in its id
     assert len(set(ids.values())) == len(ids)  # the same tensors under other powers are other weights
 
 

@@ -60,6 +60,39 @@ def test_scale_positions_cli_writes_the_best_scale_with_its_validation_figures(t
 
 
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_scale_positions_cli_also_chooses_a_centre_weight_for_the_pooling(tmp_path, capsys):
+    save_weights(tmp_path / "in.pt", _model(0), keypoints="sift", trained=True, model_card={"training_stages": []})
+    common = ["--val-data", f"{COCO128}::val2017", "--val-max-images", "3", "--cache-dir", str(tmp_path / "cache")]
+    assert main(["scale-positions", str(tmp_path / "in.pt"), "--out", str(tmp_path / "out.pt"), "--scale", "1", "2",
+                 "--centre-sigma", "0", "0.5", *common]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    side = json.loads((tmp_path / "out.json").read_text())
+    grid = side["position_scale"]["candidates"]
+    assert set(grid) == {"1/sigma 0", "1/sigma 0.5", "2/sigma 0", "2/sigma 0.5"}
+    chosen = f"{printed['position_scale']:g}/sigma {printed['centre_sigma']:g}"
+    assert grid[chosen] == max(grid.values()) == pytest.approx(side["validation_best"]["selection"])
+    model, _ = load_weights(tmp_path / "out.pt")
+    assert model.centre_sigma == printed["centre_sigma"] == side["centre_sigma"]["sigma"]
+    assert side["centre_sigma"]["candidates"] == [0.0, 0.5] and side["centre_sigma"]["input_sigma"] == 0.0
+    # Each candidate is the trainer's validation rule on that variant: sigma 0.5 at scale 1 is the
+    # input's tensors pooled with the centre weight.
+    records = load_datasets([f"{COCO128}::val2017"], split="val")[:3]
+    sets = build_validation_sets(records, build_keypoint_extractor("sift"), cache_dir=tmp_path / "cache")
+    source = load_weights(tmp_path / "in.pt")[0]
+    weighted = AirCode({**dict(source.conf), "centre_sigma": 0.5}).eval()
+    weighted.load_state_dict(source.state_dict())
+    assert grid["1/sigma 0.5"] == pytest.approx(score_validation(weighted, *sets)["selection"])
+    assert grid["1/sigma 0"] == pytest.approx(score_validation(source, *sets)["selection"])
+    assert "centre weight sigma" in side["training_stages"][-1]["steps"]
+    # One value: that weight is written, with the input's tensors.
+    assert main(["scale-positions", str(tmp_path / "in.pt"), "--out", str(tmp_path / "half.pt"), "--scale", "1",
+                 "--centre-sigma", "0.5", *common]) == 0
+    half, half_info = load_weights(tmp_path / "half.pt")
+    assert half.centre_sigma == 0.5 and half_info.id != load_weights(tmp_path / "in.pt")[1].id
+    assert all(half.state_dict()[k].equal(v) for k, v in source.state_dict().items())
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
 def test_scale_positions_cli_refuses_what_it_cannot_scale(tmp_path, capsys):
     save_weights(tmp_path / "in.pt", _model(0), keypoints="sift", trained=True)
     save_weights(tmp_path / "raw.pt", _model(1), keypoints="sift", trained=False)
@@ -68,6 +101,7 @@ def test_scale_positions_cli_refuses_what_it_cannot_scale(tmp_path, capsys):
     cases = [
         (["in.pt", "--out", str(tmp_path / "in.pt"), "--scale", "2"], "is the input"),
         (["in.pt", "--out", str(tmp_path / "o.pt"), "--scale", "0"], "--scale"),
+        (["in.pt", "--out", str(tmp_path / "o.pt"), "--scale", "1", "--centre-sigma", "0.1"], "--centre-sigma"),
         (["in.pt", "--out", str(tmp_path / "o.pt"), "--scale", "2", "--val-max-images", "0"], "--val-max-images"),
         (["raw.pt", "--out", str(tmp_path / "o.pt"), "--scale", "2"], "untrained"),
         (["junk.pt", "--out", str(tmp_path / "o.pt"), "--scale", "2"], "junk.pt"),

@@ -92,7 +92,18 @@ def signed_power(output: torch.Tensor, power: float) -> torch.Tensor:
 # Conf keys that change the maths without a tensor of their own, with their neutral values: at
 # the neutral value a key is left out of ``conf`` (files made before it keep their bytes and
 # ids); set, it joins the weights id's hash (weights._tensor_hash), in this order.
-TENSORLESS_CONF = {"pool_power": 1.0, "output_power": 1.0}
+TENSORLESS_CONF = {"pool_power": 1.0, "output_power": 1.0, "centre_sigma": 0.0}
+MIN_CENTRE_SIGMA = 0.25  # below it a corner key-point's weight, exp(-4), would be near nothing
+
+
+def centre_weights(positions: torch.Tensor, object_index: torch.Tensor, counts: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(M,) pooling weights of key-points at ``positions`` (M, 2), in their object's box
+    ([-1, 1] per axis): exp(-|p|^2 / (2 sigma^2)), rescaled per object (``object_index`` (M,),
+    ``counts`` (B,)) to sum to its key-point count, so the pooled sum keeps its scale and a
+    set at the box centre pools as without weights."""
+    weights = torch.exp(positions.float().pow(2).sum(dim=-1) / (-2.0 * sigma * sigma))
+    totals = weights.new_zeros(counts.shape[0]).index_add_(0, object_index, weights)
+    return weights * (counts.float() / totals)[object_index]
 
 
 def _mlp(widths: list[int], *, last_activation: bool) -> nn.Sequential:
@@ -185,6 +196,11 @@ class AirCode(nn.Module):
         # sign(y) |y|^a: after a learned whitening it evens out the whitened directions' weights
         # (Jegou & Chum, ECCV 2012). 1 = none, and then the key is left out of ``conf``.
         "output_power": 1.0,
+        # Centre-weighted pooling: each key-point's x^L * x^C enters the sum weighted by
+        # exp(-|p|^2 / (2 sigma^2)), p its position in the box (centre_weights): a detector's
+        # box holds background and its neighbours' parts at its edges. 0 = none (the paper's
+        # plain sum), and then the key is left out of ``conf``; else >= MIN_CENTRE_SIGMA.
+        "centre_sigma": 0.0,
     }
 
     def __init__(self, conf: dict[str, Any] | None = None, **kwargs: Any):
@@ -195,11 +211,15 @@ class AirCode(nn.Module):
             raise ValueError(f"unknown AirCode conf keys {sorted(unknown)}; known: {sorted(self.default_conf)}")
         merged["position_widths"] = [int(w) for w in merged["position_widths"]]
         powers = {key: float(merged.pop(key)) for key in TENSORLESS_CONF}
-        for key, value in powers.items():
-            if not 0.0 < value <= 1.0:
-                raise ValueError(f"{key} must lie in (0, 1], got {value}")
+        for key in ("pool_power", "output_power"):
+            if not 0.0 < powers[key] <= 1.0:
+                raise ValueError(f"{key} must lie in (0, 1], got {powers[key]}")
+        sigma = powers["centre_sigma"]
+        if not (sigma == 0.0 or MIN_CENTRE_SIGMA <= sigma < float("inf")):
+            raise ValueError(f"centre_sigma must be 0 (none) or a finite value >= {MIN_CENTRE_SIGMA}, got {sigma}")
         self.pool_power = powers["pool_power"]
         self.output_power = powers["output_power"]
+        self.centre_sigma = sigma
         self.conf = {**merged, **{k: v for k, v in powers.items() if v != TENSORLESS_CONF[k]}}
         descriptor_dim = int(merged["descriptor_dim"])
         position_dim = merged["position_widths"][-1]
@@ -252,6 +272,8 @@ class AirCode(nn.Module):
         # The sum runs in float32 also under bf16 autocast (training): a bf16 sum over
         # hundreds of key-points would lose the small contributions.
         products = location.float() * content.float()
+        if self.centre_sigma:
+            products = products * centre_weights(positions[mask], object_index, counts, self.centre_sigma)[:, None]
         pooled = products.new_zeros(batch, self.output_dim).index_add_(0, object_index, products)
         output = self.output(power_normalise(pooled, self.pool_power))
         descriptor = F.normalize(signed_power(output, self.output_power), p=2, dim=-1)
@@ -455,6 +477,7 @@ class AirCodeInference(nn.Module):
         self.conf = dict(model.conf)
         self.pool_power = model.pool_power
         self.output_power = model.output_power
+        self.centre_sigma = model.centre_sigma
         position = _fold_mlp(model.position_encoder)
         self.position_encoder = nn.ModuleList(linear for linear, _ in position)
         self._position_relu = [relu for _, relu in position]
@@ -532,6 +555,10 @@ class AirCodeInference(nn.Module):
         location = _relu_linear(hidden[:, : self.node_dim].contiguous(), self.location_2, self.fused_relu)  # x^L (M, N_o)
         content = _relu_linear(hidden[:, self.node_dim :].contiguous(), self.content_2, self.fused_relu)  # x^C
         products = location.mul_(content)
+        if self.centre_sigma:
+            sizes = torch.tensor(counts, device=products.device)
+            owner = torch.repeat_interleave(torch.arange(len(counts), device=products.device), sizes)
+            products.mul_(centre_weights(positions, owner, sizes, self.centre_sigma)[:, None].to(products.dtype))
         # torch's CPU sum accumulates bfloat16 in float32 and rounds once at the end; widening the
         # (M, N_o) products first would cost a full extra pass for no accuracy the bench can see.
         if len(set(counts)) == 1:

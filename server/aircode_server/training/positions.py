@@ -1,4 +1,5 @@
-"""``aircode-db scale-positions``: read a trained encoder's key-point positions at another scale.
+"""``aircode-db scale-positions``: read a trained encoder's key-point positions at another scale
+(and, with ``--centre-sigma``, weight its pooling by where they lie in the box).
 
 The position encoder maps a key-point's position in its object's box ([-1, 1] per axis) to a
 16-d code; its first layer is linear, so a scale s on the positions is a scale s on that
@@ -7,7 +8,13 @@ differ more, s < 1 less. Each ``--scale`` is scored by the trainer's validation 
 (validate.score_validation) and the best one is written, with its best-F1 mask threshold as its
 card's ``threshold`` (the service's default ``min_score``); nothing else changes.
 
+``--centre-sigma`` adds a grid of centre weights (AirCode conf ``centre_sigma``: each key-point
+enters the pooled sum weighted by exp(-|p|^2 / (2 sigma^2)), 0 = none), scored with every
+scale; without it the input's weighting stays.
+
     aircode-db scale-positions in.pt --out out.pt --scale 1 1.25 1.5 \\
+        --val-data ../shared/datasets/coco128::val2017 --val-max-images 40
+    aircode-db scale-positions in.pt --out out.pt --scale 1 --centre-sigma 0 1.2 1 0.8 \\
         --val-data ../shared/datasets/coco128::val2017 --val-max-images 40
 """
 
@@ -22,6 +29,7 @@ from typing import Any
 
 import torch
 
+from ..encoder.aircode import MIN_CENTRE_SIGMA
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import as_stored, card_training_option
 from .data import DatasetError, load_datasets
@@ -31,7 +39,12 @@ from .validate import (
     validation_card,
     write_chosen_weights,
 )
-from .whiten import load_trained_input, validation_view, with_position_scale
+from .whiten import (
+    load_trained_input,
+    validation_view,
+    with_centre_sigma,
+    with_position_scale,
+)
 
 logger = logging.getLogger("aircode_server.training")
 
@@ -46,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="the rescaled weights file (+ .json model card beside it)")
     p.add_argument("--scale", type=float, nargs="+", required=True, metavar="S",
                    help="candidate scales (> 0; 1 = the input as it is); validation picks one")
+    p.add_argument("--centre-sigma", type=float, nargs="+", default=None, metavar="SIGMA",
+                   help="also candidate centre weights of the pooling (AirCode conf centre_sigma: key-points weighted "
+                   f"by exp(-|p|^2 / (2 sigma^2)), p in the box's [-1, 1]; 0 = none, else >= {MIN_CENTRE_SIGMA}), "
+                   "each scored with every scale (default: the input's)")
     p.add_argument("--val-data", action="append", required=True, metavar="PATH[::SPLIT]",
                    help="validation images (as aircode-db train --val-data)")
     p.add_argument("--val-max-images", type=int, default=None)
@@ -63,6 +80,8 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
         parser.error(f"--out {args.out} is the input; write the rescaled weights elsewhere")
     if any(not s > 0 for s in args.scale):
         parser.error(f"--scale values must be > 0, got {args.scale}")
+    if args.centre_sigma is not None and any(not (v == 0 or MIN_CENTRE_SIGMA <= v < math.inf) for v in args.centre_sigma):
+        parser.error(f"--centre-sigma values must be 0 (none) or finite and >= {MIN_CENTRE_SIGMA}, got {args.centre_sigma}")
     if args.val_max_images is not None and args.val_max_images < 1:
         parser.error(f"--val-max-images must be >= 1, got {args.val_max_images}")
     if args.threads:
@@ -83,29 +102,38 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
         return 2
 
     candidates: dict[str, float] = {}
-    chosen: tuple[float, float, float, Any, dict[str, Any]] | None = None  # (selection, -|log s|, s, model, figures)
+    # (selection, -|log s|, sigma kept, s, sigma, model, figures)
+    chosen: tuple[float, float, bool, float, float, Any, dict[str, Any]] | None = None
+    sigmas = [model.centre_sigma] if args.centre_sigma is None else list(dict.fromkeys(float(v) for v in args.centre_sigma))
     for scale in dict.fromkeys(float(v) for v in args.scale):
-        scaled = as_stored(with_position_scale(model, scale))  # score what ships: float16 storage
-        figures = score_validation(scaled, *sets)
-        logger.info("position scale %g: validation selection %.4f", scale, figures["selection"])
-        candidates[f"{scale:g}"] = figures["selection"]
-        rank = (figures["selection"], -abs(math.log(scale)))  # ties go to the scale nearest 1
-        if chosen is None or rank > chosen[:2]:
-            chosen = (*rank, scale, scaled, figures)
+        for sigma in sigmas:
+            variant = with_position_scale(model, scale)
+            variant = variant if sigma == model.centre_sigma else with_centre_sigma(variant, sigma)
+            scaled = as_stored(variant)  # score what ships: float16 storage
+            figures = score_validation(scaled, *sets)
+            label = f"{scale:g}" if args.centre_sigma is None else f"{scale:g}/sigma {sigma:g}"
+            logger.info("position scale %s: validation selection %.4f", label, figures["selection"])
+            candidates[label] = figures["selection"]
+            # ties go to the scale nearest 1, then to the input's centre weight
+            rank = (figures["selection"], -abs(math.log(scale)), sigma == model.centre_sigma)
+            if chosen is None or rank > chosen[:3]:
+                chosen = (*rank, scale, sigma, scaled, figures)
     assert chosen is not None  # argparse's nargs="+" gives at least one scale
-    _, _, scale, best, figures = chosen
+    _, _, _, scale, sigma, best, figures = chosen
+    weighting = f", pooled with centre weight sigma {sigma:g}" if args.centre_sigma is not None else ""
+    as_is = "1" if args.centre_sigma is None else f"1/sigma {model.centre_sigma:g}"
 
     stage = {
-        "steps": f"0 (positions of {info.id} read times {scale:g})",
-        "note": f"aircode-db scale-positions: the position encoder's first layer weight times {scale:g}, chosen on "
-        f"validation among {list(candidates)} (selection {figures['selection']:.4f}; "
-        f"{candidates.get('1', float('nan')):.4f} at 1)",
+        "steps": f"0 (positions of {info.id} read times {scale:g}{weighting})",
+        "note": f"aircode-db scale-positions: the position encoder's first layer weight times {scale:g}{weighting}, "
+        f"chosen on validation among {list(candidates)} (selection {figures['selection']:.4f}; "
+        f"{candidates.get(as_is, float('nan')):.4f} as it was)",
     }
     card = {
         **card_in,
         "model_conf": dict(best.conf),
         "exported": f"{info.id} with its key-point positions read times {scale:g} (the position encoder's first layer "
-        f"weight times it), chosen on validation (selection {figures['selection']:.4f})",
+        f"weight times it){weighting}, chosen on validation (selection {figures['selection']:.4f})",
         "position_scale": {
             "scale": scale,
             "candidates": candidates,
@@ -113,11 +141,18 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
             "method": "the position encoder's first linear layer weight times scale: the positions ([-1, 1] in the "
             "object's box) are read times scale",
         },
+        **({"centre_sigma": {
+            "sigma": sigma,
+            "candidates": sigmas,
+            "input_sigma": model.centre_sigma,
+            "method": "each key-point's x^L * x^C enters the pooled sum weighted by exp(-|p|^2 / (2 sigma^2)), p its "
+            "position in the box ([-1, 1] per axis), the weights rescaled to sum to the set's count; 0 = none",
+        }} if args.centre_sigma is not None else {}),
         **validation_card(args.val_data, len(val_records), sets, figures),
         "training_stages": [*(card_in.get("training_stages") or []), stage],
     }
     card.pop("weights_id", None)
     weights_id = write_chosen_weights(args.out, best, keypoints=info.keypoints, card=card)
-    print(json.dumps({"weights_id": weights_id, "position_scale": scale, "selection": figures["selection"],
+    print(json.dumps({"weights_id": weights_id, "position_scale": scale, "centre_sigma": sigma, "selection": figures["selection"],
                       "threshold": figures["threshold"], "candidates": candidates}))
     return 0

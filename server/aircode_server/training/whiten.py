@@ -170,6 +170,12 @@ def with_output_power(model: AirCode, output_power: float) -> AirCode:
     return _copy(model, output_power=float(output_power)).eval()
 
 
+def with_centre_sigma(model: AirCode, sigma: float) -> AirCode:
+    """A copy of ``model`` (same tensors) that pools its key-points with the centre weight
+    ``sigma`` (AirCode conf ``centre_sigma``; 0 = none)."""
+    return _copy(model, centre_sigma=float(sigma)).eval()
+
+
 def with_position_scale(model: AirCode, scale: float) -> AirCode:
     """A copy of ``model`` whose position encoder reads its key-point positions times ``scale``
     (its first layer's weight times ``scale``): the same positions give codes that differ more
