@@ -12,6 +12,9 @@ order within each repetition (the CPU is shared, so every variant sees the same 
     baseline   the plain ``AirCode.eval()`` forward over a padded batch (the unfused model)
     fp32/bf16/int8   ``AirCode.optimize_for_inference(precision).encode_packed`` (what the
                server runs; see EncoderPipeline(precision=...))
+    fp32 plain pool  for weights with a centre weight (conf ``centre_sigma``): the same fp32
+               copy pooling without it, what the weighting costs (not a candidate for the
+               speed target: its descriptors are other weights')
 
 each both batched (all objects of the frame in one call) and one-by-one (one call per object).
 Times are medians over repetitions after warm-up; ratios are medians of ratios paired within a
@@ -60,6 +63,7 @@ PAPER_GPU_MS = 9.28  # AirCode paper, node encoding + graph + sparsity on a GPU
 TARGET_MS_PER_OBJECT = 9.0  # at 200 key-points
 TARGET_BATCH_SPEEDUP = 3.0  # 8 objects in one batch vs one at a time
 COSINE_BAR = 0.99
+PLAIN_POOL = "fp32 plain pool"  # the centre-weighted file's tensors pooled without the weight
 
 
 def machine_info(threads: int) -> dict[str, Any]:
@@ -292,7 +296,8 @@ def format_table(result: dict[str, Any]) -> str:
 
 
 def targets(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    at200 = [r for r in rows if r["keypoints"] == 200 and r["variant"] != "baseline" and r["cosine_min"] >= COSINE_BAR]
+    at200 = [r for r in rows if r["keypoints"] == 200 and r["variant"] not in ("baseline", PLAIN_POOL)
+             and r["cosine_min"] >= COSINE_BAR]
     if not at200:
         return {}
     best = min(at200, key=lambda r: r["batched_ms_per_object"])
@@ -330,6 +335,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     model, weights = load_model(args.weights)
     fused = {p: model.optimize_for_inference(p) for p in args.precisions}
+    if model.centre_sigma:
+        plain = AirCode({**dict(model.conf), "centre_sigma": 0.0})
+        plain.load_state_dict(model.state_dict())
+        fused[PLAIN_POOL] = plain.eval().optimize_for_inference("fp32")
     frames = vga_frames(args.images, 2 if args.quick else args.objects)
     sift = build_keypoint_extractor("sift")
     features = [sift(frame) for frame in frames]

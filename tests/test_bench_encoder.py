@@ -34,9 +34,10 @@ def test_bench_encoder_quick_json():
     assert set(result["machine"]) >= {"cpu", "cores", "torch", "threads"}
     assert result["machine"]["threads"] == 1 and result["config"]["quick"] is True
     variants = {row["variant"] for row in result["encoder"]}
-    assert variants == {"baseline", "fp32", "bf16", "int8"}
+    # The shipped file pools with a centre weight: the same copy without it runs beside, what it costs.
+    assert variants == {"baseline", "fp32", "bf16", "int8", "fp32 plain pool"}
     # One frame of equal-size objects and one of mixed sizes (the ragged attention path).
-    assert [row["keypoints"] for row in result["encoder"]] == [16] * 4 + ["mixed 8-16"] * 4
+    assert [row["keypoints"] for row in result["encoder"]] == [16] * 5 + ["mixed 8-16"] * 5
     for row in result["encoder"]:
         assert row["objects"] == 2 and row["reps"] == 2
         for key in ("one_by_one_ms_per_object", "batched_ms_per_object", "batched_ms_per_frame", "batch_speedup", "batched_cpu_ms_per_object"):
