@@ -332,10 +332,11 @@ def test_centre_weights_favour_the_box_centre_and_keep_each_sets_total():
 def test_centre_sigma_weights_the_pooled_sum_in_training_and_served_maths_alike():
     # The shipped file: its key-points' products differ (a random model's are nearly equal, so
     # any weighting of them sums to about the same).
-    plain = load_weights(default_weights_path("sift"))[0]
-    weighted = AirCode({**dict(plain.conf), "centre_sigma": 0.8}).eval()
-    weighted.load_state_dict(plain.state_dict())
-    assert "centre_sigma" not in plain.conf and weighted.conf["centre_sigma"] == 0.8
+    shipped = load_weights(default_weights_path("sift"))[0]
+    plain, weighted = (AirCode({**dict(shipped.conf), "centre_sigma": sigma}).eval() for sigma in (0.0, 0.8))
+    plain.load_state_dict(shipped.state_dict())
+    weighted.load_state_dict(shipped.state_dict())
+    assert "centre_sigma" not in plain.conf and weighted.conf["centre_sigma"] == 0.8  # 0 stays out of conf
     batch = AirCode.pad(_sets([5, 40, 17], 128, seed=9))
     pooled = []
     hooks = [m.output.register_forward_hook(lambda module, args, out: pooled.append(args[0])) for m in (plain, weighted)]
