@@ -255,7 +255,8 @@ class AirCode(nn.Module):
             raise ValueError(f"objects {empty} have no key-points; AirCode needs at least one per object")
 
         # Gather real key-points: every per-node layer below runs on (M, *) only.
-        pos_feature = F.normalize(self.position_encoder(positions[mask].float()), p=2, dim=-1)
+        points = positions[mask].float()  # (M, 2), also the centre weight's input
+        pos_feature = F.normalize(self.position_encoder(points), p=2, dim=-1)
         nodes = torch.cat([descriptors[mask].float(), pos_feature], dim=-1)  # (M, N_n)
         counts_list = counts.tolist()
         ragged = self.ragged_attention
@@ -273,7 +274,7 @@ class AirCode(nn.Module):
         # hundreds of key-points would lose the small contributions.
         products = location.float() * content.float()
         if self.centre_sigma:
-            products = products * centre_weights(positions[mask], object_index, counts, self.centre_sigma)[:, None]
+            products = products * centre_weights(points, object_index, counts, self.centre_sigma)[:, None]
         pooled = products.new_zeros(batch, self.output_dim).index_add_(0, object_index, products)
         output = self.output(power_normalise(pooled, self.pool_power))
         descriptor = F.normalize(signed_power(output, self.output_power), p=2, dim=-1)
