@@ -255,14 +255,13 @@ def test_fused_inference_copy_equals_eval_model(sizes):
         assert torch.equal(value, state_before[key]), key
 
 
-def _plain_and_powered(key: str, seed: int, value: float = 0.5):
-    """A model with BN statistics and a copy of its tensors with conf ``key`` (a tensorless
-    key: a power, the centre weight) ``value``."""
+def _plain_and_powered(key: str, seed: int):
+    """A model with BN statistics and a copy of its tensors with conf ``key`` (a power) 0.5."""
     torch.manual_seed(seed)
     plain = _model_with_bn_statistics()
-    powered = AirCode({**dict(plain.conf), key: value}).eval()
+    powered = AirCode({**dict(plain.conf), key: 0.5}).eval()
     powered.load_state_dict(plain.state_dict())
-    assert key not in plain.conf and powered.conf[key] == value  # the neutral value stays out of conf
+    assert key not in plain.conf and powered.conf[key] == 0.5  # 1 stays out of conf
     return plain, powered
 
 
