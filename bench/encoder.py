@@ -49,14 +49,14 @@ for sub in ("server", "schemas"):
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
+from _datasets import VALIDATION_IMAGES  # bench/ is on sys.path when a script runs
 from aircode_server.encoder.aircode import PRECISIONS, AirCode  # noqa: E402
 from aircode_server.encoder.errors import WeightsError  # noqa: E402
 from aircode_server.encoder.keypoints import build_keypoint_extractor  # noqa: E402
 from aircode_server.encoder.regions import normalize_positions  # noqa: E402
 from aircode_server.encoder.weights import default_weights_path, load_weights  # noqa: E402
-from _datasets import VALIDATION_IMAGES  # bench/ is on sys.path when a script runs
+from aircode_server.training.whiten import with_centre_sigma  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 VGA = (640, 480)
 PAPER_GPU_MS = 9.28  # AirCode paper, node encoding + graph + sparsity on a GPU
@@ -336,9 +336,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     model, weights = load_model(args.weights)
     fused = {p: model.optimize_for_inference(p) for p in args.precisions}
     if model.centre_sigma:
-        plain = AirCode({**dict(model.conf), "centre_sigma": 0.0})
-        plain.load_state_dict(model.state_dict())
-        fused[PLAIN_POOL] = plain.eval().optimize_for_inference("fp32")
+        fused[PLAIN_POOL] = with_centre_sigma(model, 0.0).optimize_for_inference("fp32")
     frames = vga_frames(args.images, 2 if args.quick else args.objects)
     sift = build_keypoint_extractor("sift")
     features = [sift(frame) for frame in frames]
