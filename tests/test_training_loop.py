@@ -598,6 +598,83 @@ def test_whole_frames_train_without_their_own_objects_as_negatives(records, extr
     assert summary["steps"] == 3 and all(np.isfinite(h["total"]) for h in trainer.history)
 
 
+def test_pool_descriptor_rows_is_the_served_pooling_and_passes_gradients():
+    from aircode_server.encoder.regions import pool_descriptors
+    from aircode_server.training.train import pool_descriptor_rows
+
+    rows = torch.nn.functional.normalize(torch.randn(7, 16, dtype=torch.float64), dim=-1).requires_grad_(True)
+    groups = [1, 3, 1, 2]
+    pooled = pool_descriptor_rows(rows, groups)
+    want = pool_descriptors(rows.detach().float().numpy(), groups)
+    assert pooled.shape == (4, 16) and np.allclose(pooled.detach().numpy(), want, atol=1e-6)
+    assert torch.allclose(pooled[0], rows[0]) and torch.allclose(pooled[3], rows[5:7].sum(0) / rows[5:7].sum(0).norm())
+    pooled[1].sum().backward()
+    assert rows.grad[1:4].abs().sum() > 0 and rows.grad[[0, 4, 5, 6]].abs().sum() == 0
+    assert pool_descriptor_rows(rows, None) is rows
+    with pytest.raises(ValueError, match="do not partition"):
+        pool_descriptor_rows(rows, [3, 3])
+
+
+def test_frame_pooling_trains_whole_frames_with_their_served_descriptor(records, extractor, tmp_path, monkeypatch):
+    """--frame-pooling: the loss sees each whole frame's pooled descriptor (frame_pooling_sets,
+    normalised sum), objects their own; the card says so; off, every pair is one set per view."""
+    from aircode_server.encoder.regions import (
+        FRAME_POOLING_GRIDS,
+        frame_pooling_sets,
+        pool_descriptors,
+    )
+    from aircode_server.training import train as train_module
+
+    torch.set_num_threads(1)
+    view = {"max_keypoints_per_object": 32, "max_objects_per_image": 4, "whole_frame_probability": 1.0}
+    trainer = Trainer(records[:2], extractor=extractor, conf=_conf(steps=2, view=view, frame_pooling=True),
+                      cache_dir=tmp_path / "cache")
+    seen = []
+    real_loss = train_module.aircode_loss
+
+    def spy(a, b, *args, **kwargs):
+        seen.append((a.detach().clone(), b.detach().clone()))
+        return real_loss(a, b, *args, **kwargs)
+
+    monkeypatch.setattr(train_module, "aircode_loss", spy)
+    sampled = []
+    real_sample = trainer.sample_batch
+    monkeypatch.setattr(trainer, "sample_batch", lambda: sampled.append(real_sample()) or sampled[-1])
+    state = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.train_step()
+    pairs, (got_a, got_b) = sampled[0], seen[0]
+    assert any(p.whole_frame for p in pairs) and got_a.shape[0] == len(pairs)
+    # The same maths by hand, from the step's starting weights in train mode (batch statistics).
+    model = AirCode(TINY_MODEL)
+    model.load_state_dict(state)
+    model.train()
+    for side, got in (("a", got_a), ("b", got_b)):
+        parts, groups = [], []
+        for p in pairs:
+            pos, desc = getattr(p, f"positions_{side}"), getattr(p, f"descriptors_{side}")
+            pieces = frame_pooling_sets(pos, desc, FRAME_POOLING_GRIDS) if p.whole_frame else [(pos, desc)]
+            parts.extend(pieces)
+            groups.append(len(pieces))
+        assert max(groups) > 1  # some frame was split into its pooling boxes
+        other = [(q.positions_b, q.descriptors_b) if side == "a" else (q.positions_a, q.descriptors_a) for q in pairs]
+        other_parts = [x for q, o in zip(pairs, other)
+                       for x in (frame_pooling_sets(*o, FRAME_POOLING_GRIDS) if q.whole_frame else [o])]
+        both = parts + other_parts if side == "a" else other_parts + parts
+        with torch.no_grad():
+            out = model(AirCode.pad([(torch.from_numpy(x), torch.from_numpy(y)) for x, y in both]))["descriptor"].numpy()
+        mine = out[: len(parts)] if side == "a" else out[len(other_parts):]
+        assert np.allclose(pool_descriptors(mine, groups), got.numpy(), atol=1e-5)
+    summary = trainer.fit(progress=False)
+    assert all(np.isfinite(h["total"]) for h in trainer.history)
+    assert "2x2 boxes of 0.7" in trainer.model_card(summary, exported="t")["frame_pooling"]
+    plain = Trainer(records[:2], extractor=extractor, conf=_conf(steps=1, view=view), cache_dir=tmp_path / "cache")
+    batch, groups = plain._pack(pairs)
+    assert groups is None and batch["mask"].shape[0] == 2 * len(pairs)
+    assert "frame_pooling" not in plain.model_card(summary, exported="t")
+    assert conf_from_args(build_parser().parse_args(["--data", "x", "--frame-pooling"]))["frame_pooling"] is True
+    assert conf_from_args(build_parser().parse_args(["--data", "x"]))["frame_pooling"] is False
+
+
 def test_subsample_options_reach_the_view_conf_and_are_off_by_default():
     conf = conf_from_args(build_parser().parse_args(["--data", "x", "--subsample-probability", "0.3",
                                                      "--subsample-keypoints", "8", "40"]))
@@ -708,6 +785,7 @@ def test_freeze_batchnorm_keeps_every_running_statistic_while_the_weights_train(
         (["--whole-frame-crop-both"], "--whole-frame-crop-both"),
         (["--whole-frame-crop-both", "--whole-frame-crop", "1", "1"], "give LOW < 1"),
         (["--whole-frame-unbent"], "--whole-frame-unbent"),
+        (["--frame-pooling"], "give --whole-frame-probability P > 0"),
         (["--whole-frame-unbent", "--deform-probability", "0"], "give --deform-probability P > 0"),
         (["--subsample-probability", "1.2"], "--subsample-probability"),
         (["--subsample-keypoints", "4", "40"], "--subsample-keypoints needs 5 <= LOW <= HIGH"),

@@ -37,6 +37,7 @@ import torch
 
 from ..encoder.aircode import TENSORLESS_CONF, AirCode, resolve_precision
 from ..encoder.keypoints import build_keypoint_extractor
+from ..encoder.regions import FRAME_POOLING_GRIDS, describe_frame_pooling, frame_pooling_parts
 from ..encoder.weights import WeightsError, WeightsInfo, load_weights, save_weights
 from ..process_lock import FolderInUseError, lock_folder
 from .augment import check_deformation_conf
@@ -88,6 +89,11 @@ train_conf: dict[str, Any] = {
     # extra negatives in the hardest-negative search (rows of the same image excluded: an earlier
     # view of the same object is no negative). 0 = off; the memory starts empty after --resume.
     "negative_memory": 0,
+    # Whole frames trained as served: a whole-frame pair's descriptor in the loss is the normalised
+    # sum of its encoder.regions.frame_pooling_sets (FRAME_POOLING_GRIDS), as the service pools a
+    # region-less frame; the BatchNorm calibration batches are pooled the same way. False = one
+    # set per frame (the frame's own key-points alone).
+    "frame_pooling": False,
     # Top-level AirCode modules (e.g. "output") that keep their weights: no gradient, not in the
     # optimizer. Fine-tuning a whitened file with "output" frozen trains the layers before the
     # whitening through it, so the loss sees the descriptors the server will store. [] = train all.
@@ -277,9 +283,7 @@ class Trainer:
                 f"a batch gave {len(pairs)} object pairs, need {self.conf['min_objects']}; "
                 "the data has too few objects with enough key-points in both views"
             )
-        sets = [(torch.from_numpy(p.positions_a), torch.from_numpy(p.descriptors_a)) for p in pairs]
-        sets += [(torch.from_numpy(p.positions_b), torch.from_numpy(p.descriptors_b)) for p in pairs]
-        batch = AirCode.pad(sets)
+        batch, groups = self._pack(pairs)
         data_seconds = time.perf_counter() - started
 
         self._train_mode()
@@ -288,7 +292,7 @@ class Trainer:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.autocast):
             out = self.model(batch)
         n = len(pairs)
-        descriptor = out["descriptor"].float()
+        descriptor = pool_descriptor_rows(out["descriptor"].float(), groups)  # (2n, D): [a; b]
         row_image = torch.tensor([p.image_index for p in pairs] * 2)
         memory = memory_excluded = None
         if self._memory:
@@ -329,6 +333,22 @@ class Trainer:
         self.history.append(record)
         self._append_log({"type": "step", **record})
         return record
+
+    def _pack(self, pairs: list[ObjectPair]) -> tuple[dict[str, torch.Tensor], list[int] | None]:
+        """The forward input of both views of ``pairs`` (every view a, then every view b) and the
+        rows that pool into each pair's descriptor (``pool_descriptor_rows``): None = one row each;
+        with ``frame_pooling`` a whole frame is its frame_pooling_sets, as served."""
+        sides = [[(p.positions_a, p.descriptors_a) for p in pairs], [(p.positions_b, p.descriptors_b) for p in pairs]]
+        grids = FRAME_POOLING_GRIDS if self.conf["frame_pooling"] else ()
+        flags = [p.whole_frame for p in pairs]
+        sets: list[tuple[np.ndarray, np.ndarray]] = []
+        groups: list[int] = []
+        for side in sides:
+            parts, counts = frame_pooling_parts(side, flags, grids)
+            sets.extend(parts)
+            groups.extend(counts)
+        batch = AirCode.pad([(torch.from_numpy(pos), torch.from_numpy(desc)) for pos, desc in sets])
+        return batch, (groups if len(groups) != len(sets) else None)
 
     def learning_rate(self, step: int) -> float:
         """The learning rate of optimisation step ``step`` (0-based, global across resumes)."""
@@ -375,9 +395,7 @@ class Trainer:
                         pairs.extend(object_pairs(int(index), self.images[int(index)], view, rng, self.conf["view"]))
                     if not pairs:
                         continue
-                    sets = [(torch.from_numpy(p.positions_a), torch.from_numpy(p.descriptors_a)) for p in pairs]
-                    sets += [(torch.from_numpy(p.positions_b), torch.from_numpy(p.descriptors_b)) for p in pairs]
-                    self.model(AirCode.pad(sets))
+                    self.model(self._pack(pairs)[0])
         finally:
             for m, momentum in zip(norms, momenta):
                 m.momentum = momentum
@@ -728,6 +746,8 @@ class Trainer:
                 "lr_warmup": self.conf["lr_warmup"],
                 "average_from": self.conf["average_from"],
                 "negative_memory": self.conf["negative_memory"],
+                # absent = one set per whole frame, so earlier cards keep their bytes
+                **({"frame_pooling": describe_frame_pooling(FRAME_POOLING_GRIDS)} if self.conf["frame_pooling"] else {}),
                 # absent = every module trained, so earlier cards keep their bytes
                 **({"frozen": list(self.conf["frozen"])} if self.conf["frozen"] else {}),
                 **({"freeze_batchnorm": True} if self.conf["freeze_batchnorm"] else {}),
@@ -752,6 +772,20 @@ class Trainer:
 
 
 # ---------------------------------------------------------------------- CLI
+
+
+def pool_descriptor_rows(descriptor: torch.Tensor, groups: list[int] | None) -> torch.Tensor:
+    """(M, D) unit descriptors of consecutive groups of ``groups[i]`` rows -> (len(groups), D):
+    each group's L2-normalised sum (encoder.regions.pool_descriptors, differentiable). None =
+    every row is its own group (returned as it is)."""
+    if groups is None:
+        return descriptor
+    if sum(groups) != descriptor.shape[0] or min(groups, default=1) < 1:
+        raise ValueError(f"groups {groups} do not partition {descriptor.shape[0]} rows")
+    index = torch.repeat_interleave(torch.arange(len(groups), device=descriptor.device),
+                                    torch.tensor(groups, device=descriptor.device))
+    total = descriptor.new_zeros(len(groups), descriptor.shape[1]).index_add(0, index, descriptor)
+    return torch.nn.functional.normalize(total, p=2, dim=-1)
 
 
 def not_negatives(pairs: list[ObjectPair]) -> torch.Tensor | None:
@@ -805,6 +839,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "--export ships the average when validation prefers it")
     parser.add_argument("--negative-memory", type=int, default=train_conf["negative_memory"], metavar="STEPS",
                         help="also search the hardest negative among the descriptors of this many earlier steps (cross-batch memory)")
+    parser.add_argument("--frame-pooling", action="store_true",
+                        help="train whole frames as served: a whole-frame pair's descriptor is the normalised sum over "
+                        "the frame and its pooling boxes (encoder.regions.FRAME_POOLING_GRIDS); needs whole frames")
     parser.add_argument("--freeze", action="append", default=[], metavar="MODULE",
                         help="keep this AirCode module's weights fixed (repeatable), e.g. 'output' to fine-tune a "
                         "whitened file through its whitening; modules: position_encoder, layers, graph_out, "
@@ -911,6 +948,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "max_minutes": args.max_minutes,
         "average_from": args.average_from,
         "negative_memory": args.negative_memory,
+        "frame_pooling": args.frame_pooling,
         "frozen": list(args.freeze),
         "freeze_batchnorm": args.freeze_batchnorm,
         "model": json.loads(args.model_conf) if args.model_conf else {},
@@ -1050,6 +1088,8 @@ def train_main(argv: list[str] | None = None) -> int:
         parser.error("--whole-frame-unbent leaves out the whole frames of bent views; give --deform-probability P > 0")
     if args.whole_frame_max_keypoints is not None and args.whole_frame_max_keypoints < 1:
         parser.error(f"--whole-frame-max-keypoints must be at least 1, got {args.whole_frame_max_keypoints}")
+    if args.frame_pooling and not (args.whole_frame_probability or 0.0) > 0.0:
+        parser.error("--frame-pooling pools the whole frames of a batch; give --whole-frame-probability P > 0")
     if args.average_from is not None and args.average_from < 1:
         parser.error(f"--average-from must be a step >= 1, got {args.average_from}")
     if args.average_from is not None and not args.val_data:
