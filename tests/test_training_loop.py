@@ -666,6 +666,11 @@ def test_frame_pooling_trains_whole_frames_with_their_served_descriptor(records,
         assert np.allclose(pool_descriptors(mine, groups), got.numpy(), atol=1e-5)
     summary = trainer.fit(progress=False)
     assert all(np.isfinite(h["total"]) for h in trainer.history)
+    packed = []
+    real_pack = trainer._pack
+    monkeypatch.setattr(trainer, "_pack", lambda ps: packed.append(real_pack(ps)) or packed[-1])
+    trainer.recalibrate_batchnorm(1)  # the calibration batches are pooled as the steps are
+    assert packed and all(groups is not None and max(groups) > 1 for _, groups in packed)
     assert "2x2 boxes of 0.7" in trainer.model_card(summary, exported="t")["frame_pooling"]
     plain = Trainer(records[:2], extractor=extractor, conf=_conf(steps=1, view=view), cache_dir=tmp_path / "cache")
     batch, groups = plain._pack(pairs)
