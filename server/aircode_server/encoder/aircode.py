@@ -96,6 +96,11 @@ TENSORLESS_CONF = {"pool_power": 1.0, "output_power": 1.0, "centre_sigma": 0.0}
 MIN_CENTRE_SIGMA = 0.25  # below it a corner key-point's weight, exp(-4), would be near nothing
 
 
+def valid_centre_sigma(sigma: float) -> bool:
+    """Whether ``sigma`` is an allowed AirCode ``centre_sigma``: 0 (none) or finite and >= MIN_CENTRE_SIGMA."""
+    return sigma == 0.0 or MIN_CENTRE_SIGMA <= sigma < float("inf")
+
+
 def centre_weights(positions: torch.Tensor, object_index: torch.Tensor, counts: torch.Tensor, sigma: float) -> torch.Tensor:
     """(M,) pooling weights of key-points at ``positions`` (M, 2), in their object's box
     ([-1, 1] per axis): exp(-|p|^2 / (2 sigma^2)), rescaled per object (``object_index`` (M,),
@@ -215,7 +220,7 @@ class AirCode(nn.Module):
             if not 0.0 < powers[key] <= 1.0:
                 raise ValueError(f"{key} must lie in (0, 1], got {powers[key]}")
         sigma = powers["centre_sigma"]
-        if not (sigma == 0.0 or MIN_CENTRE_SIGMA <= sigma < float("inf")):
+        if not valid_centre_sigma(sigma):
             raise ValueError(f"centre_sigma must be 0 (none) or a finite value >= {MIN_CENTRE_SIGMA}, got {sigma}")
         self.pool_power = powers["pool_power"]
         self.output_power = powers["output_power"]

@@ -29,7 +29,7 @@ from typing import Any
 
 import torch
 
-from ..encoder.aircode import MIN_CENTRE_SIGMA
+from ..encoder.aircode import MIN_CENTRE_SIGMA, valid_centre_sigma
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import as_stored, card_training_option
 from .data import DatasetError, load_datasets
@@ -80,7 +80,7 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
         parser.error(f"--out {args.out} is the input; write the rescaled weights elsewhere")
     if any(not s > 0 for s in args.scale):
         parser.error(f"--scale values must be > 0, got {args.scale}")
-    if args.centre_sigma is not None and any(not (v == 0 or MIN_CENTRE_SIGMA <= v < math.inf) for v in args.centre_sigma):
+    if args.centre_sigma is not None and not all(valid_centre_sigma(v) for v in args.centre_sigma):
         parser.error(f"--centre-sigma values must be 0 (none) or finite and >= {MIN_CENTRE_SIGMA}, got {args.centre_sigma}")
     if args.val_max_images is not None and args.val_max_images < 1:
         parser.error(f"--val-max-images must be >= 1, got {args.val_max_images}")
