@@ -106,9 +106,9 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
     chosen: tuple[float, float, bool, float, float, Any, dict[str, Any]] | None = None
     sigmas = [model.centre_sigma] if args.centre_sigma is None else list(dict.fromkeys(float(v) for v in args.centre_sigma))
     for scale in dict.fromkeys(float(v) for v in args.scale):
+        rescaled = with_position_scale(model, scale)
         for sigma in sigmas:
-            variant = with_position_scale(model, scale)
-            variant = variant if sigma == model.centre_sigma else with_centre_sigma(variant, sigma)
+            variant = rescaled if sigma == model.centre_sigma else with_centre_sigma(rescaled, sigma)
             scaled = as_stored(variant)  # score what ships: float16 storage
             figures = score_validation(scaled, *sets)
             label = f"{scale:g}" if args.centre_sigma is None else f"{scale:g}/sigma {sigma:g}"
