@@ -118,6 +118,22 @@ def test_end_to_end_tiny_run(tmp_path):
     grid = results["relocalization"]["phototourism grid 2x2"]  # the diagnostic beside the whole-frame protocol
     assert grid["num_queries"] == 13 and grid["grid"]["boxes_per_side"] == 2
     assert 13 < grid["grid"]["regions_encoded"] <= 13 * 5 and "phototourism grid 2x2 R@1" in md
+    # The statistics: AP intervals from the frame-pair bootstrap, recall intervals and sign tests.
+    boot = g1["bootstrap"]
+    assert boot["unit"] == "frame pair" and boot["num_blocks"] == 8 and boot["resamples"] == 1000
+    for m in ("aircode", "meanpool", "vlad"):
+        lo, hi = boot["ap_ci"][m]
+        assert 0.0 <= lo <= hi <= 1.0
+    assert set(boot["vs_reference"]) == {"meanpool", "vlad"}
+    stats = photo["statistics"]
+    assert stats["reference"] == "aircode" and set(stats["paired"]) == {"meanpool", "vlad"}
+    for m in ("aircode", "meanpool", "vlad"):
+        r = photo["methods"][m]
+        assert r["hits@1"] == round(13 * r["recall@1"]) and r["ci@1"][0] <= r["recall@1"] <= r["ci@1"][1]
+    t = stats["paired"]["vlad"]["1"]
+    assert t["only_reference"] + t["only_other"] + t["both"] + t["neither"] == 13
+    assert "paired bootstrap resamples of the frame pairs" in md and "exact two-sided sign test" in md
+    assert f"({photo['methods']['vlad']['hits@1']}/13)" in md
     assert any("subsampled" in n for n in results["notes"])
 
 

@@ -22,6 +22,60 @@ def _pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:.1f}"
 
 
+def _recall_cell(r: dict, k: int) -> str:
+    """'40.0 (6/15)': recall@k and its hit count where the results carry one."""
+    if f"hits@{k}" not in r:
+        return _pct(r[f"recall@{k}"])
+    return f"{_pct(r[f'recall@{k}'])} ({r[f'hits@{k}']}/{r['num_queries']})"
+
+
+def _interval(ci: list[float]) -> str:
+    return f"[{_pct(ci[0])}, {_pct(ci[1])}]"
+
+
+def _bootstrap_lines(gaps: list[str], boot: list[dict], methods: list[str]) -> str:
+    """One paragraph: every AP's bootstrap interval per d, and the reference's lead on each other method."""
+    b0 = boot[0]
+    conf = f"{100 * b0['confidence']:g} %"
+    text = (f"AP {conf} intervals ({b0['resamples']} paired bootstrap resamples of the frame pairs, seed {b0['seed']}), "
+            f"d = {'/'.join(gaps)}: " + "; ".join(
+                f"{_label(m)} " + " / ".join(_interval(b["ap_ci"][m]) for b in boot) for m in methods if m in b0["ap_ci"]))
+    ref = b0.get("reference")
+    others = [m for m in methods if m in b0.get("vs_reference", {})]
+    if others:
+        text += (f". {_label(ref)} minus each other method ({conf} interval; share of resamples where {_label(ref)} "
+                 "is ahead): " + "; ".join(
+                     f"{_label(m)} " + " / ".join(
+                         f"{_interval(b['vs_reference'][m]['difference_ci'])} ({100 * b['vs_reference'][m]['share_reference_ahead']:.0f} %)"
+                         for b in boot)
+                     for m in others))
+    return text + "."
+
+
+def _sign_test_lines(reloc: dict) -> list[str]:
+    """Per set: the recall intervals and the exact sign tests of the reference against each method."""
+    out = []
+    for ds, r in reloc.items():
+        st = r.get("statistics")
+        if not st or not st.get("paired"):
+            continue
+        ref = st["reference"]
+        conf = f"{100 * st['confidence']:g} %"
+        ks = list(next(iter(st["paired"].values())))
+        cis = "; ".join(
+            f"{_label(m)} " + " / ".join(_interval(res[f"ci@{k}"]) for k in ks)
+            for m, res in r["methods"].items() if f"ci@{ks[0]}" in res
+        )
+        tests = "; ".join(
+            f"{_label(m)} " + " / ".join(
+                f"{t[k]['only_reference']} vs {t[k]['only_other']}, p = {t[k]['p_value']:.2f}" for k in ks)
+            for m, t in st["paired"].items()
+        )
+        out.append(f"- {ds}, R@{'/R@'.join(ks)}: Wilson {conf} intervals {cis}. Queries only {_label(ref)} finds vs only "
+                   f"the other finds (exact two-sided sign test): {tests}.")
+    return out
+
+
 def markdown_report(results: dict) -> str:
     """Tables: per matching dataset AP / F1@threshold per gap; relocalization recall@1/@5."""
     cfg = results.get("config", {})
@@ -84,6 +138,10 @@ def markdown_report(results: dict) -> str:
                     f"{_label(m)} " + "/".join(_pct(o["ap_without"].get(m)) for o in overlap) for m in methods
                 ) + f" (d = {'/'.join(gaps)})"
             )
+        boot = [res["gaps"][d].get("bootstrap") for d in gaps]
+        if gaps and all(b and b.get("ap_ci") for b in boot):
+            lines.append("")
+            lines.append(_bootstrap_lines(gaps, boot, methods))
         pairs = ", ".join(
             f"d={d}: {g['num_frame_pairs']} frame pairs, {g['num_pairs']} object pairs, {g['num_positives']} positive"
             for d, g in res["gaps"].items()
@@ -107,9 +165,13 @@ def markdown_report(results: dict) -> str:
             cells = []
             for ds in dsets:
                 r = results["relocalization"][ds]["methods"][m]
-                cells += [_pct(r["recall@1"]), _pct(r["recall@5"])]
+                cells += [_recall_cell(r, 1), _recall_cell(r, 5)]
             lines.append(f"| {_label(m)} | " + " | ".join(cells) + " |")
         lines.append("")
+        tests = _sign_test_lines(results["relocalization"])
+        if tests:
+            lines += tests
+            lines.append("")
         for ds, r in results["relocalization"].items():
             lines.append(f"- {ds}: {r['num_queries']} queries, {r['num_database']} database images. " + " ".join(r["notes"]))
         lines.append("")

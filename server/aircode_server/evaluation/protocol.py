@@ -27,6 +27,10 @@ from ..query.relocalize import relocalize_dense
 from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
 from .harness import FeatureCache, Method, ObjectSet, encode_all, object_set
 from .metrics import average_precision, best_f1_threshold, downsample_curve, precision_recall_curve, precision_recall_f1, recall_at_k
+from .stats import paired_bootstrap_ap, retrieval_statistics
+
+# The method the statistics compare every other one against.
+REFERENCE_METHOD = "aircode"
 
 
 def select_frames(
@@ -137,14 +141,17 @@ def evaluate_matching(
     max_keypoints: int = 512,
     progress: bool = True,
     cut: Callable[..., ObjectSet | str] = cut_annotation,
+    bootstrap: int = 1000,
 ) -> dict:
     """Object matching over frame pairs (t, t+d); see the module docstring.
 
     ``cut(obj, frame_features, min_keypoints=, max_keypoints=)`` gives an annotation's
-    key-point set or why it has none (default ``cut_annotation``).
+    key-point set or why it has none (default ``cut_annotation``). ``bootstrap`` > 0: that many
+    paired resamples of the frame pairs give every AP an interval (``stats.paired_bootstrap_ap``,
+    seeded with ``seed``; the comparisons are against REFERENCE_METHOD).
 
     Returns {"gaps": {str(d): {"num_frame_pairs", "num_pairs", "num_positives",
-    "methods": {name: {"ap", "at_threshold"?, "best_f1", "curve", ...}},
+    "methods": {name: {"ap", "at_threshold"?, "best_f1", "curve", ...}}, "bootstrap"?,
     "overlapping_negatives": {"iou", "num_pairs", "ap_without": {name: AP}}}},
     "objects_encoded", "objects_skipped", "skip_reasons", "frames_used", "sampling"}.
     """
@@ -200,6 +207,7 @@ def evaluate_matching(
         labels = []
         overlaps = []  # box IoU of each pair of objects of one video; 0 across videos
         block_sequence = []
+        block_frame_pair = []  # the frame pair of every object pair (the bootstrap's unit)
         frame_pairs = 0
         for si, anchors in enumerate(anchors_per_seq):
             for t in anchors[d]:
@@ -212,6 +220,7 @@ def evaluate_matching(
                 iou = box_iou([sets[i].bbox for i in a], [sets[j].bbox for j in b])
                 overlaps.append(np.where(same_video, iou, 0.0).reshape(-1))
                 block_sequence.append(np.full(len(a) * len(b), si))
+                block_frame_pair.append(np.full(len(a) * len(b), frame_pairs))
                 for m in methods:
                     desc = descriptors[m.name]
                     blocks[m.name].append((desc[a] @ desc[b].T).reshape(-1))
@@ -234,6 +243,11 @@ def evaluate_matching(
                 },
             },
         }
+        if bootstrap > 0 and lab.any():
+            result_gaps[str(d)]["bootstrap"] = paired_bootstrap_ap(
+                {m.name: all_scores[m.name] for m in methods}, lab, np.concatenate(block_frame_pair),
+                REFERENCE_METHOD, resamples=bootstrap, seed=seed,
+            )
         if len(dataset.sequences) > 1:
             # Pooled numbers hide a sequence where a method fails; keep per-sequence AP too.
             seq_of = np.concatenate(block_sequence) if block_sequence else np.zeros(0, int)
@@ -311,6 +325,8 @@ def evaluate_retrieval(
         scores[:, missing[db_rows]] = -2.0
         res = recall_at_k(scores, positives, ks, exclude)
         out["methods"][m.name] = res
+    # Hit counts, Wilson intervals and the paired sign tests against the reference.
+    out["statistics"] = retrieval_statistics(out["methods"], ks, REFERENCE_METHOD)
     return out
 
 

@@ -100,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "service's relocalization rule (a diagnostic; 0 = off)")
     p.add_argument("--reloc-grid-box", type=float, default=0.4, metavar="F",
                    help="--reloc-grid box size as a fraction of the image's width and height")
+    p.add_argument("--bootstrap", type=int, default=1000, metavar="N",
+                   help="paired bootstrap resamples of the frame pairs behind every matching AP's 95%% interval "
+                   "(0 = none); relocalization always gets Wilson intervals and exact sign tests")
     p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default ~/.cache/aircode-db/eval)")
     p.add_argument("--no-cache", action="store_true", help="do not read or write the disk cache")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -214,6 +217,8 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     timing: dict[str, float] = {}
     progress = not args.no_progress
     gaps = _parse_gaps(args.gaps)
+    if args.bootstrap < 0:
+        raise EvalError(f"--bootstrap must be >= 0, got {args.bootstrap}")
     if args.reloc_grid < 0 or not 0.0 < args.reloc_grid_box <= 1.0:
         raise EvalError(f"--reloc-grid must be >= 0 and --reloc-grid-box in (0, 1], got {args.reloc_grid} and {args.reloc_grid_box}")
     methods_wanted = _parse_methods(args.methods)
@@ -369,6 +374,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             "aircode_precision": pipeline_conf["precision"],
             "min_keypoints": args.min_keypoints,
             "seed": args.seed,
+            "bootstrap_resamples": args.bootstrap,
             "thresholds": {m.name: {"threshold": m.threshold, "source": m.threshold_source} for m in methods},
             "methods": {m.name: m.info for m in methods},
             "python": platform.python_version(),
@@ -387,6 +393,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             res = evaluate_matching(
                 ds, methods, features, gaps, max_frames=max_frames, max_pairs=max_pairs, seed=args.seed,
                 min_keypoints=args.min_keypoints, max_keypoints=args.max_keypoints_per_object, progress=progress,
+                bootstrap=args.bootstrap,
             )
             results["matching"][ds.name] = res
             cut = [s for s in res["sampling"] if s["frames_used"] < s["annotated_frames"]]
