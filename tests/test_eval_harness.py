@@ -94,6 +94,7 @@ def test_end_to_end_tiny_run(tmp_path):
     assert eval_main(argv) == 0
     results = json.loads((out / "results.json").read_text())
     assert (out / "pr_curves.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "ap_by_gap.png").read_bytes()[:4] == b"\x89PNG"
     md = (out / "results.md").read_text()
     assert "## mot: object matching" in md and "VLAD" in md
     thresholds = results["config"]["thresholds"]

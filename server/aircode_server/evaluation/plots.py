@@ -230,3 +230,47 @@ def plot_pr_curves(results: dict, path: Path, gaps_to_plot: tuple[int, ...] | No
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_ap_by_gap(results: dict, path: Path) -> Path:
+    """One subplot per matching dataset: each method's AP against the gap d, with its bootstrap
+    95 % interval as an error bar where the results carry one."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    matching = results.get("matching", {})
+    n = max(1, len(matching))
+    fig, axes = plt.subplots(1, n, figsize=(5 * n, 4.0), squeeze=False)
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colors: dict[str, str] = {}
+    for ax, (ds, res) in zip(axes[0], matching.items()):
+        gaps = list(res["gaps"])
+        methods = list(res["gaps"][gaps[0]]["methods"]) if gaps else []
+        for mi, m in enumerate(methods):
+            color = colors.setdefault(m, palette[len(colors) % len(palette)])
+            x = [int(d) + 0.12 * (mi - (len(methods) - 1) / 2) for d in gaps]  # side by side, not on top
+            ap = [100 * res["gaps"][d]["methods"][m]["ap"] for d in gaps]
+            cis = [res["gaps"][d].get("bootstrap", {}).get("ap_ci", {}).get(m) for d in gaps]
+            if all(ci is not None for ci in cis):
+                err = [[a - 100 * ci[0] for a, ci in zip(ap, cis)], [100 * ci[1] - a for a, ci in zip(ap, cis)]]
+                ax.errorbar(x, ap, yerr=err, fmt="o-", color=color, capsize=3, linewidth=1.2, markersize=4, label=_label(m))
+            else:
+                ax.plot(x, ap, "o-", color=color, linewidth=1.2, markersize=4, label=_label(m))
+        ax.set_title(f"{ds}: AP by frame gap" + (" (95 % bootstrap intervals)" if gaps and "bootstrap" in res["gaps"][gaps[0]] else ""),
+                     fontsize=9)
+        ax.set_xlabel("frame gap d")
+        ax.set_ylabel("AP (%)")
+        ax.set_xticks([int(d) for d in gaps])
+        ax.set_ylim(0, 101)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower left")
+    if not matching:
+        axes[0][0].text(0.5, 0.5, "no matching datasets evaluated", ha="center", va="center")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -3,8 +3,8 @@
     aircode-db eval --out eval-results            # shipped weights, the four shared sets
     aircode-db eval --weights my.pt --datasets mot,otb:/data/OTB2013 --gaps 1,10
 
-Writes ``results.json`` (everything, including PR curves), ``results.md`` (tables) and
-``pr_curves.png`` into ``--out``. Protocols: see protocol.py; thresholds: calibration.py.
+Writes ``results.json`` (everything, including PR curves), ``results.md`` (tables),
+``pr_curves.png`` and ``ap_by_gap.png`` (AP against d with 95 % intervals) into ``--out``. Protocols: see protocol.py; thresholds: calibration.py.
 The VLAD codebook is learned on ``--vlad-train`` (COCO train images), thresholds on
 ``--calibrate`` (COCO val images); both are checked to share no image with the
 evaluation sets.
@@ -34,7 +34,7 @@ from .harness import (
     random_init_pipeline,
     vlad_encoder,
 )
-from .plots import markdown_report, plot_pr_curves
+from .plots import markdown_report, plot_ap_by_gap, plot_pr_curves
 from .protocol import evaluate_matching, evaluate_retrieval
 
 ALL_METHODS = ("aircode", "aircode_random", "meanpool", "vlad")
@@ -426,6 +426,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     (out / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
     (out / "results.md").write_text(markdown_report(results))
     plot_pr_curves(results, out / "pr_curves.png")
+    plot_ap_by_gap(results, out / "ap_by_gap.png")
     return results
 
 
@@ -449,7 +450,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         print(f"aircode-db eval: error: {exc}", file=sys.stderr)
         return 2
     print((Path(args.out) / "results.md").read_text())
-    print(f"wrote {Path(args.out) / 'results.json'}, results.md, pr_curves.png in {results['timing_s']['total']:.0f} s")
+    print(f"wrote {Path(args.out) / 'results.json'}, results.md, pr_curves.png, ap_by_gap.png in {results['timing_s']['total']:.0f} s")
     return 0
 
 
