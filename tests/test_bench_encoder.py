@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,3 +121,26 @@ def test_bench_train_precision_quick_json():
     assert set(result["runs"]) == {"all", "position encoder only"}
     for run in result["runs"].values():
         assert run["fp32"] > 0 and run["bf16"] > 0 and run["ratio"] == pytest.approx(run["bf16"] / run["fp32"])
+
+
+def test_bench_frame_keypoint_cut_quick_json():
+    """The balanced cut swaps in for the frames only and changes their sets; 0 cells is the served cut."""
+    balanced = run_quick("frame_keypoint_cut.py", "--cells", "4")
+    served = run_quick("frame_keypoint_cut.py", "--cells", "0")
+    assert balanced["cells"] == 4 and balanced["frames"] == 3 and balanced["frames_recut"] > 0
+    assert served["frames_recut"] == 0
+    assert [r["config"] for r in balanced["rows"]] == [r["config"] for r in served["rows"]] == ["none", "2x2@0.6+3x3@0.4"]
+    assert served["rows"] == run_quick("frame_pooling_validation.py")["rows"]
+
+
+def test_balanced_cut_takes_every_cell_before_a_second_round():
+    sys.path.insert(0, str(ROOT / "bench"))
+    from frame_keypoint_cut import balanced_cut
+
+    # 2 x 2 cells: cell (0, 0) holds the 6 strongest key-points, the other three cells one weak one each.
+    keypoints = np.array([[0.1, 0.1]] * 6 + [[0.9, 0.1], [0.1, 0.9], [0.9, 0.9]], np.float32)
+    scores = np.array([9, 8, 7, 6, 5, 4, 0.3, 0.2, 0.1], np.float32)
+    indices = np.arange(9)
+    assert balanced_cut(indices, keypoints, scores, 5, 2).tolist() == [0, 1, 6, 7, 8]  # 1 per cell, then the next strongest
+    assert balanced_cut(indices, keypoints, scores, 5, 0).tolist() == [0, 1, 2, 3, 4]  # strongest first
+    assert balanced_cut(indices, keypoints, scores, 20, 2).tolist() == indices.tolist()  # under the cap: all
