@@ -263,6 +263,8 @@ def test_region_scores_rank_images_by_the_services_relocalization_rule():
 def test_bad_arguments_exit_2(tmp_path, capsys):
     assert eval_main(["--reloc-grid", "-1", "--out", str(tmp_path)]) == 2
     assert "--reloc-grid" in capsys.readouterr().err
+    assert eval_main(["--bootstrap", "-1", "--out", str(tmp_path)]) == 2
+    assert "--bootstrap must be >= 0" in capsys.readouterr().err
     assert eval_main(["--gaps", "0,1", "--out", str(tmp_path)]) == 2
     assert "--gaps" in capsys.readouterr().err
     assert eval_main(["--methods", "netvlad", "--datasets", str(tmp_path), "--out", str(tmp_path)]) == 2
