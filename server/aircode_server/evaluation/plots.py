@@ -191,6 +191,20 @@ def markdown_report(results: dict) -> str:
     return "\n".join(lines)
 
 
+def _save_figure(fig, axes, has_matching: bool, path: Path) -> Path:
+    """Write a per-matching-dataset figure (a note in its place when there is none) and close it."""
+    import matplotlib.pyplot as plt
+
+    if not has_matching:
+        axes[0][0].text(0.5, 0.5, "no matching datasets evaluated", ha="center", va="center")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_pr_curves(results: dict, path: Path, gaps_to_plot: tuple[int, ...] | None = None) -> Path:
     """One subplot per matching dataset; per method the PR curve at the smallest and largest gap."""
     import matplotlib
@@ -222,14 +236,7 @@ def plot_pr_curves(results: dict, path: Path, gaps_to_plot: tuple[int, ...] | No
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower left")
-    if not matching:
-        axes[0][0].text(0.5, 0.5, "no matching datasets evaluated", ha="center", va="center")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, axes, bool(matching), path)
 
 
 def plot_ap_by_gap(results: dict, path: Path) -> Path:
@@ -266,11 +273,4 @@ def plot_ap_by_gap(results: dict, path: Path) -> Path:
         ax.set_ylim(0, 101)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower left")
-    if not matching:
-        axes[0][0].text(0.5, 0.5, "no matching datasets evaluated", ha="center", va="center")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, axes, bool(matching), path)
