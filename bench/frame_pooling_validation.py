@@ -4,12 +4,16 @@
     python bench/frame_pooling_validation.py --configs none 2x2@0.6+3x3@0.4 --seeds 1234
     python bench/frame_pooling_validation.py --quick --json        # smoke run (CI)
     python bench/frame_pooling_validation.py --frame-crop 0.3 0.6 --frame-max-keypoints 512 1024   # harder frames
+    python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --centre-sigma 1 0 1.5   # frames' centre weight
 
 Validation frames as ``aircode-db train`` builds them (coco128 val2017 images 1-40, each whole
 frame against a seeded 50-100 % crop of its warped view, the strongest 512 key-points), one
 draw of warps per seed; every configuration pools both sides with
 ``encoder.regions.frame_pooling_sets``. Prints whole-frame AP and recall@1 per configuration,
 averaged over the seeds. A configuration is ``none`` or ``NxN@SIZE`` terms joined by ``+``.
+``--centre-sigma`` re-encodes the frames with copies of the file under other centre weights
+(AirCode conf ``centre_sigma``, 0 = none; every set here is a frame or one of its pooling boxes,
+so this is a frame-only centre weight), each value its own rows.
 """
 
 from __future__ import annotations
@@ -27,11 +31,13 @@ for sub in ("server", "schemas"):
 import numpy as np
 import torch
 from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
+from aircode_server.encoder.aircode import MIN_CENTRE_SIGMA, valid_centre_sigma
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT, check_frame_pooling
 from aircode_server.encoder.weights import default_weights_path, load_weights
 from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import build_validation_pairs, encode_pair_side, revisit_metrics, validation_conf
+from aircode_server.training.whiten import with_centre_sigma
 
 DEFAULT_CONFIGS = ["none", "2x2@0.6", "3x3@0.4", "2x2@0.6+3x3@0.4", "2x2@0.6+3x3@0.4+4x4@0.3",
                    "2x2@0.6+3x3@0.5", "2x2@0.7+3x3@0.4"]
@@ -64,6 +70,8 @@ def main(argv: list[str] | None = None) -> dict:
                         "0.5 1); e.g. 0.3 0.6 for frames that share less, as two photos of a place from farther apart")
     parser.add_argument("--frame-max-keypoints", type=int, nargs="+", default=None, metavar="N",
                         help="strongest key-points kept per frame, each value its own rows (default: the service's 512)")
+    parser.add_argument("--centre-sigma", type=float, nargs="+", default=None, metavar="SIGMA",
+                        help="centre weights to encode the frames with, each value its own rows (default: the file's own)")
     parser.add_argument("--quick", action="store_true", help="3 images, one seed, two configurations")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
@@ -72,31 +80,39 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(args.threads)
     configs = {c: parse_config(c) for c in args.configs}
     model, info = load_weights(args.weights or default_weights_path("sift"), keypoints="sift")
+    sigmas = args.centre_sigma or [model.centre_sigma]
+    if not all(valid_centre_sigma(s) for s in sigmas):
+        raise SystemExit(f"--centre-sigma: each value must be 0 or >= {MIN_CENTRE_SIGMA}, got {sigmas}")
+    encoders = {s: with_centre_sigma(model, s).optimize_for_inference("fp32") for s in sigmas}
     records = load_datasets([args.val_data], split="val")[: args.max_images]
     extractor = build_keypoint_extractor("sift")
     caps = args.frame_max_keypoints or [MAX_KEYPOINTS_PER_OBJECT]
     conf: dict = {} if args.frame_crop is None else {"frame_crop": [float(v) for v in args.frame_crop]}
-    scores: dict[tuple[str, int], list[tuple[float, float]]] = {(c, k): [] for k in caps for c in configs}
+    scores: dict[tuple[str, int, float], list[tuple[float, float]]] = {
+        (c, k, s): [] for k in caps for s in sigmas for c in configs}
     for seed in args.seeds:
         for cap in caps:
             pairs = build_validation_pairs(records, extractor, cache_dir=args.cache_dir, frames=True,
                                            conf={**conf, "seed": seed, "frame_max_keypoints": cap})
-            for name, grids in configs.items():
-                # Every pair is a whole frame, so each side is pooled over ``grids``.
-                r = revisit_metrics(*(encode_pair_side(model, pairs, side, grids=grids) for side in "ab"))
-                scores[name, cap].append((r["ap"], r["recall_at_1"]))
+            for sigma, encoder in encoders.items():
+                for name, grids in configs.items():
+                    # Every pair is a whole frame, so each side is pooled over ``grids``.
+                    r = revisit_metrics(*(encode_pair_side(encoder, pairs, side, grids=grids) for side in "ab"))
+                    scores[name, cap, sigma].append((r["ap"], r["recall_at_1"]))
     crop = conf.get("frame_crop", validation_conf["frame_crop"])
     result = {"weights_id": info.id, "frames": len(records), "seeds": args.seeds, "frame_crop": crop,
-              "rows": [{"config": c, "frame_max_keypoints": k, "frame_ap": float(np.mean([s[0] for s in v])),
-                        "frame_recall_at_1": float(np.mean([s[1] for s in v]))} for (c, k), v in scores.items()]}
+              "rows": [{"config": c, "frame_max_keypoints": k, "centre_sigma": sigma,
+                        "frame_ap": float(np.mean([s[0] for s in v])),
+                        "frame_recall_at_1": float(np.mean([s[1] for s in v]))} for (c, k, sigma), v in scores.items()]}
     if args.json:
         print(json.dumps(result, indent=1))
     else:
         print(f"weights {info.id}; {len(records)} validation frames against {crop[0]:g}-{crop[1]:g} crops of their warped "
               f"views, seeds {args.seeds} (mean over seeds)")
-        print("| pooling | key-points per frame | frame AP | frame R@1 |\n|---|---:|---:|---:|")
+        print("| pooling | key-points per frame | centre sigma | frame AP | frame R@1 |\n|---|---:|---:|---:|---:|")
         for r in result["rows"]:
-            print(f"| {r['config']} | {r['frame_max_keypoints']} | {r['frame_ap']:.4f} | {r['frame_recall_at_1']:.4f} |")
+            print(f"| {r['config']} | {r['frame_max_keypoints']} | {r['centre_sigma']:g} | {r['frame_ap']:.4f} "
+                  f"| {r['frame_recall_at_1']:.4f} |")
     return result
 
 

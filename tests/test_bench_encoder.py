@@ -83,6 +83,26 @@ def test_bench_frame_pooling_validation_takes_harder_crops_and_key_point_caps():
     assert all(0.0 <= r["frame_ap"] <= 1.0 for r in result["rows"])
 
 
+def test_bench_frame_pooling_validation_takes_frame_centre_weights():
+    """--centre-sigma gives each weight its own rows; the file's own (1) is the default run's."""
+    result = run_quick("frame_pooling_validation.py", "--centre-sigma", "1", "0")
+    rows = result["rows"]
+    assert [(r["config"], r["centre_sigma"]) for r in rows] == [
+        ("none", 1.0), ("2x2@0.6+3x3@0.4", 1.0), ("none", 0.0), ("2x2@0.6+3x3@0.4", 0.0)]
+    default = run_quick("frame_pooling_validation.py")["rows"]
+    assert [r["centre_sigma"] for r in default] == [1.0, 1.0]
+    assert rows[:2] == default
+    assert all(0.0 <= r["frame_ap"] <= 1.0 for r in rows)
+
+
+def test_bench_frame_pooling_validation_rejects_a_bad_centre_weight():
+    if not any(IMAGES.glob("*.jpg")):
+        pytest.skip(f"no dataset images in {IMAGES}")
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "frame_pooling_validation.py"), "--quick", "--centre-sigma", "0.1"],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode != 0 and "--centre-sigma" in proc.stderr
+
+
 def test_bench_small_objects_quick_json():
     result = run_quick("small_objects.py")
     (row,) = result["rows"]
