@@ -65,6 +65,12 @@ def _scale_positions(argv: list[str]) -> int:
     return scale_positions_main(argv)
 
 
+def _whiten_frames(argv: list[str]) -> int:
+    from aircode_server.training.frame_whiten import whiten_frames_main
+
+    return whiten_frames_main(argv)
+
+
 def _eval(argv: list[str]) -> int:
     from aircode_server.evaluation.run import eval_main
 
@@ -106,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(see 'aircode-db whiten --help')", add_help=False)
     sub.add_parser("scale-positions", help="scale the key-point positions trained weights read, chosen on validation "
                    "(see 'aircode-db scale-positions --help')", add_help=False)
+    sub.add_parser("whiten-frames", help="whole frames' own learned whitening, chosen on validation frames "
+                   "(see 'aircode-db whiten-frames --help')", add_help=False)
     return parser
 
 
@@ -114,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     # slower encoder with the default policy); must be set before torch is imported.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     argv = list(sys.argv[1:] if argv is None else argv)
-    # train/eval/average-weights/whiten/scale-positions own their argument parsers.
+    # train/eval/average-weights/whiten/scale-positions/whiten-frames own their argument parsers.
     if argv and argv[0] == "train":
         return _train(argv[1:])
     if argv and argv[0] == "eval":
@@ -125,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
         return _whiten(argv[1:])
     if argv and argv[0] == "scale-positions":
         return _scale_positions(argv[1:])
+    if argv and argv[0] == "whiten-frames":
+        return _whiten_frames(argv[1:])
     args = build_parser().parse_args(argv)
     return args.func(args)
 

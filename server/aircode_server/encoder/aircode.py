@@ -15,6 +15,7 @@ import functools
 import logging
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -99,6 +100,24 @@ MIN_CENTRE_SIGMA = 0.25  # below it a corner key-point's weight, exp(-4), would 
 def valid_centre_sigma(sigma: float) -> bool:
     """Whether ``sigma`` is an allowed AirCode ``centre_sigma``: 0 (none) or finite and >= MIN_CENTRE_SIGMA."""
     return sigma == 0.0 or MIN_CENTRE_SIGMA <= sigma < float("inf")
+
+
+def whiten_frame_descriptors(
+    descriptors: np.ndarray, whitening: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+) -> np.ndarray:
+    """normalize(y - B (c * B^T y)), y = D - mu, for each row D of ``descriptors`` (n, D) given
+    ``whitening`` = (mu (D,), B (D, k) orthonormal columns, c (k,)): the frame whitening
+    P = I - B diag(c) B^T, the learned whitening's largest directions of view-to-view change
+    scaled down by 1 - c. None: the rows as they are (float32 copy)."""
+    rows = np.asarray(descriptors, np.float32)
+    if whitening is None or rows.size == 0:
+        return rows.copy()
+    mean, basis, shrink = whitening
+    if rows.ndim != 2 or rows.shape[1] != mean.shape[0]:
+        raise ValueError(f"frame descriptors have shape {rows.shape}, expected (n, {mean.shape[0]})")
+    y = rows.astype(np.float64) - mean
+    y -= ((y @ basis) * shrink) @ basis.T
+    return (y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
 def centre_weights(positions: torch.Tensor, object_index: torch.Tensor, counts: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -206,6 +225,12 @@ class AirCode(nn.Module):
         # box holds background and its neighbours' parts at its edges. 0 = none (the paper's
         # plain sum), and then the key is left out of ``conf``; else >= MIN_CENTRE_SIGMA.
         "centre_sigma": 0.0,
+        # Whole frames' own learned whitening (training/frame_whiten.py), applied to a region-less
+        # frame's pooled descriptor only, objects untouched: D -> normalize(y - B (c * B^T y)),
+        # y = D - mu, with the buffers frame_mean mu, frame_basis B (output_dim x rank, orthonormal)
+        # and frame_shrink c (rank,) in [0, 1). 0 = none (no buffers), and then the key is left
+        # out of ``conf`` so earlier files keep their bytes.
+        "frame_whitening_rank": 0,
     }
 
     def __init__(self, conf: dict[str, Any] | None = None, **kwargs: Any):
@@ -225,7 +250,12 @@ class AirCode(nn.Module):
         self.pool_power = powers["pool_power"]
         self.output_power = powers["output_power"]
         self.centre_sigma = sigma
-        self.conf = {**merged, **{k: v for k, v in powers.items() if v != TENSORLESS_CONF[k]}}
+        rank = merged.pop("frame_whitening_rank")
+        if isinstance(rank, bool) or not isinstance(rank, int) or not 0 <= rank <= int(merged["output_dim"]):
+            raise ValueError(f"frame_whitening_rank must be an integer in [0, output_dim={merged['output_dim']}], got {rank!r}")
+        self.frame_whitening_rank = rank
+        self.conf = {**merged, **{k: v for k, v in powers.items() if v != TENSORLESS_CONF[k]},
+                     **({"frame_whitening_rank": rank} if rank else {})}
         descriptor_dim = int(merged["descriptor_dim"])
         position_dim = merged["position_widths"][-1]
         node_dim = descriptor_dim + position_dim  # N_n
@@ -245,6 +275,10 @@ class AirCode(nn.Module):
         self.content_1 = nn.Linear(node_dim, node_dim)
         self.content_2 = nn.Linear(node_dim, output_dim)
         self.output = nn.Linear(output_dim, output_dim)
+        if rank:
+            self.register_buffer("frame_mean", torch.zeros(output_dim))
+            self.register_buffer("frame_basis", torch.zeros(output_dim, rank))
+            self.register_buffer("frame_shrink", torch.zeros(rank))
         # None = ragged (per-object) attention on CPU, padded on other devices; True/False force
         # one (tests check both give the same result). Not part of conf: it does not change the maths.
         self.ragged_attention: bool | None = None
@@ -287,6 +321,17 @@ class AirCode(nn.Module):
         location_padded = location.new_zeros(batch, length, self.output_dim)
         location_padded[mask] = location
         return {"descriptor": descriptor, "location": location_padded, "output": output}
+
+    def frame_whitening(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(mu, B, c) of the whole frames' whitening as float64 arrays, None when there is none."""
+        if not self.frame_whitening_rank:
+            return None
+        return tuple(t.detach().double().cpu().numpy() for t in (self.frame_mean, self.frame_basis, self.frame_shrink))
+
+    def whiten_frames(self, descriptors: np.ndarray) -> np.ndarray:
+        """Pooled whole-frame descriptors (n, output_dim) -> their whitened unit rows (a copy);
+        unchanged without a frame whitening (conf ``frame_whitening_rank`` 0)."""
+        return whiten_frame_descriptors(descriptors, self.frame_whitening())
 
     def optimize_for_inference(self, precision: str = "fp32") -> "AirCodeInference":
         """A frozen, fused, descriptor-only copy of this model in eval mode (see AirCodeInference).
@@ -484,6 +529,8 @@ class AirCodeInference(nn.Module):
         self.pool_power = model.pool_power
         self.output_power = model.output_power
         self.centre_sigma = model.centre_sigma
+        self.frame_whitening_rank = model.frame_whitening_rank
+        self._frame_whitening = model.frame_whitening()
         position = _fold_mlp(model.position_encoder)
         self.position_encoder = nn.ModuleList(linear for linear, _ in position)
         self._position_relu = [relu for _, relu in position]
@@ -529,6 +576,10 @@ class AirCodeInference(nn.Module):
         if mode:
             raise RuntimeError("AirCodeInference is inference-only; train the AirCode it was built from")
         return super().train(False)
+
+    def whiten_frames(self, descriptors: np.ndarray) -> np.ndarray:
+        """As AirCode.whiten_frames, with the model's frame whitening as it was when copied."""
+        return whiten_frame_descriptors(descriptors, self._frame_whitening)
 
     def encode_packed(
         self, positions: torch.Tensor, descriptors: torch.Tensor, counts: list[int], key: str = "descriptor"

@@ -219,10 +219,16 @@ class EncoderPipeline:
 
     def encode_objects(self, sets: list[tuple[np.ndarray, np.ndarray]], whole_frame: list[bool] | None = None) -> np.ndarray:
         """Like ``encode_sets``, but the sets flagged in ``whole_frame`` (a region-less frame's
-        kept key-points, positions normalised to the frame) get the pooled frame descriptor."""
+        kept key-points, positions normalised to the frame) get the pooled frame descriptor,
+        whitened as whole frames when the weights carry a frame whitening."""
         flags = whole_frame or [False] * len(sets)
         parts, groups = frame_pooling_parts(sets, flags, self.frame_pooling, self.min_keypoints)
-        return pool_descriptors(self.encode_sets(parts), groups)
+        out = pool_descriptors(self.encode_sets(parts), groups)
+        frames = np.flatnonzero(np.asarray(flags, bool))
+        if frames.size and self.model.frame_whitening_rank:
+            # The weights' own whitening of whole frames (AirCode conf frame_whitening_rank).
+            out[frames] = self.model.whiten_frames(out[frames])
+        return out
 
     def encode(self, image: np.ndarray, regions: list[Any] | None = None) -> EncodedFrame:
         """Encode the objects of one frame.

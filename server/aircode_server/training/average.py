@@ -114,6 +114,9 @@ def average_main(argv: list[str] | None = None) -> int:
     keypoints = {i.keypoints for i in infos}
     if len(keypoints) > 1:
         parser.error(f"the inputs were trained for different key-points {sorted(keypoints)}")
+    if any(m.frame_whitening_rank for m in models):
+        parser.error("an input whitens its whole frames on their own (aircode-db whiten-frames); average the weights "
+                     "they were made from and refit the frames on the mean")
     if any(dict(m.conf) != dict(models[0].conf) for m in models):
         parser.error("the inputs have different model confs (architectures); only like weights average")
     if not all(i.trained for i in infos):

@@ -518,8 +518,15 @@ class Trainer:
         (train_main takes the file's unless ``--model-conf`` sets them). ``loaded``: what
         ``load_weights(path)`` returned, when the caller has already read the file."""
         model, info = loaded if loaded is not None else load_weights(path, keypoints=self.keypoints)
-        self._require_model_conf(path, dict(model.conf), tensorless_may_differ=True)
-        self.model.load_state_dict(model.state_dict())  # float16 files load into the float32 model
+        # A whole-frame whitening (aircode-db whiten-frames) was fitted on the start's descriptors,
+        # which the fine-tune changes: it is left out, to be refitted on the result.
+        conf = {k: v for k, v in dict(model.conf).items() if k != "frame_whitening_rank"}
+        self._require_model_conf(path, conf, tensorless_may_differ=True)
+        if model.frame_whitening_rank:
+            logger.info("%s whitens its whole frames on their own; the fine-tune starts without that "
+                        "(refit it on the result with aircode-db whiten-frames)", path)
+        state = {k: v for k, v in model.state_dict().items() if not k.startswith("frame_")}
+        self.model.load_state_dict(state)  # float16 files load into the float32 model
         self._train_mode()
         self.initialized_from = {"path": str(path), "weights_id": info.id, "trained": bool(info.trained)}
         card = info.model_card or {}

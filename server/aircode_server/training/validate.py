@@ -375,11 +375,17 @@ def encode_pair_side(
 ) -> np.ndarray:
     """Descriptors of view ``side`` ("a" or "b") of each pair: one set per object, the pooled
     frame descriptor (encoder.regions.frame_pooling_sets) for a whole-frame pair, pooled over
-    ``grids`` (default ``validation_conf["frame_pooling"]``)."""
+    ``grids`` (default ``validation_conf["frame_pooling"]``) and whitened by the model's frame
+    whitening when it has one (AirCode.whiten_frames), as the service encodes a whole frame."""
     grids = tuple(validation_conf["frame_pooling"] if grids is None else grids)
     sets = [(getattr(p, f"positions_{side}"), getattr(p, f"descriptors_{side}")) for p in pairs]
-    parts, groups = frame_pooling_parts(sets, [p.whole_frame for p in pairs], grids)
-    return pool_descriptors(encode_sets(model, parts, batch_objects), groups)
+    flags = [p.whole_frame for p in pairs]
+    parts, groups = frame_pooling_parts(sets, flags, grids)
+    out = pool_descriptors(encode_sets(model, parts, batch_objects), groups)
+    frames = np.flatnonzero(np.asarray(flags, bool))
+    if frames.size and getattr(model, "frame_whitening_rank", 0):
+        out[frames] = model.whiten_frames(out[frames])  # as the service encodes a whole frame
+    return out
 
 
 def mean_descriptor_baseline(pairs: list[ObjectPair]) -> dict[str, float]:

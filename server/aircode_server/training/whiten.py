@@ -188,15 +188,23 @@ def with_position_scale(model: AirCode, scale: float) -> AirCode:
     return copy.eval()
 
 
-def load_trained_input(parser: argparse.ArgumentParser, path: Path, doing: str) -> tuple[AirCode, Any]:
+def load_trained_input(
+    parser: argparse.ArgumentParser, path: Path, doing: str, *, frame_whitening_ok: bool = False
+) -> tuple[AirCode, Any]:
     """The trained weights a tool changes, (model, WeightsInfo); exits 2 through ``parser`` when
-    ``path`` is unreadable or marked untrained (``doing`` them would ship random weights)."""
+    ``path`` is unreadable or marked untrained (``doing`` them would ship random weights), or
+    when it whitens its whole frames on their own (aircode-db whiten-frames, fitted on the very
+    descriptors the tool changes) unless ``frame_whitening_ok``."""
     try:
         model, info = load_weights(path)
     except (OSError, WeightsError) as exc:
         parser.error(f"{path}: {exc}")
     if not info.trained:
         parser.error(f"{path} is marked untrained; {doing} random weights gives nothing to ship")
+    if model.frame_whitening_rank and not frame_whitening_ok:
+        source = (info.model_card.get("frame_whitening") or {}).get("input", {}).get("path", "the weights it was made from")
+        parser.error(f"{path} whitens its whole frames on their own (aircode-db whiten-frames), fitted on the "
+                     f"descriptors {doing} would change; start from {source} and refit the frames after")
     return model, info
 
 

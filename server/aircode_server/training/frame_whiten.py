@@ -1,0 +1,253 @@
+"""``aircode-db whiten-frames``: whole frames' own learned whitening, objects untouched.
+
+The learned whitening folded into W_o (``aircode-db whiten``) is fitted on every kind of
+positive pair at once, and objects outnumber whole frames about eight to one there. A region-
+less frame (a relocalization query, a stored place) is pooled over its boxes as the service
+serves it (encoder.regions.frame_pooling_sets), and the ways two views of one place differ
+(another framing, a crop that shares a third of it) are its own. This fits a second whitening
+on the final, pooled frame descriptors of whole-frame pairs of the training images only:
+
+    C_S = sum over frame pairs (D_a - D_b)(D_a - D_b)^T / (2 n) = V diag(lambda) V^T
+    D'  = normalize(P (D - mu)),  P = (C_S + s * mean(lambda) * I)^(-1/2)
+
+and stores it in low rank: up to a positive scale P = I - V diag(c) V^T with c = 1 -
+sqrt(f / (lambda + f)), f = s * mean(lambda), of which the ``--rank`` directions with the largest
+lambda (the largest c) are kept as the buffers frame_basis / frame_shrink / frame_mean (AirCode
+conf ``frame_whitening_rank``). The shrinkage s is chosen on the validation frames: each frame
+against a seeded crop of its warped view under two crop ranges (50-100 % and 30-60 % of its
+width and height, bench/frame_pooling_validation.py's), the mean over ``--val-seeds``; a
+candidate must gain at least ``--min-gain`` frame AP under both, and the best mean gain wins.
+Nothing is written when none does (exit 1).
+
+    aircode-db whiten-frames in.pt --out out.pt --data ../shared/datasets/coco128 \\
+        --val-data ../shared/datasets/coco128::val2017 --val-max-images 40 --mirror-images
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..encoder.aircode import AirCode
+from ..encoder.keypoints import build_keypoint_extractor
+from ..encoder.regions import MAX_KEYPOINTS_PER_OBJECT
+from ..encoder.weights import as_stored, card_training_option
+from .data import DatasetError, load_datasets, mirror_records
+from .train import add_mirror_arg, hold_out_validation
+from .validate import (
+    average_precision,
+    build_validation_pairs,
+    build_validation_sets,
+    encode_pair_side,
+    score_validation,
+    validation_card,
+    write_chosen_weights,
+)
+from .whiten import load_trained_input, validation_view
+
+logger = logging.getLogger("aircode_server.training")
+
+DEFAULT_SHRINKAGE = (0.1, 0.3, 1.0, 3.0, 10.0)
+VALIDATION_CROPS = ((0.5, 1.0), (0.3, 0.6))
+
+
+def fit_frame_whitening(a: np.ndarray, b: np.ndarray, shrinkage: float, rank: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mu, B, c) from whole-frame pairs (rows of ``a`` and ``b``, two views' descriptors):
+    P = (C_S + shrinkage * mean eigenvalue * I)^(-1/2) scaled to I - B diag(c) B^T, the ``rank``
+    eigenvectors of C_S with the largest eigenvalues kept (module docstring)."""
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 2 or len(a) < 1:
+        raise ValueError(f"need two (n, D) arrays of the same shape, got {a.shape} and {b.shape}")
+    if not shrinkage > 0:
+        raise ValueError(f"shrinkage must be > 0, got {shrinkage}")
+    if not 1 <= rank <= a.shape[1]:
+        raise ValueError(f"rank must lie in [1, {a.shape[1]}], got {rank}")
+    diff = a - b
+    eigenvalues, vectors = np.linalg.eigh(diff.T @ diff / (2 * len(diff)))
+    eigenvalues = np.clip(eigenvalues, 0.0, None)[::-1]
+    vectors = vectors[:, ::-1]
+    floor = float(shrinkage) * max(float(eigenvalues.mean()), 1e-12)
+    shrink = 1.0 - np.sqrt(floor / (eigenvalues[:rank] + floor))
+    return np.concatenate([a, b]).mean(axis=0), np.ascontiguousarray(vectors[:, :rank]), shrink
+
+
+def with_frame_whitening(model: AirCode, mean: np.ndarray, basis: np.ndarray, shrink: np.ndarray) -> AirCode:
+    """A copy of ``model`` (same tensors) with this whole-frame whitening (conf frame_whitening_rank)."""
+    copy = AirCode({**dict(model.conf), "frame_whitening_rank": int(basis.shape[1])})
+    state = {k: v for k, v in model.state_dict().items() if not k.startswith("frame_")}
+    state.update(frame_mean=torch.from_numpy(np.asarray(mean, np.float32)),
+                 frame_basis=torch.from_numpy(np.asarray(basis, np.float32)),
+                 frame_shrink=torch.from_numpy(np.asarray(shrink, np.float32)))
+    copy.load_state_dict(state)
+    return copy.eval()
+
+
+def frame_pairs(records, extractor, *, crop, seed: int, cache_dir) -> list:
+    """Whole-frame pairs of ``records``: each frame against a seeded crop of its warped view."""
+    return build_validation_pairs(records, extractor, cache_dir=cache_dir, frames=True,
+                                  conf={"frame_crop": [float(v) for v in crop], "seed": int(seed),
+                                        "frame_max_keypoints": MAX_KEYPOINTS_PER_OBJECT})
+
+
+def frame_ap(model, sides: list[tuple[np.ndarray, np.ndarray]]) -> float:
+    """Mean over draws of the frame AP (all frame pairs between the two views) after the
+    model's frame whitening; ``sides``: the unwhitened pooled descriptors of each draw."""
+    aps = []
+    for a, b in sides:
+        wa, wb = model.whiten_frames(a), model.whiten_frames(b)
+        aps.append(average_precision(wa @ wb.T, np.eye(len(a), dtype=bool)))
+    return float(np.mean(aps))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="aircode-db whiten-frames",
+        description="fit whole frames' own learned whitening on training frame pairs, the shrinkage chosen on validation frames",
+    )
+    p.add_argument("weights", type=Path, help="trained weights file (save_weights), without a frame whitening")
+    p.add_argument("--out", type=Path, required=True, help="the weights with the frame whitening (+ .json model card beside it)")
+    p.add_argument("--data", action="append", required=True, metavar="PATH[::SPLIT]",
+                   help="training images (as aircode-db train --data); the validation images are held out by file name")
+    p.add_argument("--val-data", action="append", required=True, metavar="PATH[::SPLIT]")
+    p.add_argument("--val-max-images", type=int, default=None)
+    p.add_argument("--max-images", type=int, default=None, help="first N training images (a quick run)")
+    add_mirror_arg(p, "fit")
+    p.add_argument("--seeds", type=int, nargs="+", default=[101, 102],
+                   help="warp seeds of the training frame pairs, one pair per image and seed")
+    p.add_argument("--fit-crop", type=float, nargs=2, default=[0.3, 1.0], metavar=("LOW", "HIGH"),
+                   help="the training pairs' warped crop, LOW-HIGH of the width and height (both validation ranges inside)")
+    p.add_argument("--val-seeds", type=int, nargs="+", default=[1234, 1, 2], help="warp seeds of the validation frames")
+    p.add_argument("--shrinkage", type=float, nargs="+", default=list(DEFAULT_SHRINKAGE))
+    p.add_argument("--rank", type=int, default=256, help="whitened directions kept (the rest of P is the identity)")
+    p.add_argument("--min-gain", type=float, default=0.005,
+                   help="frame AP a candidate must gain under both validation crops (default 0.005)")
+    p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def whiten_frames_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``aircode-db whiten-frames``; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if args.out.resolve() == args.weights.resolve():
+        parser.error(f"--out {args.out} is the input; write the new weights elsewhere")
+    if any(not s > 0 for s in args.shrinkage):
+        parser.error(f"--shrinkage values must be > 0, got {args.shrinkage}")
+    if not 0.0 <= args.fit_crop[0] <= args.fit_crop[1] <= 1.0 or args.fit_crop[0] == 0.0:
+        parser.error(f"--fit-crop must satisfy 0 < LOW <= HIGH <= 1, got {args.fit_crop}")
+    for flag in ("val_max_images", "max_images"):
+        if getattr(args, flag) is not None and getattr(args, flag) < 2:
+            parser.error(f"--{flag.replace('_', '-')} must be >= 2, got {getattr(args, flag)}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model, info = load_trained_input(parser, args.weights, "frame whitening", frame_whitening_ok=True)
+    if not 1 <= args.rank <= model.output_dim:
+        parser.error(f"--rank must lie in [1, {model.output_dim}], got {args.rank}")
+    if model.frame_whitening_rank:
+        parser.error(f"{args.weights} already whitens its whole frames; fit on the weights it was made from")
+    try:
+        records = load_datasets(args.data, split="train")
+        val_records = load_datasets(args.val_data, split="val")
+    except DatasetError as exc:
+        logger.error("%s", exc)
+        return 2
+    records, val_records = hold_out_validation(records, val_records, args.val_max_images)
+    if args.max_images is not None:
+        records = records[: args.max_images]
+    if args.mirror_images:
+        records = mirror_records(records)
+    if len(records) < 2 or len(val_records) < 2:
+        logger.error("need at least 2 training and 2 validation images, got %d and %d", len(records), len(val_records))
+        return 2
+
+    extractor = build_keypoint_extractor(info.keypoints)
+    stored = as_stored(model)
+    encoder = stored.optimize_for_inference("fp32")
+    progress = not args.no_progress
+    fit_a, fit_b = [], []
+    for seed in tqdm(args.seeds, desc="training frame pairs", disable=not progress):
+        pairs = frame_pairs(records, extractor, crop=args.fit_crop, seed=seed, cache_dir=args.cache_dir)
+        fit_a.append(encode_pair_side(encoder, pairs, "a"))
+        fit_b.append(encode_pair_side(encoder, pairs, "b"))
+    a, b = np.concatenate(fit_a), np.concatenate(fit_b)
+    logger.info("fitting on %d whole-frame pairs of %d training images", len(a), len(records))
+    val_sides: dict[tuple[float, float], list[tuple[np.ndarray, np.ndarray]]] = {}
+    for crop in VALIDATION_CROPS:
+        for seed in args.val_seeds:
+            pairs = frame_pairs(val_records, extractor, crop=crop, seed=seed, cache_dir=args.cache_dir)
+            val_sides.setdefault(crop, []).append((encode_pair_side(encoder, pairs, "a"), encode_pair_side(encoder, pairs, "b")))
+    base = {f"{lo:g}-{hi:g}": frame_ap(stored, sides) for (lo, hi), sides in val_sides.items()}
+    logger.info("input %s: frame AP %s", info.id, base)
+
+    candidates: dict[str, dict[str, float]] = {}
+    chosen: tuple[float, float, AirCode] | None = None  # (mean gain, shrinkage, model)
+    for value in dict.fromkeys(float(v) for v in args.shrinkage):
+        candidate = as_stored(with_frame_whitening(model, *fit_frame_whitening(a, b, value, args.rank)))
+        aps = {f"{lo:g}-{hi:g}": frame_ap(candidate, sides) for (lo, hi), sides in val_sides.items()}
+        gains = {k: aps[k] - base[k] for k in aps}
+        candidates[f"{value:g}"] = {**{f"frame_ap {k}": v for k, v in aps.items()}, **{f"gain {k}": v for k, v in gains.items()}}
+        logger.info("shrinkage %g: frame AP %s (gains %s)", value, {k: round(v, 4) for k, v in aps.items()},
+                    {k: round(v, 4) for k, v in gains.items()})
+        mean_gain = float(np.mean(list(gains.values())))
+        if min(gains.values()) >= args.min_gain and (chosen is None or (mean_gain, value) > chosen[:2]):
+            chosen = (mean_gain, value, candidate)
+    if chosen is None:
+        logger.error("no shrinkage gained %.4f frame AP under both validation crops; nothing written", args.min_gain)
+        print(json.dumps({"written": False, "input_frame_ap": base, "candidates": candidates}))
+        return 1
+    _, shrinkage, best = chosen
+
+    card_in = dict(info.model_card or {})
+    sets = build_validation_sets(val_records, extractor, cache_dir=args.cache_dir,
+                                 view_conf=validation_view(card_training_option(card_in, "view")))
+    figures = score_validation(best, *sets)
+    logger.info("chosen shrinkage %g: six-set validation selection %.4f", shrinkage, figures["selection"])
+    stage = {
+        "steps": f"0 (whole frames of {info.id} whitened on their own, objects untouched)",
+        "note": f"aircode-db whiten-frames: P = (C_S + {shrinkage:g} * mean eigenvalue * I)^(-1/2) of the pooled frame "
+        f"descriptors of {len(a)} whole-frame pairs of {len(records)} training images (crops {args.fit_crop[0]:g}-"
+        f"{args.fit_crop[1]:g}, seeds {args.seeds}), rank {args.rank}; shrinkage chosen on validation frames among "
+        f"{list(candidates)}",
+    }
+    card = {
+        **card_in,
+        "model_conf": dict(best.conf),
+        "exported": f"{info.id} with whole frames whitened on their own (shrinkage {shrinkage:g}, rank {args.rank}), "
+        f"chosen on validation frames (frame AP {candidates[f'{shrinkage:g}']}; input {base})",
+        "frame_whitening": {
+            "method": "D -> normalize((I - B diag(c) B^T)(D - mu)) for a region-less frame's pooled descriptor only: "
+            "the learned whitening (C_S + s * mean eigenvalue * I)^(-1/2) of its frame-pair differences, up to scale, "
+            "in its rank largest directions",
+            "input": {"path": str(args.weights), "weights_id": info.id},
+            "data": list(args.data),
+            "num_train_images": len(records),
+            "num_train_images_mirrored": sum(1 for r in records if r.mirrored),
+            "num_pairs": len(a),
+            "seeds": list(args.seeds),
+            "fit_crop": [float(v) for v in args.fit_crop],
+            "rank": int(args.rank),
+            "shrinkage": shrinkage,
+            "validation_crops": [list(c) for c in VALIDATION_CROPS],
+            "validation_seeds": list(args.val_seeds),
+            "min_gain": float(args.min_gain),
+            "input_frame_ap": base,
+            "candidates": candidates,
+        },
+        **validation_card(args.val_data, len(val_records), sets, figures),
+        "training_stages": [*(card_in.get("training_stages") or []), stage],
+    }
+    card.pop("weights_id", None)
+    weights_id = write_chosen_weights(args.out, best, keypoints=info.keypoints, card=card)
+    print(json.dumps({"written": True, "weights_id": weights_id, "shrinkage": shrinkage, "selection": figures["selection"],
+                      "threshold": figures["threshold"], "input_frame_ap": base, "candidates": candidates}))
+    return 0

@@ -1,0 +1,202 @@
+"""Whole frames' own learned whitening (aircode-db whiten-frames): the maths, the weights file,
+the service's and validation's frame encoding, and the CLI on real images."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from aircode_server.cli import main
+from aircode_server.encoder.aircode import AirCode, whiten_frame_descriptors
+from aircode_server.encoder.pipeline import EncoderPipeline
+from aircode_server.encoder.weights import load_weights, save_weights, weights_id_for
+from aircode_server.training.frame_whiten import (
+    fit_frame_whitening,
+    with_frame_whitening,
+)
+from aircode_server.training.validate import encode_pair_side
+from aircode_server.training.views import WHOLE_FRAME_INDEX, ObjectPair
+from aircode_server.training.whiten import fit_whitening
+
+DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+COCO128 = DATASETS / "coco128"
+TINY_MODEL = {"head_dim": 16, "num_heads": 2, "output_dim": 64, "descriptor_dim": 128}
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def _pairs(rng: np.random.Generator, n: int = 300, dim: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Two views of n places: each view moves a lot along axis 0 and a little along the rest."""
+    places = rng.normal(size=(n, dim))
+    noise = rng.normal(size=(2, n, dim)) * 0.05
+    noise[:, :, 0] = rng.normal(size=(2, n)) * 3.0
+    return places + noise[0], places + noise[1]
+
+
+def test_full_rank_frame_whitening_is_the_learned_whitening_up_to_scale():
+    a, b = _pairs(np.random.default_rng(0))
+    mean, basis, shrink = fit_frame_whitening(a, b, 0.3, rank=a.shape[1])
+    projection, mean_full = fit_whitening(a, b, 0.3)
+    np.testing.assert_allclose(mean, mean_full)
+    rows = np.random.default_rng(1).normal(size=(5, a.shape[1]))
+    ours = whiten_frame_descriptors(rows, (mean, basis, shrink))
+    np.testing.assert_allclose(ours, _unit((rows - mean_full) @ projection), atol=1e-5)
+    assert np.all((shrink >= 0) & (shrink < 1)) and np.all(np.diff(shrink) <= 1e-12)  # largest change first
+    np.testing.assert_allclose(basis.T @ basis, np.eye(a.shape[1]), atol=1e-8)
+
+
+def test_frame_whitening_scales_down_the_direction_views_move_along_and_raises_retrieval():
+    a, b = _pairs(np.random.default_rng(2))
+    mean, basis, shrink = fit_frame_whitening(a, b, 1.0, rank=1)
+    assert abs(basis[0, 0]) > 0.99 and shrink[0] > 0.5  # the nuisance axis, strongly damped
+    before = (_unit(a) @ _unit(b).T).argmax(axis=1)
+    wa, wb = (whiten_frame_descriptors(x, (mean, basis, shrink)) for x in (a, b))
+    after = (wa @ wb.T).argmax(axis=1)
+    n = len(a)
+    assert (after == np.arange(n)).mean() > (before == np.arange(n)).mean() + 0.2
+    np.testing.assert_allclose(np.linalg.norm(wa, axis=1), 1.0, atol=1e-6)
+    # No whitening: the rows as they are.
+    np.testing.assert_array_equal(whiten_frame_descriptors(a, None), a.astype(np.float32))
+
+
+def test_fit_frame_whitening_rejects_bad_arguments():
+    a, b = _pairs(np.random.default_rng(3), n=10, dim=4)
+    with pytest.raises(ValueError, match="shrinkage"):
+        fit_frame_whitening(a, b, 0.0, 2)
+    with pytest.raises(ValueError, match="rank"):
+        fit_frame_whitening(a, b, 1.0, 5)
+    with pytest.raises(ValueError, match="same shape"):
+        fit_frame_whitening(a, b[:3], 1.0, 2)
+
+
+def test_frame_whitening_conf_buffers_and_weights_ids(tmp_path):
+    torch.manual_seed(0)
+    plain = AirCode(TINY_MODEL).eval()
+    assert plain.frame_whitening_rank == 0 and "frame_whitening_rank" not in plain.conf
+    assert not any(k.startswith("frame_") for k in plain.state_dict())  # earlier files keep their bytes
+    for bad in (-1, 65, 2.0, True):
+        with pytest.raises(ValueError, match="frame_whitening_rank"):
+            AirCode({**TINY_MODEL, "frame_whitening_rank": bad})
+    rng = np.random.default_rng(4)
+    basis = np.linalg.qr(rng.normal(size=(64, 3)))[0]
+    whitened = with_frame_whitening(plain, rng.normal(size=64) * 0.01, basis, np.array([0.6, 0.3, 0.1]))
+    assert whitened.conf["frame_whitening_rank"] == 3
+    for name, value in plain.state_dict().items():
+        assert whitened.state_dict()[name].equal(value), name  # the encoder itself is untouched
+    ids = {weights_id_for(m, keypoints="sift", trained=True) for m in (plain, whitened)}
+    assert len(ids) == 2
+    path = tmp_path / "w.pt"
+    written = save_weights(path, whitened, keypoints="sift", trained=True)
+    loaded, info = load_weights(path)
+    assert info.id == written and loaded.frame_whitening_rank == 3
+    rows = _unit(rng.normal(size=(4, 64))).astype(np.float32)
+    # float16 storage of the buffers moves the result by little; the inference copy agrees.
+    np.testing.assert_allclose(loaded.whiten_frames(rows), whitened.whiten_frames(rows), atol=2e-3)
+    np.testing.assert_allclose(loaded.optimize_for_inference().whiten_frames(rows), loaded.whiten_frames(rows), atol=1e-6)
+    assert not np.allclose(loaded.whiten_frames(rows), rows, atol=1e-3)
+
+
+def _frame_pair(rng: np.random.Generator, whole: bool) -> ObjectPair:
+    n = 40
+    pos, desc = rng.uniform(-1, 1, (n, 2)).astype(np.float32), _unit(rng.random((n, 128))).astype(np.float32)
+    return ObjectPair(0, WHOLE_FRAME_INDEX if whole else 0, pos, desc, pos.copy(), desc.copy())
+
+
+def test_validation_whitens_whole_frames_only():
+    torch.manual_seed(1)
+    plain = AirCode(TINY_MODEL).eval()
+    rng = np.random.default_rng(5)
+    basis = np.linalg.qr(rng.normal(size=(64, 4)))[0]
+    whitened = with_frame_whitening(plain, rng.normal(size=64) * 0.05, basis, np.full(4, 0.7))
+    pairs = [_frame_pair(rng, True), _frame_pair(rng, False), _frame_pair(rng, True)]
+    before = encode_pair_side(plain, pairs, "a")
+    after = encode_pair_side(whitened, pairs, "a")
+    np.testing.assert_allclose(after[1], before[1], atol=1e-6)  # an object: as it was
+    np.testing.assert_allclose(after[[0, 2]], plain_whitened := whitened.whiten_frames(before[[0, 2]]), atol=1e-5)
+    assert not np.allclose(plain_whitened, before[[0, 2]], atol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def rgb() -> np.ndarray:
+    path = COCO128 / "images" / "train2017" / "000000000009.jpg"
+    if not path.is_file():
+        pytest.skip(f"dataset image {path} not available")
+    return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+
+
+def test_the_service_whitens_a_region_less_frame_and_leaves_objects_as_they_were(tmp_path, rgb):
+    torch.manual_seed(2)
+    plain = AirCode().eval()
+    rng = np.random.default_rng(6)
+    basis = np.linalg.qr(rng.normal(size=(2048, 8)))[0]
+    whitened = with_frame_whitening(plain, rng.normal(size=2048) * 0.01, basis, np.full(8, 0.8))
+    for name, model in (("plain", plain), ("white", whitened)):
+        save_weights(tmp_path / f"{name}.pt", model, keypoints="sift", trained=True)
+    pipelines = {name: EncoderPipeline(weights_path=tmp_path / f"{name}.pt", num_threads=1) for name in ("plain", "white")}
+    box = [{"bbox": [0, 0, 320, 240]}]
+    objects = {n: p.encode(rgb, box).objects[0].descriptor for n, p in pipelines.items()}
+    np.testing.assert_allclose(objects["white"], objects["plain"], atol=1e-6)
+    frames = {n: p.encode(rgb).objects[0].descriptor for n, p in pipelines.items()}
+    expected = pipelines["white"].model.whiten_frames(frames["plain"][None])[0]
+    np.testing.assert_allclose(frames["white"], expected, atol=1e-4)
+    assert abs(np.linalg.norm(frames["white"]) - 1) < 1e-5 and not np.allclose(frames["white"], frames["plain"], atol=1e-3)
+
+
+def _common(tmp_path: Path) -> list[str]:
+    return ["--data", str(COCO128), "--max-images", "4", "--val-data", f"{COCO128}::val2017", "--val-max-images", "3",
+            "--seeds", "5", "--val-seeds", "1", "--rank", "8", "--shrinkage", "1", "10", "--cache-dir", str(tmp_path / "cache"),
+            "--no-progress", "--threads", "1"]
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_whiten_frames_cli_writes_the_chosen_whitening_with_its_figures(tmp_path, capsys):
+    torch.manual_seed(3)
+    card = {"view": {"max_keypoints_per_object": 32}, "training_stages": [{"steps": "0-10"}]}
+    save_weights(tmp_path / "in.pt", AirCode(TINY_MODEL).eval(), keypoints="sift", trained=True, model_card=card)
+    # --min-gain -1: a random model's frames need not gain; the choice is still the best mean gain.
+    assert main(["whiten-frames", str(tmp_path / "in.pt"), "--out", str(tmp_path / "out.pt"), "--min-gain", "-1",
+                 *_common(tmp_path)]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    model, info = load_weights(tmp_path / "out.pt")
+    side = json.loads((tmp_path / "out.json").read_text())
+    assert printed["written"] and info.id == printed["weights_id"] == side["weights_id"]
+    assert model.frame_whitening_rank == 8 and side["model_conf"]["frame_whitening_rank"] == 8
+    fw = side["frame_whitening"]
+    assert set(fw["candidates"]) == {"1", "10"} and fw["shrinkage"] == printed["shrinkage"]
+    assert fw["num_train_images"] == 4 and fw["num_pairs"] == 4 and fw["rank"] == 8
+    gains = {k: np.mean([v for g, v in c.items() if g.startswith("gain")]) for k, c in fw["candidates"].items()}
+    assert gains[f"{printed['shrinkage']:g}"] == max(gains.values())
+    assert side["view"] == card["view"] and side["training_stages"][0] == {"steps": "0-10"}
+    assert "whole frames" in side["training_stages"][1]["steps"]
+    assert side["validation_best"]["selection"] == pytest.approx(printed["selection"]) and "frame_ap" in side["validation_best"]
+    source = load_weights(tmp_path / "in.pt")[0]
+    for name, value in source.state_dict().items():
+        assert model.state_dict()[name].equal(value), name
+    # Its output cannot be whitened again, nor rescaled, averaged or frame-whitened: all fitted on it.
+    for argv in (["whiten-frames", str(tmp_path / "out.pt"), "--out", str(tmp_path / "x.pt"), *_common(tmp_path)],
+                 ["scale-positions", str(tmp_path / "out.pt"), "--out", str(tmp_path / "x.pt"), "--scale", "1",
+                  "--val-data", f"{COCO128}::val2017"],
+                 ["average-weights", str(tmp_path / "out.pt"), str(tmp_path / "in.pt"), "--out", str(tmp_path / "x.pt"),
+                  "--val-data", f"{COCO128}::val2017"]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        assert "whitens its whole frames" in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_whiten_frames_cli_writes_nothing_when_no_candidate_gains_enough(tmp_path, capsys):
+    torch.manual_seed(4)
+    save_weights(tmp_path / "in.pt", AirCode(TINY_MODEL).eval(), keypoints="sift", trained=True)
+    assert main(["whiten-frames", str(tmp_path / "in.pt"), "--out", str(tmp_path / "out.pt"), "--min-gain", "2",
+                 *_common(tmp_path)]) == 1
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed["written"] is False and set(printed["candidates"]) == {"1", "10"}
+    assert not (tmp_path / "out.pt").exists()
