@@ -38,8 +38,7 @@ from ..encoder.aircode import AirCode
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.regions import MAX_KEYPOINTS_PER_OBJECT
 from ..encoder.weights import as_stored, card_training_option
-from .data import DatasetError, load_datasets, mirror_records
-from .train import add_mirror_arg, hold_out_validation
+from .train import add_mirror_arg
 from .validate import (
     average_precision,
     build_validation_pairs,
@@ -49,7 +48,7 @@ from .validate import (
     validation_card,
     write_chosen_weights,
 )
-from .whiten import load_trained_input, validation_view
+from .whiten import load_trained_input, training_and_validation_records, validation_view
 
 logger = logging.getLogger("aircode_server.training")
 
@@ -155,17 +154,10 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
         parser.error(f"--rank must lie in [1, {model.output_dim}], got {args.rank}")
     if model.frame_whitening_rank:
         parser.error(f"{args.weights} already whitens its whole frames; fit on the weights it was made from")
-    try:
-        records = load_datasets(args.data, split="train")
-        val_records = load_datasets(args.val_data, split="val")
-    except DatasetError as exc:
-        logger.error("%s", exc)
+    read = training_and_validation_records(args)
+    if read is None:
         return 2
-    records, val_records = hold_out_validation(records, val_records, args.val_max_images)
-    if args.max_images is not None:
-        records = records[: args.max_images]
-    if args.mirror_images:
-        records = mirror_records(records)
+    records, val_records = read
     if len(records) < 2 or len(val_records) < 2:
         logger.error("need at least 2 training and 2 validation images, got %d and %d", len(records), len(val_records))
         return 2

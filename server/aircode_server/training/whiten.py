@@ -208,6 +208,25 @@ def load_trained_input(
     return model, info
 
 
+def training_and_validation_records(args: argparse.Namespace) -> tuple[list[ImageRecord], list[ImageRecord]] | None:
+    """The training and validation images of ``--data`` / ``--val-data``: the first
+    ``--val-max-images`` validation images held out of training by file name, then the first
+    ``--max-images`` training images, then their mirrors with ``--mirror-images``; None (logged)
+    when a dataset cannot be read."""
+    try:
+        records = load_datasets(args.data, split="train")
+        val_records = load_datasets(args.val_data, split="val")
+    except DatasetError as exc:
+        logger.error("%s", exc)
+        return None
+    records, val_records = hold_out_validation(records, val_records, args.val_max_images)
+    if args.max_images is not None:
+        records = records[: args.max_images]
+    if args.mirror_images:
+        records = mirror_records(records)  # of the --max-images kept
+    return records, val_records
+
+
 def validation_view(view: dict[str, Any]) -> dict[str, Any]:
     """The one training view option a tool validates a file with: its key-point cap per object
     (as average-weights validates)."""
@@ -324,17 +343,10 @@ def whiten_main(argv: list[str] | None = None) -> int:
     if model.output_power != 1.0:
         # A new whitening changes the output the power acts on: its power is chosen afresh (--output-power).
         parser.error(f"{args.weights} has output_power {model.output_power:g}; whiten the weights it was made from")
-    try:
-        records = load_datasets(args.data, split="train")
-        val_records = load_datasets(args.val_data, split="val")
-    except DatasetError as exc:
-        logger.error("%s", exc)
+    read = training_and_validation_records(args)
+    if read is None:
         return 2
-    records, val_records = hold_out_validation(records, val_records, args.val_max_images)
-    if args.max_images is not None:
-        records = records[: args.max_images]
-    if args.mirror_images:
-        records = mirror_records(records)  # of the --max-images kept
+    records, val_records = read
 
     card_in = dict(info.model_card or {})
     view = card_training_option(card_in, "view")  # the views the input was trained on
