@@ -226,8 +226,9 @@ class EncoderPipeline:
         out = pool_descriptors(self.encode_sets(parts), groups)
         frames = np.flatnonzero(np.asarray(flags, bool))
         if frames.size and self.model.frame_whitening_rank:
-            # The weights' own whitening of whole frames (AirCode conf frame_whitening_rank).
-            out[frames] = self.model.whiten_frames(out[frames])
+            # The weights' own whitening of whole frames (AirCode conf frame_whitening_rank), from
+            # the inference copy, which holds its buffers as arrays already.
+            out[frames] = self.inference_model.whiten_frames(out[frames])
         return out
 
     def encode(self, image: np.ndarray, regions: list[Any] | None = None) -> EncodedFrame:
