@@ -5,6 +5,7 @@
     python bench/frame_pooling_validation.py --quick --json        # smoke run (CI)
     python bench/frame_pooling_validation.py --frame-crop 0.3 0.6 --frame-max-keypoints 512 1024   # harder frames
     python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --centre-sigma 1 0 1.5   # frames' centre weight
+    python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --frame-scales 1 1+0.71+0.5   # image scales
 
 Validation frames as ``aircode-db train`` builds them (coco128 val2017 images 1-40, each whole
 frame against a seeded 50-100 % crop of its warped view, the strongest 512 key-points), one
@@ -13,7 +14,11 @@ draw of warps per seed; every configuration pools both sides with
 averaged over the seeds. A configuration is ``none`` or ``NxN@SIZE`` terms joined by ``+``.
 ``--centre-sigma`` re-encodes the frames with copies of the file under other centre weights
 (AirCode conf ``centre_sigma``, 0 = none; every set here is a frame or one of its pooling boxes,
-so this is a frame-only centre weight), each value its own rows.
+so this is a frame-only centre weight), each value its own rows. ``--frame-scales`` describes
+each frame by the normalised sum of its pooled descriptors at those image scales (key-points
+detected on the resized frame, keypoints.ScaledExtractor), then the file's frame whitening, as
+the service does (encoder.regions.FRAME_SCALES); every row then scores the frames that have
+enough key-points at all the scales asked for, so the rows compare the same frames.
 """
 
 from __future__ import annotations
@@ -32,8 +37,8 @@ import numpy as np
 import torch
 from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
 from aircode_server.encoder.aircode import MIN_CENTRE_SIGMA, valid_centre_sigma
-from aircode_server.encoder.keypoints import build_keypoint_extractor
-from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT, check_frame_pooling
+from aircode_server.encoder.keypoints import ScaledExtractor, build_keypoint_extractor
+from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT, check_frame_pooling, check_frame_scales
 from aircode_server.encoder.weights import default_weights_path, load_weights
 from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import build_validation_pairs, encode_pair_side, revisit_metrics, validation_conf
@@ -56,6 +61,17 @@ def parse_config(text: str) -> tuple[tuple[int, float], ...]:
     return check_frame_pooling(grids)
 
 
+def parse_scales(text: str) -> tuple[float, ...]:
+    try:
+        return check_frame_scales([float(v) for v in text.split("+")])
+    except ValueError as exc:
+        raise SystemExit(f"bad --frame-scales {text!r}: {exc}") from None
+
+
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
@@ -72,6 +88,9 @@ def main(argv: list[str] | None = None) -> dict:
                         help="strongest key-points kept per frame, each value its own rows (default: the service's 512)")
     parser.add_argument("--centre-sigma", type=float, nargs="+", default=None, metavar="SIGMA",
                         help="centre weights to encode the frames with, each value its own rows (default: the file's own)")
+    parser.add_argument("--frame-scales", nargs="+", default=["1"], metavar="S+S+...",
+                        help="image scales of each frame, 1 first, joined by '+', each set its own rows (default: 1, "
+                        "the frame alone, as every figure before stage 32; the service's: 1+0.71+0.5)")
     parser.add_argument("--quick", action="store_true", help="3 images, one seed, two configurations")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
@@ -79,6 +98,8 @@ def main(argv: list[str] | None = None) -> dict:
         args.max_images, args.seeds, args.configs = 3, [1234], ["none", "2x2@0.6+3x3@0.4"]
     torch.set_num_threads(args.threads)
     configs = {c: parse_config(c) for c in args.configs}
+    scale_sets = {text: parse_scales(text) for text in args.frame_scales}
+    scales = sorted({v for ss in scale_sets.values() for v in ss}, reverse=True)
     model, info = load_weights(args.weights or default_weights_path("sift"), keypoints="sift")
     sigmas = args.centre_sigma or [model.centre_sigma]
     if not all(valid_centre_sigma(s) for s in sigmas):
@@ -88,31 +109,44 @@ def main(argv: list[str] | None = None) -> dict:
     extractor = build_keypoint_extractor("sift")
     caps = args.frame_max_keypoints or [MAX_KEYPOINTS_PER_OBJECT]
     conf: dict = {} if args.frame_crop is None else {"frame_crop": [float(v) for v in args.frame_crop]}
-    scores: dict[tuple[str, int, float], list[tuple[float, float]]] = {
-        (c, k, s): [] for k in caps for s in sigmas for c in configs}
+    scores: dict[tuple[str, int, float, str], list[tuple[float, float]]] = {
+        (c, k, s, f): [] for k in caps for s in sigmas for c in configs for f in scale_sets}
+    frames_scored = []
     for seed in args.seeds:
         for cap in caps:
-            pairs = build_validation_pairs(records, extractor, cache_dir=args.cache_dir, frames=True,
-                                           conf={**conf, "seed": seed, "frame_max_keypoints": cap})
+            pairs = {v: build_validation_pairs(records, ScaledExtractor(extractor, v), cache_dir=args.cache_dir, frames=True,
+                                               conf={**conf, "seed": seed, "frame_max_keypoints": cap}) for v in scales}
+            # Frames with too few key-points at a scale drop out of that scale's pairs: keep those all scales have.
+            common = set.intersection(*({p.image_index for p in ps} for ps in pairs.values()))
+            pairs = {v: [p for p in ps if p.image_index in common] for v, ps in pairs.items()}
+            frames_scored.append(len(common))
             for sigma, encoder in encoders.items():
                 for name, grids in configs.items():
                     # Every pair is a whole frame, so each side is pooled over ``grids``.
-                    r = revisit_metrics(*(encode_pair_side(encoder, pairs, side, grids=grids) for side in "ab"))
-                    scores[name, cap, sigma].append((r["ap"], r["recall_at_1"]))
+                    sides = {v: [encode_pair_side(encoder, ps, side, grids=grids, whiten=False) for side in "ab"]
+                             for v, ps in pairs.items()}
+                    for text, ss in scale_sets.items():
+                        ab = [unit_rows(sum(sides[v][i] for v in ss)) for i in (0, 1)]
+                        if encoder.frame_whitening_rank:
+                            ab = [encoder.whiten_frames(x) for x in ab]  # once, after the sum, as the service
+                        r = revisit_metrics(*ab)
+                        scores[name, cap, sigma, text].append((r["ap"], r["recall_at_1"]))
     crop = conf.get("frame_crop", validation_conf["frame_crop"])
-    result = {"weights_id": info.id, "frames": len(records), "seeds": args.seeds, "frame_crop": crop,
-              "rows": [{"config": c, "frame_max_keypoints": k, "centre_sigma": sigma,
+    result = {"weights_id": info.id, "frames": len(records), "frames_scored": frames_scored, "seeds": args.seeds,
+              "frame_crop": crop,
+              "rows": [{"config": c, "frame_max_keypoints": k, "centre_sigma": sigma, "frame_scales": list(scale_sets[f]),
                         "frame_ap": float(np.mean([s[0] for s in v])),
-                        "frame_recall_at_1": float(np.mean([s[1] for s in v]))} for (c, k, sigma), v in scores.items()]}
+                        "frame_recall_at_1": float(np.mean([s[1] for s in v]))} for (c, k, sigma, f), v in scores.items()]}
     if args.json:
         print(json.dumps(result, indent=1))
     else:
-        print(f"weights {info.id}; {len(records)} validation frames against {crop[0]:g}-{crop[1]:g} crops of their warped "
-              f"views, seeds {args.seeds} (mean over seeds)")
-        print("| pooling | key-points per frame | centre sigma | frame AP | frame R@1 |\n|---|---:|---:|---:|---:|")
+        print(f"weights {info.id}; {len(records)} validation frames ({frames_scored} scored per seed) against "
+              f"{crop[0]:g}-{crop[1]:g} crops of their warped views, seeds {args.seeds} (mean over seeds)")
+        print("| pooling | key-points per frame | centre sigma | image scales | frame AP | frame R@1 |\n"
+              "|---|---:|---:|---|---:|---:|")
         for r in result["rows"]:
-            print(f"| {r['config']} | {r['frame_max_keypoints']} | {r['centre_sigma']:g} | {r['frame_ap']:.4f} "
-                  f"| {r['frame_recall_at_1']:.4f} |")
+            print(f"| {r['config']} | {r['frame_max_keypoints']} | {r['centre_sigma']:g} | "
+                  f"{'+'.join(f'{v:g}' for v in r['frame_scales'])} | {r['frame_ap']:.4f} | {r['frame_recall_at_1']:.4f} |")
     return result
 
 

@@ -95,6 +95,20 @@ def test_bench_frame_pooling_validation_takes_frame_centre_weights():
     assert all(0.0 <= r["frame_ap"] <= 1.0 for r in rows)
 
 
+def test_bench_frame_pooling_validation_takes_image_scales():
+    """--frame-scales gives each set of image scales its own rows, scored on the frames all its
+    scales can describe; the frame alone (1) is the default run's."""
+    result = run_quick("frame_pooling_validation.py", "--frame-scales", "1", "1+0.5")
+    rows = result["rows"]
+    assert [(r["config"], r["frame_scales"]) for r in rows] == [
+        ("none", [1.0]), ("none", [1.0, 0.5]), ("2x2@0.6+3x3@0.4", [1.0]), ("2x2@0.6+3x3@0.4", [1.0, 0.5])]
+    assert all(0.0 <= r["frame_ap"] <= 1.0 for r in rows)
+    default = run_quick("frame_pooling_validation.py")
+    assert [r["frame_scales"] for r in default["rows"]] == [[1.0], [1.0]]
+    if result["frames_scored"] == default["frames_scored"]:
+        assert [rows[0], rows[2]] == default["rows"]
+
+
 def test_bench_frame_pooling_validation_rejects_a_bad_centre_weight():
     if not any(IMAGES.glob("*.jpg")):
         pytest.skip(f"no dataset images in {IMAGES}")

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from aircode_server.encoder.errors import WeightsError
-from aircode_server.encoder.keypoints import build_keypoint_extractor
+from aircode_server.encoder.keypoints import ScaledExtractor, build_keypoint_extractor, extract_at_scale
 from aircode_server.encoder.superpoint import SuperPoint, load_superpoint
 
 COCO = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "coco128" / "images" / "train2017"
@@ -142,3 +142,22 @@ def test_superpoint_rejects_wrong_layout(tmp_path):
 def test_superpoint_bad_image_shape():
     with pytest.raises(ValueError, match=r"image has shape \(1, 3, 32, 32\), expected \(B, 1, H, W\)"):
         SuperPoint()({"image": torch.zeros(1, 3, 32, 32)})
+
+
+def test_extract_at_scale_maps_keypoints_back_to_the_image():
+    """A frame twice the size of a real image (each pixel a 2x2 block) resized by 0.5 is that
+    image again, so its key-points are the image's, in the big frame's pixel centres."""
+    small = _real_gray()
+    big = np.repeat(np.repeat(small, 2, axis=0), 2, axis=1)
+    sift = build_keypoint_extractor("sift", max_keypoints=300)
+    direct = sift(small)
+    scaled = extract_at_scale(sift, big, 0.5)
+    np.testing.assert_allclose(scaled["keypoints"], (direct["keypoints"] + 0.5) * 2 - 0.5, atol=1e-4)
+    np.testing.assert_array_equal(scaled["descriptors"], direct["descriptors"])
+    np.testing.assert_array_equal(extract_at_scale(sift, small, 1.0)["keypoints"], direct["keypoints"])
+    assert extract_at_scale(sift, small[:12, :12], 0.5)["keypoints"].shape == (0, 2)  # 6 px: too small
+    with pytest.raises(ValueError, match="scale must lie"):
+        extract_at_scale(sift, small, 1.5)
+    wrapped = ScaledExtractor(sift, 0.5)
+    assert wrapped.conf == {**sift.conf, "image_scale": 0.5} and ScaledExtractor(sift, 1.0).conf == sift.conf
+    np.testing.assert_array_equal(wrapped(big)["keypoints"], scaled["keypoints"])

@@ -102,8 +102,8 @@ def test_region_less_frame_is_pooled_over_its_grid_boxes(rgb, weights_file):
     grid boxes' (frame_pooling_sets); frame_pooling=() and a whole-image box give the one set."""
     from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, frame_pooling_sets
 
-    pooled = EncoderPipeline(weights_path=weights_file)
-    single = EncoderPipeline(weights_path=weights_file, frame_pooling=())
+    pooled = EncoderPipeline(weights_path=weights_file, frame_scales=(1.0,))
+    single = EncoderPipeline(weights_path=weights_file, frame_pooling=(), frame_scales=(1.0,))
     assert pooled.frame_pooling == FRAME_POOLING_GRIDS and single.frame_pooling == ()
     features = pooled.extractor(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
     spec = prepare_regions(None, 480, 640)[0]
@@ -130,18 +130,76 @@ def test_region_less_frame_is_pooled_over_its_grid_boxes(rgb, weights_file):
         pooled.encode_objects([frame_set], [True, False])
 
 
+def test_region_less_frame_sums_its_image_scales(rgb, weights_file):
+    """By default a region-less frame is also described at its other image scales: key-points
+    detected on the resized frame, mapped back, cut as the frame, pooled; the descriptor is the
+    normalised sum over the scales. Regions are never rescaled."""
+    from aircode_server.encoder.keypoints import extract_at_scale
+    from aircode_server.encoder.regions import FRAME_SCALES
+
+    multi = EncoderPipeline(weights_path=weights_file)
+    alone = EncoderPipeline(weights_path=weights_file, frame_scales=[1])
+    assert multi.frame_scales == FRAME_SCALES == (1.0, 0.71, 0.5) and alone.frame_scales == (1.0,)
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    spec = prepare_regions(None, 480, 640)[0]
+    total = np.zeros(2048)
+    for scale in FRAME_SCALES:
+        features = extract_at_scale(multi.extractor, gray, scale)
+        inside = keypoints_in_region(features["keypoints"], spec)
+        inside = np.sort(inside[np.argsort(-features["scores"][inside], kind="stable")[:512]])
+        frame_set = (normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside])
+        total += alone.encode_objects([frame_set], [True])[0]  # the scale's pooled descriptor
+    expected = total / np.linalg.norm(total)
+
+    (obj,) = multi.encode(rgb).objects
+    (plain,) = alone.encode(rgb).objects
+    assert obj.num_keypoints == plain.num_keypoints == 512  # the frame's own set, as before
+    assert np.abs(obj.descriptor - expected).max() < 1e-4
+    assert 0.0 < float(obj.descriptor @ plain.descriptor) < 0.9999  # the other scales move it
+    assert len(multi.frame_scale_sets(gray)) == 2
+    # Regions a client sends: one set each, the same with or without frame scales.
+    box = [{"bbox": [0, 0, 640, 480]}]
+    assert np.abs(multi.encode(rgb, box).objects[0].descriptor - alone.encode(rgb, box).objects[0].descriptor).max() < 1e-6
+    frame_set = (np.zeros((6, 2), np.float32), np.full((6, 128), 0.1, np.float32))
+    with pytest.raises(ValueError, match="not a whole frame"):
+        multi.encode_objects([frame_set], [False], [[frame_set]])
+    with pytest.raises(ValueError, match="scale_sets has 2 entries"):
+        multi.encode_objects([frame_set], [True], [[], []])
+    # A blank frame at scale 1 is skipped as before; tiny frames get no extra scale sets.
+    assert multi.encode(np.full((64, 64, 3), 90, np.uint8)).objects == []
+    assert multi.frame_scale_sets(np.full((12, 12), 90, np.uint8)) == []
+
+
+@pytest.mark.parametrize("scales, message", [([0.5, 1.0], "first must be 1"), ([1.0, 1.2], "distinct values in"),
+                                             ([1.0, 0.5, 0.5], "distinct values in"), ([1.0, 0.0], "distinct values in")])
+def test_bad_frame_scales_are_refused(weights_file, scales, message, monkeypatch, tmp_path):
+    import json
+
+    from pydantic import ValidationError
+
+    from aircode_server.config import Settings
+
+    with pytest.raises(ValueError, match=message):
+        EncoderPipeline(weights_path=weights_file, frame_scales=scales)
+    monkeypatch.setenv("AIRCODE_FRAME_SCALES", json.dumps(scales))
+    with pytest.raises(ValidationError, match="frame_scales"):
+        Settings(data_dir=tmp_path)
+
+
 @pytest.mark.parametrize("setting, grids", [(None, "default"), ("false", ())])
 def test_service_setting_turns_frame_pooling_off(tmp_path, weights_file, monkeypatch, setting, grids):
     from aircode_server.config import Settings
-    from aircode_server.encoder.regions import FRAME_POOLING_GRIDS
+    from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, FRAME_SCALES
     from aircode_server.service import AirCodeService
 
     if setting is not None:
         monkeypatch.setenv("AIRCODE_FRAME_POOLING", setting)
+        monkeypatch.setenv("AIRCODE_FRAME_SCALES", "[1, 0.6]")
     try:
         svc = AirCodeService.open(Settings(data_dir=tmp_path / "data", weights_path=weights_file))
         try:
             assert svc.pipeline.frame_pooling == (FRAME_POOLING_GRIDS if grids == "default" else grids)
+            assert svc.pipeline.frame_scales == (FRAME_SCALES if setting is None else (1.0, 0.6))
         finally:
             svc.close()
     finally:

@@ -92,6 +92,9 @@ def test_the_settings_default_key_point_cap_is_the_encoders():
     from aircode_server.training.validate import validation_conf
 
     assert Settings.model_fields["max_keypoints_per_object"].default == MAX_KEYPOINTS_PER_OBJECT
+    from aircode_server.encoder.regions import FRAME_SCALES
+
+    assert tuple(Settings.model_fields["frame_scales"].default) == FRAME_SCALES
     assert validation_conf["frame_max_keypoints"] == MAX_KEYPOINTS_PER_OBJECT  # frames validate as the service cuts them
 
 

@@ -10,7 +10,14 @@ import pytest
 import torch
 
 from aircode_server.encoder import AirCode, EncoderPipeline, save_weights
-from aircode_server.evaluation.harness import FeatureCache, aircode_encoder, object_set, random_init_pipeline
+from aircode_server.evaluation.harness import (
+    FeatureCache,
+    ObjectSet,
+    aircode_encoder,
+    meanpool_encoder,
+    object_set,
+    random_init_pipeline,
+)
 from aircode_server.evaluation.run import eval_main, model_card_threshold
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "datasets"
@@ -39,6 +46,37 @@ def test_object_sets_match_pipeline_encode(untrained, tmp_path):
     # Second call reads the disk cache and gives identical key-points.
     again = FeatureCache(untrained.extractor, tmp_path / "cache")(TUD_FRAME)
     np.testing.assert_array_equal(again["keypoints"], features(TUD_FRAME)["keypoints"])
+
+
+@needs_shared
+def test_whole_frames_at_their_image_scales_match_the_pipeline(tmp_path):
+    """A whole frame with its other image scales (ObjectSet.scales, from the key-point cache at
+    each scale) gets the server's multi-scale descriptor; the baselines sum over the same scales."""
+    from PIL import Image
+
+    pipeline = EncoderPipeline(allow_untrained=True)
+    assert len(pipeline.frame_scales) == 3
+    rgb = np.asarray(Image.open(TUD_FRAME).convert("RGB"))
+    features = FeatureCache(pipeline.extractor, tmp_path / "cache")
+    frame = object_set(features(TUD_FRAME), None)
+    for scale in pipeline.frame_scales[1:]:
+        at = features(TUD_FRAME, scale)
+        assert (at["width"], at["height"]) == (features(TUD_FRAME)["width"], features(TUD_FRAME)["height"])
+        other = object_set(at, None)
+        frame.scales.append((other.positions, other.descriptors))
+    np.testing.assert_allclose(aircode_encoder(pipeline)([frame])[0], pipeline.encode(rgb).objects[0].descriptor, atol=1e-5)
+    # Each scale has its own disk entry; a new cache reads the same key-points back.
+    again = FeatureCache(pipeline.extractor, tmp_path / "cache")(TUD_FRAME, 0.5)
+    np.testing.assert_array_equal(again["keypoints"], features(TUD_FRAME, 0.5)["keypoints"])
+    assert len(list((tmp_path / "cache").rglob("*.npz"))) == 3
+
+    def unit(v):
+        return v / np.linalg.norm(v)
+
+    rows = [unit(frame.descriptors.mean(0))] + [unit(d.mean(0)) for _, d in frame.scales]
+    np.testing.assert_allclose(meanpool_encoder([frame])[0], unit(np.sum(rows, axis=0)), atol=1e-5)
+    plain = ObjectSet(frame.positions, frame.descriptors, frame.bbox, True)
+    np.testing.assert_allclose(meanpool_encoder([plain])[0], rows[0], atol=1e-6)
 
 
 def test_object_set_skips_like_the_server():
@@ -93,6 +131,8 @@ def test_end_to_end_tiny_run(tmp_path):
     ]
     assert eval_main(argv) == 0
     results = json.loads((out / "results.json").read_text())
+    assert results["config"]["frame_scales"] == [1.0, 0.71, 0.5]
+    assert results["relocalization"]["phototourism"]["frame_scales"] == [1.0, 0.71, 0.5]
     assert (out / "pr_curves.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "ap_by_gap.png").read_bytes()[:4] == b"\x89PNG"
     md = (out / "results.md").read_text()
@@ -263,6 +303,8 @@ def test_region_scores_rank_images_by_the_services_relocalization_rule():
 def test_bad_arguments_exit_2(tmp_path, capsys):
     assert eval_main(["--reloc-grid", "-1", "--out", str(tmp_path)]) == 2
     assert "--reloc-grid" in capsys.readouterr().err
+    assert eval_main(["--frame-scales", "0.5", "1", "--out", str(tmp_path)]) == 2
+    assert "--frame-scales: frame scales [0.5, 1.0]: the first must be 1" in capsys.readouterr().err
     assert eval_main(["--bootstrap", "-1", "--out", str(tmp_path)]) == 2
     assert "--bootstrap must be >= 0" in capsys.readouterr().err
     assert eval_main(["--gaps", "0,1", "--out", str(tmp_path)]) == 2

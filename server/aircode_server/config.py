@@ -10,7 +10,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -45,6 +45,13 @@ class Settings(BaseSettings):
         "about 4x the frame's AirCode time, bench/frame_pooling.py); False = one set per frame, as before. Regions a "
         "client sends are never pooled",
     )
+    frame_scales: list[float] = Field(
+        [1.0, 0.71, 0.5],  # = encoder.regions.FRAME_SCALES (a test checks)
+        description="image scales of a frame posted without regions: key-points are detected again on the frame "
+        "resized by each scale after the first (which must be 1), and the frame's descriptor is the normalised sum of "
+        "the scales' pooled descriptors (README stage 32: chosen on validation frames; about 1.75x the frame's SIFT "
+        "time and 3x its AirCode time); [1] = the frame alone. Regions a client sends are never rescaled",
+    )
     torch_threads: int | None = Field(None, description="torch intra-op threads; None = torch default")
     encoder_precision: Literal["auto", "fp32", "bf16", "int8"] = Field(
         "auto",
@@ -65,6 +72,16 @@ class Settings(BaseSettings):
     log_level: str = "info"
     json_logs: bool = Field(True, description="log JSON lines (one per request, with its request id); False = plain text")
 
+
+    @field_validator("frame_scales")
+    @classmethod
+    def _frame_scales(cls, value: list[float]) -> list[float]:
+        # As encoder.regions.check_frame_scales, repeated so that loading settings imports no torch.
+        if not value or value[0] != 1.0:
+            raise ValueError("the first frame scale must be 1 (the frame itself)")
+        if any(not 0.0 < v < 1.0 for v in value[1:]) or len(set(value)) != len(value):
+            raise ValueError("after the first, frame scales must be distinct values in (0, 1)")
+        return value
 
     def store_options(self) -> dict:
         """Keyword arguments for ``Store`` from the index settings."""

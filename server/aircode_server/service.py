@@ -69,6 +69,7 @@ class AirCodeService:
             flush_denormal=True,
             allow_untrained=settings.allow_untrained,
             frame_pooling=FRAME_POOLING_GRIDS if settings.frame_pooling else (),
+            frame_scales=settings.frame_scales,
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         store = Store(settings.data_dir, dim=2048, **settings.store_options())

@@ -162,6 +162,43 @@ class SuperPointExtractor:
         return {"keypoints": keypoints[order], "descriptors": descriptors[order], "scores": scores[order]}
 
 
+def extract_at_scale(extractor: KeypointExtractor, gray: np.ndarray, scale: float) -> dict[str, np.ndarray]:
+    """The extractor's key-points of ``gray`` resized by ``scale`` (area interpolation), their
+    positions mapped back to ``gray``'s pixels; scale 1 = ``extractor(gray)``. Descriptors and
+    scores are the resized image's. An image that would shrink below 8 pixels a side has none."""
+    if scale == 1.0:
+        return extractor(gray)
+    if not 0.0 < scale < 1.0:
+        raise ValueError(f"scale must lie in (0, 1], got {scale}")
+    gray = check_gray(gray)
+    height, width = gray.shape
+    size = (max(1, round(width * scale)), max(1, round(height * scale)))
+    if min(size) < 8:
+        return _empty(int(extractor.descriptor_dim))
+    out = extractor(cv2.resize(gray, size, interpolation=cv2.INTER_AREA))
+    keypoints = np.asarray(out["keypoints"], np.float32).copy()
+    # Pixel centres: x_small + 0.5 = (x + 0.5) * size / width.
+    keypoints[:, 0] = (keypoints[:, 0] + 0.5) * (width / size[0]) - 0.5
+    keypoints[:, 1] = (keypoints[:, 1] + 0.5) * (height / size[1]) - 0.5
+    return {**out, "keypoints": keypoints}
+
+
+class ScaledExtractor:
+    """An extractor that detects on the image resized by ``scale`` (extract_at_scale), with the
+    scale in its ``conf`` so that key-point caches keyed by name and conf keep scales apart."""
+
+    def __init__(self, base: KeypointExtractor, scale: float):
+        if not 0.0 < float(scale) <= 1.0:
+            raise ValueError(f"scale must lie in (0, 1], got {scale}")
+        self.base, self.scale = base, float(scale)
+        self.name, self.descriptor_dim = base.name, base.descriptor_dim
+        self.default_conf = base.default_conf
+        self.conf = dict(base.conf) if self.scale == 1.0 else {**base.conf, "image_scale": self.scale}
+
+    def __call__(self, gray: np.ndarray) -> dict[str, np.ndarray]:
+        return extract_at_scale(self.base, gray, self.scale)
+
+
 _EXTRACTORS = {"sift": SiftExtractor, "superpoint": SuperPointExtractor}
 
 

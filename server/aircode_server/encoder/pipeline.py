@@ -16,11 +16,13 @@ import torch
 
 from .aircode import PRECISIONS, AirCode, AirCodeInference
 from .errors import WeightsError
-from .keypoints import KEYPOINT_DIMS, build_keypoint_extractor
+from .keypoints import KEYPOINT_DIMS, build_keypoint_extractor, extract_at_scale
 from .regions import (
     FRAME_POOLING_GRIDS,
+    FRAME_SCALES,
     MAX_KEYPOINTS_PER_OBJECT,
     check_frame_pooling,
+    check_frame_scales,
     frame_pooling_parts,
     keypoints_in_region,
     normalize_positions,
@@ -98,6 +100,10 @@ class EncoderPipeline:
         frame_pooling: grids [(n, box size), ...] whose boxes pool a region-less frame's
             descriptor (regions.frame_pooling_sets); () = one set for the frame. Regions a
             client sends, a whole-image box included, are always encoded as one set each.
+        frame_scales: image scales of a region-less frame (regions.FRAME_SCALES): key-points are
+            detected again on the frame resized by each scale after the first (1), each scale's
+            set gets the pooled frame descriptor, and the frame's descriptor is their normalised
+            sum, whitened once. (1,) = the frame alone. Regions are never rescaled.
     """
 
     def __init__(
@@ -115,6 +121,7 @@ class EncoderPipeline:
         precision: str = "fp32",
         flush_denormal: bool = False,
         frame_pooling: Any = FRAME_POOLING_GRIDS,
+        frame_scales: Any = FRAME_SCALES,
     ):
         if keypoints not in KEYPOINT_DIMS:
             raise ValueError(f"unknown key-points backend {keypoints!r}; known: {sorted(KEYPOINT_DIMS)}")
@@ -131,6 +138,7 @@ class EncoderPipeline:
         if flush_denormal:
             torch.set_flush_denormal(True)
         self.frame_pooling = check_frame_pooling(frame_pooling)
+        self.frame_scales = check_frame_scales(frame_scales)
         self.precision = precision
         self.keypoints_name = keypoints
         self.max_keypoints_per_object = int(max_keypoints_per_object)
@@ -217,18 +225,59 @@ class EncoderPipeline:
             descriptor = self.inference_model.encode_packed(positions_all, descriptors_all, counts)
         return descriptor.float().cpu().numpy()
 
-    def encode_objects(self, sets: list[tuple[np.ndarray, np.ndarray]], whole_frame: list[bool] | None = None) -> np.ndarray:
+    def encode_objects(
+        self,
+        sets: list[tuple[np.ndarray, np.ndarray]],
+        whole_frame: list[bool] | None = None,
+        scale_sets: list[list[tuple[np.ndarray, np.ndarray]]] | None = None,
+    ) -> np.ndarray:
         """Like ``encode_sets``, but the sets flagged in ``whole_frame`` (a region-less frame's
         kept key-points, positions normalised to the frame) get the pooled frame descriptor,
-        whitened as whole frames when the weights carry a frame whitening."""
-        flags = whole_frame or [False] * len(sets)
-        parts, groups = frame_pooling_parts(sets, flags, self.frame_pooling, self.min_keypoints)
-        out = pool_descriptors(self.encode_sets(parts), groups)
+        whitened as whole frames when the weights carry a frame whitening.
+
+        ``scale_sets[i]``: the frame's key-point sets at its other image scales (``frame_scales``
+        after the first; a scale with too few key-points left out); frame i's descriptor is then
+        the normalised sum of the pooled descriptors of all its scales, before the whitening."""
+        flags = list(whole_frame or [False] * len(sets))
+        if len(flags) != len(sets):
+            raise ValueError(f"whole_frame has {len(flags)} flags for {len(sets)} sets")
+        extra = list(scale_sets or [[] for _ in sets])
+        if len(extra) != len(sets):
+            raise ValueError(f"scale_sets has {len(extra)} entries for {len(sets)} sets")
+        owners = [i for i, more in enumerate(extra) for _ in more]
+        if any(not flags[i] for i in owners):
+            raise ValueError("scale_sets given for a set that is not a whole frame")
+        every = [*sets, *(s for more in extra for s in more)]
+        parts, groups = frame_pooling_parts(every, flags + [True] * len(owners), self.frame_pooling, self.min_keypoints)
+        pooled = pool_descriptors(self.encode_sets(parts), groups)
+        out = pooled[: len(sets)]
+        if owners:
+            total = out.astype(np.float64)
+            np.add.at(total, owners, pooled[len(sets) :])
+            out = (total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)).astype(np.float32)
         frames = np.flatnonzero(np.asarray(flags, bool))
         if frames.size and self.model.frame_whitening_rank:
             # The weights' own whitening of whole frames (AirCode conf frame_whitening_rank), from
             # the inference copy, which holds its buffers as arrays already.
             out[frames] = self.inference_model.whiten_frames(out[frames])
+        return out
+
+    def frame_scale_sets(self, gray: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """A region-less frame's key-point sets at ``frame_scales`` after the first: detected on
+        the resized frame, positions mapped back, cut and normalised as the frame itself is (the
+        same in-frame test, the same cap on the strongest); a scale with fewer than
+        ``min_keypoints`` is left out."""
+        spec = prepare_regions(None, *gray.shape)[0]
+        out = []
+        for scale in self.frame_scales[1:]:
+            features = extract_at_scale(self.extractor, gray, scale)
+            inside = keypoints_in_region(features["keypoints"], spec)
+            if inside.size < self.min_keypoints:
+                continue
+            if inside.size > self.max_keypoints_per_object:
+                strongest = np.argsort(-features["scores"][inside], kind="stable")[: self.max_keypoints_per_object]
+                inside = np.sort(inside[strongest])
+            out.append((normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]))
         return out
 
     def encode(self, image: np.ndarray, regions: list[Any] | None = None) -> EncodedFrame:
@@ -268,7 +317,10 @@ class EncoderPipeline:
             sets.append((positions, features["descriptors"][inside]))
             pending.append((spec, int(inside.size)))
 
-        descriptors = self.encode_objects(sets, [regions is None] * len(sets))
+        scale_sets = None
+        if regions is None and sets and len(self.frame_scales) > 1:
+            scale_sets = [self.frame_scale_sets(gray)]
+        descriptors = self.encode_objects(sets, [regions is None] * len(sets), scale_sets)
         for (spec, count), descriptor in zip(pending, descriptors):
             frame.objects.append(
                 EncodedObject(

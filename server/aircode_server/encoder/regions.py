@@ -28,6 +28,15 @@ MAX_KEYPOINTS_PER_OBJECT = 512
 # warped views of 0.5-1 and of 0.3-0.6 of their size (bench/frame_pooling_validation.py, README).
 FRAME_POOLING_GRIDS: tuple[tuple[int, float], ...] = ((2, 0.7), (3, 0.4))
 
+# Image scales of a region-less frame (Radenovic et al.'s multi-scale descriptor): key-points are
+# detected again on the frame resized by each scale (positions mapped back to its pixels), each
+# scale's set gets the pooled frame descriptor, and the frame's descriptor is the normalised sum
+# over scales. A place seen nearer or farther shows its parts at another size; SIFT on a smaller
+# image keeps the coarse structure a zoomed view shares. The first scale is the frame itself.
+# Chosen on validation frames (stage 32: +0.003 / +0.083 frame AP under the 0.5-1 / 0.3-0.6
+# crops against the frame alone; bench/frame_pooling_validation.py --frame-scales, README).
+FRAME_SCALES: tuple[float, ...] = (1.0, 0.71, 0.5)
+
 OUTSIDE_IMAGE = "region lies outside the image"
 EMPTY_MASK = "region mask covers no pixel of the image"
 
@@ -164,6 +173,17 @@ def check_frame_pooling(grids: Any) -> tuple[tuple[int, float], ...]:
             raise ValueError(f"frame pooling grid {item!r}: need (n >= 1, box size in (0, 1])")
         out.append((int(n), float(size)))
     return tuple(out)
+
+
+def check_frame_scales(scales: Any) -> tuple[float, ...]:
+    """Validate image scales of a region-less frame -> a tuple: 1 first (the frame itself), then
+    distinct values in (0, 1); () or (1,) = the frame alone."""
+    out = tuple(float(v) for v in (scales or (1.0,)))
+    if out[0] != 1.0:
+        raise ValueError(f"frame scales {list(out)}: the first must be 1 (the frame itself)")
+    if any(not 0.0 < v < 1.0 for v in out[1:]) or len(set(out)) != len(out):
+        raise ValueError(f"frame scales {list(out)}: after the first, need distinct values in (0, 1)")
+    return out
 
 
 def describe_frame_pooling(grids: tuple[tuple[int, float], ...]) -> str:

@@ -19,6 +19,7 @@ from PIL import Image
 
 from aircode_server.encoder import keypoints_in_region, normalize_positions, prepare_regions
 from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT
+from aircode_server.encoder.keypoints import extract_at_scale
 from aircode_server.encoder.pipeline import to_gray
 
 from .baselines import VladCodebook, mean_pool_sets, vlad_sets
@@ -59,11 +60,12 @@ class FeatureCache:
         self.hits = 0
         self.misses = 0
 
-    def _disk_path(self, path: Path) -> Path | None:
+    def _disk_path(self, path: Path, scale: float = 1.0) -> Path | None:
         if self.cache_dir is None:
             return None
         stat = path.stat()
-        key = hashlib.sha1(f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}".encode()).hexdigest()[:20]
+        at = "" if scale == 1.0 else f"|scale {scale!r}"
+        key = hashlib.sha1(f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}{at}".encode()).hexdigest()[:20]
         return self.cache_dir / f"keypoints-{self.extractor.name}-{self._tag}" / f"{key}.npz"
 
     def _remember(self, key: str, value: dict) -> dict:
@@ -72,13 +74,15 @@ class FeatureCache:
         self.memory[key] = value
         return value
 
-    def __call__(self, path: Path) -> dict:
+    def __call__(self, path: Path, scale: float = 1.0) -> dict:
+        """The image's key-points; ``scale`` < 1: those of the image resized by it, positions in
+        the image's pixels (keypoints.extract_at_scale), width and height the image's."""
         path = Path(path)
-        key = str(path)
+        key = str(path) if scale == 1.0 else f"{path}@{scale!r}"
         if key in self.memory:
             self.hits += 1
             return self.memory[key]
-        disk = self._disk_path(path)
+        disk = self._disk_path(path, scale)
         if disk is not None and disk.is_file():
             try:
                 with np.load(disk) as data:
@@ -90,7 +94,7 @@ class FeatureCache:
                 pass  # a torn cache file is recomputed below
         self.misses += 1
         gray = load_gray(path)
-        value = self._extract(gray)
+        value = self._extract(gray, scale)
         if disk is not None:
             disk.parent.mkdir(parents=True, exist_ok=True)
             tmp = disk.with_name(disk.stem + f".{os.getpid()}.tmp.npz")
@@ -103,8 +107,8 @@ class FeatureCache:
             return self.memory[key]
         return self._remember(key, self._extract(gray))
 
-    def _extract(self, gray: np.ndarray) -> dict:
-        out = self.extractor(gray)
+    def _extract(self, gray: np.ndarray, scale: float = 1.0) -> dict:
+        out = extract_at_scale(self.extractor, gray, scale)
         return {
             "keypoints": out["keypoints"],
             "descriptors": out["descriptors"],
@@ -122,6 +126,9 @@ class ObjectSet:
     descriptors: np.ndarray  # (n, D) float32 key-point descriptors
     bbox: list[float]
     whole_frame: bool = False  # a region-less frame: AirCode pools its descriptor (EncoderPipeline.frame_pooling)
+    # A whole frame's sets at its other image scales (EncoderPipeline.frame_scale_sets): every method
+    # describes the frame by the normalised sum of its descriptors of all scales.
+    scales: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
 
 
 def object_set(
@@ -179,20 +186,34 @@ def aircode_encoder(pipeline: Any, batch_size: int = 16) -> Callable[[list[Objec
         for start in range(0, len(order), batch_size):
             idx = order[start : start + batch_size]
             out[idx] = pipeline.encode_objects(
-                [(sets[i].positions, sets[i].descriptors) for i in idx], [sets[i].whole_frame for i in idx]
+                [(sets[i].positions, sets[i].descriptors) for i in idx],
+                [sets[i].whole_frame for i in idx],
+                [sets[i].scales for i in idx],
             )
         return out
 
     return encode
 
 
+def sum_over_scales(sets: list[ObjectSet], describe: Callable[[list[np.ndarray]], np.ndarray]) -> np.ndarray:
+    """``describe`` (key-point descriptor sets -> unit rows) of each set; a set with ``scales``
+    gets the normalised sum of its rows over all its scales, as AirCode describes such a frame."""
+    out = np.asarray(describe([s.descriptors for s in sets]), np.float32)
+    owners = [i for i, s in enumerate(sets) for _ in s.scales]
+    if not owners:
+        return out
+    total = out.astype(np.float64)
+    np.add.at(total, owners, describe([d for s in sets for _, d in s.scales]))
+    return (total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
 def meanpool_encoder(sets: list[ObjectSet]) -> np.ndarray:
-    return mean_pool_sets([s.descriptors for s in sets])
+    return sum_over_scales(sets, mean_pool_sets)
 
 
 def vlad_encoder(codebook: VladCodebook) -> Callable[[list[ObjectSet]], np.ndarray]:
     def encode(sets: list[ObjectSet]) -> np.ndarray:
-        return vlad_sets([s.descriptors for s in sets], codebook)
+        return sum_over_scales(sets, lambda descriptors: vlad_sets(descriptors, codebook))
 
     return encode
 

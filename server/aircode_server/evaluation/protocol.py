@@ -282,8 +282,13 @@ def evaluate_retrieval(
     progress: bool = True,
     grid: int = 0,
     grid_box: float = 0.4,
+    frame_scales: tuple[float, ...] = (1.0,),
 ) -> dict:
     """Whole-frame relocalization recall@k; images with too few key-points never match.
+
+    ``frame_scales`` after the first: each whole frame also gets its key-point sets detected on
+    the image resized by them (ObjectSet.scales, as EncoderPipeline.frame_scale_sets cuts them),
+    and every method describes it by the normalised sum over its scales.
 
     ``grid`` > 0: regions = the whole frame + grid x grid boxes of ``grid_box`` of the image's
     width and height (centres evenly spaced, boxes inside the image), scored by the service's
@@ -297,6 +302,11 @@ def evaluate_retrieval(
         for region in [None, *grid_boxes(feats["width"], feats["height"], grid, grid_box)]:
             cut = object_set(feats, region, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
             if not isinstance(cut, str):
+                if region is None:
+                    for scale in frame_scales[1:]:
+                        other = object_set(features(p, scale), None, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+                        if not isinstance(other, str):
+                            cut.scales.append((other.positions, other.descriptors))
                 valid.append(i)
                 sets.append(cut)
     db_rows = np.array([row[p] for p in dataset.database])
@@ -307,6 +317,8 @@ def evaluate_retrieval(
     exclude = np.eye(len(q_rows), len(db_rows), dtype=bool) if dataset.exclude_self else None
     out = {"kind": "retrieval", "num_database": len(db_rows), "num_queries": len(q_rows),
            "images_without_descriptor": len(paths) - len(set(valid)), "notes": list(dataset.notes), "methods": {}}
+    if len(frame_scales) > 1:
+        out["frame_scales"] = [float(v) for v in frame_scales]
     if grid > 0:
         out["grid"] = {"boxes_per_side": int(grid), "box_size": float(grid_box), "regions_encoded": len(sets)}
     for m in methods:

@@ -93,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-frame-pooling", action="store_true",
                    help="encode a region-less frame as one AirCode set, not pooled over its grids of boxes as the "
                    "service pools it (the protocol before frame pooling)")
+    p.add_argument("--frame-scales", type=float, nargs="+", default=None, metavar="S",
+                   help="image scales of a region-less frame, the first 1 (default: the service's, "
+                   "encoder.regions.FRAME_SCALES; '1' = the frame alone). Every method, baselines included, describes "
+                   "a whole frame by the normalised sum of its descriptors over these scales, from the same key-points")
     p.add_argument("--min-keypoints", type=int, default=5, help="objects with fewer key-points are not encoded")
     p.add_argument("--seed", type=int, default=0, help="seed of every subsampling and warp")
     p.add_argument("--reloc-grid", type=int, default=0, metavar="N",
@@ -219,6 +223,12 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     gaps = _parse_gaps(args.gaps)
     if args.bootstrap < 0:
         raise EvalError(f"--bootstrap must be >= 0, got {args.bootstrap}")
+    from aircode_server.encoder.regions import FRAME_SCALES, check_frame_scales
+
+    try:
+        frame_scales = check_frame_scales(FRAME_SCALES if args.frame_scales is None else args.frame_scales)
+    except ValueError as exc:
+        raise EvalError(f"--frame-scales: {exc}") from exc
     if args.reloc_grid < 0 or not 0.0 < args.reloc_grid_box <= 1.0:
         raise EvalError(f"--reloc-grid must be >= 0 and --reloc-grid-box in (0, 1], got {args.reloc_grid} and {args.reloc_grid_box}")
     methods_wanted = _parse_methods(args.methods)
@@ -254,6 +264,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         min_keypoints=args.min_keypoints,
         num_threads=args.threads,
         frame_pooling=() if args.no_frame_pooling else FRAME_POOLING_GRIDS,
+        frame_scales=frame_scales,
         precision=resolve_precision(args.precision),
     )
     try:
@@ -371,6 +382,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             "max_pairs": max_pairs,
             "max_keypoints_per_object": args.max_keypoints_per_object,
             "aircode_frame_pooling": describe_frame_pooling(pipeline_conf["frame_pooling"]),
+            "frame_scales": list(frame_scales),
             "aircode_precision": pipeline_conf["precision"],
             "min_keypoints": args.min_keypoints,
             "seed": args.seed,
@@ -407,14 +419,14 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         else:
             results["relocalization"][ds.name] = evaluate_retrieval(
                 ds, methods, features, min_keypoints=args.min_keypoints,
-                max_keypoints=args.max_keypoints_per_object, progress=progress,
+                max_keypoints=args.max_keypoints_per_object, progress=progress, frame_scales=frame_scales,
             )
             if args.reloc_grid:
                 # A diagnostic beside the whole-frame protocol: frames as region grids, ranked by the service's rule.
                 results["relocalization"][f"{ds.name} grid {args.reloc_grid}x{args.reloc_grid}"] = evaluate_retrieval(
                     ds, methods, features, min_keypoints=args.min_keypoints,
                     max_keypoints=args.max_keypoints_per_object, progress=progress,
-                    grid=args.reloc_grid, grid_box=args.reloc_grid_box,
+                    grid=args.reloc_grid, grid_box=args.reloc_grid_box, frame_scales=frame_scales,
                 )
         timing[f"eval {ds.name}"] = time.perf_counter() - t0
     timing["total"] = time.perf_counter() - t_start

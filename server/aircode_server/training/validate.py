@@ -371,19 +371,21 @@ def evaluate_model(model: AirCode | AirCodeInference, pairs: list[ObjectPair], b
 
 
 def encode_pair_side(
-    model: AirCode | AirCodeInference, pairs: Sequence[ObjectPair], side: str, batch_objects: int = 64, grids: Sequence | None = None
+    model: AirCode | AirCodeInference, pairs: Sequence[ObjectPair], side: str, batch_objects: int = 64, grids: Sequence | None = None,
+    whiten: bool = True,
 ) -> np.ndarray:
     """Descriptors of view ``side`` ("a" or "b") of each pair: one set per object, the pooled
     frame descriptor (encoder.regions.frame_pooling_sets) for a whole-frame pair, pooled over
     ``grids`` (default ``validation_conf["frame_pooling"]``) and whitened by the model's frame
-    whitening when it has one (AirCode.whiten_frames), as the service encodes a whole frame."""
+    whitening when it has one (AirCode.whiten_frames), as the service encodes a whole frame.
+    ``whiten`` False: frames pooled but not whitened (to sum a frame's image scales first)."""
     grids = tuple(validation_conf["frame_pooling"] if grids is None else grids)
     sets = [(getattr(p, f"positions_{side}"), getattr(p, f"descriptors_{side}")) for p in pairs]
     flags = [p.whole_frame for p in pairs]
     parts, groups = frame_pooling_parts(sets, flags, grids)
     out = pool_descriptors(encode_sets(model, parts, batch_objects), groups)
     frames = np.flatnonzero(np.asarray(flags, bool))
-    if frames.size and getattr(model, "frame_whitening_rank", 0):
+    if whiten and frames.size and getattr(model, "frame_whitening_rank", 0):
         out[frames] = model.whiten_frames(out[frames])  # as the service encodes a whole frame
     return out
 
