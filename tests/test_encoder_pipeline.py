@@ -175,9 +175,8 @@ def test_region_less_frame_sums_its_image_scales(rgb, weights_file):
 def test_bad_frame_scales_are_refused(weights_file, scales, message, monkeypatch, tmp_path):
     import json
 
-    from pydantic import ValidationError
-
     from aircode_server.config import Settings
+    from pydantic import ValidationError
 
     with pytest.raises(ValueError, match=message):
         EncoderPipeline(weights_path=weights_file, frame_scales=scales)
