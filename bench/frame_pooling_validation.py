@@ -5,7 +5,7 @@
     python bench/frame_pooling_validation.py --quick --json        # smoke run (CI)
     python bench/frame_pooling_validation.py --frame-crop 0.3 0.6 --frame-max-keypoints 512 1024   # harder frames
     python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --centre-sigma 1 0 1.5   # frames' centre weight
-    python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --frame-scales 1 1+0.71+0.5   # image scales
+    python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --frame-scales 1 1+0.71+0.5+0.35   # image scales
 
 Validation frames as ``aircode-db train`` builds them (coco128 val2017 images 1-40, each whole
 frame against a seeded 50-100 % crop of its warped view, the strongest 512 key-points), one
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> dict:
                         help="centre weights to encode the frames with, each value its own rows (default: the file's own)")
     parser.add_argument("--frame-scales", nargs="+", default=["1"], metavar="S+S+...",
                         help="image scales of each frame, 1 first, joined by '+', each set its own rows (default: 1, "
-                        "the frame alone, as every figure before stage 32; the service's: 1+0.71+0.5)")
+                        "the frame alone, as every figure before stage 32; the service's: 1+0.71+0.5+0.35)")
     parser.add_argument("--quick", action="store_true", help="3 images, one seed, two configurations")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)

@@ -59,7 +59,7 @@ def test_bench_frame_pooling_quick_json():
     assert row["precision"] == "fp32" and row["keypoints_per_frame_set"] == 512 and row["sets_per_pooled_frame"] > 1
     assert row["single_ms_per_frame"] > 0 and row["pooled_ms_per_frame"] > 0 and row["pooled_vs_single"] > 1
     # At the service's image scales: more sets still, and SIFT on the resized frames.
-    assert result["config"]["frame_scales"] == [1.0, 0.71, 0.5]
+    assert result["config"]["frame_scales"] == [1.0, 0.71, 0.5, 0.35]
     assert row["scaled_ms_per_frame"] > 0 and row["scaled_vs_pooled"] > 1 and row["scale_keypoints_ms_per_frame"] > 0
 
 

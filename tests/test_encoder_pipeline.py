@@ -139,7 +139,7 @@ def test_region_less_frame_sums_its_image_scales(rgb, weights_file):
 
     multi = EncoderPipeline(weights_path=weights_file)
     alone = EncoderPipeline(weights_path=weights_file, frame_scales=[1])
-    assert multi.frame_scales == FRAME_SCALES == (1.0, 0.71, 0.5) and alone.frame_scales == (1.0,)
+    assert multi.frame_scales == FRAME_SCALES == (1.0, 0.71, 0.5, 0.35) and alone.frame_scales == (1.0,)
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     spec = prepare_regions(None, 480, 640)[0]
     total = np.zeros(2048)
@@ -155,8 +155,9 @@ def test_region_less_frame_sums_its_image_scales(rgb, weights_file):
     (plain,) = alone.encode(rgb).objects
     assert obj.num_keypoints == plain.num_keypoints == 512  # the frame's own set, as before
     assert np.abs(obj.descriptor - expected).max() < 1e-4
-    assert 0.0 < float(obj.descriptor @ plain.descriptor) < 0.9999  # the other scales move it
-    assert len(multi.frame_scale_sets(gray)) == 2
+    # The other scales move it (this random-init file's descriptors are all nearly parallel).
+    assert np.abs(obj.descriptor - plain.descriptor).max() > 2e-4  # twice the tolerance above
+    assert len(multi.frame_scale_sets(gray)) == 3
     # Regions a client sends: one set each, the same with or without frame scales.
     box = [{"bbox": [0, 0, 640, 480]}]
     assert np.abs(multi.encode(rgb, box).objects[0].descriptor - alone.encode(rgb, box).objects[0].descriptor).max() < 1e-6

@@ -55,7 +55,7 @@ def test_whole_frames_at_their_image_scales_match_the_pipeline(tmp_path):
     from PIL import Image
 
     pipeline = EncoderPipeline(allow_untrained=True)
-    assert len(pipeline.frame_scales) == 3
+    assert len(pipeline.frame_scales) == 4
     rgb = np.asarray(Image.open(TUD_FRAME).convert("RGB"))
     features = FeatureCache(pipeline.extractor, tmp_path / "cache")
     frame = object_set(features(TUD_FRAME), None)
@@ -68,7 +68,7 @@ def test_whole_frames_at_their_image_scales_match_the_pipeline(tmp_path):
     # Each scale has its own disk entry; a new cache reads the same key-points back.
     again = FeatureCache(pipeline.extractor, tmp_path / "cache")(TUD_FRAME, 0.5)
     np.testing.assert_array_equal(again["keypoints"], features(TUD_FRAME, 0.5)["keypoints"])
-    assert len(list((tmp_path / "cache").rglob("*.npz"))) == 3
+    assert len(list((tmp_path / "cache").rglob("*.npz"))) == 4
 
     def unit(v):
         return v / np.linalg.norm(v)
@@ -131,8 +131,8 @@ def test_end_to_end_tiny_run(tmp_path):
     ]
     assert eval_main(argv) == 0
     results = json.loads((out / "results.json").read_text())
-    assert results["config"]["frame_scales"] == [1.0, 0.71, 0.5]
-    assert results["relocalization"]["phototourism"]["frame_scales"] == [1.0, 0.71, 0.5]
+    assert results["config"]["frame_scales"] == [1.0, 0.71, 0.5, 0.35]
+    assert results["relocalization"]["phototourism"]["frame_scales"] == [1.0, 0.71, 0.5, 0.35]
     assert (out / "pr_curves.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "ap_by_gap.png").read_bytes()[:4] == b"\x89PNG"
     md = (out / "results.md").read_text()

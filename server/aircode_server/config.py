@@ -46,7 +46,7 @@ class Settings(BaseSettings):
         "client sends are never pooled",
     )
     frame_scales: list[float] = Field(
-        [1.0, 0.71, 0.5],  # = encoder.regions.FRAME_SCALES (a test checks)
+        [1.0, 0.71, 0.5, 0.35],  # = encoder.regions.FRAME_SCALES (a test checks)
         description="image scales of a frame posted without regions: key-points are detected again on the frame "
         "resized by each scale after the first (which must be 1), and the frame's descriptor is the normalised sum of "
         "the scales' pooled descriptors (README stage 32: chosen on validation frames; about 2.4x the frame's CPU "

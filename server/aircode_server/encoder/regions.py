@@ -33,9 +33,10 @@ FRAME_POOLING_GRIDS: tuple[tuple[int, float], ...] = ((2, 0.7), (3, 0.4))
 # scale's set gets the pooled frame descriptor, and the frame's descriptor is the normalised sum
 # over scales. A place seen nearer or farther shows its parts at another size; SIFT on a smaller
 # image keeps the coarse structure a zoomed view shares. The first scale is the frame itself.
-# Chosen on validation frames (stage 32: +0.003 / +0.083 frame AP under the 0.5-1 / 0.3-0.6
-# crops against the frame alone; bench/frame_pooling_validation.py --frame-scales, README).
-FRAME_SCALES: tuple[float, ...] = (1.0, 0.71, 0.5)
+# Chosen on validation frames (stage 32: 1, 0.71, 0.5 gained +0.003 / +0.083 frame AP under the
+# 0.5-1 / 0.3-0.6 crops against the frame alone, and 0.35 after them +0.001 / +0.010 more;
+# bench/frame_pooling_validation.py --frame-scales, README).
+FRAME_SCALES: tuple[float, ...] = (1.0, 0.71, 0.5, 0.35)
 
 OUTSIDE_IMAGE = "region lies outside the image"
 EMPTY_MASK = "region mask covers no pixel of the image"
