@@ -49,7 +49,7 @@ class Settings(BaseSettings):
         [1.0, 0.71, 0.5, 0.35],  # = encoder.regions.FRAME_SCALES (a test checks)
         description="image scales of a frame posted without regions: key-points are detected again on the frame "
         "resized by each scale after the first (which must be 1), and the frame's descriptor is the normalised sum of "
-        "the scales' pooled descriptors (README stage 32: chosen on validation frames; about 2.4x the frame's CPU "
+        "the scales' pooled descriptors (README stage 32: chosen on validation frames; about 3.3x the frame's CPU "
         "time, bench/frame_pooling.py); [1] = the frame alone. Regions a client sends are never rescaled",
     )
     torch_threads: int | None = Field(None, description="torch intra-op threads; None = torch default")
