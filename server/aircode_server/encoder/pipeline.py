@@ -27,6 +27,7 @@ from .regions import (
     keypoints_in_region,
     normalize_positions,
     pool_descriptors,
+    pool_with_extras,
     prepare_regions,
 )
 from .weights import default_weights_path, load_weights, weights_id_for
@@ -250,11 +251,7 @@ class EncoderPipeline:
         every = [*sets, *(s for more in extra for s in more)]
         parts, groups = frame_pooling_parts(every, flags + [True] * len(owners), self.frame_pooling, self.min_keypoints)
         pooled = pool_descriptors(self.encode_sets(parts), groups)
-        out = pooled[: len(sets)]
-        if owners:
-            total = out.astype(np.float64)
-            np.add.at(total, owners, pooled[len(sets) :])
-            out = (total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+        out = pool_with_extras(pooled[: len(sets)], pooled[len(sets) :], owners)
         frames = np.flatnonzero(np.asarray(flags, bool))
         if frames.size and self.model.frame_whitening_rank:
             # The weights' own whitening of whole frames (AirCode conf frame_whitening_rank), from
@@ -271,14 +268,21 @@ class EncoderPipeline:
         out = []
         for scale in self.frame_scales[1:]:
             features = extract_at_scale(self.extractor, gray, scale)
-            inside = keypoints_in_region(features["keypoints"], spec)
+            inside = self._kept_keypoints(features, spec)
             if inside.size < self.min_keypoints:
                 continue
-            if inside.size > self.max_keypoints_per_object:
-                strongest = np.argsort(-features["scores"][inside], kind="stable")[: self.max_keypoints_per_object]
-                inside = np.sort(inside[strongest])
             out.append((normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]))
         return out
+
+    def _kept_keypoints(self, features: dict[str, np.ndarray], spec: Any) -> np.ndarray:
+        """Indices of the key-points inside ``spec`` that an object keeps: all of them, or the
+        strongest ``max_keypoints_per_object`` (in index order) when there are more."""
+        inside = keypoints_in_region(features["keypoints"], spec)
+        if inside.size > self.max_keypoints_per_object:
+            # Extractor rows are sorted by descending score, so the first ones are the strongest.
+            strongest = np.argsort(-features["scores"][inside], kind="stable")[: self.max_keypoints_per_object]
+            inside = np.sort(inside[strongest])
+        return inside
 
     def encode(self, image: np.ndarray, regions: list[Any] | None = None) -> EncodedFrame:
         """Encode the objects of one frame.
@@ -300,7 +304,7 @@ class EncoderPipeline:
             if spec.skip_reason is not None:
                 frame.skipped.append(SkippedRegion(spec.index, spec.skip_reason))
                 continue
-            inside = keypoints_in_region(features["keypoints"], spec)
+            inside = self._kept_keypoints(features, spec)
             if inside.size < self.min_keypoints:
                 frame.skipped.append(
                     SkippedRegion(
@@ -309,10 +313,6 @@ class EncoderPipeline:
                     )
                 )
                 continue
-            if inside.size > self.max_keypoints_per_object:
-                # Extractor rows are sorted by descending score, so the first ones are the strongest.
-                strongest = np.argsort(-features["scores"][inside], kind="stable")[: self.max_keypoints_per_object]
-                inside = np.sort(inside[strongest])
             positions = normalize_positions(features["keypoints"][inside], spec.bbox)
             sets.append((positions, features["descriptors"][inside]))
             pending.append((spec, int(inside.size)))
