@@ -143,3 +143,14 @@ def test_describe_frame_pooling():
 
     assert "2x2 boxes of 0.7 and 3x3 boxes of 0.4" in describe_frame_pooling(FRAME_POOLING_GRIDS)
     assert "no pooling" in describe_frame_pooling(())
+
+
+def test_pool_with_extras_sums_each_row_with_its_own_extras():
+    from aircode_server.encoder.regions import pool_with_extras
+
+    rows = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], np.float32)
+    extras = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], np.float32)
+    out = pool_with_extras(rows, extras, [2, 0, 2])  # row 0 + extra 1; row 1 alone; row 2 + extras 0 and 2
+    s2, s3 = 1 / np.sqrt(2), 1 / np.sqrt(3)
+    np.testing.assert_allclose(out, [[s2, 0, s2], [0, 1, 0], [s3, s3, s3]], atol=1e-6)
+    np.testing.assert_array_equal(pool_with_extras(rows, extras[:0], []), rows)

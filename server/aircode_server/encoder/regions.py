@@ -257,3 +257,15 @@ def pool_descriptors(descriptors: np.ndarray, groups: list[int]) -> np.ndarray:
             out[i] = total / max(float(np.linalg.norm(total)), 1e-12)
         start += count
     return out
+
+
+def pool_with_extras(rows: np.ndarray, extras: np.ndarray, owners: list[int]) -> np.ndarray:
+    """(n, D) unit rows and (m, D) unit extras, extra j belonging to row ``owners[j]`` -> (n, D):
+    each row's normalised sum with its extras (``pool_descriptors``; a row without any as it is).
+    A frame's descriptors at its other image scales are its extras."""
+    if not len(owners):
+        return np.asarray(rows, np.float32)
+    owner_of = np.concatenate([np.arange(len(rows)), np.asarray(owners, int)])
+    order = np.argsort(owner_of, kind="stable")  # each row, then its extras
+    counts = np.bincount(owner_of, minlength=len(rows))
+    return pool_descriptors(np.concatenate([rows, extras])[order], counts.tolist())

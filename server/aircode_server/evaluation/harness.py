@@ -18,7 +18,7 @@ import numpy as np
 from PIL import Image
 
 from aircode_server.encoder import keypoints_in_region, normalize_positions, prepare_regions
-from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT
+from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT, pool_with_extras
 from aircode_server.encoder.keypoints import extract_at_scale
 from aircode_server.encoder.pipeline import to_gray
 
@@ -202,9 +202,7 @@ def sum_over_scales(sets: list[ObjectSet], describe: Callable[[list[np.ndarray]]
     owners = [i for i, s in enumerate(sets) for _ in s.scales]
     if not owners:
         return out
-    total = out.astype(np.float64)
-    np.add.at(total, owners, describe([d for s in sets for _, d in s.scales]))
-    return (total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+    return pool_with_extras(out, np.asarray(describe([d for s in sets for _, d in s.scales]), np.float32), owners)
 
 
 def meanpool_encoder(sets: list[ObjectSet]) -> np.ndarray:
