@@ -12,10 +12,14 @@ import pytest
 import torch
 from aircode_server.cli import main
 from aircode_server.encoder.aircode import AirCode, whiten_frame_descriptors
+from aircode_server.encoder.keypoints import ScaledExtractor, build_keypoint_extractor
 from aircode_server.encoder.pipeline import EncoderPipeline
 from aircode_server.encoder.weights import load_weights, save_weights, weights_id_for
+from aircode_server.training.data import load_datasets
 from aircode_server.training.frame_whiten import (
     fit_frame_whitening,
+    frame_pair_sides,
+    frame_pairs,
     with_frame_whitening,
 )
 from aircode_server.training.validate import encode_pair_side
@@ -151,7 +155,7 @@ def test_the_service_whitens_a_region_less_frame_and_leaves_objects_as_they_were
 def _common(tmp_path: Path) -> list[str]:
     return ["--data", str(COCO128), "--max-images", "4", "--val-data", f"{COCO128}::val2017", "--val-max-images", "3",
             "--seeds", "5", "--val-seeds", "1", "--rank", "8", "--shrinkage", "1", "10", "--cache-dir", str(tmp_path / "cache"),
-            "--no-progress", "--threads", "1"]
+            "--no-progress", "--threads", "1", "--frame-scales", "1"]
 
 
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
@@ -159,9 +163,9 @@ def test_whiten_frames_cli_writes_the_chosen_whitening_with_its_figures(tmp_path
     torch.manual_seed(3)
     card = {"view": {"max_keypoints_per_object": 32}, "training_stages": [{"steps": "0-10"}]}
     save_weights(tmp_path / "in.pt", AirCode(TINY_MODEL).eval(), keypoints="sift", trained=True, model_card=card)
-    # --min-gain -1: a random model's frames need not gain; the choice is still the best mean gain.
+    # --min-gain -1 --max-loss 1: a random model's frames need not gain; the choice is still the best mean gain.
     assert main(["whiten-frames", str(tmp_path / "in.pt"), "--out", str(tmp_path / "out.pt"), "--min-gain", "-1",
-                 *_common(tmp_path)]) == 0
+                 "--max-loss", "1", *_common(tmp_path)]) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     model, info = load_weights(tmp_path / "out.pt")
     side = json.loads((tmp_path / "out.json").read_text())
@@ -169,7 +173,8 @@ def test_whiten_frames_cli_writes_the_chosen_whitening_with_its_figures(tmp_path
     assert model.frame_whitening_rank == 8 and side["model_conf"]["frame_whitening_rank"] == 8
     fw = side["frame_whitening"]
     assert set(fw["candidates"]) == {"1", "10"} and fw["shrinkage"] == printed["shrinkage"]
-    assert fw["num_train_images"] == 4 and fw["num_pairs"] == 4 and fw["rank"] == 8
+    assert fw["num_train_images"] == 4 and fw["num_pairs"] == 4 and fw["rank"] == 8 and fw["frame_scales"] == [1.0]
+    assert "input_frame_ap" in printed and "against" not in fw
     gains = {k: np.mean([v for g, v in c.items() if g.startswith("gain")]) for k, c in fw["candidates"].items()}
     assert gains[f"{printed['shrinkage']:g}"] == max(gains.values())
     assert side["view"] == card["view"] and side["training_stages"][0] == {"steps": "0-10"}
@@ -200,3 +205,62 @@ def test_whiten_frames_cli_writes_nothing_when_no_candidate_gains_enough(tmp_pat
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed["written"] is False and set(printed["candidates"]) == {"1", "10"}
     assert not (tmp_path / "out.pt").exists()
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_frame_pair_sides_sum_each_frames_scales_as_the_service(tmp_path):
+    """Each side is the normalised sum of the frame's pooled descriptors at every scale, over the
+    frames all scales describe, before any frame whitening."""
+    torch.manual_seed(6)
+    encoder = AirCode(TINY_MODEL).eval().optimize_for_inference("fp32")
+    records = load_datasets([COCO128], split="train")[:3]
+    extractor = build_keypoint_extractor("sift")
+    kw = {"crop": (0.5, 1.0), "seed": 3, "cache_dir": tmp_path / "cache"}
+    a, b = frame_pair_sides(encoder, records, extractor, scales=(1.0, 0.5), **kw)
+    by_scale = [frame_pairs(records, ScaledExtractor(extractor, v), **kw) for v in (1.0, 0.5)]
+    common = {p.image_index for p in by_scale[0]} & {p.image_index for p in by_scale[1]}
+    assert len(a) == len(b) == len(common) >= 2
+    for side, got in (("a", a), ("b", b)):
+        parts = [encode_pair_side(encoder, [p for p in ps if p.image_index in common], side, whiten=False) for ps in by_scale]
+        np.testing.assert_allclose(got, _unit(parts[0] + parts[1]), atol=1e-5)
+    one_a, _ = frame_pair_sides(encoder, records, extractor, scales=(1.0,), **kw)
+    assert not np.allclose(one_a[: len(a)], a, atol=1e-3)  # the second scale changes the descriptor
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_whiten_frames_cli_at_several_scales_against_a_shipped_whitening(tmp_path, capsys):
+    torch.manual_seed(5)
+    save_weights(tmp_path / "in.pt", AirCode(TINY_MODEL).eval(), keypoints="sift", trained=True)
+    common = [*_common(tmp_path), "--frame-scales", "1", "0.5"]  # the last --frame-scales counts
+    assert main(["whiten-frames", str(tmp_path / "in.pt"), "--out", str(tmp_path / "first.pt"), "--min-gain", "-1",
+                 "--max-loss", "1", *common]) == 0
+    first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert json.loads((tmp_path / "first.json").read_text())["frame_whitening"]["frame_scales"] == [1.0, 0.5]
+    # Against the first file: its own whitening is the reference, so a refit at the same scales,
+    # seeds and shrinkage gains nothing, and a rule asking for any gain writes nothing.
+    assert main(["whiten-frames", str(tmp_path / "in.pt"), "--out", str(tmp_path / "second.pt"), "--against",
+                 str(tmp_path / "first.pt"), "--min-gain", "0.0001", *common, "--shrinkage", f"{first['shrinkage']:g}"]) == 1
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed["written"] is False and "against_frame_ap" in printed
+    (only,) = printed["candidates"].values()
+    assert all(abs(v) < 1e-6 for k, v in only.items() if k.startswith("gain"))
+    assert not (tmp_path / "second.pt").exists()
+    # --against must be the same tensors with a frame whitening.
+    torch.manual_seed(9)
+    save_weights(tmp_path / "other.pt", AirCode(TINY_MODEL).eval(), keypoints="sift", trained=True)
+    for against, words in ((tmp_path / "other.pt", "does not whiten"), (tmp_path / "missing.pt", "missing.pt")):
+        with pytest.raises(SystemExit) as exc:
+            main(["whiten-frames", str(tmp_path / "in.pt"), "--out", str(tmp_path / "x.pt"), "--against", str(against),
+                  *common])
+        assert exc.value.code == 2 and words in capsys.readouterr().err
+    save_weights(tmp_path / "other_white.pt", with_frame_whitening(load_weights(tmp_path / "other.pt")[0],
+                                                                   *fit_frame_whitening(*_pairs(np.random.default_rng(1), 100, 64), 1.0, 8)),
+                 keypoints="sift", trained=True)
+    with pytest.raises(SystemExit) as exc:
+        main(["whiten-frames", str(tmp_path / "in.pt"), "--out", str(tmp_path / "x.pt"), "--against",
+              str(tmp_path / "other_white.pt"), *common])
+    assert exc.value.code == 2 and "other tensors" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["whiten-frames", str(tmp_path / "in.pt"), "--out", str(tmp_path / "x.pt"), *common, "--frame-scales", "0.5", "1"])
+    assert exc.value.code == 2 and "--frame-scales" in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()

@@ -5,7 +5,10 @@ positive pair at once, and objects outnumber whole frames about eight to one the
 less frame (a relocalization query, a stored place) is pooled over its boxes as the service
 serves it (encoder.regions.frame_pooling_sets), and the ways two views of one place differ
 (another framing, a crop that shares a third of it) are its own. This fits a second whitening
-on the final, pooled frame descriptors of whole-frame pairs of the training images only:
+on the final, pooled frame descriptors of whole-frame pairs of the training images only, each
+described as the service describes it: the normalised sum of its pooled descriptors at the image
+scales ``--frame-scales`` (default encoder.regions.FRAME_SCALES, the service's default), frames
+that some scale cannot describe left out:
 
     C_S = sum over frame pairs (D_a - D_b)(D_a - D_b)^T / (2 n) = V diag(lambda) V^T
     D'  = normalize(P (D - mu)),  P = (C_S + s * mean(lambda) * I)^(-1/2)
@@ -15,12 +18,15 @@ sqrt(f / (lambda + f)), f = s * mean(lambda), of which the ``--rank`` directions
 lambda (the largest c) are kept as the buffers frame_basis / frame_shrink / frame_mean (AirCode
 conf ``frame_whitening_rank``). The shrinkage s is chosen on the validation frames: each frame
 against a seeded crop of its warped view under two crop ranges (50-100 % and 30-60 % of its
-width and height, bench/frame_pooling_validation.py's), the mean over ``--val-seeds``; a
-candidate must gain at least ``--min-gain`` frame AP under both, and the best mean gain wins.
-Nothing is written when none does (exit 1).
+width and height, bench/frame_pooling_validation.py's), the mean over ``--val-seeds``. Gains
+are measured against the unwhitened input, or against the frame whitening of ``--against`` (a
+shipped file of the same tensors, applied to the same frames). A candidate must gain at least
+``--min-gain`` frame AP on the mean of the two crops and lose no more than ``--max-loss`` under
+either; the best mean gain wins. Nothing is written when none does (exit 1).
 
     aircode-db whiten-frames in.pt --out out.pt --data ../shared/datasets/coco128 \\
-        --val-data ../shared/datasets/coco128::val2017 --val-max-images 40 --mirror-images
+        --val-data ../shared/datasets/coco128::val2017 --val-max-images 40 --mirror-images \\
+        --against server/aircode_server/weights/aircode_sift.pt
 """
 
 from __future__ import annotations
@@ -35,9 +41,14 @@ import torch
 from tqdm import tqdm
 
 from ..encoder.aircode import AirCode
-from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.regions import MAX_KEYPOINTS_PER_OBJECT
-from ..encoder.weights import as_stored, card_training_option
+from ..encoder.keypoints import ScaledExtractor, build_keypoint_extractor
+from ..encoder.regions import FRAME_SCALES, MAX_KEYPOINTS_PER_OBJECT, check_frame_scales
+from ..encoder.weights import (
+    WeightsError,
+    as_stored,
+    card_training_option,
+    load_weights,
+)
 from .train import add_mirror_arg
 from .validate import (
     average_precision,
@@ -95,6 +106,31 @@ def frame_pairs(records, extractor, *, crop, seed: int, cache_dir) -> list:
                                         "frame_max_keypoints": MAX_KEYPOINTS_PER_OBJECT})
 
 
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    return (x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def frame_pair_sides(encoder, records, extractor, *, scales, crop, seed: int, cache_dir) -> tuple[np.ndarray, np.ndarray]:
+    """Both views' unwhitened frame descriptors of ``records``' whole-frame pairs (frame_pairs),
+    each the normalised sum of its pooled descriptors at the image ``scales``, as the service
+    describes a region-less frame before its frame whitening. A frame with too few key-points at
+    some scale drops out of that scale's pairs; the frames every scale describes are kept."""
+    by_scale = {v: frame_pairs(records, ScaledExtractor(extractor, v), crop=crop, seed=seed, cache_dir=cache_dir)
+                for v in scales}
+    common = set.intersection(*({p.image_index for p in ps} for ps in by_scale.values()))
+    by_scale = {v: [p for p in ps if p.image_index in common] for v, ps in by_scale.items()}
+    return tuple(unit_rows(sum(encode_pair_side(encoder, ps, side, whiten=False) for ps in by_scale.values()))
+                 for side in "ab")
+
+
+def same_tensors(model: AirCode, other: AirCode) -> bool:
+    """Whether two models differ at most in their frame whitening."""
+    mine = {k: v for k, v in model.state_dict().items() if not k.startswith("frame_")}
+    theirs = {k: v for k, v in other.state_dict().items() if not k.startswith("frame_")}
+    return mine.keys() == theirs.keys() and all(theirs[k].shape == v.shape and torch.equal(theirs[k].float(), v.float())
+                                                for k, v in mine.items())
+
+
 def frame_ap(model, sides: list[tuple[np.ndarray, np.ndarray]]) -> float:
     """Mean over draws of the frame AP (all frame pairs between the two views) after the
     model's frame whitening; ``sides``: the unwhitened pooled descriptors of each draw."""
@@ -125,8 +161,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-seeds", type=int, nargs="+", default=[1234, 1, 2], help="warp seeds of the validation frames")
     p.add_argument("--shrinkage", type=float, nargs="+", default=list(DEFAULT_SHRINKAGE))
     p.add_argument("--rank", type=int, default=256, help="whitened directions kept (the rest of P is the identity)")
+    p.add_argument("--frame-scales", type=float, nargs="+", default=list(FRAME_SCALES), metavar="S",
+                   help="image scales of each frame, 1 first (default: the service's, "
+                   f"{' '.join(f'{v:g}' for v in FRAME_SCALES)}; 1 = the frame alone)")
+    p.add_argument("--against", type=Path, default=None, metavar="WEIGHTS",
+                   help="measure gains against this file's frame whitening (same tensors as the input, e.g. the "
+                   "shipped file) instead of the unwhitened input")
     p.add_argument("--min-gain", type=float, default=0.005,
-                   help="frame AP a candidate must gain under both validation crops (default 0.005)")
+                   help="frame AP a candidate must gain on the mean of the two validation crops (default 0.005)")
+    p.add_argument("--max-loss", type=float, default=0.001,
+                   help="frame AP a candidate may lose under either validation crop (default 0.001)")
     p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true")
@@ -140,6 +184,10 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.out.resolve() == args.weights.resolve():
         parser.error(f"--out {args.out} is the input; write the new weights elsewhere")
+    try:
+        scales = check_frame_scales(args.frame_scales)
+    except ValueError as exc:
+        parser.error(f"--frame-scales: {exc}")
     if any(not s > 0 for s in args.shrinkage):
         parser.error(f"--shrinkage values must be > 0, got {args.shrinkage}")
     if not 0.0 <= args.fit_crop[0] <= args.fit_crop[1] <= 1.0 or args.fit_crop[0] == 0.0:
@@ -154,6 +202,18 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
         parser.error(f"--rank must lie in [1, {model.output_dim}], got {args.rank}")
     if model.frame_whitening_rank:
         parser.error(f"{args.weights} already whitens its whole frames; fit on the weights it was made from")
+    against = None
+    if args.against is not None:
+        try:
+            against, against_info = load_weights(args.against)
+        except (OSError, WeightsError) as exc:
+            parser.error(f"--against {args.against}: {exc}")
+        if not against.frame_whitening_rank:
+            parser.error(f"--against {args.against} does not whiten its whole frames; leave --against out to measure "
+                         "gains against the unwhitened input")
+        if not same_tensors(model, against) or against_info.keypoints != info.keypoints:
+            parser.error(f"--against {args.against} is not {args.weights} with a frame whitening (other tensors or "
+                         "key-points); gains against it would not be the whitening's")
     read = training_and_validation_records(args)
     if read is None:
         return 2
@@ -166,20 +226,23 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
     stored = as_stored(model)
     encoder = stored.optimize_for_inference("fp32")
     progress = not args.no_progress
+    sides_of = {"scales": scales, "cache_dir": args.cache_dir}
     fit_a, fit_b = [], []
     for seed in tqdm(args.seeds, desc="training frame pairs", disable=not progress):
-        pairs = frame_pairs(records, extractor, crop=args.fit_crop, seed=seed, cache_dir=args.cache_dir)
-        fit_a.append(encode_pair_side(encoder, pairs, "a"))
-        fit_b.append(encode_pair_side(encoder, pairs, "b"))
+        side_a, side_b = frame_pair_sides(encoder, records, extractor, crop=args.fit_crop, seed=seed, **sides_of)
+        fit_a.append(side_a)
+        fit_b.append(side_b)
     a, b = np.concatenate(fit_a), np.concatenate(fit_b)
-    logger.info("fitting on %d whole-frame pairs of %d training images", len(a), len(records))
+    logger.info("fitting on %d whole-frame pairs of %d training images at image scales %s", len(a), len(records), list(scales))
     val_sides: dict[tuple[float, float], list[tuple[np.ndarray, np.ndarray]]] = {}
     for crop in VALIDATION_CROPS:
-        for seed in args.val_seeds:
-            pairs = frame_pairs(val_records, extractor, crop=crop, seed=seed, cache_dir=args.cache_dir)
-            val_sides.setdefault(crop, []).append((encode_pair_side(encoder, pairs, "a"), encode_pair_side(encoder, pairs, "b")))
-    base = {f"{lo:g}-{hi:g}": frame_ap(stored, sides) for (lo, hi), sides in val_sides.items()}
-    logger.info("input %s: frame AP %s", info.id, base)
+        for seed in tqdm(args.val_seeds, desc=f"validation frames {crop[0]:g}-{crop[1]:g}", disable=not progress):
+            val_sides.setdefault(crop, []).append(
+                frame_pair_sides(encoder, val_records, extractor, crop=crop, seed=seed, **sides_of))
+    reference = stored if against is None else as_stored(against)
+    base = {f"{lo:g}-{hi:g}": frame_ap(reference, sides) for (lo, hi), sides in val_sides.items()}
+    logger.info("%s %s: frame AP %s", "input" if against is None else "against", (info if against is None else against_info).id,
+                base)
 
     candidates: dict[str, dict[str, float]] = {}
     chosen: tuple[float, float, AirCode] | None = None  # (mean gain, shrinkage, model)
@@ -191,11 +254,14 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
         logger.info("shrinkage %g: frame AP %s (gains %s)", value, {k: round(v, 4) for k, v in aps.items()},
                     {k: round(v, 4) for k, v in gains.items()})
         mean_gain = float(np.mean(list(gains.values())))
-        if min(gains.values()) >= args.min_gain and (chosen is None or (mean_gain, value) > chosen[:2]):
+        passes = mean_gain >= args.min_gain and min(gains.values()) >= -args.max_loss
+        if passes and (chosen is None or (mean_gain, value) > chosen[:2]):
             chosen = (mean_gain, value, candidate)
+    measured = "input_frame_ap" if against is None else "against_frame_ap"
     if chosen is None:
-        logger.error("no shrinkage gained %.4f frame AP under both validation crops; nothing written", args.min_gain)
-        print(json.dumps({"written": False, "input_frame_ap": base, "candidates": candidates}))
+        logger.error("no shrinkage gained %.4f frame AP on the mean of the validation crops without losing more than "
+                     "%.4f under either; nothing written", args.min_gain, args.max_loss)
+        print(json.dumps({"written": False, measured: base, "candidates": candidates}))
         return 1
     _, shrinkage, best = chosen
 
@@ -207,7 +273,8 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
     stage = {
         "steps": f"0 (whole frames of {info.id} whitened on their own, objects untouched)",
         "note": f"aircode-db whiten-frames: P = (C_S + {shrinkage:g} * mean eigenvalue * I)^(-1/2) of the pooled frame "
-        f"descriptors of {len(a)} whole-frame pairs of {len(records)} training images (crops {args.fit_crop[0]:g}-"
+        f"descriptors (image scales {'+'.join(f'{v:g}' for v in scales)}) of {len(a)} whole-frame pairs of "
+        f"{len(records)} training images (crops {args.fit_crop[0]:g}-"
         f"{args.fit_crop[1]:g}, seeds {args.seeds}), rank {args.rank}; shrinkage chosen on validation frames among "
         f"{list(candidates)}",
     }
@@ -215,7 +282,8 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
         **card_in,
         "model_conf": dict(best.conf),
         "exported": f"{info.id} with whole frames whitened on their own (shrinkage {shrinkage:g}, rank {args.rank}), "
-        f"chosen on validation frames (frame AP {candidates[f'{shrinkage:g}']}; input {base})",
+        f"chosen on validation frames (frame AP {candidates[f'{shrinkage:g}']}; "
+        f"{'input' if against is None else 'against ' + against_info.id} {base})",
         "frame_whitening": {
             "method": "D -> normalize((I - B diag(c) B^T)(D - mu)) for a region-less frame's pooled descriptor only: "
             "the learned whitening (C_S + s * mean eigenvalue * I)^(-1/2) of its frame-pair differences, up to scale, "
@@ -225,6 +293,7 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
             "num_train_images": len(records),
             "num_train_images_mirrored": sum(1 for r in records if r.mirrored),
             "num_pairs": len(a),
+            "frame_scales": list(scales),
             "seeds": list(args.seeds),
             "fit_crop": [float(v) for v in args.fit_crop],
             "rank": int(args.rank),
@@ -232,7 +301,9 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
             "validation_crops": [list(c) for c in VALIDATION_CROPS],
             "validation_seeds": list(args.val_seeds),
             "min_gain": float(args.min_gain),
-            "input_frame_ap": base,
+            "max_loss": float(args.max_loss),
+            **({"input_frame_ap": base} if against is None else
+               {"against": {"path": str(args.against), "weights_id": against_info.id}, "against_frame_ap": base}),
             "candidates": candidates,
         },
         **validation_card(args.val_data, len(val_records), sets, figures),
@@ -241,5 +312,5 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
     card.pop("weights_id", None)
     weights_id = write_chosen_weights(args.out, best, keypoints=info.keypoints, card=card)
     print(json.dumps({"written": True, "weights_id": weights_id, "shrinkage": shrinkage, "selection": figures["selection"],
-                      "threshold": figures["threshold"], "input_frame_ap": base, "candidates": candidates}))
+                      "threshold": figures["threshold"], measured: base, "candidates": candidates}))
     return 0
