@@ -110,16 +110,23 @@ def unit_rows(x: np.ndarray) -> np.ndarray:
     return (x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
-def frame_pair_sides(encoder, records, extractor, *, scales, crop, seed: int, cache_dir) -> tuple[np.ndarray, np.ndarray]:
+def frame_pair_sides(encoder, records, extractor, *, scales, crop, seed: int, cache_dir,
+                     progress=None) -> tuple[np.ndarray, np.ndarray]:
     """Both views' unwhitened frame descriptors of ``records``' whole-frame pairs (frame_pairs),
     each the normalised sum of its pooled descriptors at the image ``scales``, as the service
     describes a region-less frame before its frame whitening. A frame with too few key-points at
-    some scale drops out of that scale's pairs; the frames every scale describes are kept."""
-    by_scale = {v: frame_pairs(records, ScaledExtractor(extractor, v), crop=crop, seed=seed, cache_dir=cache_dir)
+    some scale drops out of that scale's pairs; the frames every scale describes are kept.
+    ``progress``: a tqdm bar, advanced once per scale (key-points) and once per scale and side."""
+    def step(value):
+        if progress is not None:
+            progress.update(1)
+        return value
+
+    by_scale = {v: step(frame_pairs(records, ScaledExtractor(extractor, v), crop=crop, seed=seed, cache_dir=cache_dir))
                 for v in scales}
     common = set.intersection(*({p.image_index for p in ps} for ps in by_scale.values()))
     by_scale = {v: [p for p in ps if p.image_index in common] for v, ps in by_scale.items()}
-    return tuple(unit_rows(sum(encode_pair_side(encoder, ps, side, whiten=False) for ps in by_scale.values()))
+    return tuple(unit_rows(sum(step(encode_pair_side(encoder, ps, side, whiten=False)) for ps in by_scale.values()))
                  for side in "ab")
 
 
@@ -226,19 +233,23 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
     stored = as_stored(model)
     encoder = stored.optimize_for_inference("fp32")
     progress = not args.no_progress
-    sides_of = {"scales": scales, "cache_dir": args.cache_dir}
+    steps = 3 * len(scales)  # per seed: each scale's key-points, then its two sides' encoding
     fit_a, fit_b = [], []
-    for seed in tqdm(args.seeds, desc="training frame pairs", disable=not progress):
-        side_a, side_b = frame_pair_sides(encoder, records, extractor, crop=args.fit_crop, seed=seed, **sides_of)
-        fit_a.append(side_a)
-        fit_b.append(side_b)
+    with tqdm(total=steps * len(args.seeds), desc="training frame pairs", disable=not progress) as bar:
+        sides_of = {"scales": scales, "cache_dir": args.cache_dir, "progress": bar}
+        for seed in args.seeds:
+            side_a, side_b = frame_pair_sides(encoder, records, extractor, crop=args.fit_crop, seed=seed, **sides_of)
+            fit_a.append(side_a)
+            fit_b.append(side_b)
     a, b = np.concatenate(fit_a), np.concatenate(fit_b)
     logger.info("fitting on %d whole-frame pairs of %d training images at image scales %s", len(a), len(records), list(scales))
     val_sides: dict[tuple[float, float], list[tuple[np.ndarray, np.ndarray]]] = {}
-    for crop in VALIDATION_CROPS:
-        for seed in tqdm(args.val_seeds, desc=f"validation frames {crop[0]:g}-{crop[1]:g}", disable=not progress):
-            val_sides.setdefault(crop, []).append(
-                frame_pair_sides(encoder, val_records, extractor, crop=crop, seed=seed, **sides_of))
+    with tqdm(total=steps * len(args.val_seeds) * len(VALIDATION_CROPS), desc="validation frames", disable=not progress) as bar:
+        sides_of = {"scales": scales, "cache_dir": args.cache_dir, "progress": bar}
+        for crop in VALIDATION_CROPS:
+            for seed in args.val_seeds:
+                val_sides.setdefault(crop, []).append(
+                    frame_pair_sides(encoder, val_records, extractor, crop=crop, seed=seed, **sides_of))
     reference = stored if against is None else as_stored(against)
     base = {f"{lo:g}-{hi:g}": frame_ap(reference, sides) for (lo, hi), sides in val_sides.items()}
     logger.info("%s %s: frame AP %s", "input" if against is None else "against", (info if against is None else against_info).id,
