@@ -6,6 +6,8 @@
     python bench/frame_pooling_validation.py --frame-crop 0.3 0.6 --frame-max-keypoints 512 1024   # harder frames
     python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --centre-sigma 1 0 1.5   # frames' centre weight
     python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --frame-scales 1 1+0.71+0.5+0.35   # image scales
+    python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --frame-scales 1+0.71+0.5+0.35 \
+        --scale-configs same none 2x2@0.7     # the other scales pooled more cheaply
 
 Validation frames as ``aircode-db train`` builds them (coco128 val2017 images 1-40, each whole
 frame against a seeded 50-100 % crop of its warped view, the strongest 512 key-points), one
@@ -19,6 +21,9 @@ each frame by the normalised sum of its pooled descriptors at those image scales
 detected on the resized frame, keypoints.ScaledExtractor), then the file's frame whitening, as
 the service does (encoder.regions.FRAME_SCALES); every row then scores the frames that have
 enough key-points at all the scales asked for, so the rows compare the same frames.
+``--scale-configs`` pools the scales other than 1 over other configurations (``same`` = the
+row's own, as served), each its own rows: a frame pooled over fewer boxes at its smaller scales
+costs fewer encoder sets.
 """
 
 from __future__ import annotations
@@ -91,6 +96,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--frame-scales", nargs="+", default=["1"], metavar="S+S+...",
                         help="image scales of each frame, 1 first, joined by '+', each set its own rows (default: 1, "
                         "the frame alone, as every figure before stage 32; the service's: 1+0.71+0.5+0.35)")
+    parser.add_argument("--scale-configs", nargs="+", default=["same"], metavar="CONFIG",
+                        help="pooling of the scales other than 1, each its own rows ('same' = the row's own, as served)")
     parser.add_argument("--quick", action="store_true", help="3 images, one seed, two configurations")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
@@ -98,6 +105,7 @@ def main(argv: list[str] | None = None) -> dict:
         args.max_images, args.seeds, args.configs = 3, [1234], ["none", "2x2@0.6+3x3@0.4"]
     torch.set_num_threads(args.threads)
     configs = {c: parse_config(c) for c in args.configs}
+    scale_configs = {c: None if c == "same" else parse_config(c) for c in args.scale_configs}
     scale_sets = {text: parse_scales(text) for text in args.frame_scales}
     scales = sorted({v for ss in scale_sets.values() for v in ss}, reverse=True)
     model, info = load_weights(args.weights or default_weights_path("sift"), keypoints="sift")
@@ -110,7 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
     caps = args.frame_max_keypoints or [MAX_KEYPOINTS_PER_OBJECT]
     conf: dict = {} if args.frame_crop is None else {"frame_crop": [float(v) for v in args.frame_crop]}
     scores: dict[tuple[str, int, float, str], list[tuple[float, float]]] = {
-        (c, k, s, f): [] for k in caps for s in sigmas for c in configs for f in scale_sets}
+        (c, k, s, f, o): [] for k in caps for s in sigmas for c in configs for f in scale_sets for o in scale_configs}
     frames_scored = []
     for seed in args.seeds:
         for cap in caps:
@@ -122,31 +130,41 @@ def main(argv: list[str] | None = None) -> dict:
             frames_scored.append(len(common))
             for sigma, encoder in encoders.items():
                 for name, grids in configs.items():
-                    # Every pair is a whole frame, so each side is pooled over ``grids``.
-                    sides = {v: [encode_pair_side(encoder, ps, side, grids=grids, whiten=False) for side in "ab"]
-                             for v, ps in pairs.items()}
+                    # Every pair is a whole frame, so each side is pooled over ``grids`` (at scales
+                    # below 1 over each --scale-configs entry, ``grids`` for 'same').
+                    sides = {}
+                    for v, ps in pairs.items():
+                        for other, other_grids in scale_configs.items():
+                            g = grids if v == 1.0 or other_grids is None else other_grids
+                            key = (v, g)
+                            if key not in sides:
+                                sides[key] = [encode_pair_side(encoder, ps, side, grids=g, whiten=False) for side in "ab"]
                     for text, ss in scale_sets.items():
-                        ab = [unit_rows(sum(sides[v][i] for v in ss)) for i in (0, 1)]
-                        if encoder.frame_whitening_rank:
-                            ab = [encoder.whiten_frames(x) for x in ab]  # once, after the sum, as the service
-                        r = revisit_metrics(*ab)
-                        scores[name, cap, sigma, text].append((r["ap"], r["recall_at_1"]))
+                        for other, other_grids in scale_configs.items():
+                            of = [(v, grids if v == 1.0 or other_grids is None else other_grids) for v in ss]
+                            ab = [unit_rows(sum(sides[k][i] for k in of)) for i in (0, 1)]
+                            if encoder.frame_whitening_rank:
+                                ab = [encoder.whiten_frames(x) for x in ab]  # once, after the sum, as the service
+                            r = revisit_metrics(*ab)
+                            scores[name, cap, sigma, text, other].append((r["ap"], r["recall_at_1"]))
     crop = conf.get("frame_crop", validation_conf["frame_crop"])
     result = {"weights_id": info.id, "frames": len(records), "frames_scored": frames_scored, "seeds": args.seeds,
               "frame_crop": crop,
               "rows": [{"config": c, "frame_max_keypoints": k, "centre_sigma": sigma, "frame_scales": list(scale_sets[f]),
+                        "scale_config": o,
                         "frame_ap": float(np.mean([s[0] for s in v])),
-                        "frame_recall_at_1": float(np.mean([s[1] for s in v]))} for (c, k, sigma, f), v in scores.items()]}
+                        "frame_recall_at_1": float(np.mean([s[1] for s in v]))} for (c, k, sigma, f, o), v in scores.items()]}
     if args.json:
         print(json.dumps(result, indent=1))
     else:
         print(f"weights {info.id}; {len(records)} validation frames ({frames_scored} scored per seed) against "
               f"{crop[0]:g}-{crop[1]:g} crops of their warped views, seeds {args.seeds} (mean over seeds)")
-        print("| pooling | key-points per frame | centre sigma | image scales | frame AP | frame R@1 |\n"
-              "|---|---:|---:|---|---:|---:|")
+        print("| pooling | key-points per frame | centre sigma | image scales | pooling below scale 1 | frame AP | frame R@1 |\n"
+              "|---|---:|---:|---|---|---:|---:|")
         for r in result["rows"]:
             print(f"| {r['config']} | {r['frame_max_keypoints']} | {r['centre_sigma']:g} | "
-                  f"{'+'.join(f'{v:g}' for v in r['frame_scales'])} | {r['frame_ap']:.4f} | {r['frame_recall_at_1']:.4f} |")
+                  f"{'+'.join(f'{v:g}' for v in r['frame_scales'])} | {r['scale_config']} | {r['frame_ap']:.4f} | "
+                  f"{r['frame_recall_at_1']:.4f} |")
     return result
 
 

@@ -112,6 +112,20 @@ def test_bench_frame_pooling_validation_takes_image_scales():
         assert [rows[0], rows[2]] == default["rows"]
 
 
+def test_bench_frame_pooling_validation_pools_the_smaller_scales_apart():
+    """--scale-configs pools the scales below 1 over their own configuration, each its own rows;
+    'same' is the row's own pooling (the --frame-scales rows), and for the unpooled row the two agree."""
+    scales = ("--frame-scales", "1+0.5")
+    result = run_quick("frame_pooling_validation.py", *scales, "--scale-configs", "same", "none")
+    rows = {(r["config"], r["scale_config"]): r for r in result["rows"]}
+    assert list(rows) == [("none", "same"), ("none", "none"), ("2x2@0.6+3x3@0.4", "same"), ("2x2@0.6+3x3@0.4", "none")]
+    assert all(r["frame_scales"] == [1.0, 0.5] and 0.0 <= r["frame_ap"] <= 1.0 for r in rows.values())
+    same = {k: v for k, v in rows[("none", "same")].items() if k != "scale_config"}
+    assert same == {k: v for k, v in rows[("none", "none")].items() if k != "scale_config"}
+    served = run_quick("frame_pooling_validation.py", *scales)["rows"]
+    assert [r["scale_config"] for r in served] == ["same", "same"] and served[1] == rows[("2x2@0.6+3x3@0.4", "same")]
+
+
 def test_bench_frame_pooling_validation_rejects_a_bad_centre_weight():
     if not any(IMAGES.glob("*.jpg")):
         pytest.skip(f"no dataset images in {IMAGES}")
