@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> dict:
     extractor = build_keypoint_extractor("sift")
     caps = args.frame_max_keypoints or [MAX_KEYPOINTS_PER_OBJECT]
     conf: dict = {} if args.frame_crop is None else {"frame_crop": [float(v) for v in args.frame_crop]}
-    scores: dict[tuple[str, int, float, str], list[tuple[float, float]]] = {
+    scores: dict[tuple[str, int, float, str, str], list[tuple[float, float]]] = {
         (c, k, s, f, o): [] for k in caps for s in sigmas for c in configs for f in scale_sets for o in scale_configs}
     frames_scored = []
     for seed in args.seeds:
