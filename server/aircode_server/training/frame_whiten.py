@@ -42,7 +42,12 @@ from tqdm import tqdm
 
 from ..encoder.aircode import AirCode
 from ..encoder.keypoints import ScaledExtractor, build_keypoint_extractor
-from ..encoder.regions import FRAME_SCALES, MAX_KEYPOINTS_PER_OBJECT, check_frame_scales
+from ..encoder.regions import (
+    FRAME_SCALES,
+    MAX_KEYPOINTS_PER_OBJECT,
+    check_frame_scales,
+    pool_with_extras,
+)
 from ..encoder.weights import (
     WeightsError,
     as_stored,
@@ -106,10 +111,6 @@ def frame_pairs(records, extractor, *, crop, seed: int, cache_dir) -> list:
                                         "frame_max_keypoints": MAX_KEYPOINTS_PER_OBJECT})
 
 
-def unit_rows(x: np.ndarray) -> np.ndarray:
-    return (x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)).astype(np.float32)
-
-
 def frame_pair_sides(encoder, records, extractor, *, scales, crop, seed: int, cache_dir,
                      progress=None) -> tuple[np.ndarray, np.ndarray]:
     """Both views' unwhitened frame descriptors of ``records``' whole-frame pairs (frame_pairs),
@@ -125,9 +126,13 @@ def frame_pair_sides(encoder, records, extractor, *, scales, crop, seed: int, ca
     by_scale = {v: step(frame_pairs(records, ScaledExtractor(extractor, v), crop=crop, seed=seed, cache_dir=cache_dir))
                 for v in scales}
     common = set.intersection(*({p.image_index for p in ps} for ps in by_scale.values()))
-    by_scale = {v: [p for p in ps if p.image_index in common] for v, ps in by_scale.items()}
-    return tuple(unit_rows(sum(step(encode_pair_side(encoder, ps, side, whiten=False)) for ps in by_scale.values()))
-                 for side in "ab")
+    by_scale = [[p for p in ps if p.image_index in common] for ps in by_scale.values()]
+    out = []
+    for side in "ab":
+        rows, *others = (step(encode_pair_side(encoder, ps, side, whiten=False)) for ps in by_scale)
+        extras = np.concatenate(others) if others else rows[:0]
+        out.append(pool_with_extras(rows, extras, list(np.tile(np.arange(len(rows)), len(others)))))
+    return out[0], out[1]
 
 
 def same_tensors(model: AirCode, other: AirCode) -> bool:
