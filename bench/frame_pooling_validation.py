@@ -43,7 +43,12 @@ import torch
 from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
 from aircode_server.encoder.aircode import MIN_CENTRE_SIGMA, valid_centre_sigma
 from aircode_server.encoder.keypoints import ScaledExtractor, build_keypoint_extractor
-from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT, check_frame_pooling, check_frame_scales
+from aircode_server.encoder.regions import (
+    MAX_KEYPOINTS_PER_OBJECT,
+    check_frame_pooling,
+    check_frame_scales,
+    pool_over_scales,
+)
 from aircode_server.encoder.weights import default_weights_path, load_weights
 from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import build_validation_pairs, encode_pair_side, revisit_metrics, validation_conf
@@ -71,10 +76,6 @@ def parse_scales(text: str) -> tuple[float, ...]:
         return check_frame_scales([float(v) for v in text.split("+")])
     except ValueError as exc:
         raise SystemExit(f"bad --frame-scales {text!r}: {exc}") from None
-
-
-def unit_rows(x: np.ndarray) -> np.ndarray:
-    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -142,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
                     for text, ss in scale_sets.items():
                         for other, other_grids in scale_configs.items():
                             of = [(v, grids if v == 1.0 or other_grids is None else other_grids) for v in ss]
-                            ab = [unit_rows(sum(sides[k][i] for k in of)) for i in (0, 1)]
+                            ab = [pool_over_scales([sides[k][i] for k in of]) for i in (0, 1)]
                             if encoder.frame_whitening_rank:
                                 ab = [encoder.whiten_frames(x) for x in ab]  # once, after the sum, as the service
                             r = revisit_metrics(*ab)

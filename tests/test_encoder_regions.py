@@ -154,3 +154,14 @@ def test_pool_with_extras_sums_each_row_with_its_own_extras():
     s2, s3 = 1 / np.sqrt(2), 1 / np.sqrt(3)
     np.testing.assert_allclose(out, [[s2, 0, s2], [0, 1, 0], [s3, s3, s3]], atol=1e-6)
     np.testing.assert_array_equal(pool_with_extras(rows, extras[:0], []), rows)
+
+
+def test_pool_over_scales_sums_each_frame_over_its_scales():
+    from aircode_server.encoder.regions import pool_over_scales
+
+    one = np.array([[1.0, 0.0], [0.0, 1.0]], np.float32)
+    half = np.array([[0.0, 1.0], [0.0, 1.0]], np.float32)
+    s2 = 1 / np.sqrt(2)
+    np.testing.assert_allclose(pool_over_scales([one, half]), [[s2, s2], [0, 1]], atol=1e-6)
+    np.testing.assert_allclose(pool_over_scales([one, half, half]), [[1 / np.sqrt(5), 2 / np.sqrt(5)], [0, 1]], atol=1e-6)
+    np.testing.assert_array_equal(pool_over_scales([one]), one)

@@ -269,3 +269,11 @@ def pool_with_extras(rows: np.ndarray, extras: np.ndarray, owners: list[int]) ->
     order = np.argsort(owner_of, kind="stable")  # each row, then its extras
     counts = np.bincount(owner_of, minlength=len(rows))
     return pool_descriptors(np.concatenate([rows, extras])[order], counts.tolist())
+
+
+def pool_over_scales(per_scale: list[np.ndarray]) -> np.ndarray:
+    """[(n, D) unit rows, one array per image scale, row i the same frame in each] -> (n, D):
+    each frame's normalised sum over its scales (``pool_with_extras``, the first array the rows)."""
+    rows, *others = per_scale
+    extras = np.concatenate(others) if others else np.asarray(rows)[:0]
+    return pool_with_extras(rows, extras, np.tile(np.arange(len(rows)), len(others)).tolist())

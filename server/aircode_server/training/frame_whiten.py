@@ -46,7 +46,7 @@ from ..encoder.regions import (
     FRAME_SCALES,
     MAX_KEYPOINTS_PER_OBJECT,
     check_frame_scales,
-    pool_with_extras,
+    pool_over_scales,
 )
 from ..encoder.weights import (
     WeightsError,
@@ -127,12 +127,8 @@ def frame_pair_sides(encoder, records, extractor, *, scales, crop, seed: int, ca
                 for v in scales}
     common = set.intersection(*({p.image_index for p in ps} for ps in by_scale.values()))
     by_scale = [[p for p in ps if p.image_index in common] for ps in by_scale.values()]
-    out = []
-    for side in "ab":
-        rows, *others = (step(encode_pair_side(encoder, ps, side, whiten=False)) for ps in by_scale)
-        extras = np.concatenate(others) if others else rows[:0]
-        out.append(pool_with_extras(rows, extras, list(np.tile(np.arange(len(rows)), len(others)))))
-    return out[0], out[1]
+    a, b = (pool_over_scales([step(encode_pair_side(encoder, ps, side, whiten=False)) for ps in by_scale]) for side in "ab")
+    return a, b
 
 
 def same_tensors(model: AirCode, other: AirCode) -> bool:
