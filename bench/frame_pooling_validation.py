@@ -78,6 +78,12 @@ def parse_scales(text: str) -> tuple[float, ...]:
         raise SystemExit(f"bad --frame-scales {text!r}: {exc}") from None
 
 
+def grids_at(scale: float, grids: tuple, other_grids: tuple | None) -> tuple:
+    """The pooling of a frame's set at ``scale``: the row's ``grids`` for the frame itself (1) and
+    for --scale-configs 'same' (None), else the scale configuration's."""
+    return grids if scale == 1.0 or other_grids is None else other_grids
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
@@ -133,16 +139,15 @@ def main(argv: list[str] | None = None) -> dict:
                 for name, grids in configs.items():
                     # Every pair is a whole frame, so each side is pooled over ``grids`` (at scales
                     # below 1 over each --scale-configs entry, ``grids`` for 'same').
-                    sides = {}
+                    sides = {}  # (scale, its grids) -> both sides, each encoded once
                     for v, ps in pairs.items():
-                        for other, other_grids in scale_configs.items():
-                            g = grids if v == 1.0 or other_grids is None else other_grids
-                            key = (v, g)
-                            if key not in sides:
-                                sides[key] = [encode_pair_side(encoder, ps, side, grids=g, whiten=False) for side in "ab"]
+                        for other_grids in scale_configs.values():
+                            g = grids_at(v, grids, other_grids)
+                            if (v, g) not in sides:
+                                sides[v, g] = [encode_pair_side(encoder, ps, side, grids=g, whiten=False) for side in "ab"]
                     for text, ss in scale_sets.items():
                         for other, other_grids in scale_configs.items():
-                            of = [(v, grids if v == 1.0 or other_grids is None else other_grids) for v in ss]
+                            of = [(v, grids_at(v, grids, other_grids)) for v in ss]
                             ab = [pool_over_scales([sides[k][i] for k in of]) for i in (0, 1)]
                             if encoder.frame_whitening_rank:
                                 ab = [encoder.whiten_frames(x) for x in ab]  # once, after the sum, as the service
