@@ -7,7 +7,10 @@ import pytest
 from aircode_schemas.models import Region
 
 from aircode_server.encoder.regions import (
+    FRAME_POOLING_GRIDS,
+    FRAME_SCALES,
     OUTSIDE_IMAGE,
+    frame_encoding,
     keypoints_in_region,
     normalize_positions,
     prepare_regions,
@@ -165,3 +168,9 @@ def test_pool_over_scales_sums_each_frame_over_its_scales():
     np.testing.assert_allclose(pool_over_scales([one, half]), [[s2, s2], [0, 1]], atol=1e-6)
     np.testing.assert_allclose(pool_over_scales([one, half, half]), [[1 / np.sqrt(5), 2 / np.sqrt(5)], [0, 1]], atol=1e-6)
     np.testing.assert_array_equal(pool_over_scales([one]), one)
+
+
+def test_frame_encoding_names_scales_and_pooling():
+    assert frame_encoding(FRAME_SCALES, FRAME_POOLING_GRIDS) == "frames:scales=1,0.71,0.5,0.35;pool=2x2@0.7,3x3@0.4"
+    assert frame_encoding((1.0,), ()) == "frames:scales=1;pool=none"
+    assert frame_encoding((1.0, 0.5), ((2, 0.6),)) != frame_encoding((1.0, 0.5), ((2, 0.7),))

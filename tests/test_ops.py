@@ -392,4 +392,56 @@ def test_objects_of_other_weights_are_counted_and_warned_about(tmp_path):
     finally:
         srv.stop()
     log = srv.log.read_text()
-    assert "3 stored objects were encoded by other weights (aircode-sift128-000000000000: 3)" in log
+    assert "3 stored objects were encoded by other encoders (aircode-sift128-000000000000: 3)" in log
+
+
+def test_region_less_frames_described_otherwise_are_counted_and_not_searched(tmp_path):
+    """The weights id does not say how a region-less frame was described (its image scales and
+    pooling boxes), so such a frame's descriptor is stored under the server's ``frame_encoder``.
+    Served with other frame scales, the same weights count it as another encoder's: /healthz and
+    the start log say so, queries skip it, and the bulk API refuses the old frame encoder."""
+    from aircode_client import AirCodeAPIError
+
+    scene = render_scene(0)
+    jpeg = encode_jpeg(scene.image)
+    one_scale = ops_server_env(AIRCODE_FRAME_SCALES="[1]")
+    srv = ServerProcess(tmp_path / "data", extra_env=one_scale).start()
+    try:
+        with Client(srv.url, timeout=60) as db:
+            health = db.health()
+            assert health.frame_encoder == f"{health.weights}+frames:scales=1;pool=2x2@0.7,3x3@0.4"
+            whole = db.add_frame(jpeg, robot_id="r", map_id="lab", timestamp=1.0)
+            boxed = db.add_frame(jpeg, robot_id="r", map_id="lab", timestamp=2.0,
+                                 regions=[{"bbox": b} for b in scene.boxes])
+            (whole_obj,) = db.get_frame(whole.frame_id).objects
+            assert whole_obj.encoder_version == health.frame_encoder
+            assert {o.encoder_version for o in db.get_frame(boxed.frame_id).objects} == {health.weights}
+            assert db.health().objects_other_encoders == 0
+            found = db.relocalize(jpeg, min_score=-1.0).candidates
+            assert found[0].frame_id == whole.frame_id and found[0].score > 0.999
+            old_frame_encoder = health.frame_encoder
+    finally:
+        srv.stop()
+
+    srv = ServerProcess(tmp_path / "data", extra_env=ops_server_env(AIRCODE_FRAME_SCALES="[1, 0.5]")).start()
+    try:
+        with Client(srv.url, timeout=60) as db:
+            health = db.health()
+            assert health.weights in old_frame_encoder and health.frame_encoder != old_frame_encoder
+            assert health.objects_other_encoders == 1
+            assert db.stats().per_encoder == {old_frame_encoder: 1, health.weights: len(scene.boxes)}
+            # The old region-less frame is not searched; the boxed frame's objects still are.
+            found = db.relocalize(jpeg, min_score=-1.0, top_n=5).candidates
+            assert found and whole.frame_id not in {c.frame_id for c in found}
+            assert {c.frame_id for c in found} == {boxed.frame_id}
+            with pytest.raises(AirCodeAPIError) as refused:
+                db.add_descriptors(np.eye(1, DIM, dtype=np.float32), [{"robot_id": "r", "regions": [{"bbox": [0, 0, 9, 9]}]}],
+                                   encoder_version=old_frame_encoder)
+            assert refused.value.status == 409 and health.frame_encoder in refused.value.message
+            added = db.add_descriptors(np.eye(1, DIM, dtype=np.float32), [{"robot_id": "r", "regions": [{"bbox": [0, 0, 9, 9]}]}],
+                                       encoder_version=health.frame_encoder)
+            assert db.get_frame(added.frames[0].frame_id).objects[0].encoder_version == health.frame_encoder
+            assert db.health().objects_other_encoders == 1
+    finally:
+        srv.stop()
+    assert f"1 stored objects were encoded by other encoders ({old_frame_encoder}: 1)" in srv.log.read_text()

@@ -256,7 +256,9 @@ class DescriptorBatchMeta(_Model):
     """
 
     frames: list[DescriptorFrame] = Field(..., min_length=1)
-    encoder_version: str | None = Field(None, description="must match the server's weights id if given")
+    encoder_version: str | None = Field(
+        None, description="must be the server's weights id or its frame_encoder (/healthz) if given"
+    )
 
 
 class DescriptorsAdded(_Public):
@@ -277,11 +279,15 @@ class DescriptorSearchResult(_Public):
 class Health(_Public):
     status: Literal["ok"] = "ok"
     weights: str
+    # the encoder_version of a frame posted without regions: ``weights`` plus how such frames
+    # are described (image scales, pooling boxes; AIRCODE_FRAME_SCALES / AIRCODE_FRAME_POOLING)
+    frame_encoder: str | None = None
     keypoints: str
     objects: int
     model_card: dict | None = None
-    # stored objects whose descriptors other weights made (their encoder is not ``weights``):
-    # their scores against this server's queries mean nothing; re-ingest their frames
+    # stored objects whose descriptors other encoders made (neither ``weights`` nor
+    # ``frame_encoder``): their scores against this server's queries mean nothing; re-ingest
+    # their frames
     objects_other_encoders: int = 0
 
 

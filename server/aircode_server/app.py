@@ -41,10 +41,11 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
         other = svc.objects_of_other_encoders(stats)
         if other:
             log.warning(
-                "%d stored objects were encoded by other weights (%s), not %s: their scores against "
-                "this server's queries mean nothing; re-ingest their frames, or serve the weights that "
-                "made them (AIRCODE_WEIGHTS_PATH)",
-                sum(other.values()), ", ".join(f"{v}: {n}" for v, n in sorted(other.items())), svc.weights_id,
+                "%d stored objects were encoded by other encoders (%s), not %s: their scores against "
+                "this server's queries mean nothing; re-ingest their frames, or serve the weights and "
+                "frame settings that made them (AIRCODE_WEIGHTS_PATH, AIRCODE_FRAME_SCALES, AIRCODE_FRAME_POOLING)",
+                sum(other.values()), ", ".join(f"{v}: {n}" for v, n in sorted(other.items())),
+                " or ".join(svc.encoder_versions),
             )
         try:
             yield

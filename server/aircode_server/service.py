@@ -81,6 +81,16 @@ class AirCodeService:
         return self.pipeline.weights_id
 
     @property
+    def frame_encoder_version(self) -> str:
+        return self.pipeline.frame_encoder_version
+
+    @property
+    def encoder_versions(self) -> tuple[str, str]:
+        """The encoders whose descriptors this server's queries compare: its weights' objects
+        and its region-less frames (described at its frame scales and pooling)."""
+        return self.weights_id, self.frame_encoder_version
+
+    @property
     def keypoints_name(self) -> str:
         return self.pipeline.keypoints_name
 
@@ -97,10 +107,11 @@ class AirCodeService:
         return float(thr) if thr is not None else FALLBACK_MIN_SCORE
 
     def objects_of_other_encoders(self, stats: dict | None = None) -> dict[str, int]:
-        """Stored objects per encoder other than this server's weights (bulk-imported rows
-        without one count as this server's)."""
+        """Stored objects per encoder other than this server's (``encoder_versions``): other
+        weights, or region-less frames described at other frame scales or pooling. Bulk-imported
+        rows without one count as this server's."""
         per_encoder = (stats or self.store.stats()).get("per_encoder", {})
-        return {v: int(n) for v, n in per_encoder.items() if v and v != self.weights_id}
+        return {v: int(n) for v, n in per_encoder.items() if v and v not in self.encoder_versions}
 
     def stats(self) -> dict:
         return self.store.stats()
@@ -132,10 +143,10 @@ class AirCodeService:
 
         # allowed_maps: the maps the caller's API key may read (None = all); applied
         # inside the index search so a restricted key still gets k results. Only
-        # descriptors of this server's weights are searched (objects stored without an
+        # descriptors of this server's encoders are searched (objects stored without an
         # id count as its own): others' cosines to a query mean nothing.
         return SearchFilters(
-            encoder_versions=(self.weights_id, ""),
+            encoder_versions=(*self.encoder_versions, ""),
             map_ids=None if allowed_maps is None else tuple(allowed_maps),
             map_id=req.map_id,
             robot_id=req.robot_id,
@@ -197,7 +208,8 @@ class AirCodeService:
                 track_id=o.track_id,
                 num_keypoints=o.num_keypoints,
                 descriptor=o.descriptor,
-                encoder_version=self.weights_id,
+                # A region-less frame's one descriptor is described as frames are (scales, pooling).
+                encoder_version=self.weights_id if meta.regions is not None else self.frame_encoder_version,
             )
             for o in encoded.objects
         ]
@@ -207,10 +219,11 @@ class AirCodeService:
     def add_descriptors(self, descriptors: np.ndarray, meta: DescriptorBatchMeta) -> DescriptorsAdded:
         from aircode_server.store.records import ObjectRecord
 
-        if meta.encoder_version is not None and meta.encoder_version != self.weights_id:
+        if meta.encoder_version is not None and meta.encoder_version not in self.encoder_versions:
             raise Conflict(
                 f"descriptors were made with encoder '{meta.encoder_version}' but this server stores "
-                f"'{self.weights_id}'; descriptors of different weights cannot be compared"
+                f"'{self.weights_id}' (objects) and '{self.frame_encoder_version}' (region-less frames); "
+                "descriptors of different encoders cannot be compared"
             )
         expected = sum(len(f.regions) for f in meta.frames)
         if descriptors.shape[0] != expected:

@@ -17,6 +17,7 @@ def healthz(service: Service) -> Health:
     return Health(
         status="ok",
         weights=service.weights_id,
+        frame_encoder=service.frame_encoder_version,
         keypoints=service.keypoints_name,
         objects=int(stats["objects"]),
         model_card=service.model_card,

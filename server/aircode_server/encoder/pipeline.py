@@ -23,6 +23,7 @@ from .regions import (
     MAX_KEYPOINTS_PER_OBJECT,
     check_frame_pooling,
     check_frame_scales,
+    frame_encoding,
     frame_pooling_parts,
     keypoints_in_region,
     normalize_positions,
@@ -184,6 +185,12 @@ class EncoderPipeline:
         self._model = value
         self._inference_model: AirCodeInference | None = None
         self._inference_key: tuple[int, ...] = ()
+
+    @property
+    def frame_encoder_version(self) -> str:
+        """The encoder of a region-less frame's descriptor: the weights id plus its
+        ``frame_encoding`` (scales, pooling), which the id alone does not say."""
+        return f"{self.weights_id}+{frame_encoding(self.frame_scales, self.frame_pooling)}"
 
     @property
     def inference_model(self) -> AirCodeInference:

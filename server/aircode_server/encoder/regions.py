@@ -187,6 +187,15 @@ def check_frame_scales(scales: Any) -> tuple[float, ...]:
     return out
 
 
+def frame_encoding(scales: tuple[float, ...], grids: tuple[tuple[int, float], ...]) -> str:
+    """How a region-less frame is described, in a few characters: its image scales and pooling
+    boxes, e.g. ``frames:scales=1,0.71;pool=2x2@0.7,3x3@0.4``. The weights id does not say it
+    (the same file serves other AIRCODE_FRAME_SCALES / AIRCODE_FRAME_POOLING), so the store keeps
+    it beside the id of a frame's descriptor."""
+    pool = ",".join(f"{n}x{n}@{size:g}" for n, size in grids) or "none"
+    return f"frames:scales={','.join(f'{v:g}' for v in scales)};pool={pool}"
+
+
 def describe_frame_pooling(grids: tuple[tuple[int, float], ...]) -> str:
     """Words for model cards: how a whole frame's descriptor is made from ``grids``."""
     if not grids:
