@@ -132,6 +132,32 @@ def test_relocalize_returns_the_stored_frame_first(live, scenes):
         assert len(best.pairs) >= 2
 
 
+SCANNET = SHARED / "superglue_assets" / "assets" / "scannet_sample_images"
+
+
+@pytest.mark.skipif(not SCANNET.is_dir(), reason="needs ../shared/datasets/superglue_assets (ScanNet pairs)")
+def test_region_less_relocalization_ranks_by_default(live, scenes):
+    """Relocalizing a frame sent without regions ranks the stored frames with no threshold
+    (AIRCODE_FRAME_MIN_SCORE -1): whole frames of one place seen from far apart score below the
+    objects' match threshold, which would drop a true revisit. Regions keep that threshold."""
+    srv, db, created = live
+    stored = db.add_frame((SCANNET / "scene0711_00_frame-001680.jpg").read_bytes(), robot_id="robot-s",
+                          map_id="scannet", timestamp=5.0)
+    query = (SCANNET / "scene0711_00_frame-001995.jpg").read_bytes()  # the same place, far apart
+    default = db.relocalize(query, map_id="scannet", top_n=3).candidates
+    ranked = db.relocalize(query, map_id="scannet", top_n=3, min_score=-1.0).candidates
+    assert [c.frame_id for c in default] == [c.frame_id for c in ranked] == [stored.frame_id]
+    assert default[0].score == pytest.approx(ranked[0].score)
+    assert db.relocalize(query, map_id="scannet", min_score=0.99).candidates == []  # a named threshold applies
+    threshold = db.health().model_card["threshold"]
+    view = changed_view(scenes[0], seed=200)
+    boxes = {"regions": [{"bbox": b} for b in view.boxes], "top_n": 4, "map_id": "lab"}
+    with_regions = db.relocalize(view.image, **boxes).candidates
+    assert with_regions == db.relocalize(view.image, min_score=threshold, **boxes).candidates
+    assert all(p.score >= threshold for c in with_regions for p in c.pairs)
+    assert len(db.relocalize(view.image, min_score=-1.0, **boxes).candidates) >= len(with_regions)
+
+
 def test_filters_apply_inside_the_search(live, scenes):
     srv, db, created = live
     view = changed_view(scenes[1], seed=7)

@@ -144,7 +144,13 @@ class RelocalizeRequest(_QueryFilters):
 
     regions: list[Region] | None = None
     top_n: int = Field(5, ge=1)
-    min_score: float | None = Field(None, ge=-1.0, le=1.0, description="server default if omitted")
+    min_score: float | None = Field(
+        None,
+        ge=-1.0,
+        le=1.0,
+        description="server default if omitted: the objects' match threshold when regions are sent, "
+        "AIRCODE_FRAME_MIN_SCORE (-1: rank, no threshold) for a frame sent without regions",
+    )
 
 
 class ObjectCreated(_Public):

@@ -35,6 +35,14 @@ class Settings(BaseSettings):
     min_score: float | None = Field(
         None, description="default match threshold; None = the threshold recorded in the weights' model card"
     )
+    frame_min_score: float = Field(
+        -1.0,
+        ge=-1.0,
+        le=1.0,
+        description="default min_score of a relocalization sent without regions; -1 = rank the stored frames with "
+        "no threshold. The objects' threshold (min_score) was chosen on object pairs, and whole frames of one place "
+        "seen from far apart score below it (a ScanNet same-place pair: 0.116 against 0.125)",
+    )
     max_keypoints_per_object: int = Field(512, ge=5)  # = encoder.regions.MAX_KEYPOINTS_PER_OBJECT (a test checks)
     min_keypoints: int = Field(5, ge=1)
     frame_pooling: bool = Field(

@@ -356,7 +356,10 @@ class AirCodeService:
         req = self._default_within(req, "top_n", self.settings.max_top_n)
         self._check_k(req.top_n, self.settings.max_top_n, "top_n")
         encoded = self._encode(image, req.regions)
-        min_score = req.min_score if req.min_score is not None else self.default_min_score
+        if req.min_score is not None:
+            min_score = req.min_score
+        else:  # a region-less frame ranks the stored frames; objects keep their match threshold
+            min_score = self.settings.frame_min_score if req.regions is None else self.default_min_score
         if not encoded.objects:
             return RelocalizeResult(candidates=[], skipped=self._skipped(encoded))
         queries = np.stack([o.descriptor for o in encoded.objects]).astype(np.float32)
