@@ -140,7 +140,7 @@ def test_region_less_relocalization_ranks_by_default(live, scenes):
     """Relocalizing a frame sent without regions ranks the stored frames with no threshold
     (AIRCODE_FRAME_MIN_SCORE -1): whole frames of one place seen from far apart score below the
     objects' match threshold, which would drop a true revisit. Regions keep that threshold."""
-    srv, db, created = live
+    _, db, _ = live
     stored = db.add_frame((SCANNET / "scene0711_00_frame-001680.jpg").read_bytes(), robot_id="robot-s",
                           map_id="scannet", timestamp=5.0)
     query = (SCANNET / "scene0711_00_frame-001995.jpg").read_bytes()  # the same place, far apart
