@@ -1,6 +1,6 @@
 """How frame-pooling grids score on validation frames (how FRAME_POOLING_GRIDS was chosen).
 
-    python bench/frame_pooling_validation.py                       # the configurations the README lists
+    python bench/frame_pooling_validation.py                       # the configurations docs/TRAINING.md lists
     python bench/frame_pooling_validation.py --configs none 2x2@0.6+3x3@0.4 --seeds 1234
     python bench/frame_pooling_validation.py --quick --json        # smoke run (CI)
     python bench/frame_pooling_validation.py --frame-crop 0.3 0.6 --frame-max-keypoints 512 1024   # harder frames

@@ -49,7 +49,7 @@ class Settings(BaseSettings):
         True,
         description="a frame posted without regions gets the normalised sum of the descriptors of the frame and of its "
         "2x2 and 3x3 grids of boxes, 70 % and 40 % of the frame (encoder.regions.FRAME_POOLING_GRIDS; chosen on "
-        "validation frames, README 'Frame pooling' and stage 27, "
+        "validation frames, docs/TRAINING.md 'Frame pooling' and stage 27, "
         "about 4x the frame's AirCode time, bench/frame_pooling.py); False = one set per frame, as before. Regions a "
         "client sends are never pooled",
     )
@@ -57,7 +57,7 @@ class Settings(BaseSettings):
         [1.0, 0.71, 0.5, 0.35],  # = encoder.regions.FRAME_SCALES (a test checks)
         description="image scales of a frame posted without regions: key-points are detected again on the frame "
         "resized by each scale after the first (which must be 1), and the frame's descriptor is the normalised sum of "
-        "the scales' pooled descriptors (README stage 32: chosen on validation frames; about 3.3x the frame's CPU "
+        "the scales' pooled descriptors (docs/TRAINING.md stage 32: chosen on validation frames; about 3.3x the frame's CPU "
         "time, bench/frame_pooling.py); [1] = the frame alone. Regions a client sends are never rescaled",
     )
     torch_threads: int | None = Field(None, description="torch intra-op threads; None = torch default")

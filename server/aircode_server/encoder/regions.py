@@ -25,7 +25,7 @@ MAX_KEYPOINTS_PER_OBJECT = 512
 # descriptor is the normalised sum. A place seen from elsewhere shares parts of the frame, not all
 # of it, and a part's descriptor survives what the rest of the frame changes. (n, box size as a
 # fraction of the frame's width and height); chosen on validation frames against crops of their
-# warped views of 0.5-1 and of 0.3-0.6 of their size (bench/frame_pooling_validation.py, README).
+# warped views of 0.5-1 and of 0.3-0.6 of their size (bench/frame_pooling_validation.py, docs/TRAINING.md).
 FRAME_POOLING_GRIDS: tuple[tuple[int, float], ...] = ((2, 0.7), (3, 0.4))
 
 # Image scales of a region-less frame (Radenovic et al.'s multi-scale descriptor): key-points are
@@ -35,7 +35,7 @@ FRAME_POOLING_GRIDS: tuple[tuple[int, float], ...] = ((2, 0.7), (3, 0.4))
 # image keeps the coarse structure a zoomed view shares. The first scale is the frame itself.
 # Chosen on validation frames (stage 32: 1, 0.71, 0.5 gained +0.003 / +0.083 frame AP under the
 # 0.5-1 / 0.3-0.6 crops against the frame alone, and 0.35 after them +0.001 / +0.010 more;
-# bench/frame_pooling_validation.py --frame-scales, README).
+# bench/frame_pooling_validation.py --frame-scales, docs/TRAINING.md).
 FRAME_SCALES: tuple[float, ...] = (1.0, 0.71, 0.5, 0.35)
 
 OUTSIDE_IMAGE = "region lies outside the image"

@@ -906,7 +906,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name in ("positive", "negative"):
         parser.add_argument(f"--{name}-margin", type=float, default=None, metavar="S",
                             help=f"cosine margin of the {name} term (default {loss_defaults[name + '_margin']}; a whitened "
-                            "file's similarities sit lower: see README stage 19)")
+                            "file's similarities sit lower: see docs/TRAINING.md stage 19)")
     parser.add_argument("--model-conf", default=None, help="JSON AirCode conf overrides, e.g. '{\"head_dim\": 64}'")
     parser.add_argument("--no-progress", action="store_true")
     return parser
@@ -1051,7 +1051,7 @@ def whitened_start_warning(start: WeightsInfo, frozen: list[str]) -> str | None:
     """The warning for a fine-tune that starts from a whitened file and trains its output layer.
 
     ``aircode-db whiten`` folds the whitening into the output layer; training that layer again
-    (README stage 19, and a fine-tune of stage 16's whitened file) collapsed whole-frame AP within
+    (docs/TRAINING.md stage 19, and a fine-tune of stage 16's whitened file) collapsed whole-frame AP within
     ~100 steps. Start from the unwhitened input (``whitened_from``) or keep ``output`` frozen.
     None when the start's card names no whitening or ``output`` is frozen."""
     card = start.model_card
