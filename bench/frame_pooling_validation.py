@@ -8,6 +8,8 @@
     python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --frame-scales 1 1+0.71+0.5+0.35   # image scales
     python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --frame-scales 1+0.71+0.5+0.35 \
         --scale-configs same none 2x2@0.7     # the other scales pooled more cheaply
+    python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --frame-scales 1+0.71+0.5+0.35 \
+        --second-view-scale 1 0.7 0.5         # the warped view seen by lower-resolution cameras
 
 Validation frames as ``aircode-db train`` builds them (coco128 val2017 images 1-40, each whole
 frame against a seeded 50-100 % crop of its warped view, the strongest 512 key-points), one
@@ -23,7 +25,9 @@ the service does (encoder.regions.FRAME_SCALES); every row then scores the frame
 enough key-points at all the scales asked for, so the rows compare the same frames.
 ``--scale-configs`` pools the scales other than 1 over other configurations (``same`` = the
 row's own, as served), each its own rows: a frame pooled over fewer boxes at its smaller scales
-costs fewer encoder sets.
+costs fewer encoder sets. ``--second-view-scale`` detects the warped view's key-points on it
+resized by each factor (at every frame scale, times it), as a camera of lower resolution sees the
+place, each factor its own rows: how the frame descriptor holds across cameras.
 """
 
 from __future__ import annotations
@@ -105,9 +109,14 @@ def main(argv: list[str] | None = None) -> dict:
                         "the frame alone, as every figure before stage 32; the service's: 1+0.71+0.5+0.35)")
     parser.add_argument("--scale-configs", nargs="+", default=["same"], metavar="CONFIG",
                         help="pooling of the scales other than 1, each its own rows ('same' = the row's own, as served)")
+    parser.add_argument("--second-view-scale", type=float, nargs="+", default=[1.0], metavar="F",
+                        help="resolution of the warped view's camera: its key-points detected on it resized by F "
+                        "(times each frame scale), each value its own rows (default 1: the same camera)")
     parser.add_argument("--quick", action="store_true", help="3 images, one seed, two configurations")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
+    if not all(0.0 < f <= 1.0 for f in args.second_view_scale):
+        raise SystemExit(f"--second-view-scale: each value must lie in (0, 1], got {args.second_view_scale}")
     if args.quick:
         args.max_images, args.seeds, args.configs = 3, [1234], ["none", "2x2@0.6+3x3@0.4"]
     torch.set_num_threads(args.threads)
@@ -124,52 +133,61 @@ def main(argv: list[str] | None = None) -> dict:
     extractor = build_keypoint_extractor("sift")
     caps = args.frame_max_keypoints or [MAX_KEYPOINTS_PER_OBJECT]
     conf: dict = {} if args.frame_crop is None else {"frame_crop": [float(v) for v in args.frame_crop]}
-    scores: dict[tuple[str, int, float, str, str], list[tuple[float, float]]] = {
-        (c, k, s, f, o): [] for k in caps for s in sigmas for c in configs for f in scale_sets for o in scale_configs}
+    cameras = list(dict.fromkeys(args.second_view_scale))
+    scores: dict[tuple[str, int, float, str, str, float], list[tuple[float, float]]] = {
+        (c, k, s, f, o, cam): [] for k in caps for s in sigmas for c in configs for f in scale_sets for o in scale_configs
+        for cam in cameras}
     frames_scored = []
     for seed in args.seeds:
         for cap in caps:
-            pairs = {v: build_validation_pairs(records, ScaledExtractor(extractor, v), cache_dir=args.cache_dir, frames=True,
-                                               conf={**conf, "seed": seed, "frame_max_keypoints": cap}) for v in scales}
+            # (scale, camera): side a at the scale; side b (the warped view) at the scale times the camera's
+            # resolution. The same seed draws the same warps and crops whatever the extractor.
+            pairs = {(v, cam): build_validation_pairs(records, ScaledExtractor(extractor, v * cam), cache_dir=args.cache_dir,
+                                                      frames=True, conf={**conf, "seed": seed, "frame_max_keypoints": cap})
+                     for v in scales for cam in {1.0, *cameras}}
             # Frames with too few key-points at a scale drop out of that scale's pairs: keep those all scales have.
             common = set.intersection(*({p.image_index for p in ps} for ps in pairs.values()))
-            pairs = {v: [p for p in ps if p.image_index in common] for v, ps in pairs.items()}
+            pairs = {k: [p for p in ps if p.image_index in common] for k, ps in pairs.items()}
             frames_scored.append(len(common))
             for sigma, encoder in encoders.items():
                 for name, grids in configs.items():
                     # Every pair is a whole frame, so each side is pooled over ``grids`` (at scales
                     # below 1 over each --scale-configs entry, ``grids`` for 'same').
-                    sides = {}  # (scale, its grids) -> both sides, each encoded once
-                    for v, ps in pairs.items():
+                    sides = {}  # (scale, camera, its grids) -> the side of each pair, each encoded once
+                    for (v, cam), ps in pairs.items():
                         for other_grids in scale_configs.values():
                             g = grids_at(v, grids, other_grids)
-                            if (v, g) not in sides:
-                                sides[v, g] = [encode_pair_side(encoder, ps, side, grids=g, whiten=False) for side in "ab"]
+                            for side in "ab" if cam == 1.0 else "b":
+                                if (side, v, cam, g) not in sides:
+                                    sides[side, v, cam, g] = encode_pair_side(encoder, ps, side, grids=g, whiten=False)
                     for text, ss in scale_sets.items():
                         for other, other_grids in scale_configs.items():
-                            of = [(v, grids_at(v, grids, other_grids)) for v in ss]
-                            ab = [pool_over_scales([sides[k][i] for k in of]) for i in (0, 1)]
-                            if encoder.frame_whitening_rank:
-                                ab = [encoder.whiten_frames(x) for x in ab]  # once, after the sum, as the service
-                            r = revisit_metrics(*ab)
-                            scores[name, cap, sigma, text, other].append((r["ap"], r["recall_at_1"]))
+                            for cam in cameras:
+                                of = [(v, grids_at(v, grids, other_grids)) for v in ss]
+                                ab = [pool_over_scales([sides[side, v, c, g] for v, g in of])
+                                      for side, c in (("a", 1.0), ("b", cam))]
+                                if encoder.frame_whitening_rank:
+                                    ab = [encoder.whiten_frames(x) for x in ab]  # once, after the sum, as the service
+                                r = revisit_metrics(*ab)
+                                scores[name, cap, sigma, text, other, cam].append((r["ap"], r["recall_at_1"]))
     crop = conf.get("frame_crop", validation_conf["frame_crop"])
     result = {"weights_id": info.id, "frames": len(records), "frames_scored": frames_scored, "seeds": args.seeds,
               "frame_crop": crop,
               "rows": [{"config": c, "frame_max_keypoints": k, "centre_sigma": sigma, "frame_scales": list(scale_sets[f]),
-                        "scale_config": o,
+                        "scale_config": o, "second_view_scale": cam,
                         "frame_ap": float(np.mean([s[0] for s in v])),
-                        "frame_recall_at_1": float(np.mean([s[1] for s in v]))} for (c, k, sigma, f, o), v in scores.items()]}
+                        "frame_recall_at_1": float(np.mean([s[1] for s in v]))} for (c, k, sigma, f, o, cam), v in scores.items()]}
     if args.json:
         print(json.dumps(result, indent=1))
     else:
         print(f"weights {info.id}; {len(records)} validation frames ({frames_scored} scored per seed) against "
               f"{crop[0]:g}-{crop[1]:g} crops of their warped views, seeds {args.seeds} (mean over seeds)")
-        print("| pooling | key-points per frame | centre sigma | image scales | pooling below scale 1 | frame AP | frame R@1 |\n"
-              "|---|---:|---:|---|---|---:|---:|")
+        print("| pooling | key-points per frame | centre sigma | image scales | pooling below scale 1 | second view's "
+              "resolution | frame AP | frame R@1 |\n|---|---:|---:|---|---|---:|---:|---:|")
         for r in result["rows"]:
             print(f"| {r['config']} | {r['frame_max_keypoints']} | {r['centre_sigma']:g} | "
-                  f"{'+'.join(f'{v:g}' for v in r['frame_scales'])} | {r['scale_config']} | {r['frame_ap']:.4f} | "
+                  f"{'+'.join(f'{v:g}' for v in r['frame_scales'])} | {r['scale_config']} | {r['second_view_scale']:g} | "
+                  f"{r['frame_ap']:.4f} | "
                   f"{r['frame_recall_at_1']:.4f} |")
     return result
 

@@ -126,6 +126,25 @@ def test_bench_frame_pooling_validation_pools_the_smaller_scales_apart():
     assert [r["scale_config"] for r in served] == ["same", "same"] and served[1] == rows[("2x2@0.6+3x3@0.4", "same")]
 
 
+def test_bench_frame_pooling_validation_sees_the_warped_view_through_other_cameras():
+    """--second-view-scale gives each camera resolution its own rows; the same camera (1) is the
+    default run's rows, and a resolution outside (0, 1] is refused."""
+    scales = ("--frame-scales", "1+0.5")
+    result = run_quick("frame_pooling_validation.py", *scales, "--second-view-scale", "1", "0.5")
+    rows = result["rows"]
+    assert [(r["config"], r["second_view_scale"]) for r in rows] == [
+        ("none", 1.0), ("none", 0.5), ("2x2@0.6+3x3@0.4", 1.0), ("2x2@0.6+3x3@0.4", 0.5)]
+    assert all(0.0 <= r["frame_ap"] <= 1.0 for r in rows)
+    default = run_quick("frame_pooling_validation.py", *scales)
+    assert [r["second_view_scale"] for r in default["rows"]] == [1.0, 1.0]
+    if result["frames_scored"] == default["frames_scored"]:
+        assert [rows[0], rows[2]] == default["rows"]
+    if any(IMAGES.glob("*.jpg")):
+        proc = subprocess.run([sys.executable, str(ROOT / "bench" / "frame_pooling_validation.py"), "--quick",
+                               "--second-view-scale", "1.5"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert proc.returncode != 0 and "--second-view-scale" in proc.stderr
+
+
 def test_bench_frame_pooling_validation_rejects_a_bad_centre_weight():
     if not any(IMAGES.glob("*.jpg")):
         pytest.skip(f"no dataset images in {IMAGES}")
