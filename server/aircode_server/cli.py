@@ -77,6 +77,12 @@ def _eval(argv: list[str]) -> int:
     return eval_main(argv)
 
 
+def _ingest(argv: list[str]) -> int:
+    from aircode_client.ingest import main as ingest_main
+
+    return ingest_main(argv)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="aircode-db", description="AirCode object-descriptor database for robots")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -114,6 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(see 'aircode-db scale-positions --help')", add_help=False)
     sub.add_parser("whiten-frames", help="whole frames' own learned whitening, chosen on validation frames "
                    "(see 'aircode-db whiten-frames --help')", add_help=False)
+    sub.add_parser("ingest", help="post a recorded image sequence to a server, poses from a TUM trajectory "
+                   "(see 'aircode-db ingest --help'; also aircode-ingest, with the SDK alone)", add_help=False)
     return parser
 
 
@@ -122,19 +130,11 @@ def main(argv: list[str] | None = None) -> int:
     # slower encoder with the default policy); must be set before torch is imported.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     argv = list(sys.argv[1:] if argv is None else argv)
-    # train/eval/average-weights/whiten/scale-positions/whiten-frames own their argument parsers.
-    if argv and argv[0] == "train":
-        return _train(argv[1:])
-    if argv and argv[0] == "eval":
-        return _eval(argv[1:])
-    if argv and argv[0] == "average-weights":
-        return _average(argv[1:])
-    if argv and argv[0] == "whiten":
-        return _whiten(argv[1:])
-    if argv and argv[0] == "scale-positions":
-        return _scale_positions(argv[1:])
-    if argv and argv[0] == "whiten-frames":
-        return _whiten_frames(argv[1:])
+    # These subcommands own their argument parsers.
+    own = {"train": _train, "eval": _eval, "average-weights": _average, "whiten": _whiten,
+           "scale-positions": _scale_positions, "whiten-frames": _whiten_frames, "ingest": _ingest}
+    if argv and argv[0] in own:
+        return own[argv[0]](argv[1:])
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -1,0 +1,133 @@
+"""aircode-ingest: a recorded sequence with a TUM trajectory, posted to a real server."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from aircode_client import Client
+from aircode_client.ingest import TimedPose, collect_images, main, nearest_pose, read_tum_trajectory, stem_timestamp
+from aircode_server.samples import encode_png, render_scene
+from conftest import ServerProcess, free_port, ops_server_env
+
+STAMPS = [1341847980.722988, 1341847981.726650, 1341847982.730674, 1341847983.734372]
+
+
+def test_tum_trajectory_is_read_sorted_and_bad_lines_are_named(tmp_path):
+    path = tmp_path / "groundtruth.txt"
+    path.write_text("# ground truth trajectory\n# timestamp tx ty tz qx qy qz qw\n"
+                    "2.0 1 2 3 0 0 0 1\n\n1.5 0.5 0 0 0 0 0.7071068 0.7071068\n")
+    poses = read_tum_trajectory(path)
+    assert [p.timestamp for p in poses] == [1.5, 2.0]
+    assert poses[1] == TimedPose(2.0, (1.0, 2.0, 3.0), (0.0, 0.0, 0.0, 1.0))
+    path.write_text("1.0 1 2 3 0 0 0 1\n1.1 1 2 3 0 0 1\n")
+    with pytest.raises(ValueError, match=r"groundtruth.txt:2: expected 'timestamp tx ty tz qx qy qz qw', got 7"):
+        read_tum_trajectory(path)
+    path.write_text("1.0 1 2 x 0 0 0 1\n")
+    with pytest.raises(ValueError, match=r":1: not a number"):
+        read_tum_trajectory(path)
+
+
+def test_nearest_pose_within_max_dt():
+    poses = [TimedPose(t, (t, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)) for t in (1.0, 2.0, 3.0)]
+    times = [p.timestamp for p in poses]
+    assert nearest_pose(poses, times, 1.99, 0.02).timestamp == 2.0
+    assert nearest_pose(poses, times, 2.015, 0.02).timestamp == 2.0
+    assert nearest_pose(poses, times, 0.99, 0.02).timestamp == 1.0  # before the first
+    assert nearest_pose(poses, times, 3.01, 0.02).timestamp == 3.0  # after the last
+    assert nearest_pose(poses, times, 2.5, 0.02) is None
+    assert nearest_pose(poses, times, 2.4, 0.5).timestamp == 2.0
+    assert nearest_pose([], [], 1.0, 1.0) is None
+
+
+def test_timestamps_from_names_and_images_in_name_order(tmp_path):
+    from pathlib import Path
+
+    assert stem_timestamp(Path("rgb/1341847980.722988.png")) == 1341847980.722988
+    assert stem_timestamp(Path("frame_0001.jpg")) is None
+    assert stem_timestamp(Path("nan.png")) is None
+    for name in ("b.png", "a.jpg", "notes.txt", "c.JPEG"):
+        (tmp_path / name).write_bytes(b"x")
+    one = tmp_path / "one.png"
+    one.write_bytes(b"x")
+    assert [p.name for p in collect_images([str(tmp_path)])] == ["a.jpg", "b.png", "c.JPEG", "one.png"]
+    assert collect_images([str(one)]) == [one]
+    with pytest.raises(FileNotFoundError, match="missing.png"):
+        collect_images([str(tmp_path / "missing.png")])
+
+
+@pytest.fixture
+def sequence(tmp_path):
+    """A TUM-style folder: rgb/<timestamp>.png and a trajectory whose poses are 5 ms off the
+    images', except the last image, which has none within 20 ms."""
+    rgb = tmp_path / "rgb"
+    rgb.mkdir()
+    scenes = [render_scene(seed) for seed in range(len(STAMPS))]
+    for stamp, scene in zip(STAMPS, scenes):
+        (rgb / f"{stamp:.6f}.png").write_bytes(encode_png(scene.image))
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    for i, stamp in enumerate(STAMPS[:-1]):
+        lines.append(f"{stamp + 0.005:.6f} {i} {2 * i} 0.5 0 0 0.3826834 0.9238795")
+    (tmp_path / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    return tmp_path, scenes
+
+
+def test_ingest_posts_a_sequence_with_its_poses(tmp_path, sequence, capsys):
+    folder, scenes = sequence
+    srv = ServerProcess(tmp_path / "data", extra_env=ops_server_env(AIRCODE_FRAME_SCALES="[1]")).start()
+    try:
+        manifest = folder / "manifest.jsonl"
+        rc = main([str(folder / "rgb"), "--url", srv.url, "--robot-id", "r1", "--map-id", "office",
+                   "--poses", str(folder / "groundtruth.txt"), "--manifest", str(manifest), "--no-progress"])
+        assert rc == 0
+        summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert summary == {"images": 4, "posted": 4, "objects": 4, "skipped": 0, "refused": 0, "without_pose": 1,
+                           "robot_id": "r1", "map_id": "office"}
+        rows = [json.loads(line) for line in manifest.read_text().splitlines()]
+        assert [r["timestamp"] for r in rows] == STAMPS
+        with Client(srv.url, timeout=60) as db:
+            for i, row in enumerate(rows):
+                frame = db.get_frame(row["frame_id"])
+                assert frame.robot_id == "r1" and frame.map_id == "office"
+                assert frame.timestamp == pytest.approx(STAMPS[i], abs=1e-6)
+                if i < 3:
+                    assert frame.pose.position == pytest.approx([i, 2 * i, 0.5])
+                    assert frame.pose.orientation == pytest.approx([0, 0, 0.3826834, 0.9238795], abs=1e-6)
+                else:
+                    assert frame.pose is None and row["pose"] is None
+            best = db.relocalize(encode_png(scenes[1].image), map_id="office", top_n=1).candidates[0]
+            assert best.frame_id == rows[1]["frame_id"] and best.pose.position == pytest.approx([1, 2, 0.5])
+
+        # --require-pose skips the image without one; --every 2 posts images 0 and 2.
+        rc = main([str(folder / "rgb"), "--url", srv.url, "--robot-id", "r2", "--poses", str(folder / "groundtruth.txt"),
+                   "--require-pose", "--every", "3", "--no-progress"])
+        summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert rc == 0 and summary["images"] == 2 and summary["posted"] == 1 and summary["skipped"] == 1
+
+        # A file the server cannot decode is refused (4xx) and named; the others still land.
+        (folder / "rgb" / "1341847984.000000.png").write_bytes(b"not an image")
+        rc = main([str(folder / "rgb"), "--url", srv.url, "--robot-id", "r3", "--no-progress"])
+        captured = capsys.readouterr()
+        summary = json.loads(captured.out.strip().splitlines()[-1])
+        assert rc == 1 and summary["posted"] == 4 and summary["refused"] == 1
+        assert "1341847984.000000.png: 4" in captured.err
+    finally:
+        srv.stop()
+
+
+def test_ingest_refuses_bad_arguments_and_stops_when_the_server_is_gone(tmp_path, sequence, capsys):
+    folder, _ = sequence
+    named = tmp_path / "frame_0001.png"
+    named.write_bytes((folder / "rgb" / f"{STAMPS[0]:.6f}.png").read_bytes())
+    assert main([str(named), "--robot-id", "r", "--poses", str(folder / "groundtruth.txt")]) == 2
+    assert "--poses needs each image's timestamp as its file name" in capsys.readouterr().err
+    assert main([str(tmp_path / "missing"), "--robot-id", "r"]) == 2
+    assert "no such file or folder" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main([str(tmp_path / "empty"), "--robot-id", "r"]) == 2
+    assert "no images found" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([str(folder / "rgb"), "--robot-id", "r", "--every", "0"])
+    rc = main([str(folder / "rgb"), "--robot-id", "r", "--url", f"http://127.0.0.1:{free_port()}", "--no-progress"])
+    assert rc == 1 and "stopped after 0 frames" in capsys.readouterr().err
