@@ -170,6 +170,7 @@ def test_rights_and_maps_get_403(keyed):
         ("read key, other map query", lambda: clients["read_a"].query_objects(img, map_id="b")),
         ("read key, other map relocalize", lambda: clients["read_a"].relocalize(img, map_id="b")),
         ("read key, other map descriptors", lambda: clients["read_a"].search_descriptors(np.ones(DIM, np.float32), map_id="b")),
+        ("read key, other map listing", lambda: clients["read_a"].list_frames(map_id="b")),
         ("read key deletes", lambda: clients["read_a"].delete_frame(frames["a"].frame_id)),
         ("write descriptors, other map", lambda: clients["write_a"].add_descriptors(
             _unit(np.random.default_rng(1)), [{"robot_id": "r", "map_id": "b", "regions": [{"bbox": [0, 0, 5, 5]}]}])),
@@ -198,6 +199,16 @@ def test_frames_of_unreadable_maps_look_missing(keyed):
         assert info.value.status == 404 and info.value.code == "not_found"
     assert clients["write_b"].get_frame(b_id).map_id == "b"
     assert clients["read_a"].get_frame(frames["a"].frame_id).map_id == "a"
+
+
+def test_a_restricted_key_lists_only_its_maps(keyed):
+    srv, made, clients, scenes, frames = keyed
+    assert [f.frame_id for f in clients["read_a"].list_frames().frames] == [frames["a"].frame_id]
+    assert [f.map_id for f in clients["write_b"].list_frames().frames] == ["b"]
+    assert {frames["a"].frame_id, frames["b"].frame_id} <= {f.frame_id for f in clients["admin"].list_frames().frames}
+    with Client(srv.url, timeout=30) as anon, pytest.raises(AirCodeAPIError) as info:
+        anon.list_frames()
+    assert info.value.status == 401
 
 
 def test_read_key_never_sees_other_maps_even_when_they_score_higher(keyed):

@@ -360,11 +360,21 @@ def plain_case(method: str, path: str) -> st.SearchStrategy:
     )
 
 
+def list_case() -> st.SearchStrategy:
+    """GET /v1/frames with valid, odd and unknown query parameters."""
+    value = st.one_of(st.sampled_from(["", "0", "-1", "1", "1000", "1001", "1.5", "nan", "inf", "%00", "a b", "lab",
+                                       "9" * 40, "default"]), st.text(max_size=12))
+    params = st.dictionaries(st.sampled_from(["map_id", "robot_id", "time_min", "time_max", "after", "limit", "k"]),
+                             value, max_size=4)
+    return params.map(lambda q: Case("GET", "/v1/frames?" + str(httpx.QueryParams(q)), "GET /v1/frames"))
+
+
 OPERATIONS = {
     "GET /healthz": plain_case("GET", "/healthz"),
     "GET /readyz": plain_case("GET", "/readyz"),
     "GET /v1/stats": plain_case("GET", "/v1/stats"),
     "POST /v1/frames": multipart_case("POST", "/v1/frames", "POST /v1/frames", "image", image_part, frame_meta),
+    "GET /v1/frames": list_case(),
     "GET /v1/frames/{frame_id}": frame_id_case("GET"),
     "DELETE /v1/frames/{frame_id}": frame_id_case("DELETE"),
     "POST /v1/query/objects": multipart_case(

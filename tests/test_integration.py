@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 
+import httpx
 import numpy as np
 import pytest
 
@@ -156,6 +157,38 @@ def test_region_less_relocalization_ranks_by_default(live, scenes):
     assert with_regions == db.relocalize(view.image, min_score=threshold, **boxes).candidates
     assert all(p.score >= threshold for c in with_regions for p in c.pairs)
     assert len(db.relocalize(view.image, min_score=-1.0, **boxes).candidates) >= len(with_regions)
+
+
+def test_frames_are_listed_in_pages_with_filters(live, scenes):
+    _, db, _ = live
+    made = []
+    for i in range(5):
+        sc = scenes[i % len(scenes)]
+        made.append(db.add_frame(encode_jpeg(sc.image), robot_id=f"lister-{i % 2}", map_id="listing", timestamp=50.0 + i,
+                                 pose=sc.pose, regions=[{"bbox": b} for b in sc.boxes]))
+    ids = [f.frame_id for f in made]
+    pages, after = [], 0
+    while True:
+        page = db.list_frames(map_id="listing", limit=2, after=after)
+        pages.append([f.frame_id for f in page.frames])
+        if page.next_after is None:
+            break
+        after = page.next_after
+    assert pages == [ids[:2], ids[2:4], ids[4:]]
+    first = db.list_frames(map_id="listing", limit=1).frames[0]
+    assert (first.robot_id, first.map_id, first.timestamp) == ("lister-0", "listing", 50.0)
+    assert first.num_objects == len(made[0].objects) and first.pose.position == pytest.approx(scenes[0].pose["position"])
+    assert [f.frame_id for f in db.list_frames(map_id="listing", robot_id="lister-1").frames] == [ids[1], ids[3]]
+    assert [f.frame_id for f in db.list_frames(map_id="listing", time_min=51.0, time_max=53.0).frames] == ids[1:4]
+    assert db.list_frames(map_id="listing", after=ids[-1]).frames == []
+    everything = db.list_frames(limit=1000).frames
+    assert set(ids) <= {f.frame_id for f in everything} and [f.frame_id for f in everything] == sorted(f.frame_id for f in everything)
+    db.delete_frame(ids[2])
+    assert [f.frame_id for f in db.list_frames(map_id="listing").frames] == ids[:2] + ids[3:]
+    for bad in ({"limit": 0}, {"limit": 1001}, {"after": -1}, {"map_id": "no spaces"}, {"radius": 3}):
+        r = httpx.get(f"{db.base_url}/v1/frames", params=bad)
+        assert r.status_code == 422, (bad, r.text)
+        assert r.json()["error"]["code"]
 
 
 def test_filters_apply_inside_the_search(live, scenes):

@@ -17,6 +17,7 @@ from aircode_schemas import (
     DescriptorsAdded,
     DescriptorSearchResult,
     FrameCreated,
+    FramePage,
     FramePublic,
     Health,
     QueryObjectsResult,
@@ -36,6 +37,12 @@ class _ClientMethods:
 
     def _get_frame(self, frame_id: int) -> PreparedRequest:
         return PreparedRequest("GET", f"/v1/frames/{int(frame_id)}", expected=FramePublic)
+
+    def _list_frames(self, *, map_id, robot_id, time_min, time_max, after, limit) -> PreparedRequest:
+        params = {"map_id": map_id, "robot_id": robot_id, "time_min": time_min, "time_max": time_max,
+                  "after": after, "limit": limit}
+        return PreparedRequest("GET", "/v1/frames", params={k: v for k, v in params.items() if v is not None},
+                               expected=FramePage)
 
     def _delete_frame(self, frame_id: int) -> PreparedRequest:
         return PreparedRequest("DELETE", f"/v1/frames/{int(frame_id)}", expected=None)
@@ -137,6 +144,20 @@ class Client(_ClientMethods):
 
     def get_frame(self, frame_id: int) -> FramePublic:
         return self._send(self._get_frame(frame_id))
+
+    def list_frames(
+        self,
+        *,
+        map_id: str | None = None,
+        robot_id: str | None = None,
+        time_min: float | None = None,
+        time_max: float | None = None,
+        after: int = 0,
+        limit: int = 100,
+    ) -> FramePage:
+        """Frames in id order, ``limit`` at a time; pass ``next_after`` as ``after`` for the next page."""
+        return self._send(self._list_frames(map_id=map_id, robot_id=robot_id, time_min=time_min, time_max=time_max,
+                                            after=after, limit=limit))
 
     def delete_frame(self, frame_id: int) -> None:
         self._send(self._delete_frame(frame_id))
@@ -273,6 +294,20 @@ class AsyncClient(_ClientMethods):
 
     async def get_frame(self, frame_id: int) -> FramePublic:
         return await self._send(self._get_frame(frame_id))
+
+    async def list_frames(
+        self,
+        *,
+        map_id: str | None = None,
+        robot_id: str | None = None,
+        time_min: float | None = None,
+        time_max: float | None = None,
+        after: int = 0,
+        limit: int = 100,
+    ) -> FramePage:
+        """Frames in id order, ``limit`` at a time; pass ``next_after`` as ``after`` for the next page."""
+        return await self._send(self._list_frames(map_id=map_id, robot_id=robot_id, time_min=time_min, time_max=time_max,
+                                            after=after, limit=limit))
 
     async def delete_frame(self, frame_id: int) -> None:
         await self._send(self._delete_frame(frame_id))

@@ -195,6 +195,35 @@ class FramePublic(_Public):
     objects: list[ObjectPublic]
 
 
+class FrameListQuery(_Model):
+    """The query of ``GET /v1/frames``: frames in id order, a page at a time."""
+
+    map_id: Identifier | None = None
+    robot_id: Identifier | None = None
+    time_min: float | None = Field(None, description="only frames with timestamp >= time_min")
+    time_max: float | None = Field(None, description="only frames with timestamp <= time_max")
+    after: int = Field(0, ge=0, le=2**63 - 1, description="only frames with a larger id: the previous page's next_after")
+    limit: int = Field(100, ge=1, le=1000, description="most frames on the page")
+
+
+class FrameSummary(_Public):
+    frame_id: int
+    robot_id: str
+    map_id: str
+    timestamp: float
+    pose: Pose | None = None
+    width: int
+    height: int
+    created_at: float
+    num_objects: int
+
+
+class FramePage(_Public):
+    frames: list[FrameSummary]
+    # pass as ``after`` for the next page; None = this was the last page
+    next_after: int | None = None
+
+
 class Match(_Public):
     object_id: int
     frame_id: int

@@ -20,7 +20,10 @@ from aircode_schemas import (
     DescriptorSearchResult,
     FrameCreate,
     FrameCreated,
+    FrameListQuery,
+    FramePage,
     FramePublic,
+    FrameSummary,
     Match,
     MatchedPair,
     ObjectCreated,
@@ -292,6 +295,18 @@ class AirCodeService:
                 for o in row.objects
             ],
         )
+
+    def list_frames(self, q: FrameListQuery, allowed_maps: tuple[str, ...] | None = None) -> FramePage:
+        """A page of frames in id order (``allowed_maps``: the caller's readable maps, None = all)."""
+        fields = q.model_dump(exclude={"limit"})
+        # One row past the page says whether another page follows.
+        rows = self.store.list_frames(**fields, limit=q.limit + 1, map_ids=allowed_maps)
+        page = [
+            FrameSummary(frame_id=r.frame_id, robot_id=r.robot_id, map_id=r.map_id, timestamp=r.timestamp,
+                         pose=self._pose(r), width=r.width, height=r.height, created_at=r.created_at, num_objects=n)
+            for r, n in rows[: q.limit]
+        ]
+        return FramePage(frames=page, next_after=page[-1].frame_id if len(rows) > q.limit else None)
 
     def delete_frame(self, frame_id: int) -> None:
         if not _is_row_id(frame_id) or not self.store.delete_frame(frame_id):

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from aircode_schemas import ErrorBody, FrameCreate, FrameCreated, FramePublic
+from aircode_schemas import ErrorBody, FrameCreate, FrameCreated, FrameListQuery, FramePage, FramePublic
 from aircode_server.api.deps import Service, multipart_openapi, parse_metadata, read_multipart, require_part
 from aircode_server.auth import CurrentPrincipal, WritePrincipal
 from aircode_server.errors import NotFound
@@ -34,6 +36,14 @@ async def add_frame(request: Request, service: Service, principal: WritePrincipa
     principal.require_write(meta.map_id)
     image = await run_in_threadpool(service.decode_image, require_part(body, "image"))
     return await run_in_threadpool(service.add_frame, image, meta)
+
+
+@router.get("", response_model=FramePage, responses={403: {"model": ErrorBody}, 422: {"model": ErrorBody}},
+            summary="List frames in id order, a page at a time (next page: after=next_after)")
+def list_frames(q: Annotated[FrameListQuery, Query()], service: Service, principal: CurrentPrincipal) -> FramePage:
+    if q.map_id is not None:
+        principal.require_read(q.map_id)
+    return service.list_frames(q, principal.allowed_maps())
 
 
 @router.get("/{frame_id}", response_model=FramePublic, responses={404: {"model": ErrorBody}})

@@ -144,6 +144,17 @@ def _object_row(r: Sequence) -> ObjectRow:
     )
 
 
+_FRAME_COLUMNS = (
+    "f.frame_id, f.robot_id, f.map_id, f.timestamp, f.px, f.py, f.pz, f.qx, f.qy, f.qz, f.qw, f.width, f.height, f.created_at"
+)
+
+
+def _frame_row(r, objects: list[ObjectRow]) -> FrameRow:
+    """A FrameRow from a row whose first columns are ``_FRAME_COLUMNS``."""
+    return FrameRow(frame_id=r[0], robot_id=r[1], map_id=r[2], timestamp=r[3], pose=_pose_from(r[4:11]),
+                    width=r[11], height=r[12], created_at=r[13], objects=objects)
+
+
 def _json_ids(ids: Iterable[int]) -> str:
     # Id lists go to SQLite as one JSON parameter (json_each) instead of one "?" per id,
     # so there is no limit on their length and the statement text is constant.
@@ -654,8 +665,7 @@ class Store:
     def get_frame(self, frame_id: int) -> FrameRow | None:
         with self._read_txn() as conn:
             r = conn.execute(
-                "SELECT frame_id, robot_id, map_id, timestamp, px, py, pz, qx, qy, qz, qw, width, height, created_at"
-                " FROM frames WHERE frame_id = ?",
+                f"SELECT {_FRAME_COLUMNS} FROM frames f WHERE f.frame_id = ?",
                 (int(frame_id),),
             ).fetchone()
             if r is None:
@@ -665,17 +675,37 @@ class Store:
                 " WHERE o.frame_id = ? ORDER BY o.region_index, o.object_id",
                 (int(frame_id),),
             ).fetchall()
-        return FrameRow(
-            frame_id=r[0],
-            robot_id=r[1],
-            map_id=r[2],
-            timestamp=r[3],
-            pose=_pose_from(r[4:11]),
-            width=r[11],
-            height=r[12],
-            created_at=r[13],
-            objects=[_object_row(o) for o in objs],
-        )
+        return _frame_row(r, [_object_row(o) for o in objs])
+
+    def list_frames(
+        self,
+        *,
+        after: int = 0,
+        limit: int = 100,
+        map_id: str | None = None,
+        robot_id: str | None = None,
+        time_min: float | None = None,
+        time_max: float | None = None,
+        map_ids: tuple[str, ...] | None = None,
+    ) -> list[tuple[FrameRow, int]]:
+        """Frames with ids above ``after`` in id order, at most ``limit``, each with its object
+        count (``FrameRow.objects`` left empty). ``map_ids``: the maps that may be listed (an API
+        key's scope; None = all)."""
+        where, args = ["f.frame_id > ?"], [int(after)]
+        for column, value in (("f.map_id = ?", map_id), ("f.robot_id = ?", robot_id),
+                              ("f.timestamp >= ?", time_min), ("f.timestamp <= ?", time_max)):
+            if value is not None:
+                where.append(column)
+                args.append(value)
+        if map_ids is not None:
+            where.append("f.map_id IN (SELECT value FROM json_each(?))")
+            args.append(json.dumps(list(map_ids)))
+        rows = self._reader().execute(
+            f"SELECT {_FRAME_COLUMNS}, (SELECT COUNT(*) FROM objects o WHERE o.frame_id = f.frame_id)"
+            f" FROM frames f WHERE {' AND '.join(where)} ORDER BY f.frame_id LIMIT ?",
+            (*args, int(limit)),
+        ).fetchall()
+        return [(_frame_row(r, []), int(r[14])) for r in rows]
 
     def objects_by_id(self, ids: Iterable[int]) -> dict[int, ObjectRow]:
         """Rows (with their frame's fields) for the ids that exist; unknown ids are absent."""
