@@ -171,6 +171,7 @@ def test_rights_and_maps_get_403(keyed):
         ("read key, other map relocalize", lambda: clients["read_a"].relocalize(img, map_id="b")),
         ("read key, other map descriptors", lambda: clients["read_a"].search_descriptors(np.ones(DIM, np.float32), map_id="b")),
         ("read key, other map listing", lambda: clients["read_a"].list_frames(map_id="b")),
+        ("read key deletes a map", lambda: clients["read_a"].delete_map("a")),
         ("read key deletes", lambda: clients["read_a"].delete_frame(frames["a"].frame_id)),
         ("write descriptors, other map", lambda: clients["write_a"].add_descriptors(
             _unit(np.random.default_rng(1)), [{"robot_id": "r", "map_id": "b", "regions": [{"bbox": [0, 0, 5, 5]}]}])),
@@ -193,7 +194,8 @@ def test_rights_and_maps_get_403(keyed):
 def test_frames_of_unreadable_maps_look_missing(keyed):
     srv, made, clients, scenes, frames = keyed
     b_id = frames["b"].frame_id
-    for call in (lambda: clients["read_a"].get_frame(b_id), lambda: clients["write_a"].delete_frame(b_id)):
+    for call in (lambda: clients["read_a"].get_frame(b_id), lambda: clients["write_a"].delete_frame(b_id),
+                 lambda: clients["write_a"].delete_map("b")):
         with pytest.raises(AirCodeAPIError) as info:
             call()
         assert info.value.status == 404 and info.value.code == "not_found"

@@ -20,6 +20,7 @@ import json
 import struct
 import zlib
 from dataclasses import dataclass, field
+from urllib.parse import unquote
 
 import httpx
 import numpy as np
@@ -369,6 +370,15 @@ def list_case() -> st.SearchStrategy:
     return params.map(lambda q: Case("GET", "/v1/frames?" + str(httpx.QueryParams(q)), "GET /v1/frames"))
 
 
+map_ids = st.sampled_from(["m2", "nope", "default2", "a b", "%00", "..", "%2F", "x" * 200, "\u00e9", "m2%20", "-", "_"])
+
+
+def map_case() -> st.SearchStrategy:
+    """DELETE /v1/maps/{map_id}: absent and malformed ids, and "m2", where valid POSTs put frames
+    ("default", which holds the seeded frames, is left alone)."""
+    return map_ids.map(lambda m: Case("DELETE", f"/v1/maps/{m}", "DELETE /v1/maps/{map_id}"))
+
+
 OPERATIONS = {
     "GET /healthz": plain_case("GET", "/healthz"),
     "GET /readyz": plain_case("GET", "/readyz"),
@@ -377,6 +387,7 @@ OPERATIONS = {
     "GET /v1/frames": list_case(),
     "GET /v1/frames/{frame_id}": frame_id_case("GET"),
     "DELETE /v1/frames/{frame_id}": frame_id_case("DELETE"),
+    "DELETE /v1/maps/{map_id}": map_case(),
     "POST /v1/query/objects": multipart_case(
         "POST", "/v1/query/objects", "POST /v1/query/objects", "image", image_part, query_meta
     ),
@@ -436,6 +447,10 @@ def seed_store(http: httpx.Client) -> dict[int, int]:
 
 
 def send(http: httpx.Client, case: Case, tally: Tally) -> None:
+    held = None  # a map's frames before deleting it, from the listing
+    if case.operation == "DELETE /v1/maps/{map_id}":
+        listed = http.get("/v1/frames", params={"map_id": unquote(case.path.rsplit("/", 1)[1]), "limit": 1000})
+        held = [f["frame_id"] for f in listed.json()["frames"]] if listed.status_code == 200 else []
     try:
         # Header values as latin-1 bytes: non-ASCII ones go on the wire as they are.
         headers = {k: v.encode("latin-1", "replace") for k, v in case.headers.items()}
@@ -469,6 +484,15 @@ def send(http: httpx.Client, case: Case, tally: Tally) -> None:
         if fid not in tally.frames:
             tally.failures.append(f"204 deleting frame {fid}, which the store should not hold: {case.describe()}")
         tally.frames.pop(fid, None)
+    elif held is not None and status == 200:
+        body = response.json()
+        if body["frames_deleted"] != len(held) or not set(held) <= set(tally.frames):
+            tally.failures.append(f"deleting map {body['map_id']} removed {body['frames_deleted']} frames, "
+                                  f"the listing held {held}: {case.describe()}")
+        if body["objects_deleted"] != sum(tally.frames.get(fid, 0) for fid in held):
+            tally.failures.append(f"deleting map {body['map_id']} removed {body['objects_deleted']} objects: {case.describe()}")
+        for fid in held:
+            tally.frames.pop(fid, None)
     elif 200 <= status < 300 and case.method in ("POST", "PUT", "PATCH", "DELETE") and case.operation == "random":
         tally.failures.append(f"{status} for a random write request {case.describe()}")
 

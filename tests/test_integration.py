@@ -191,6 +191,31 @@ def test_frames_are_listed_in_pages_with_filters(live, scenes):
         assert r.json()["error"]["code"]
 
 
+def test_a_map_is_deleted_with_its_frames_in_one_step(live, scenes):
+    _, db, _ = live
+    before = db.stats()
+    made = [db.add_frame(encode_jpeg(sc.image), robot_id="doomed-robot", map_id="doomed", timestamp=70.0 + i,
+                         regions=[{"bbox": b} for b in sc.boxes]) for i, sc in enumerate(scenes[:2])]
+    n_objects = sum(len(f.objects) for f in made)
+    assert db.stats().per_map["doomed"] == {"frames": 2, "objects": n_objects}
+    gone = db.delete_map("doomed")
+    assert (gone.map_id, gone.frames_deleted, gone.objects_deleted) == ("doomed", 2, n_objects)
+    after = db.stats()
+    assert "doomed" not in after.per_map and after.maps == before.maps
+    assert (after.frames, after.objects, after.index_size) == (before.frames, before.objects, before.index_size)
+    assert db.list_frames(map_id="doomed").frames == []
+    for f in made:
+        with pytest.raises(AirCodeAPIError) as info:
+            db.get_frame(f.frame_id)
+        assert info.value.status == 404
+    hits = db.query_objects(scenes[0].image, regions=[{"bbox": b} for b in scenes[0].boxes], k=5, min_score=-1.0)
+    assert not {m.frame_id for o in hits.objects for m in o.matches} & {f.frame_id for f in made}
+    for bad, status in (("doomed", 404), ("never-made", 404), ("no spaces", 422), ("x" * 129, 422)):
+        with pytest.raises(AirCodeAPIError) as info:
+            db.delete_map(bad)
+        assert info.value.status == status and info.value.message, (bad, info.value)
+
+
 def test_filters_apply_inside_the_search(live, scenes):
     srv, db, created = live
     view = changed_view(scenes[1], seed=7)

@@ -366,3 +366,21 @@ def test_encoder_filter_keeps_other_weights_out_of_the_search(tmp_path):
                 s.delete_frames([old_frame])
                 assert s._filter_mask(only_new) == (None, None)  # every object passes now
                 assert len(s.search(old_vecs[:1], 20, only_new)[0]) == 6
+
+
+def test_delete_map_removes_its_frames_objects_and_index_entries(tmp_path):
+    rng = np.random.default_rng(5)
+    keep, doomed = unit(rng, 2), unit(rng, 3)
+    with Store(tmp_path / "d", dim=DIM) as store:
+        kept_id, kept_objects = store.add_frame(FrameRecord("r", "keep"), objects(keep))
+        doomed_ids = [store.add_frame(FrameRecord("r", "doomed"), objects(doomed[i : i + 2]))[0] for i in (0, 2)]
+        assert store.delete_map("doomed") == (2, 3)
+        assert store.delete_map("doomed") is None and store.delete_map("never") is None
+        assert all(store.get_frame(f) is None for f in doomed_ids)
+        assert [r.frame_id for r, _ in store.list_frames()] == [kept_id]
+        stats = store.stats()
+        assert (stats["maps"], stats["frames"], stats["objects"], stats["index_size"]) == (1, 1, 2, 2)
+        assert {h.object_id for hs in store.search(doomed, k=5) for h in hs} == set(kept_objects)
+    with Store(tmp_path / "d", dim=DIM) as store:  # reopened: SQLite and the saved index agree
+        assert store.stats()["index_size"] == 2 and store.index_status["action"] == "loaded"
+        assert store.get_frame(kept_id) is not None

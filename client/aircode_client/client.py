@@ -7,6 +7,7 @@ only send them. Errors: see :mod:`aircode_client.errors`.
 from __future__ import annotations
 
 from typing import Any, Iterable, Sequence
+from urllib.parse import quote
 
 import httpx
 import numpy as np
@@ -20,6 +21,7 @@ from aircode_schemas import (
     FramePage,
     FramePublic,
     Health,
+    MapDeleted,
     QueryObjectsResult,
     RelocalizeResult,
     Stats,
@@ -43,6 +45,9 @@ class _ClientMethods:
                   "after": after, "limit": limit}
         return PreparedRequest("GET", "/v1/frames", params={k: v for k, v in params.items() if v is not None},
                                expected=FramePage)
+
+    def _delete_map(self, map_id: str) -> PreparedRequest:
+        return PreparedRequest("DELETE", f"/v1/maps/{quote(str(map_id), safe='')}", expected=MapDeleted)
 
     def _delete_frame(self, frame_id: int) -> PreparedRequest:
         return PreparedRequest("DELETE", f"/v1/frames/{int(frame_id)}", expected=None)
@@ -158,6 +163,10 @@ class Client(_ClientMethods):
         """Frames in id order, ``limit`` at a time; pass ``next_after`` as ``after`` for the next page."""
         return self._send(self._list_frames(map_id=map_id, robot_id=robot_id, time_min=time_min, time_max=time_max,
                                             after=after, limit=limit))
+
+    def delete_map(self, map_id: str) -> MapDeleted:
+        """Delete a map with all its frames and objects (one transaction)."""
+        return self._send(self._delete_map(map_id))
 
     def delete_frame(self, frame_id: int) -> None:
         self._send(self._delete_frame(frame_id))
@@ -308,6 +317,10 @@ class AsyncClient(_ClientMethods):
         """Frames in id order, ``limit`` at a time; pass ``next_after`` as ``after`` for the next page."""
         return await self._send(self._list_frames(map_id=map_id, robot_id=robot_id, time_min=time_min, time_max=time_max,
                                             after=after, limit=limit))
+
+    async def delete_map(self, map_id: str) -> MapDeleted:
+        """Delete a map with all its frames and objects (one transaction)."""
+        return await self._send(self._delete_map(map_id))
 
     async def delete_frame(self, frame_id: int) -> None:
         await self._send(self._delete_frame(frame_id))

@@ -224,6 +224,12 @@ class FramePage(_Public):
     next_after: int | None = None
 
 
+class MapDeleted(_Public):
+    map_id: str
+    frames_deleted: int
+    objects_deleted: int
+
+
 class Match(_Public):
     object_id: int
     frame_id: int

@@ -70,7 +70,7 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
     app.state.settings = settings
     install_error_handlers(app)
 
-    from aircode_server.api import descriptors, frames, health, query
+    from aircode_server.api import descriptors, frames, health, maps, query
     from aircode_server.auth import get_principal
     from aircode_server.observability import install_observability
 
@@ -81,4 +81,5 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
     app.include_router(frames.router, dependencies=v1_auth)
     app.include_router(query.router, dependencies=v1_auth)
     app.include_router(descriptors.router, dependencies=v1_auth)
+    app.include_router(maps.router, dependencies=v1_auth)
     return app

@@ -24,6 +24,7 @@ from aircode_schemas import (
     FramePage,
     FramePublic,
     FrameSummary,
+    MapDeleted,
     Match,
     MatchedPair,
     ObjectCreated,
@@ -307,6 +308,12 @@ class AirCodeService:
             for r, n in rows[: q.limit]
         ]
         return FramePage(frames=page, next_after=page[-1].frame_id if len(rows) > q.limit else None)
+
+    def delete_map(self, map_id: str) -> MapDeleted:
+        deleted = self.store.delete_map(map_id)
+        if deleted is None:
+            raise NotFound(f"map '{map_id}' does not exist")
+        return MapDeleted(map_id=map_id, frames_deleted=deleted[0], objects_deleted=deleted[1])
 
     def delete_frame(self, frame_id: int) -> None:
         if not _is_row_id(frame_id) or not self.store.delete_frame(frame_id):

@@ -568,13 +568,38 @@ class Store:
                 n = conn.execute(
                     "DELETE FROM frames WHERE frame_id IN (SELECT value FROM json_each(?))", (payload,)
                 ).rowcount
-            if object_ids.size:
-                with self._index_lock.write():
-                    self._columns.remove(object_ids)
-                    self.index.remove(object_ids)
-            if n:
-                self._after_write()
+            self._forget(object_ids, n)
         return int(n)
+
+    def delete_map(self, map_id: str) -> tuple[int, int] | None:
+        """Delete a map with all its frames and objects in one transaction: (frames, objects)
+        deleted, or None when there is no such map."""
+        with self._write_lock:
+            self._check_open()
+            with self._write_txn() as conn:
+                if conn.execute("SELECT 1 FROM maps WHERE map_id = ?", (map_id,)).fetchone() is None:
+                    return None
+                object_ids = np.fromiter(
+                    (r[0] for r in conn.execute(
+                        "SELECT o.object_id FROM objects o JOIN frames f ON f.frame_id = o.frame_id WHERE f.map_id = ?",
+                        (map_id,),
+                    )),
+                    dtype=np.int64,
+                )
+                n = conn.execute("DELETE FROM frames WHERE map_id = ?", (map_id,)).rowcount
+                conn.execute("DELETE FROM maps WHERE map_id = ?", (map_id,))
+            self._forget(object_ids, n + 1)
+        return int(n), int(object_ids.size)
+
+    def _forget(self, object_ids: np.ndarray, changed: int) -> None:
+        """After a committed delete (caller holds ``_write_lock``): drop the objects from the
+        filter columns and the index; ``changed`` rows deleted counts as a write."""
+        if object_ids.size:
+            with self._index_lock.write():
+                self._columns.remove(object_ids)
+                self.index.remove(object_ids)
+        if changed:
+            self._after_write()
 
     def _after_write(self) -> None:
         self._writes_since_save += 1
