@@ -7,7 +7,15 @@ import json
 import pytest
 
 from aircode_client import Client
-from aircode_client.ingest import TimedPose, collect_images, main, nearest_pose, read_tum_trajectory, stem_timestamp
+from aircode_client.ingest import (
+    TimedPose,
+    collect_images,
+    main,
+    nearest_pose,
+    read_coco_regions,
+    read_tum_trajectory,
+    stem_timestamp,
+)
 from aircode_server.samples import encode_png, render_scene
 from conftest import ServerProcess, free_port, ops_server_env
 
@@ -131,3 +139,54 @@ def test_ingest_refuses_bad_arguments_and_stops_when_the_server_is_gone(tmp_path
         main([str(folder / "rgb"), "--robot-id", "r", "--every", "0"])
     rc = main([str(folder / "rgb"), "--robot-id", "r", "--url", f"http://127.0.0.1:{free_port()}", "--no-progress"])
     assert rc == 1 and "stopped after 0 frames" in capsys.readouterr().err
+
+
+def _coco(path, scenes, with_regions):
+    images = [{"id": i + 1, "file_name": f"rgb/{STAMPS[i]:.6f}.png"} for i in range(len(STAMPS))]
+    annotations = [{"image_id": i + 1, "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]], "category_id": 3, "track_id": 10 * i + j,
+                    "score": 0.9} for i in with_regions for j, b in enumerate(scenes[i].boxes)]
+    annotations.append({"image_id": 1, "bbox": [0, 0, 5, 5], "category_id": 3, "score": 0.1})  # a weak detection
+    path.write_text(json.dumps({"images": images, "annotations": annotations, "categories": [{"id": 3, "name": "car"}]}))
+    return path
+
+
+def test_coco_regions_are_read_by_file_name(tmp_path, sequence):
+    _, scenes = sequence
+    path = _coco(tmp_path / "dets.json", scenes, [0, 2])
+    regions = read_coco_regions(path, min_score=0.5)
+    assert sorted(regions) == [f"{STAMPS[0]:.6f}.png", f"{STAMPS[2]:.6f}.png"]
+    first = regions[f"{STAMPS[0]:.6f}.png"]
+    b = scenes[0].boxes[0]
+    assert first[0] == {"bbox": pytest.approx([b[0], b[1], b[2], b[3]]), "label": "car", "track_id": 0}
+    assert len(first) == len(scenes[0].boxes)
+    assert len(read_coco_regions(path)[f"{STAMPS[0]:.6f}.png"]) == len(scenes[0].boxes) + 1  # the weak one too
+    for text, needle in (("[]", "not a COCO-style regions file"), ('{"images": [{"id": 1}]}', "KeyError"),
+                         ('{"images": [], "annotations": [{"image_id": 1, "bbox": [0, 0, 1, 1]}]}', "KeyError"),
+                         ('{"images": [{"id": 1, "file_name": "a.png"}], "annotations": [{"image_id": 1, "bbox": [0, 0, 0, 1]}]}',
+                          "empty bbox")):
+        path.write_text(text)
+        with pytest.raises(ValueError, match=needle):
+            read_coco_regions(path)
+
+
+def test_ingest_posts_regions_so_revisit_finds_the_objects(tmp_path, sequence, capsys):
+    folder, scenes = sequence
+    dets = _coco(folder / "dets.json", scenes, [0, 1, 2])
+    srv = ServerProcess(tmp_path / "data", extra_env=ops_server_env(AIRCODE_FRAME_SCALES="[1]")).start()
+    try:
+        manifest = folder / "m.jsonl"
+        assert main([str(folder / "rgb"), "--url", srv.url, "--robot-id", "r1", "--regions", str(dets), "--min-score", "0.5",
+                     "--manifest", str(manifest), "--no-progress"]) == 0
+        summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert summary["posted"] == 4 and summary["objects"] == sum(len(scenes[i].boxes) for i in range(3)) + 1
+        rows = [json.loads(line) for line in manifest.read_text().splitlines()]
+        with Client(srv.url, timeout=60) as db:
+            boxed = db.get_frame(rows[1]["frame_id"])
+            assert [(o.label, o.track_id) for o in boxed.objects] == [("car", 10 + j) for j in range(len(scenes[1].boxes))]
+            assert len(db.get_frame(rows[3]["frame_id"]).objects) == 1  # no regions: the whole frame
+            hits = db.query_objects(encode_png(scenes[1].image), regions=[{"bbox": b} for b in scenes[1].boxes], k=1)
+            assert [o.matches[0].frame_id for o in hits.objects] == [rows[1]["frame_id"]] * len(scenes[1].boxes)
+        assert main([str(folder / "rgb"), "--robot-id", "r", "--regions", str(folder / "groundtruth.txt")]) == 2
+        assert "not a COCO-style regions file" in capsys.readouterr().err
+    finally:
+        srv.stop()

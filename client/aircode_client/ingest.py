@@ -8,7 +8,11 @@ whole frame for relocalization). A frame's timestamp is its file name's stem whe
 number, as TUM RGB-D and most bag dumps name frames (``1341847980.722988.png``). ``--poses``
 reads a TUM trajectory (``timestamp tx ty tz qx qy qz qw`` per line, world-from-camera, ``#``
 comments) and gives each image the pose nearest in time within ``--max-dt`` seconds, as TUM's
-associate.py does. ``--manifest`` writes one JSON line per image: its path, timestamp, pose,
+associate.py does. ``--regions`` reads object regions from a COCO-style JSON (``images`` with
+``file_name``, ``annotations`` with ``image_id`` and ``bbox`` [x, y, w, h], optional ``category_id``
+named in ``categories``, ``track_id`` and ``score``), matched to the images by file name: an image
+with regions is posted with them (revisit queries find its objects), one without as a whole frame.
+``--manifest`` writes one JSON line per image: its path, timestamp, pose,
 frame id and object count, or the error that refused it. A refused image does not stop the run;
 the exit status is 1 when any was refused, 2 for bad arguments.
 
@@ -64,6 +68,31 @@ def read_tum_trajectory(path: str | Path) -> list[TimedPose]:
     return poses
 
 
+def read_coco_regions(path: str | Path, min_score: float = 0.0) -> dict[str, list[dict]]:
+    """A COCO-style JSON -> {image file name (no folders): [wire regions]}. Detections below
+    ``min_score`` are left out. Raises ValueError naming what is wrong."""
+    try:
+        doc = json.loads(Path(path).read_text())
+        names = {int(img["id"]): Path(str(img["file_name"])).name for img in doc["images"]}
+        labels = {int(c["id"]): str(c["name"]) for c in doc.get("categories", [])}
+        regions: dict[str, list[dict]] = {}
+        for n, ann in enumerate(doc.get("annotations", [])):
+            x, y, w, h = (float(v) for v in ann["bbox"])
+            if w <= 0 or h <= 0:
+                raise ValueError(f"annotation {n} has an empty bbox {ann['bbox']}")
+            if float(ann.get("score", 1.0)) < min_score:
+                continue
+            region: dict = {"bbox": [x, y, x + w, y + h]}
+            if ann.get("category_id") is not None:
+                region["label"] = labels.get(int(ann["category_id"]), str(ann["category_id"]))
+            if ann.get("track_id") is not None:
+                region["track_id"] = int(ann["track_id"])
+            regions.setdefault(names[int(ann["image_id"])], []).append(region)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: not a COCO-style regions file ({type(exc).__name__}: {exc})") from None
+    return regions
+
+
 def nearest_pose(poses: Sequence[TimedPose], times: Sequence[float], timestamp: float, max_dt: float) -> TimedPose | None:
     """The pose nearest ``timestamp`` (``times`` = the poses' sorted timestamps), None beyond ``max_dt``."""
     i = bisect.bisect_left(times, timestamp)
@@ -99,12 +128,13 @@ def collect_images(inputs: Sequence[str]) -> list[Path]:
 def _post(db: Client, item: tuple, args: argparse.Namespace) -> dict:
     """Post one image; its manifest row. A refused image is a row with ``error``; losing the
     server raises AirCodeConnectionError."""
-    path, timestamp, pose = item
+    path, timestamp, pose, regions = item
     row = {"path": str(path), "timestamp": timestamp, "pose": pose.as_dict() if pose else None}
     if args.require_pose and pose is None:
         return {**row, "skipped": f"no pose within {args.max_dt:g} s"}
     try:
-        created = db.add_frame(str(path), robot_id=args.robot_id, map_id=args.map_id, pose=row["pose"], timestamp=timestamp)
+        created = db.add_frame(str(path), robot_id=args.robot_id, map_id=args.map_id, pose=row["pose"], timestamp=timestamp,
+                               regions=regions)
     except AirCodeAPIError as exc:
         return {**row, "error": f"{exc.status} {exc.code}: {exc.message}"}
     except (OSError, ValueError) as exc:  # an unreadable file
@@ -124,6 +154,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-dt", type=float, default=0.02, help="largest time gap between an image and its pose, s (default 0.02)")
     parser.add_argument("--require-pose", action="store_true", help="skip images without a pose within --max-dt "
                         "(default: post them without one)")
+    parser.add_argument("--regions", default=None, help="object regions per image: a COCO-style JSON (images, "
+                        "annotations with bbox [x, y, w, h], categories), matched by file name")
+    parser.add_argument("--min-score", type=float, default=0.0, help="leave out --regions detections scored below this")
     parser.add_argument("--every", type=int, default=1, help="post every N-th image (default 1: all)")
     parser.add_argument("--workers", type=int, default=2, help="requests in flight (default 2)")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds per request (default 120)")
@@ -148,6 +181,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         images = collect_images(args.images)[:: args.every]
         poses = read_tum_trajectory(args.poses) if args.poses else []
+        regions = read_coco_regions(args.regions, args.min_score) if args.regions else {}
     except (OSError, ValueError) as exc:
         print(f"aircode-ingest: {exc}", file=sys.stderr)
         return 2
@@ -163,7 +197,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   "(e.g. 1341847980.722988.png)", file=sys.stderr)
             return 2
         pose = nearest_pose(poses, times, timestamp, args.max_dt) if args.poses else None
-        plan.append((path, timestamp, pose))
+        plan.append((path, timestamp, pose, regions.get(path.name)))
 
     counts = {"posted": 0, "objects": 0, "skipped": 0, "refused": 0, "without_pose": 0}
     with contextlib.ExitStack() as stack:  # closed in reverse: the pool stops before the client closes
