@@ -155,6 +155,16 @@ def _frame_row(r, objects: list[ObjectRow]) -> FrameRow:
                     width=r[11], height=r[12], created_at=r[13], objects=objects)
 
 
+def _delete_frames_where(conn: sqlite3.Connection, where: str, args: tuple) -> tuple[int, np.ndarray]:
+    """Inside the caller's write transaction: delete the frames matching ``where`` (their objects
+    cascade); returns (frames deleted, the ids of their objects)."""
+    object_ids = np.fromiter(
+        (r[0] for r in conn.execute(f"SELECT object_id FROM objects WHERE frame_id IN (SELECT frame_id FROM frames WHERE {where})", args)),
+        dtype=np.int64,
+    )
+    return conn.execute(f"DELETE FROM frames WHERE {where}", args).rowcount, object_ids
+
+
 def _json_ids(ids: Iterable[int]) -> str:
     # Id lists go to SQLite as one JSON parameter (json_each) instead of one "?" per id,
     # so there is no limit on their length and the statement text is constant.
@@ -554,20 +564,10 @@ class Store:
 
     def delete_frames(self, frame_ids: Iterable[int]) -> int:
         """Delete frames (and their objects) in one transaction; returns frames deleted."""
-        payload = _json_ids(frame_ids)
         with self._write_lock:
             self._check_open()
             with self._write_txn() as conn:
-                object_ids = np.fromiter(
-                    (r[0] for r in conn.execute(
-                        "SELECT object_id FROM objects WHERE frame_id IN (SELECT value FROM json_each(?))",
-                        (payload,),
-                    )),
-                    dtype=np.int64,
-                )
-                n = conn.execute(
-                    "DELETE FROM frames WHERE frame_id IN (SELECT value FROM json_each(?))", (payload,)
-                ).rowcount
+                n, object_ids = _delete_frames_where(conn, "frame_id IN (SELECT value FROM json_each(?))", (_json_ids(frame_ids),))
             self._forget(object_ids, n)
         return int(n)
 
@@ -579,14 +579,7 @@ class Store:
             with self._write_txn() as conn:
                 if conn.execute("SELECT 1 FROM maps WHERE map_id = ?", (map_id,)).fetchone() is None:
                     return None
-                object_ids = np.fromiter(
-                    (r[0] for r in conn.execute(
-                        "SELECT o.object_id FROM objects o JOIN frames f ON f.frame_id = o.frame_id WHERE f.map_id = ?",
-                        (map_id,),
-                    )),
-                    dtype=np.int64,
-                )
-                n = conn.execute("DELETE FROM frames WHERE map_id = ?", (map_id,)).rowcount
+                n, object_ids = _delete_frames_where(conn, "map_id = ?", (map_id,))
                 conn.execute("DELETE FROM maps WHERE map_id = ?", (map_id,))
             self._forget(object_ids, n + 1)
         return int(n), int(object_ids.size)
