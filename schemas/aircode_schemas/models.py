@@ -123,12 +123,15 @@ class FrameCreate(_Model):
         return v
 
 
-class _QueryFilters(_Model):
+class _FrameFilters(_Model):
     map_id: Identifier | None = None
     robot_id: Identifier | None = None
-    exclude_frame_ids: list[int] | None = None
     time_min: float | None = Field(None, description="only frames with timestamp >= time_min")
     time_max: float | None = Field(None, description="only frames with timestamp <= time_max")
+
+
+class _QueryFilters(_FrameFilters):
+    exclude_frame_ids: list[int] | None = None
 
 
 class QueryObjectsRequest(_QueryFilters):
@@ -183,7 +186,7 @@ class ObjectPublic(_Public):
     encoder_version: str
 
 
-class FramePublic(_Public):
+class _FrameFields(_Public):
     frame_id: int
     robot_id: str
     map_id: str
@@ -192,29 +195,20 @@ class FramePublic(_Public):
     width: int
     height: int
     created_at: float
+
+
+class FramePublic(_FrameFields):
     objects: list[ObjectPublic]
 
 
-class FrameListQuery(_Model):
+class FrameListQuery(_FrameFilters):
     """The query of ``GET /v1/frames``: frames in id order, a page at a time."""
 
-    map_id: Identifier | None = None
-    robot_id: Identifier | None = None
-    time_min: float | None = Field(None, description="only frames with timestamp >= time_min")
-    time_max: float | None = Field(None, description="only frames with timestamp <= time_max")
     after: int = Field(0, ge=0, le=2**63 - 1, description="only frames with a larger id: the previous page's next_after")
     limit: int = Field(100, ge=1, le=1000, description="most frames on the page")
 
 
-class FrameSummary(_Public):
-    frame_id: int
-    robot_id: str
-    map_id: str
-    timestamp: float
-    pose: Pose | None = None
-    width: int
-    height: int
-    created_at: float
+class FrameSummary(_FrameFields):
     num_objects: int
 
 

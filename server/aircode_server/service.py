@@ -165,6 +165,12 @@ class AirCodeService:
             return None
         return Pose(position=list(row.pose.position), orientation=list(row.pose.orientation))
 
+    @classmethod
+    def _frame_fields(cls, row) -> dict:
+        """A stored frame's own fields, as FramePublic and FrameSummary carry them."""
+        return {"frame_id": row.frame_id, "robot_id": row.robot_id, "map_id": row.map_id, "timestamp": row.timestamp,
+                "pose": cls._pose(row), "width": row.width, "height": row.height, "created_at": row.created_at}
+
     def _match(self, obj, score: float) -> Match:
         return Match(
             object_id=obj.object_id,
@@ -275,14 +281,7 @@ class AirCodeService:
         if row is None:
             raise NotFound(f"frame {frame_id} does not exist")
         return FramePublic(
-            frame_id=row.frame_id,
-            robot_id=row.robot_id,
-            map_id=row.map_id,
-            timestamp=row.timestamp,
-            pose=self._pose(row),
-            width=row.width,
-            height=row.height,
-            created_at=row.created_at,
+            **self._frame_fields(row),
             objects=[
                 ObjectPublic(
                     object_id=o.object_id,
@@ -303,9 +302,7 @@ class AirCodeService:
         # One row past the page says whether another page follows.
         rows = self.store.list_frames(**fields, limit=q.limit + 1, map_ids=allowed_maps)
         page = [
-            FrameSummary(frame_id=r.frame_id, robot_id=r.robot_id, map_id=r.map_id, timestamp=r.timestamp,
-                         pose=self._pose(r), width=r.width, height=r.height, created_at=r.created_at, num_objects=n)
-            for r, n in rows[: q.limit]
+            FrameSummary(**self._frame_fields(r), num_objects=n) for r, n in rows[: q.limit]
         ]
         return FramePage(frames=page, next_after=page[-1].frame_id if len(rows) > q.limit else None)
 
