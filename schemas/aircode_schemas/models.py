@@ -19,8 +19,10 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 DESCRIPTOR_DIM = 2048
 
 # Identifiers for maps and robots: short, URL- and log-safe.
+IDENTIFIER_PATTERN = r"^[A-Za-z0-9_.:\-]+$"
+IDENTIFIER_MAX_LENGTH = 128
 Identifier = Annotated[
-    str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:\-]+$")
+    str, Field(min_length=1, max_length=IDENTIFIER_MAX_LENGTH, pattern=IDENTIFIER_PATTERN)
 ]
 
 

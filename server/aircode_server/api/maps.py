@@ -7,13 +7,15 @@ from typing import Annotated
 from fastapi import APIRouter, Path
 
 from aircode_schemas import ErrorBody, MapDeleted
+from aircode_schemas.models import IDENTIFIER_MAX_LENGTH, IDENTIFIER_PATTERN
 from aircode_server.api.deps import Service
 from aircode_server.auth import WritePrincipal
 from aircode_server.errors import NotFound
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"])
 
-MapId = Annotated[str, Path(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:\-]+$")]
+# A map id as the wire models take it (aircode_schemas Identifier), here as a path parameter.
+MapId = Annotated[str, Path(min_length=1, max_length=IDENTIFIER_MAX_LENGTH, pattern=IDENTIFIER_PATTERN)]
 
 
 @router.delete(
