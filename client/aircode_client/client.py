@@ -316,7 +316,7 @@ class AsyncClient(_ClientMethods):
     ) -> FramePage:
         """Frames in id order, ``limit`` at a time; pass ``next_after`` as ``after`` for the next page."""
         return await self._send(self._list_frames(map_id=map_id, robot_id=robot_id, time_min=time_min, time_max=time_max,
-                                            after=after, limit=limit))
+                                                  after=after, limit=limit))
 
     async def delete_map(self, map_id: str) -> MapDeleted:
         """Delete a map with all its frames and objects (one transaction)."""
