@@ -63,6 +63,13 @@ def test_keys_reject_bad_map_and_scope(tmp_path):
     keys = KeyStore(tmp_path)
     with pytest.raises(ValueError, match="map id"):
         keys.create("../etc", "read")
+    # A key's map is a map id as the API takes one: whole (no trailing newline, which "$" would let
+    # through) and at most as long as the wire models allow.
+    with pytest.raises(ValueError, match="map id"):
+        keys.create("lab\n", "read")
+    with pytest.raises(ValueError, match="map id"):
+        keys.create("m" * 129, "read")
+    assert keys.create("m" * 128, "read")[1].map_id == "m" * 128
     with pytest.raises(ValueError, match="scope"):
         keys.create("lab", "admin")
     keys.close()

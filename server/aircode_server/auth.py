@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
+from aircode_schemas.models import IDENTIFIER_MAX_LENGTH, IDENTIFIER_PATTERN
 from fastapi import Depends, Request
 from starlette.exceptions import HTTPException
 
@@ -45,7 +46,9 @@ DB_FILENAME = "aircode.sqlite3"
 ALL_MAPS = "*"
 KEY_PREFIX = "acd"
 _KEY_RE = re.compile(r"^acd_([0-9a-f]{12})_([A-Za-z0-9_\-]{43})$")
-_MAP_RE = re.compile(r"^[A-Za-z0-9_.:\-]{1,128}$")
+# A key's map is a map id as the wire models take it (their pattern and length), whole: fullmatch, so
+# that a trailing newline, which "$" lets through, is refused too.
+_MAP_RE = re.compile(IDENTIFIER_PATTERN)
 Scope = Literal["read", "write"]
 
 _SCHEMA = """
@@ -195,8 +198,9 @@ class KeyStore:
     # ---- management ------------------------------------------------------------------
     def create(self, map_id: str, scope: Scope, note: str | None = None) -> tuple[str, KeyRow]:
         """Create a key; returns (plaintext key, row). The plaintext is not kept anywhere."""
-        if map_id != ALL_MAPS and not _MAP_RE.match(map_id):
-            raise ValueError(f"map id must match {_MAP_RE.pattern} or be '*', got {map_id!r}")
+        if map_id != ALL_MAPS and not (len(map_id) <= IDENTIFIER_MAX_LENGTH and _MAP_RE.fullmatch(map_id)):
+            raise ValueError(f"map id must match {_MAP_RE.pattern} (at most {IDENTIFIER_MAX_LENGTH} characters) or be '*',"
+                             f" got {map_id!r}")
         if scope not in ("read", "write"):
             raise ValueError(f"scope must be 'read' or 'write', got {scope!r}")
         key_id = secrets.token_hex(6)
@@ -229,7 +233,7 @@ class KeyStore:
 
     def principal_for(self, key: str) -> Principal | None:
         """The principal of a presented key, or None when it is malformed, unknown or revoked."""
-        m = _KEY_RE.match(key)
+        m = _KEY_RE.fullmatch(key)
         if m is None:
             return None
         key_id, secret = m.groups()
