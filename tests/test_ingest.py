@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from aircode_client import Client
 from aircode_client.ingest import (
     TimedPose,
+    coco_polygon,
     collect_images,
     main,
     nearest_pose,
@@ -141,10 +141,18 @@ def test_ingest_refuses_bad_arguments_and_stops_when_the_server_is_gone(tmp_path
     assert rc == 1 and "stopped after 0 frames" in capsys.readouterr().err
 
 
-def _coco(path, scenes, with_regions):
+def _triangle(b):
+    """The half of box ``b`` above its diagonal, as a COCO polygon (flat x, y list)."""
+    return [b[0], b[1], b[2], b[1], b[0], b[3]]
+
+
+def _coco(path, scenes, with_regions, polygons=()):
+    """Detections of the scenes ``with_regions`` by box; those of the scenes in ``polygons`` also
+    carry a one-polygon segmentation (the box's upper-left triangle)."""
     images = [{"id": i + 1, "file_name": f"rgb/{STAMPS[i]:.6f}.png"} for i in range(len(STAMPS))]
     annotations = [{"image_id": i + 1, "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]], "category_id": 3, "track_id": 10 * i + j,
-                    "score": 0.9} for i in with_regions for j, b in enumerate(scenes[i].boxes)]
+                    "score": 0.9, **({"segmentation": [_triangle(b)]} if i in polygons else {})}
+                   for i in with_regions for j, b in enumerate(scenes[i].boxes)]
     annotations.append({"image_id": 1, "bbox": [0, 0, 5, 5], "category_id": 3, "score": 0.1})  # a weak detection
     path.write_text(json.dumps({"images": images, "annotations": annotations, "categories": [{"id": 3, "name": "car"}]}))
     return path
@@ -169,9 +177,28 @@ def test_coco_regions_are_read_by_file_name(tmp_path, sequence):
             read_coco_regions(path)
 
 
+def test_coco_segmentations_become_polygons_when_they_are_one_polygon(tmp_path, sequence):
+    _, scenes = sequence
+    path = _coco(tmp_path / "dets.json", scenes, [0, 2], polygons=[0])
+    b = scenes[0].boxes[0]
+    auto = read_coco_regions(path, min_score=0.5)
+    assert auto[f"{STAMPS[0]:.6f}.png"][0] == {"polygon": [[b[0], b[1]], [b[2], b[1]], [b[0], b[3]]], "label": "car", "track_id": 0}
+    assert all("bbox" in r for r in auto[f"{STAMPS[2]:.6f}.png"])  # no segmentation: the box
+    assert all("bbox" in r and "polygon" not in r for r in read_coco_regions(path, 0.5, "bbox")[f"{STAMPS[0]:.6f}.png"])
+    # Several parts or a run-length mask: the box, as the wire region holds one polygon.
+    assert coco_polygon([_triangle(b), _triangle(b)], 0) is None
+    assert coco_polygon({"counts": [3, 4], "size": [8, 8]}, 0) is None
+    assert coco_polygon(None, 0) is None
+    for bad in ([[0, 0, 1, 1, 2]], [[0, 0, 1, 1]], [[0, 0, 1, 1, 2, "nan"]]):
+        with pytest.raises(ValueError, match="annotation 7: a segmentation polygon"):
+            coco_polygon(bad, 7)
+    with pytest.raises(ValueError, match="region shape"):
+        read_coco_regions(path, shape="mask")
+
+
 def test_ingest_posts_regions_so_revisit_finds_the_objects(tmp_path, sequence, capsys):
     folder, scenes = sequence
-    dets = _coco(folder / "dets.json", scenes, [0, 1, 2])
+    dets = _coco(folder / "dets.json", scenes, [0, 1, 2], polygons=[2])
     srv = ServerProcess(tmp_path / "data", extra_env=ops_server_env(AIRCODE_FRAME_SCALES="[1]")).start()
     try:
         manifest = folder / "m.jsonl"
@@ -186,6 +213,13 @@ def test_ingest_posts_regions_so_revisit_finds_the_objects(tmp_path, sequence, c
             assert len(db.get_frame(rows[3]["frame_id"]).objects) == 1  # no regions: the whole frame
             hits = db.query_objects(encode_png(scenes[1].image), regions=[{"bbox": b} for b in scenes[1].boxes], k=1)
             assert [o.matches[0].frame_id for o in hits.objects] == [rows[1]["frame_id"]] * len(scenes[1].boxes)
+            # Scene 2's detections carry polygons: its objects are their triangles, with fewer
+            # key-points than the same image posted with the boxes (and the same bounding boxes).
+            outlined = db.get_frame(rows[2]["frame_id"]).objects
+            boxes = db.add_frame(encode_png(scenes[2].image), robot_id="r1", map_id="boxes",
+                                 regions=[{"bbox": b} for b in scenes[2].boxes]).objects
+            assert [o.bbox for o in outlined] == [o.bbox for o in boxes]
+            assert all(t.num_keypoints < o.num_keypoints for t, o in zip(outlined, boxes))
         assert main([str(folder / "rgb"), "--robot-id", "r", "--regions", str(folder / "groundtruth.txt")]) == 2
         assert "not a COCO-style regions file" in capsys.readouterr().err
     finally:

@@ -9,9 +9,12 @@ number, as TUM RGB-D and most bag dumps name frames (``1341847980.722988.png``).
 reads a TUM trajectory (``timestamp tx ty tz qx qy qz qw`` per line, world-from-camera, ``#``
 comments) and gives each image the pose nearest in time within ``--max-dt`` seconds, as TUM's
 associate.py does. ``--regions`` reads object regions from a COCO-style JSON (``images`` with
-``file_name``, ``annotations`` with ``image_id`` and ``bbox`` [x, y, w, h], optional ``category_id``
-named in ``categories``, ``track_id`` and ``score``), matched to the images by file name: an image
-with regions is posted with them (revisit queries find its objects), one without as a whole frame.
+``file_name``, ``annotations`` with ``image_id`` and ``bbox`` [x, y, w, h], optional ``segmentation``,
+``category_id`` named in ``categories``, ``track_id`` and ``score``), matched to the images by file
+name: an image with regions is posted with them (revisit queries find its objects), one without as a
+whole frame. An annotation whose ``segmentation`` is one polygon is posted as that polygon, so the
+object's key-points are those inside its outline; one with several parts, a run-length mask or no
+segmentation is posted as its box (``--region-shape bbox``: every annotation as its box).
 ``--manifest`` writes one JSON line per image: its path, timestamp, pose,
 frame id and object count, or the error that refused it. A refused image does not stop the run;
 the exit status is 1 when any was refused, 2 for bad arguments.
@@ -68,9 +71,28 @@ def read_tum_trajectory(path: str | Path) -> list[TimedPose]:
     return poses
 
 
-def read_coco_regions(path: str | Path, min_score: float = 0.0) -> dict[str, list[dict]]:
+REGION_SHAPES = ("auto", "bbox")
+
+
+def coco_polygon(segmentation: object, n: int) -> list[list[float]] | None:
+    """A COCO ``segmentation`` -> the wire region's polygon ([[x, y], ...]) when it is one polygon
+    (a list holding one flat ``[x1, y1, x2, y2, ...]``); None for several parts, a run-length mask or
+    none, which are posted as their box. Raises ValueError for a malformed polygon."""
+    if not isinstance(segmentation, list) or len(segmentation) != 1 or not isinstance(segmentation[0], list):
+        return None
+    flat = [float(v) for v in segmentation[0]]
+    if len(flat) % 2 or len(flat) < 6 or not all(math.isfinite(v) for v in flat):
+        raise ValueError(f"annotation {n}: a segmentation polygon needs at least 3 finite [x, y] vertices, got {len(flat)} numbers")
+    return [flat[i : i + 2] for i in range(0, len(flat), 2)]
+
+
+def read_coco_regions(path: str | Path, min_score: float = 0.0, shape: str = "auto") -> dict[str, list[dict]]:
     """A COCO-style JSON -> {image file name (no folders): [wire regions]}. Detections below
-    ``min_score`` are left out. Raises ValueError naming what is wrong."""
+    ``min_score`` are left out. ``shape`` "auto": an annotation with a one-polygon segmentation
+    becomes a polygon region, any other a box; "bbox": every one a box. Raises ValueError naming
+    what is wrong."""
+    if shape not in REGION_SHAPES:
+        raise ValueError(f"region shape must be one of {REGION_SHAPES}, got {shape!r}")
     try:
         doc = json.loads(Path(path).read_text())
         names = {int(img["id"]): Path(str(img["file_name"])).name for img in doc["images"]}
@@ -82,7 +104,8 @@ def read_coco_regions(path: str | Path, min_score: float = 0.0) -> dict[str, lis
                 raise ValueError(f"annotation {n} has an empty bbox {ann['bbox']}")
             if float(ann.get("score", 1.0)) < min_score:
                 continue
-            region: dict = {"bbox": [x, y, x + w, y + h]}
+            polygon = coco_polygon(ann.get("segmentation"), n) if shape == "auto" else None
+            region: dict = {"bbox": [x, y, x + w, y + h]} if polygon is None else {"polygon": polygon}
             if ann.get("category_id") is not None:
                 region["label"] = labels.get(int(ann["category_id"]), str(ann["category_id"]))
             if ann.get("track_id") is not None:
@@ -155,7 +178,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--require-pose", action="store_true", help="skip images without a pose within --max-dt "
                         "(default: post them without one)")
     parser.add_argument("--regions", default=None, help="object regions per image: a COCO-style JSON (images, "
-                        "annotations with bbox [x, y, w, h], categories), matched by file name")
+                        "annotations with bbox [x, y, w, h] and optional segmentation, categories), matched by file name")
+    parser.add_argument("--region-shape", choices=REGION_SHAPES, default="auto", help="auto (default): an annotation "
+                        "with a one-polygon segmentation is posted as its polygon, others as their box; bbox: all as boxes")
     parser.add_argument("--min-score", type=float, default=0.0, help="leave out --regions detections scored below this")
     parser.add_argument("--every", type=int, default=1, help="post every N-th image (default 1: all)")
     parser.add_argument("--workers", type=int, default=2, help="requests in flight (default 2)")
@@ -181,7 +206,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         images = collect_images(args.images)[:: args.every]
         poses = read_tum_trajectory(args.poses) if args.poses else []
-        regions = read_coco_regions(args.regions, args.min_score) if args.regions else {}
+        regions = read_coco_regions(args.regions, args.min_score, args.region_shape) if args.regions else {}
     except (OSError, ValueError) as exc:
         print(f"aircode-ingest: {exc}", file=sys.stderr)
         return 2
