@@ -63,6 +63,22 @@ def test_bench_frame_pooling_quick_json():
     assert row["scaled_ms_per_frame"] > 0 and row["scaled_vs_pooled"] > 1 and row["scale_keypoints_ms_per_frame"] > 0
 
 
+def test_bench_object_scales_quick_json():
+    result = run_quick("object_scales.py")
+    assert result["object_scales"] == [1.0, 0.71, 0.5, 0.35] and result["frames"] == 2 and result["regions_per_frame"] >= 1
+    assert 0 < result["ms_per_frame"]["scale 1"] and 0 < result["ms_per_frame"]["object scales"]
+    assert result["ratio"] > 0 and result["sift_ms"] > 0 and result["sift_other_scales_ms"] > 0
+
+
+def test_bench_object_scales_validation_quick_json():
+    result = run_quick("object_scales_validation.py")
+    assert result["images"] == 3 and result["seeds"] == [1234]
+    one, two = result["rows"]
+    assert one["object_scales"] == [1.0] and two["object_scales"] == [1.0, 0.71] and one["gain"] == 0.0
+    assert 0.0 <= two["ap"]["mask"] <= 1.0 and two["gain"] == pytest.approx(two["ap"]["mask"] - one["ap"]["mask"])
+    assert set(two["threshold"]) == {"mask"} and result["objects"]["mask"] > 2
+
+
 def test_bench_sparsity_quick_json():
     (row,) = run_quick("sparsity.py")["rows"]
     assert row["of"] == 2048 and 0 < row["nonzero_per_keypoint"] <= 2048 and 0 < row["fraction_used_per_object"] <= 1

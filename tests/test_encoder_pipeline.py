@@ -47,7 +47,8 @@ def weights_file(tmp_path_factory) -> Path:
 
 
 def test_encode_real_frame_with_regions_and_skips(rgb, weights_file):
-    pipeline = EncoderPipeline(weights_path=weights_file, max_keypoints_per_object=200)
+    # Objects at their own scale only: the sum over image scales has its own test below.
+    pipeline = EncoderPipeline(weights_path=weights_file, max_keypoints_per_object=200, object_scales=[1])
     assert pipeline.trained and pipeline.weights_id.startswith("aircode-sift128-")
     assert pipeline.keypoints_name == "sift" and pipeline.descriptor_dim == 2048
     regions = [
@@ -102,8 +103,9 @@ def test_region_less_frame_is_pooled_over_its_grid_boxes(rgb, weights_file):
     grid boxes' (frame_pooling_sets); frame_pooling=() and a whole-image box give the one set."""
     from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, frame_pooling_sets
 
-    pooled = EncoderPipeline(weights_path=weights_file, frame_scales=(1.0,))
-    single = EncoderPipeline(weights_path=weights_file, frame_pooling=(), frame_scales=(1.0,))
+    # At one image scale, frames and objects: the scales have their own tests below.
+    pooled = EncoderPipeline(weights_path=weights_file, frame_scales=(1.0,), object_scales=(1.0,))
+    single = EncoderPipeline(weights_path=weights_file, frame_pooling=(), frame_scales=(1.0,), object_scales=(1.0,))
     assert pooled.frame_pooling == FRAME_POOLING_GRIDS and single.frame_pooling == ()
     features = pooled.extractor(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
     spec = prepare_regions(None, 480, 640)[0]
@@ -158,12 +160,10 @@ def test_region_less_frame_sums_its_image_scales(rgb, weights_file):
     # The other scales move it (this random-init file's descriptors are all nearly parallel).
     assert np.abs(obj.descriptor - plain.descriptor).max() > 2e-4  # twice the tolerance above
     assert len(multi.frame_scale_sets(gray)) == 3
-    # Regions a client sends: one set each, the same with or without frame scales.
+    # Regions a client sends are described at the object scales, the same with or without frame scales.
     box = [{"bbox": [0, 0, 640, 480]}]
     assert np.abs(multi.encode(rgb, box).objects[0].descriptor - alone.encode(rgb, box).objects[0].descriptor).max() < 1e-6
     frame_set = (np.zeros((6, 2), np.float32), np.full((6, 128), 0.1, np.float32))
-    with pytest.raises(ValueError, match="not a whole frame"):
-        multi.encode_objects([frame_set], [False], [[frame_set]])
     with pytest.raises(ValueError, match="scale_sets has 2 entries"):
         multi.encode_objects([frame_set], [True], [[], []])
     # A blank frame at scale 1 is skipped as before; tiny frames get no extra scale sets.
@@ -171,18 +171,63 @@ def test_region_less_frame_sums_its_image_scales(rgb, weights_file):
     assert multi.frame_scale_sets(np.full((12, 12), 90, np.uint8)) == []
 
 
+def test_regions_sum_their_image_scales(rgb, weights_file):
+    """By default an object (a region a client sends) is also described at its other image scales:
+    its key-points cut from those detected on the resized frame, mapped back, each scale's set
+    encoded on its own (not pooled); the descriptor is the normalised sum over the scales where it
+    keeps enough key-points. Its stored encoder names the scales; at scale 1 alone it is the
+    bare weights id, as before."""
+    from aircode_server.encoder.keypoints import extract_at_scale
+    from aircode_server.encoder.regions import OBJECT_SCALES
+
+    multi = EncoderPipeline(weights_path=weights_file)
+    alone = EncoderPipeline(weights_path=weights_file, object_scales=[1])
+    assert multi.object_scales == OBJECT_SCALES == (1.0, 0.71, 0.5, 0.35) and alone.object_scales == (1.0,)
+    assert alone.object_encoder_version == alone.weights_id
+    assert multi.object_encoder_version == f"{multi.weights_id}+objects:scales=1,0.71,0.5,0.35"
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    # A box with many key-points, and one that keeps too few below scale 1 (its smaller scales drop out).
+    regions = [{"bbox": [100, 80, 420, 400]}, {"bbox": [400, 300, 440, 340]}]
+    specs = prepare_regions(regions, 480, 640)
+    expected, kept = [], []
+    for spec in specs:
+        total, used = np.zeros(2048), []
+        for scale in OBJECT_SCALES:
+            features = extract_at_scale(multi.extractor, gray, scale)
+            inside = keypoints_in_region(features["keypoints"], spec)
+            inside = np.sort(inside[np.argsort(-features["scores"][inside], kind="stable")[:512]])
+            if inside.size < 5:
+                continue
+            region_set = (normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside])
+            total += alone.encode_sets([region_set])[0]  # the scale's own descriptor, not pooled
+            used.append(scale)
+        expected.append(total / np.linalg.norm(total))
+        kept.append(used)
+    assert kept[0] == list(OBJECT_SCALES) and kept[1] == [1.0, 0.71]  # too few key-points at 0.5 and 0.35
+    got = multi.encode(rgb, regions).objects
+    plain = alone.encode(rgb, regions).objects
+    assert [o.num_keypoints for o in got] == [o.num_keypoints for o in plain]  # scale 1's count, as before
+    for obj, want in zip(got, expected):
+        assert np.abs(obj.descriptor - want).max() < 1e-4
+    assert np.abs(got[0].descriptor - plain[0].descriptor).max() > 2e-4  # the other scales move it
+    # Whole frames are untouched by the object scales.
+    assert np.abs(multi.encode(rgb).objects[0].descriptor
+                  - EncoderPipeline(weights_path=weights_file, object_scales=[1]).encode(rgb).objects[0].descriptor).max() < 1e-6
+
+
+@pytest.mark.parametrize("what", ["frame", "object"])
 @pytest.mark.parametrize("scales, message", [([0.5, 1.0], "first must be 1"), ([1.0, 1.2], "distinct values in"),
                                              ([1.0, 0.5, 0.5], "distinct values in"), ([1.0, 0.0], "distinct values in")])
-def test_bad_frame_scales_are_refused(weights_file, scales, message, monkeypatch, tmp_path):
+def test_bad_image_scales_are_refused(weights_file, scales, message, monkeypatch, tmp_path, what):
     import json
 
     from aircode_server.config import Settings
     from pydantic import ValidationError
 
-    with pytest.raises(ValueError, match=message):
-        EncoderPipeline(weights_path=weights_file, frame_scales=scales)
-    monkeypatch.setenv("AIRCODE_FRAME_SCALES", json.dumps(scales))
-    with pytest.raises(ValidationError, match="frame_scales"):
+    with pytest.raises(ValueError, match=f"{what} scales .*{message}"):
+        EncoderPipeline(weights_path=weights_file, **{f"{what}_scales": scales})
+    monkeypatch.setenv(f"AIRCODE_{what.upper()}_SCALES", json.dumps(scales))
+    with pytest.raises(ValidationError, match=f"{what}_scales"):
         Settings(data_dir=tmp_path)
 
 

@@ -98,6 +98,9 @@ def test_the_settings_default_key_point_cap_is_the_encoders():
     from aircode_server.encoder.regions import FRAME_SCALES
 
     assert tuple(Settings.model_fields["frame_scales"].default) == FRAME_SCALES
+    from aircode_server.encoder.regions import OBJECT_SCALES
+
+    assert tuple(Settings.model_fields["object_scales"].default) == OBJECT_SCALES
     assert validation_conf["frame_max_keypoints"] == MAX_KEYPOINTS_PER_OBJECT  # frames validate as the service cuts them
 
 
@@ -172,5 +175,10 @@ def test_pool_over_scales_sums_each_frame_over_its_scales():
 
 def test_frame_encoding_names_scales_and_pooling():
     assert frame_encoding(FRAME_SCALES, FRAME_POOLING_GRIDS) == "frames:scales=1,0.71,0.5,0.35;pool=2x2@0.7,3x3@0.4"
+    from aircode_server.encoder.regions import object_encoding, object_scales_key
+
+    assert object_encoding((1.0,)) is None  # the bare weights id names objects at scale 1
+    assert object_encoding((1.0, 0.71, 0.5)) == "objects:scales=1,0.71,0.5"
+    assert object_scales_key([1, 0.5]) == "1,0.5"
     assert frame_encoding((1.0,), ()) == "frames:scales=1;pool=none"
     assert frame_encoding((1.0, 0.5), ((2, 0.6),)) != frame_encoding((1.0, 0.5), ((2, 0.7),))

@@ -13,6 +13,7 @@ from aircode_server.encoder import AirCode, EncoderPipeline, save_weights
 from aircode_server.evaluation.harness import (
     FeatureCache,
     ObjectSet,
+    add_scales,
     aircode_encoder,
     meanpool_encoder,
     object_set,
@@ -33,16 +34,24 @@ def untrained():
 
 @needs_shared
 def test_object_sets_match_pipeline_encode(untrained, tmp_path):
-    """Eval descriptors are the ones the server would store for the same region."""
+    """Eval descriptors are the ones the server would store for the same region, at its object
+    scales (each region's sets at the other scales from the key-point cache at each scale)."""
     from PIL import Image
 
     rgb = np.asarray(Image.open(TUD_FRAME).convert("RGB"))
     regions = [{"bbox": [399, 182, 520, 411]}, {"bbox": [282, 201, 374, 385]}]
     served = untrained.encode(rgb, regions)
+    assert len(untrained.object_scales) == 4
     features = FeatureCache(untrained.extractor, tmp_path / "cache")
-    sets = [object_set(features(TUD_FRAME), r) for r in regions]
+    sets = [add_scales(object_set(features(TUD_FRAME), r), r, lambda s: features(TUD_FRAME, s), untrained.object_scales)
+            for r in regions]
+    assert all(len(c.scales) == 3 for c in sets)
     ours = aircode_encoder(untrained)(sets)
     np.testing.assert_allclose(ours, np.stack([o.descriptor for o in served.objects]), atol=1e-5)
+    # At scale 1 alone, one set per region, as before.
+    one = EncoderPipeline(allow_untrained=True, object_scales=[1])
+    plain = aircode_encoder(one)([object_set(features(TUD_FRAME), r) for r in regions])
+    np.testing.assert_allclose(plain, np.stack([o.descriptor for o in one.encode(rgb, regions).objects]), atol=1e-5)
     # Second call reads the disk cache and gives identical key-points.
     again = FeatureCache(untrained.extractor, tmp_path / "cache")(TUD_FRAME)
     np.testing.assert_array_equal(again["keypoints"], features(TUD_FRAME)["keypoints"])
@@ -133,6 +142,7 @@ def test_end_to_end_tiny_run(tmp_path):
     results = json.loads((out / "results.json").read_text())
     assert results["config"]["frame_scales"] == [1.0, 0.71, 0.5, 0.35]
     assert results["relocalization"]["phototourism"]["frame_scales"] == [1.0, 0.71, 0.5, 0.35]
+    assert results["config"]["object_scales"] == results["matching"]["mot"]["object_scales"] == [1.0, 0.71, 0.5, 0.35]
     assert (out / "pr_curves.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "ap_by_gap.png").read_bytes()[:4] == b"\x89PNG"
     md = (out / "results.md").read_text()

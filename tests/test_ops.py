@@ -378,7 +378,7 @@ def test_objects_of_other_weights_are_counted_and_warned_about(tmp_path):
                          regions=[{"bbox": b} for b in render_scene(0).boxes])
             health, stats = db.health(), db.stats()
             assert health.objects_other_encoders == 3 and health.objects > 3
-            assert stats.per_encoder == {"aircode-sift128-000000000000": 3, health.weights: health.objects - 3}
+            assert stats.per_encoder == {"aircode-sift128-000000000000": 3, health.object_encoder: health.objects - 3}
             # Queries search only this server's descriptors: an old one's own vector does
             # not find it, and the k answers are all of this server's weights.
             own = db.add_descriptors(vectors[:1], [{"robot_id": "r", "map_id": "lab", "regions": [{"bbox": [0, 0, 9, 9]}]}])
@@ -415,7 +415,7 @@ def test_region_less_frames_described_otherwise_are_counted_and_not_searched(tmp
                                  regions=[{"bbox": b} for b in scene.boxes])
             (whole_obj,) = db.get_frame(whole.frame_id).objects
             assert whole_obj.encoder_version == health.frame_encoder
-            assert {o.encoder_version for o in db.get_frame(boxed.frame_id).objects} == {health.weights}
+            assert {o.encoder_version for o in db.get_frame(boxed.frame_id).objects} == {health.object_encoder}
             assert db.health().objects_other_encoders == 0
             found = db.relocalize(jpeg, min_score=-1.0).candidates
             assert found[0].frame_id == whole.frame_id and found[0].score > 0.999
@@ -429,7 +429,7 @@ def test_region_less_frames_described_otherwise_are_counted_and_not_searched(tmp
             health = db.health()
             assert health.weights in old_frame_encoder and health.frame_encoder != old_frame_encoder
             assert health.objects_other_encoders == 1
-            assert db.stats().per_encoder == {old_frame_encoder: 1, health.weights: len(scene.boxes)}
+            assert db.stats().per_encoder == {old_frame_encoder: 1, health.object_encoder: len(scene.boxes)}
             # The old region-less frame is not searched; the boxed frame's objects still are.
             found = db.relocalize(jpeg, min_score=-1.0, top_n=5).candidates
             assert found and whole.frame_id not in {c.frame_id for c in found}

@@ -294,7 +294,7 @@ class DescriptorBatchMeta(_Model):
 
     frames: list[DescriptorFrame] = Field(..., min_length=1)
     encoder_version: str | None = Field(
-        None, description="must be the server's weights id or its frame_encoder (/healthz) if given"
+        None, description="must be the server's object_encoder or its frame_encoder (/healthz) if given"
     )
 
 
@@ -319,10 +319,18 @@ class Health(_Public):
     # the encoder_version of a frame posted without regions: ``weights`` plus how such frames
     # are described (image scales, pooling boxes; AIRCODE_FRAME_SCALES / AIRCODE_FRAME_POOLING)
     frame_encoder: str | None = None
+    # the encoder_version of an object (a region a client sends): ``weights``, plus its image
+    # scales (AIRCODE_OBJECT_SCALES) when objects are described at more than their own
+    object_encoder: str | None = None
+    # the default min_score of revisit queries and of relocalization with regions (AIRCODE_MIN_SCORE,
+    # else the weights card's validated threshold for the served object scales), and of
+    # relocalization without regions (AIRCODE_FRAME_MIN_SCORE; -1 = rank with no threshold)
+    min_score: float | None = None
+    frame_min_score: float | None = None
     keypoints: str
     objects: int
     model_card: dict | None = None
-    # stored objects whose descriptors other encoders made (neither ``weights`` nor
+    # stored objects whose descriptors other encoders made (neither ``object_encoder`` nor
     # ``frame_encoder``): their scores against this server's queries mean nothing; re-ingest
     # their frames
     objects_other_encoders: int = 0

@@ -43,9 +43,17 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
             log.warning(
                 "%d stored objects were encoded by other encoders (%s), not %s: their scores against "
                 "this server's queries mean nothing; re-ingest their frames, or serve the weights and "
-                "frame settings that made them (AIRCODE_WEIGHTS_PATH, AIRCODE_FRAME_SCALES, AIRCODE_FRAME_POOLING)",
+                "frame and object settings that made them (AIRCODE_WEIGHTS_PATH, AIRCODE_FRAME_SCALES, AIRCODE_FRAME_POOLING, "
+                "AIRCODE_OBJECT_SCALES)",
                 sum(other.values()), ", ".join(f"{v}: {n}" for v, n in sorted(other.items())),
                 " or ".join(svc.encoder_versions),
+            )
+        if settings.min_score is None and tuple(svc.pipeline.object_scales) != (1.0,) and svc.object_scales_threshold is None:
+            log.warning(
+                "the weights' model card has no validated match threshold for objects described at scales %s "
+                "(AIRCODE_OBJECT_SCALES; 'aircode-db object-scales' records one): the default min_score is the "
+                "card's scale-1 threshold %.4g; set AIRCODE_MIN_SCORE to choose another",
+                list(svc.pipeline.object_scales), svc.default_min_score,
             )
         try:
             yield

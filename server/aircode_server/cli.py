@@ -65,6 +65,12 @@ def _scale_positions(argv: list[str]) -> int:
     return scale_positions_main(argv)
 
 
+def _object_scales(argv: list[str]) -> int:
+    from aircode_server.training.object_scales import object_scales_main
+
+    return object_scales_main(argv)
+
+
 def _whiten_frames(argv: list[str]) -> int:
     from aircode_server.training.frame_whiten import whiten_frames_main
 
@@ -120,6 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(see 'aircode-db scale-positions --help')", add_help=False)
     sub.add_parser("whiten-frames", help="whole frames' own learned whitening, chosen on validation frames "
                    "(see 'aircode-db whiten-frames --help')", add_help=False)
+    sub.add_parser("object-scales", help="score objects described at several image scales on validation and record "
+                   "their match thresholds on the model card (see 'aircode-db object-scales --help')", add_help=False)
     sub.add_parser("ingest", help="post a recorded image sequence to a server, poses from a TUM trajectory "
                    "(see 'aircode-db ingest --help'; also aircode-ingest, with the SDK alone)", add_help=False)
     return parser
@@ -132,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # These subcommands own their argument parsers.
     own = {"train": _train, "eval": _eval, "average-weights": _average, "whiten": _whiten,
-           "scale-positions": _scale_positions, "whiten-frames": _whiten_frames, "ingest": _ingest}
+           "scale-positions": _scale_positions, "whiten-frames": _whiten_frames, "object-scales": _object_scales,
+           "ingest": _ingest}
     if argv and argv[0] in own:
         return own[argv[0]](argv[1:])
     args = build_parser().parse_args(argv)

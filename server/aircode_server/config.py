@@ -10,7 +10,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -60,6 +60,14 @@ class Settings(BaseSettings):
         "the scales' pooled descriptors (docs/TRAINING.md stage 32: chosen on validation frames; about 3.3x the frame's CPU "
         "time, bench/frame_pooling.py); [1] = the frame alone. Regions a client sends are never rescaled",
     )
+    object_scales: list[float] = Field(
+        [1.0, 0.71, 0.5, 0.35],  # = encoder.regions.OBJECT_SCALES (a test checks)
+        description="image scales of an object (a region a client sends): its key-points inside the region are cut "
+        "again from those detected on the frame resized by each scale after the first (which must be 1), and its "
+        "descriptor is the normalised sum of the scales' descriptors (docs/TRAINING.md stage 33: chosen on validation "
+        "objects; its default min_score is the weights card's validated threshold for these scales, "
+        "'aircode-db object-scales'); [1] = the region alone, as before stage 33, whose objects the bare weights id names",
+    )
     torch_threads: int | None = Field(None, description="torch intra-op threads; None = torch default")
     encoder_precision: Literal["auto", "fp32", "bf16", "int8"] = Field(
         "auto",
@@ -81,14 +89,15 @@ class Settings(BaseSettings):
     json_logs: bool = Field(True, description="log JSON lines (one per request, with its request id); False = plain text")
 
 
-    @field_validator("frame_scales")
+    @field_validator("frame_scales", "object_scales")
     @classmethod
-    def _frame_scales(cls, value: list[float]) -> list[float]:
+    def _image_scales(cls, value: list[float], info: ValidationInfo) -> list[float]:
         # As encoder.regions.check_frame_scales, repeated so that loading settings imports no torch.
+        what = info.field_name.split("_")[0]
         if not value or value[0] != 1.0:
-            raise ValueError("the first frame scale must be 1 (the frame itself)")
+            raise ValueError(f"the first {what} scale must be 1 (the {'frame' if what == 'frame' else 'region'} itself)")
         if any(not 0.0 < v < 1.0 for v in value[1:]) or len(set(value)) != len(value):
-            raise ValueError("after the first, frame scales must be distinct values in (0, 1)")
+            raise ValueError(f"after the first, {what} scales must be distinct values in (0, 1)")
         return value
 
     def store_options(self) -> dict:

@@ -74,6 +74,7 @@ class AirCodeService:
             allow_untrained=settings.allow_untrained,
             frame_pooling=FRAME_POOLING_GRIDS if settings.frame_pooling else (),
             frame_scales=settings.frame_scales,
+            object_scales=settings.object_scales,
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         store = Store(settings.data_dir, dim=2048, **settings.store_options())
@@ -89,10 +90,14 @@ class AirCodeService:
         return self.pipeline.frame_encoder_version
 
     @property
+    def object_encoder_version(self) -> str:
+        return self.pipeline.object_encoder_version
+
+    @property
     def encoder_versions(self) -> tuple[str, str]:
-        """The encoders whose descriptors this server's queries compare: its weights' objects
-        and its region-less frames (described at its frame scales and pooling)."""
-        return self.weights_id, self.frame_encoder_version
+        """The encoders whose descriptors this server's queries compare: its objects (described
+        at its object scales) and its region-less frames (at its frame scales and pooling)."""
+        return self.object_encoder_version, self.frame_encoder_version
 
     @property
     def keypoints_name(self) -> str:
@@ -106,9 +111,26 @@ class AirCodeService:
     def default_min_score(self) -> float:
         if self.settings.min_score is not None:
             return self.settings.min_score
+        validated = self.object_scales_threshold
+        if validated is not None:
+            return validated
         card = self.pipeline.model_card or {}
         thr = card.get("threshold")
         return float(thr) if thr is not None else FALLBACK_MIN_SCORE
+
+    @property
+    def object_scales_threshold(self) -> float | None:
+        """The weights card's validated threshold for objects described at this server's object
+        scales (``aircode-db object-scales``), None at scale 1 alone (the card's ``threshold``) or
+        when the card has none for them."""
+        from aircode_server.encoder.regions import object_scales_key
+
+        scales = self.pipeline.object_scales
+        if tuple(scales) == (1.0,):
+            return None
+        thresholds = ((self.pipeline.model_card or {}).get("object_scales") or {}).get("thresholds") or {}
+        thr = thresholds.get(object_scales_key(scales))
+        return None if thr is None else float(thr)
 
     def objects_of_other_encoders(self, stats: dict | None = None) -> dict[str, int]:
         """Stored objects per encoder other than this server's (``encoder_versions``): other
@@ -218,8 +240,9 @@ class AirCodeService:
                 track_id=o.track_id,
                 num_keypoints=o.num_keypoints,
                 descriptor=o.descriptor,
-                # A region-less frame's one descriptor is described as frames are (scales, pooling).
-                encoder_version=self.weights_id if meta.regions is not None else self.frame_encoder_version,
+                # A region-less frame's one descriptor is described as frames are (scales, pooling),
+                # a region's as objects are (scales).
+                encoder_version=self.object_encoder_version if meta.regions is not None else self.frame_encoder_version,
             )
             for o in encoded.objects
         ]
@@ -232,7 +255,7 @@ class AirCodeService:
         if meta.encoder_version is not None and meta.encoder_version not in self.encoder_versions:
             raise Conflict(
                 f"descriptors were made with encoder '{meta.encoder_version}' but this server stores "
-                f"'{self.weights_id}' (objects) and '{self.frame_encoder_version}' (region-less frames); "
+                f"'{self.object_encoder_version}' (objects) and '{self.frame_encoder_version}' (region-less frames); "
                 "descriptors of different encoders cannot be compared"
             )
         expected = sum(len(f.regions) for f in meta.frames)
@@ -261,7 +284,7 @@ class AirCodeService:
                         track_id=region.track_id,
                         num_keypoints=int(f.num_keypoints[i]) if f.num_keypoints else 0,
                         descriptor=descriptors[row],
-                        encoder_version=meta.encoder_version or self.weights_id,
+                        encoder_version=meta.encoder_version or self.object_encoder_version,
                     )
                 )
                 row += 1

@@ -21,12 +21,14 @@ from .regions import (
     FRAME_POOLING_GRIDS,
     FRAME_SCALES,
     MAX_KEYPOINTS_PER_OBJECT,
+    OBJECT_SCALES,
     check_frame_pooling,
     check_frame_scales,
     frame_encoding,
     frame_pooling_parts,
     keypoints_in_region,
     normalize_positions,
+    object_encoding,
     pool_descriptors,
     pool_with_extras,
     prepare_regions,
@@ -105,7 +107,12 @@ class EncoderPipeline:
         frame_scales: image scales of a region-less frame (regions.FRAME_SCALES): key-points are
             detected again on the frame resized by each scale after the first (1), each scale's
             set gets the pooled frame descriptor, and the frame's descriptor is their normalised
-            sum, whitened once. (1,) = the frame alone. Regions are never rescaled.
+            sum, whitened once. (1,) = the frame alone.
+        object_scales: image scales of an object, a region a client sends (regions.OBJECT_SCALES):
+            the key-points inside the region are cut again from those detected on the frame
+            resized by each scale after the first, each scale's set is encoded, and the object's
+            descriptor is their normalised sum (a scale where the region keeps fewer than
+            ``min_keypoints`` is left out). (1,) = the region alone, as before stage 33.
     """
 
     def __init__(
@@ -124,6 +131,7 @@ class EncoderPipeline:
         flush_denormal: bool = False,
         frame_pooling: Any = FRAME_POOLING_GRIDS,
         frame_scales: Any = FRAME_SCALES,
+        object_scales: Any = OBJECT_SCALES,
     ):
         if keypoints not in KEYPOINT_DIMS:
             raise ValueError(f"unknown key-points backend {keypoints!r}; known: {sorted(KEYPOINT_DIMS)}")
@@ -141,6 +149,7 @@ class EncoderPipeline:
             torch.set_flush_denormal(True)
         self.frame_pooling = check_frame_pooling(frame_pooling)
         self.frame_scales = check_frame_scales(frame_scales)
+        self.object_scales = check_frame_scales(object_scales, "object")
         self.precision = precision
         self.keypoints_name = keypoints
         self.max_keypoints_per_object = int(max_keypoints_per_object)
@@ -193,6 +202,13 @@ class EncoderPipeline:
         return f"{self.weights_id}+{frame_encoding(self.frame_scales, self.frame_pooling)}"
 
     @property
+    def object_encoder_version(self) -> str:
+        """The encoder of an object's (a sent region's) descriptor: the weights id, plus its
+        ``object_encoding`` (image scales) when it is described at more than its own scale."""
+        extra = object_encoding(self.object_scales)
+        return self.weights_id if extra is None else f"{self.weights_id}+{extra}"
+
+    @property
     def inference_model(self) -> AirCodeInference:
         """The fused copy of ``model`` that encodes; rebuilt whenever ``model``'s tensors change."""
         # Tensor version counters move on every in-place write (load_state_dict, optimizer steps),
@@ -243,9 +259,10 @@ class EncoderPipeline:
         kept key-points, positions normalised to the frame) get the pooled frame descriptor,
         whitened as whole frames when the weights carry a frame whitening.
 
-        ``scale_sets[i]``: the frame's key-point sets at its other image scales (``frame_scales``
-        after the first; a scale with too few key-points left out); frame i's descriptor is then
-        the normalised sum of the pooled descriptors of all its scales, before the whitening."""
+        ``scale_sets[i]``: set i's key-point sets at its other image scales (``frame_scales`` or
+        ``object_scales`` after the first; a scale with too few key-points left out); its
+        descriptor is then the normalised sum of its descriptors at all its scales (a frame's
+        each pooled as the frame is), before a frame's whitening."""
         flags = list(whole_frame or [False] * len(sets))
         if len(flags) != len(sets):
             raise ValueError(f"whole_frame has {len(flags)} flags for {len(sets)} sets")
@@ -253,10 +270,8 @@ class EncoderPipeline:
         if len(extra) != len(sets):
             raise ValueError(f"scale_sets has {len(extra)} entries for {len(sets)} sets")
         owners = [i for i, more in enumerate(extra) for _ in more]
-        if any(not flags[i] for i in owners):
-            raise ValueError("scale_sets given for a set that is not a whole frame")
         every = [*sets, *(s for more in extra for s in more)]
-        parts, groups = frame_pooling_parts(every, flags + [True] * len(owners), self.frame_pooling, self.min_keypoints)
+        parts, groups = frame_pooling_parts(every, flags + [flags[i] for i in owners], self.frame_pooling, self.min_keypoints)
         pooled = pool_descriptors(self.encode_sets(parts), groups)
         out = pool_with_extras(pooled[: len(sets)], pooled[len(sets) :], owners)
         frames = np.flatnonzero(np.asarray(flags, bool))
@@ -279,6 +294,19 @@ class EncoderPipeline:
             if inside.size < self.min_keypoints:
                 continue
             out.append((normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]))
+        return out
+
+    def object_scale_sets(self, gray: np.ndarray, specs: list[Any]) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+        """Each region's key-point sets at ``object_scales`` after the first: detected once per
+        scale on the resized frame, positions mapped back, cut and normalised as the region itself
+        is; a scale where a region keeps fewer than ``min_keypoints`` is left out of its sets."""
+        out: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in specs]
+        for scale in self.object_scales[1:]:
+            features = extract_at_scale(self.extractor, gray, scale)
+            for sets, spec in zip(out, specs):
+                inside = self._kept_keypoints(features, spec)
+                if inside.size >= self.min_keypoints:
+                    sets.append((normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]))
         return out
 
     def _kept_keypoints(self, features: dict[str, np.ndarray], spec: Any) -> np.ndarray:
@@ -327,6 +355,8 @@ class EncoderPipeline:
         scale_sets = None
         if regions is None and sets and len(self.frame_scales) > 1:
             scale_sets = [self.frame_scale_sets(gray)]
+        elif regions is not None and sets and len(self.object_scales) > 1:
+            scale_sets = self.object_scale_sets(gray, [spec for spec, _ in pending])
         descriptors = self.encode_objects(sets, [regions is None] * len(sets), scale_sets)
         for (spec, count), descriptor in zip(pending, descriptors):
             frame.objects.append(

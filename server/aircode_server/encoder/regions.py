@@ -38,6 +38,17 @@ FRAME_POOLING_GRIDS: tuple[tuple[int, float], ...] = ((2, 0.7), (3, 0.4))
 # bench/frame_pooling_validation.py --frame-scales, docs/TRAINING.md).
 FRAME_SCALES: tuple[float, ...] = (1.0, 0.71, 0.5, 0.35)
 
+# Image scales of an object (a region a client sends), as of a region-less frame: its key-points
+# inside the region are cut again from the frame's key-points detected on the frame resized by each
+# scale, each scale's set is encoded on its own, and the object's descriptor is the normalised sum
+# over the scales where it keeps at least min_keypoints (the first scale decides whether it has a
+# descriptor at all). A tracked object seen nearer or farther, or blurred by motion, keeps its
+# coarse structure at the smaller scales. Chosen on the trainer's validation objects (stage 33:
+# mean AP of masks, boxes and both bent 0.885 at scale 1, +0.033 with 0.71, +0.041 with 0.5 too and
+# +0.043 with 0.35 as well; bench/object_scales_validation.py, docs/TRAINING.md). (1,) = the region
+# alone, the encoding before stage 33 and the one the bare weights id names.
+OBJECT_SCALES: tuple[float, ...] = (1.0, 0.71, 0.5, 0.35)
+
 OUTSIDE_IMAGE = "region lies outside the image"
 EMPTY_MASK = "region mask covers no pixel of the image"
 
@@ -176,15 +187,26 @@ def check_frame_pooling(grids: Any) -> tuple[tuple[int, float], ...]:
     return tuple(out)
 
 
-def check_frame_scales(scales: Any) -> tuple[float, ...]:
-    """Validate image scales of a region-less frame -> a tuple: 1 first (the frame itself), then
-    distinct values in (0, 1); () or (1,) = the frame alone."""
+def check_frame_scales(scales: Any, what: str = "frame") -> tuple[float, ...]:
+    """Validate image scales of a region-less frame (or, ``what`` "object", of a region) -> a
+    tuple: 1 first (the image itself), then distinct values in (0, 1); () or (1,) = the image alone."""
     out = tuple(float(v) for v in (scales or (1.0,)))
     if out[0] != 1.0:
-        raise ValueError(f"frame scales {list(out)}: the first must be 1 (the frame itself)")
+        raise ValueError(f"{what} scales {list(out)}: the first must be 1 (the image itself)")
     if any(not 0.0 < v < 1.0 for v in out[1:]) or len(set(out)) != len(out):
-        raise ValueError(f"frame scales {list(out)}: after the first, need distinct values in (0, 1)")
+        raise ValueError(f"{what} scales {list(out)}: after the first, need distinct values in (0, 1)")
     return out
+
+
+def object_scales_key(scales: Any) -> str:
+    """Image scales in a few characters, ``1,0.71,0.5``: how stored encodings and model cards name them."""
+    return ",".join(f"{float(v):g}" for v in scales)
+
+
+def object_encoding(scales: tuple[float, ...]) -> str | None:
+    """How an object (a sent region) is described beyond the weights: ``objects:scales=1,0.71``,
+    or None at scale 1 alone, which the bare weights id has always named."""
+    return None if tuple(scales) == (1.0,) else f"objects:scales={object_scales_key(scales)}"
 
 
 def frame_encoding(scales: tuple[float, ...], grids: tuple[tuple[int, float], ...]) -> str:

@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .datasets import DatasetError, list_images
-from .harness import FeatureCache, Method, ObjectSet, encode_all, load_gray, object_set
+from .harness import FeatureCache, Method, ObjectSet, add_scales, encode_all, load_gray, object_set
 from .metrics import average_precision, best_f1_threshold
 
 warp_default_conf = {
@@ -165,13 +165,15 @@ def build_validation_set(
     min_keypoints: int = 5,
     max_keypoints: int = 512,
     progress: bool = True,
+    object_scales: tuple[float, ...] = (1.0,),
     **warp_conf,
 ) -> ValidationSet:
     """Original/warped object pairs from validation images (see the module docstring).
 
     Objects smaller than ``min_area`` pixels, or with too few key-points in either view,
     are left out; images are taken in file order until ``max_images`` or
-    ``max_objects`` is reached.
+    ``max_objects`` is reached. ``object_scales`` after the first: both views of each object
+    also get their sets at those image scales (harness.add_scales), as the evaluation's objects.
     """
     conf = {**warp_default_conf, **warp_conf}
     images = load_validation_images(path)
@@ -197,6 +199,11 @@ def build_validation_set(
             b = object_set(feats_b, {"mask": mask_b}, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
             if isinstance(a, str) or isinstance(b, str):
                 continue
+            if len(object_scales) > 1:
+                cuts = {"min_keypoints": min_keypoints, "max_keypoints": max_keypoints}
+                add_scales(a, {"mask": mask}, lambda s, p=item.path: features(p, s), object_scales, **cuts)
+                key = f"warped:{item.path}:{seed}:{gi}:{sorted(conf.items())}"
+                add_scales(b, {"mask": mask_b}, lambda s, g=warped, k=key: features.extract(g, k, s), object_scales, **cuts)
             out.view_a.append(a)
             out.view_b.append(b)
             out.groups.append(gi)

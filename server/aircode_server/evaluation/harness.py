@@ -102,10 +102,12 @@ class FeatureCache:
             tmp.replace(disk)
         return self._remember(key, value)
 
-    def extract(self, gray: np.ndarray, key: str) -> dict:
+    def extract(self, gray: np.ndarray, key: str, scale: float = 1.0) -> dict:
+        """``gray``'s key-points (``scale`` < 1: of it resized by it, as ``__call__``), in memory under ``key``."""
+        key = key if scale == 1.0 else f"{key}@{scale!r}"
         if key in self.memory:
             return self.memory[key]
-        return self._remember(key, self._extract(gray))
+        return self._remember(key, self._extract(gray, scale))
 
     def _extract(self, gray: np.ndarray, scale: float = 1.0) -> dict:
         out = extract_at_scale(self.extractor, gray, scale)
@@ -126,8 +128,9 @@ class ObjectSet:
     descriptors: np.ndarray  # (n, D) float32 key-point descriptors
     bbox: list[float]
     whole_frame: bool = False  # a region-less frame: AirCode pools its descriptor (EncoderPipeline.frame_pooling)
-    # A whole frame's sets at its other image scales (EncoderPipeline.frame_scale_sets): every method
-    # describes the frame by the normalised sum of its descriptors of all scales.
+    # Its sets at its other image scales (EncoderPipeline.frame_scale_sets for a whole frame,
+    # object_scale_sets for a region; add_scales): every method describes it by the normalised sum
+    # of its descriptors of all scales.
     scales: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
 
 
@@ -154,6 +157,26 @@ def object_set(
         inside = np.sort(inside[strongest])
     positions = normalize_positions(features["keypoints"][inside], spec.bbox)
     return ObjectSet(positions, np.asarray(features["descriptors"][inside], np.float32), list(spec.bbox), region is None)
+
+
+def add_scales(
+    cut: ObjectSet,
+    region: dict | None,
+    features_at: Callable[[float], dict],
+    scales: tuple[float, ...],
+    *,
+    min_keypoints: int = 5,
+    max_keypoints: int = MAX_KEYPOINTS_PER_OBJECT,
+) -> ObjectSet:
+    """``cut`` (``region``'s set at scale 1; None = the whole frame) with its sets at ``scales``
+    after the first in ``cut.scales``: the same region cut from ``features_at(scale)``, the image's
+    key-points detected on it resized by the scale, as EncoderPipeline cuts a frame's or an object's
+    other scales; a scale where the region keeps fewer than ``min_keypoints`` is left out."""
+    for scale in scales[1:]:
+        other = object_set(features_at(scale), region, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+        if not isinstance(other, str):
+            cut.scales.append((other.positions, other.descriptors))
+    return cut
 
 
 # ---------------------------------------------------------------- methods
@@ -197,7 +220,7 @@ def aircode_encoder(pipeline: Any, batch_size: int = 16) -> Callable[[list[Objec
 
 def sum_over_scales(sets: list[ObjectSet], describe: Callable[[list[np.ndarray]], np.ndarray]) -> np.ndarray:
     """``describe`` (key-point descriptor sets -> unit rows) of each set; a set with ``scales``
-    gets the normalised sum of its rows over all its scales, as AirCode describes such a frame."""
+    gets the normalised sum of its rows over all its scales, as AirCode describes such a frame or object."""
     out = np.asarray(describe([s.descriptors for s in sets]), np.float32)
     owners = [i for i, s in enumerate(sets) for _ in s.scales]
     if not owners:

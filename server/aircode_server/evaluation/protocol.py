@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from ..query.relocalize import relocalize_dense
 from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
-from .harness import FeatureCache, Method, ObjectSet, encode_all, object_set
+from .harness import FeatureCache, Method, ObjectSet, add_scales, encode_all, object_set
 from .metrics import average_precision, best_f1_threshold, downsample_curve, precision_recall_curve, precision_recall_f1, recall_at_k
 from .stats import paired_bootstrap_ap, retrieval_statistics
 
@@ -142,8 +142,14 @@ def evaluate_matching(
     progress: bool = True,
     cut: Callable[..., ObjectSet | str] = cut_annotation,
     bootstrap: int = 1000,
+    object_scales: tuple[float, ...] = (1.0,),
 ) -> dict:
     """Object matching over frame pairs (t, t+d); see the module docstring.
+
+    ``object_scales`` after the first: each object also gets its region's key-point sets cut from
+    the frame's key-points detected on it resized by them (harness.add_scales, as
+    EncoderPipeline.object_scale_sets cuts them), and every method describes it by the normalised
+    sum over its scales; the objects are those with enough key-points at scale 1.
 
     ``cut(obj, frame_features, min_keypoints=, max_keypoints=)`` gives an annotation's
     key-point set or why it has none (default ``cut_annotation``). ``bootstrap`` > 0: that many
@@ -187,6 +193,9 @@ def evaluate_matching(
                     reason = f"fewer than {min_keypoints} key-points" if got.startswith("only") else got
                     skip_reasons[reason] = skip_reasons.get(reason, 0) + 1
                     continue
+                if len(object_scales) > 1:
+                    add_scales(got, region_of(obj), lambda s, p=obj.image_path: features(p, s), object_scales,
+                               min_keypoints=min_keypoints, max_keypoints=max_keypoints)
                 rows.append(len(sets))
                 entries.append((si, t, obj.identity))
                 folders.append(str(Path(obj.image_path).parent))
@@ -261,6 +270,7 @@ def evaluate_matching(
             }
     return {
         "kind": "matching",
+        **({"object_scales": [float(v) for v in object_scales]} if len(object_scales) > 1 else {}),
         "gaps": result_gaps,
         "objects_encoded": len(sets),
         "objects_skipped": skipped,
@@ -303,10 +313,8 @@ def evaluate_retrieval(
             cut = object_set(feats, region, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
             if not isinstance(cut, str):
                 if region is None:
-                    for scale in frame_scales[1:]:
-                        other = object_set(features(p, scale), None, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
-                        if not isinstance(other, str):
-                            cut.scales.append((other.positions, other.descriptors))
+                    add_scales(cut, None, lambda s, p=p: features(p, s), frame_scales,
+                               min_keypoints=min_keypoints, max_keypoints=max_keypoints)
                 valid.append(i)
                 sets.append(cut)
     db_rows = np.array([row[p] for p in dataset.database])

@@ -97,6 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="image scales of a region-less frame, the first 1 (default: the service's, "
                    "encoder.regions.FRAME_SCALES; '1' = the frame alone). Every method, baselines included, describes "
                    "a whole frame by the normalised sum of its descriptors over these scales, from the same key-points")
+    p.add_argument("--object-scales", type=float, nargs="+", default=None, metavar="S",
+                   help="image scales of an object (an annotated region), the first 1 (default: the service's, "
+                   "encoder.regions.OBJECT_SCALES; '1' = the region alone, the protocol before stage 33). Every method, "
+                   "baselines included, describes an object by the normalised sum of its descriptors over these scales, "
+                   "from the same key-points")
     p.add_argument("--min-keypoints", type=int, default=5, help="objects with fewer key-points are not encoded")
     p.add_argument("--seed", type=int, default=0, help="seed of every subsampling and warp")
     p.add_argument("--reloc-grid", type=int, default=0, metavar="N",
@@ -173,6 +178,19 @@ def model_card_threshold(card: dict | None) -> float | None:
     return None
 
 
+def card_threshold_at(card: dict | None, object_scales: tuple[float, ...]) -> float | None:
+    """The operating threshold a model card states for objects described at ``object_scales``: its
+    validated one for them (``object_scales.thresholds``, aircode-db object-scales) when they are
+    more than scale 1 and it has one, else ``model_card_threshold``, as the service picks its default."""
+    from aircode_server.encoder.regions import object_scales_key
+
+    if card and tuple(object_scales) != (1.0,):
+        thr = ((card.get("object_scales") or {}).get("thresholds") or {}).get(object_scales_key(object_scales))
+        if isinstance(thr, (int, float)):
+            return float(thr)
+    return model_card_threshold(card)
+
+
 def _dataset_images(ds: MatchingDataset | RetrievalDataset) -> set[Path]:
     if isinstance(ds, RetrievalDataset):
         return {p.resolve() for p in [*ds.database, *ds.queries]}
@@ -223,12 +241,16 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     gaps = _parse_gaps(args.gaps)
     if args.bootstrap < 0:
         raise EvalError(f"--bootstrap must be >= 0, got {args.bootstrap}")
-    from aircode_server.encoder.regions import FRAME_SCALES, check_frame_scales
+    from aircode_server.encoder.regions import FRAME_SCALES, OBJECT_SCALES, check_frame_scales
 
     try:
         frame_scales = check_frame_scales(FRAME_SCALES if args.frame_scales is None else args.frame_scales)
     except ValueError as exc:
         raise EvalError(f"--frame-scales: {exc}") from exc
+    try:
+        object_scales = check_frame_scales(OBJECT_SCALES if args.object_scales is None else args.object_scales, "object")
+    except ValueError as exc:
+        raise EvalError(f"--object-scales: {exc}") from exc
     if args.reloc_grid < 0 or not 0.0 < args.reloc_grid_box <= 1.0:
         raise EvalError(f"--reloc-grid must be >= 0 and --reloc-grid-box in (0, 1], got {args.reloc_grid} and {args.reloc_grid_box}")
     methods_wanted = _parse_methods(args.methods)
@@ -265,6 +287,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         num_threads=args.threads,
         frame_pooling=() if args.no_frame_pooling else FRAME_POOLING_GRIDS,
         frame_scales=frame_scales,
+        object_scales=object_scales,
         precision=resolve_precision(args.precision),
     )
     try:
@@ -329,8 +352,8 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         calibrate_path = default_val if default_val.is_dir() else None
     else:
         calibrate_path = Path(calibrate_spec) if explicit_calibration else None
-    card_thr = {f"aircode:{name}": model_card_threshold(other.model_card) for name, other in compared.items()}
-    card_thr["aircode"] = model_card_threshold(pipeline.model_card) if pipeline is not None else None
+    card_thr = {f"aircode:{name}": card_threshold_at(other.model_card, object_scales) for name, other in compared.items()}
+    card_thr["aircode"] = card_threshold_at(pipeline.model_card, object_scales) if pipeline is not None else None
     to_calibrate = []
     for m in methods:
         has_card = m.name in card_thr  # a trained AirCode row: its weights' card may hold the threshold
@@ -351,7 +374,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         val = build_validation_set(
             calibrate_path, features, max_images=args.calibrate_max_images, max_objects=args.calibrate_max_objects,
             seed=args.seed, min_keypoints=args.min_keypoints, max_keypoints=args.max_keypoints_per_object,
-            progress=progress,
+            progress=progress, object_scales=object_scales,
         )
         for m in to_calibrate:
             if progress:
@@ -383,6 +406,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             "max_keypoints_per_object": args.max_keypoints_per_object,
             "aircode_frame_pooling": describe_frame_pooling(pipeline_conf["frame_pooling"]),
             "frame_scales": list(frame_scales),
+            "object_scales": list(object_scales),
             "aircode_precision": pipeline_conf["precision"],
             "min_keypoints": args.min_keypoints,
             "seed": args.seed,
@@ -405,7 +429,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             res = evaluate_matching(
                 ds, methods, features, gaps, max_frames=max_frames, max_pairs=max_pairs, seed=args.seed,
                 min_keypoints=args.min_keypoints, max_keypoints=args.max_keypoints_per_object, progress=progress,
-                bootstrap=args.bootstrap,
+                bootstrap=args.bootstrap, object_scales=object_scales,
             )
             results["matching"][ds.name] = res
             cut = [s for s in res["sampling"] if s["frames_used"] < s["annotated_frames"]]

@@ -398,3 +398,87 @@ def mean_descriptor_baseline(pairs: list[ObjectPair]) -> dict[str, float]:
         return means / np.maximum(np.linalg.norm(means, axis=1, keepdims=True), 1e-12)
 
     return revisit_metrics(pool([p.descriptors_a for p in pairs]), pool([p.descriptors_b for p in pairs]))
+
+
+# The instance sets an object-scale row is scored on: build_validation_pairs options of each. The
+# neighbour boxes are left out: their boxes are drawn against each scale's own key-points, so they
+# are not the same boxes at two scales.
+OBJECT_SCALE_SETS: dict[str, dict[str, bool]] = {
+    "mask": {}, "box": {"boxes": True}, "bent": {"bent": True}, "bent_box": {"boxes": True, "bent": True},
+}
+
+
+def sum_objects_over_scales(
+    reference: Sequence[ObjectPair], per_scale: Sequence[tuple[Sequence[ObjectPair], np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Both views' descriptors of the ``reference`` objects, each the normalised sum of its rows
+    at every scale where it has a pair (objects matched by image and object index).
+    ``per_scale``: (pairs, view-a rows, view-b rows) per image scale, unit rows."""
+    where = {(p.image_index, p.object_index): i for i, p in enumerate(reference)}
+    dim = per_scale[0][1].shape[1]
+    sums = np.zeros((2, len(reference), dim), np.float64)
+    for pairs, a, b in per_scale:
+        for row, p in enumerate(pairs):
+            i = where.get((p.image_index, p.object_index))
+            if i is not None:
+                sums[0, i] += a[row]
+                sums[1, i] += b[row]
+    sums /= np.maximum(np.linalg.norm(sums, axis=2, keepdims=True), 1e-12)
+    return sums[0].astype(np.float32), sums[1].astype(np.float32)
+
+
+def object_scale_rows(
+    model: AirCode | AirCodeInference,
+    records: list[ImageRecord],
+    extractor: Any,
+    rows: Sequence[tuple[float, ...]],
+    *,
+    cache_dir: str | Path | None = None,
+    seeds: Sequence[int] = (validation_conf["seed"],),
+    sets: Sequence[str] = tuple(OBJECT_SCALE_SETS),
+    view_conf: dict[str, Any] | None = None,
+    on_set: Callable[[int, str, dict[tuple[float, ...], dict[str, float]]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """The validation objects described at each row's image scales (as EncoderPipeline's
+    ``object_scales`` describes a region): key-points detected again on both views resized by each
+    scale (keypoints.ScaledExtractor), each object's set at each scale encoded, and its descriptor
+    the normalised sum over the scales where it has a pair. The objects are those of scale 1 (the
+    pairs the trainer validates); one without a pair at a smaller scale has the scales it has.
+
+    Returns one dict per row: ``object_scales``, per-set ``ap``, ``threshold`` (best-F1, match =
+    score > threshold; the mask one is the service's default ``min_score`` for that encoding) and
+    ``recall_at_1``, each the mean over ``seeds``; ``mean`` (of the sets' APs) and ``num_objects``
+    per set. ``on_set(seed, set name, {row: metrics})`` reports each set as it is scored."""
+    from ..encoder.keypoints import ScaledExtractor
+
+    rows = [tuple(float(v) for v in r) for r in rows]
+    if any(not r or r[0] != 1.0 for r in rows):
+        raise ValueError(f"every row's image scales must start at 1, got {rows}")
+    scales = sorted({v for r in rows for v in r}, reverse=True)
+    found: dict[tuple[tuple[float, ...], str], list[dict[str, float]]] = {(r, s): [] for r in rows for s in sets}
+    counts: dict[str, int] = {}
+    for seed in seeds:
+        for name in sets:
+            per_scale = {}
+            for v in scales:
+                pairs = build_validation_pairs(records, ScaledExtractor(extractor, v), cache_dir=cache_dir,
+                                               view_conf=view_conf, conf={"seed": int(seed)}, **OBJECT_SCALE_SETS[name])
+                pairs = [p for p in pairs if p.object_index >= 0]
+                per_scale[v] = (pairs, encode_pair_side(model, pairs, "a"), encode_pair_side(model, pairs, "b"))
+            reference = per_scale[1.0][0]
+            counts[name] = len(reference)
+            scored = {}
+            for r in rows:
+                scored[r] = revisit_metrics(*sum_objects_over_scales(reference, [per_scale[v] for v in r]))
+                found[r, name].append(scored[r])
+            if on_set is not None:
+                on_set(int(seed), name, scored)
+    out = []
+    for r in rows:
+        row: dict[str, Any] = {"object_scales": list(r)}
+        for key in ("ap", "threshold", "recall_at_1"):
+            row[key] = {s: float(np.mean([m[key] for m in found[r, s]])) for s in sets}
+        row["mean"] = float(np.mean(list(row["ap"].values())))
+        row["num_objects"] = dict(counts)
+        out.append(row)
+    return out

@@ -1,0 +1,129 @@
+"""Cost of describing objects at several image scales: a frame posted with regions, at scale 1 vs at the object scales.
+
+    python bench/object_scales.py              # table: ms per frame with its regions, scale 1 vs the service's
+    python bench/object_scales.py --json       # the same as JSON
+    python bench/object_scales.py --quick      # tiny smoke run (CI)
+
+Frames are real: coco128 val2017 images with their annotated instances posted as polygon regions
+(as a detector's masks would be, at most ``--max-regions`` per frame). Each repetition encodes
+every frame through ``EncoderPipeline.encode`` (key-points, regions, AirCode: the whole request
+minus decoding and the store) twice, at object scales 1 and at the service's
+(encoder.regions.OBJECT_SCALES), in random order so both see the same load; times are medians
+over frames and repetitions, the ratio is the median of the ratios paired within a frame and
+repetition. The SIFT on the resized copies is the part of the extra time that does not depend on
+how many objects the frame has.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see bench/encoder.py
+for sub in ("server", "schemas", "bench"):
+    if str(ROOT / sub) not in sys.path:
+        sys.path.insert(0, str(ROOT / sub))
+
+import numpy as np
+import torch
+from _datasets import VALIDATION
+from _machine import machine_line
+from aircode_server.encoder.keypoints import extract_at_scale
+from aircode_server.encoder.pipeline import EncoderPipeline
+from aircode_server.encoder.regions import OBJECT_SCALES
+from aircode_server.training.data import load_datasets, read_record_gray
+from tqdm import tqdm
+
+
+def frames_with_regions(val_data: str, count: int, max_regions: int) -> list[tuple[np.ndarray, list[dict]]]:
+    """(gray image, polygon regions) of the first ``count`` validation images with instances."""
+    out = []
+    for record in load_datasets([val_data], split="val"):
+        regions = [{"polygon": obj.polygons[0].tolist()} for obj in record.objects
+                   if not obj.iscrowd and obj.polygons and len(obj.polygons[0]) >= 3][:max_regions]
+        if regions:
+            out.append((read_record_gray(record), regions))
+        if len(out) == count:
+            break
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
+    parser.add_argument("--val-data", default=VALIDATION)
+    parser.add_argument("--frames", type=int, default=16)
+    parser.add_argument("--max-regions", type=int, default=8, help="most regions per frame")
+    parser.add_argument("--reps", type=int, default=3)
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "int8"])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="2 frames, 1 rep (smoke run)")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.frames, args.reps = 2, 1
+    torch.set_num_threads(args.threads)
+    frames = frames_with_regions(args.val_data, args.frames, args.max_regions)
+    variants = {
+        "scale 1": EncoderPipeline(weights_path=args.weights, precision=args.precision, object_scales=[1]),
+        "object scales": EncoderPipeline(weights_path=args.weights, precision=args.precision, object_scales=OBJECT_SCALES),
+    }
+    sift = EncoderPipeline(weights_path=args.weights, precision=args.precision).extractor
+    rng = np.random.default_rng(0)
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    ratios, sift_times, sift_extra = [], [], []
+    for gray, regions in frames:  # warm-up
+        for pipeline in variants.values():
+            pipeline.encode(gray, regions)
+    for _ in tqdm(range(args.reps), desc="reps", disable=args.json):
+        for gray, regions in frames:
+            took = {}
+            for name in rng.permutation(list(variants)):
+                start = time.perf_counter()
+                variants[name].encode(gray, regions)
+                took[name] = time.perf_counter() - start
+                times[name].append(took[name])
+            ratios.append(took["object scales"] / took["scale 1"])
+            start = time.perf_counter()
+            sift(gray)
+            sift_times.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            for scale in OBJECT_SCALES[1:]:
+                extract_at_scale(sift, gray, scale)
+            sift_extra.append(time.perf_counter() - start)
+    result = {
+        "machine": machine_line(),
+        "weights_id": variants["scale 1"].weights_id,
+        "precision": args.precision,
+        "threads": args.threads,
+        "frames": len(frames),
+        "regions_per_frame": statistics.mean(len(r) for _, r in frames),
+        "reps": args.reps,
+        "object_scales": list(OBJECT_SCALES),
+        "ms_per_frame": {name: 1000 * statistics.median(t) for name, t in times.items()},
+        "ratio": statistics.median(ratios),
+        "sift_ms": 1000 * statistics.median(sift_times),
+        "sift_other_scales_ms": 1000 * statistics.median(sift_extra),
+    }
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"# {result['machine']}; weights {result['weights_id']}; {result['precision']}, {args.threads} threads; "
+              f"{len(frames)} frames, {result['regions_per_frame']:.1f} regions each, {args.reps} reps")
+        scales = "+".join(f"{v:g}" for v in OBJECT_SCALES)
+        print(f"| scale 1 ms/frame | at {scales} ms/frame | ratio | SIFT ms/frame | SIFT at the other scales ms/frame |")
+        print("|---:|---:|---:|---:|---:|")
+        print(f"| {result['ms_per_frame']['scale 1']:.1f} | {result['ms_per_frame']['object scales']:.1f} | "
+              f"{result['ratio']:.2f}x | {result['sift_ms']:.1f} | {result['sift_other_scales_ms']:.1f} |")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,126 @@
+"""``aircode-db object-scales``: score describing objects at several image scales on validation,
+and record each candidate's match threshold on the weights' model card.
+
+The service describes an object (a region a client sends) at ``AIRCODE_OBJECT_SCALES``
+(encoder.regions.OBJECT_SCALES): the region's key-points are cut again from those detected on the
+frame resized by each scale, each scale's set is encoded, and the descriptor is their normalised
+sum. The tensors do not change, so neither does the weights id, but the scores do: an object's
+best-F1 threshold at four scales is not its threshold at one. This tool scores each
+``--object-scales`` candidate on the trainer's validation objects (by mask, by box, and both
+against bent views: validate.object_scale_rows) and writes the weights again with the card's
+``object_scales``: every candidate's figures and thresholds, so that a server that describes
+objects at one of them takes its default ``min_score`` from there (the best-F1 mask threshold on
+validation, as the card's ``threshold`` is for scale 1). It ranks the candidates by their mean AP
+and says which it would serve; the served default stays ``OBJECT_SCALES`` in the code.
+
+    aircode-db object-scales in.pt --out out.pt --object-scales 1 1+0.71 1+0.71+0.5 1+0.71+0.5+0.35 \\
+        --val-data ../shared/datasets/coco128::val2017 --val-max-images 40
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..encoder.keypoints import build_keypoint_extractor
+from ..encoder.regions import check_frame_scales, object_scales_key
+from ..encoder.weights import card_training_option
+from .data import DatasetError, load_datasets
+from .validate import (
+    OBJECT_SCALE_SETS,
+    object_scale_rows,
+    validation_conf,
+    write_chosen_weights,
+)
+from .whiten import load_trained_input, validation_view
+
+logger = logging.getLogger("aircode_server.training")
+
+
+def parse_object_scales(text: str) -> tuple[float, ...]:
+    """``1+0.71+0.5`` -> (1.0, 0.71, 0.5), checked as EncoderPipeline checks ``object_scales``."""
+    try:
+        return check_frame_scales([float(v) for v in text.split("+")], "object")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="aircode-db object-scales",
+        description="score objects described at several image scales on validation, and record each candidate's "
+        "match threshold on the weights' model card",
+    )
+    p.add_argument("weights", type=Path, help="trained weights file (save_weights)")
+    p.add_argument("--out", type=Path, required=True, help="the weights with the card's object_scales (+ .json beside it)")
+    p.add_argument("--object-scales", type=parse_object_scales, nargs="+", required=True, metavar="S+S+...",
+                   help="candidate image scales, 1 first, joined by '+' (scale 1 alone is always scored)")
+    p.add_argument("--val-data", action="append", required=True, metavar="PATH[::SPLIT]",
+                   help="validation images, as aircode-db train's --val-data")
+    p.add_argument("--val-max-images", type=int, default=None)
+    p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    return p
+
+
+def object_scales_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``aircode-db object-scales``; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if args.out.resolve() == args.weights.resolve():
+        parser.error(f"--out {args.out} is the input; write the weights with their new card elsewhere")
+    if args.val_max_images is not None and args.val_max_images < 1:
+        parser.error(f"--val-max-images must be >= 1, got {args.val_max_images}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model, info = load_trained_input(parser, args.weights, "describing objects at other scales with", frame_whitening_ok=True)
+    try:
+        records = load_datasets(args.val_data, split="val")
+    except DatasetError as exc:
+        logger.error("%s", exc)
+        return 2
+    if args.val_max_images is not None:
+        records = records[: args.val_max_images]
+    card_in = dict(info.model_card or {})
+    candidates = list(dict.fromkeys([(1.0,), *args.object_scales]))
+
+    def report(seed: int, name: str, scored: dict) -> None:
+        logger.info("%s objects: %s", name, ", ".join(f"{object_scales_key(r)} AP {m['ap']:.4f}" for r, m in scored.items()))
+
+    try:
+        rows = object_scale_rows(model.optimize_for_inference("fp32"), records, build_keypoint_extractor(info.keypoints),
+                                 candidates, cache_dir=args.cache_dir, on_set=report,
+                                 view_conf=validation_view(card_training_option(card_in, "view")))
+    except ValueError as exc:  # fewer than 2 objects in a set
+        logger.error("the validation data cannot score object scales: %s", exc)
+        return 2
+    best = max(rows, key=lambda r: (r["mean"], -len(r["object_scales"])))  # ties go to fewer scales
+    base = rows[0]
+    entry: dict[str, Any] = {
+        # The service's default min_score for objects described at a key's scales (the mask threshold).
+        "thresholds": {object_scales_key(r["object_scales"]): r["threshold"]["mask"] for r in rows},
+        "candidates": [{**r, "gain": r["mean"] - base["mean"]} for r in rows],
+        "best": best["object_scales"],
+        "sets": list(OBJECT_SCALE_SETS),
+        "protocol": f"aircode-db train's validation objects (seed {validation_conf['seed']}) by mask, by box, and both "
+        "against the warped view bent as well; each object's key-points detected again on both views resized by each "
+        "scale, its descriptor the normalised sum over the scales where it has a pair; thresholds are best-F1 "
+        "(match = score > threshold)",
+        "val_data": list(args.val_data),
+        "num_val_images": len(records),
+        "input": {"path": str(args.weights), "weights_id": info.id},
+    }
+    card = {**card_in, "object_scales": entry}
+    card.pop("weights_id", None)
+    weights_id = write_chosen_weights(args.out, model, keypoints=info.keypoints, card=card)
+    if weights_id != info.id:  # the tensors are the input's; only the card is new
+        raise RuntimeError(f"wrote {weights_id}, expected the input's id {info.id}")
+    print(json.dumps({"weights_id": weights_id, "best": best["object_scales"], "thresholds": entry["thresholds"],
+                      "mean_ap": {object_scales_key(r["object_scales"]): r["mean"] for r in rows}}))
+    return 0
