@@ -41,7 +41,7 @@ class Settings(BaseSettings):
         le=1.0,
         description="default min_score of a relocalization sent without regions; -1 = rank the stored frames with "
         "no threshold. The objects' threshold (min_score) was chosen on object pairs, and whole frames of one place "
-        "seen from far apart score below it (a ScanNet same-place pair: 0.116 against 0.125)",
+        "seen from far apart score below it (a ScanNet same-place pair: 0.116 against 0.193)",
     )
     max_keypoints_per_object: int = Field(512, ge=5)  # = encoder.regions.MAX_KEYPOINTS_PER_OBJECT (a test checks)
     min_keypoints: int = Field(5, ge=1)
@@ -58,7 +58,7 @@ class Settings(BaseSettings):
         description="image scales of a frame posted without regions: key-points are detected again on the frame "
         "resized by each scale after the first (which must be 1), and the frame's descriptor is the normalised sum of "
         "the scales' pooled descriptors (docs/TRAINING.md stage 32: chosen on validation frames; about 3.3x the frame's CPU "
-        "time, bench/frame_pooling.py); [1] = the frame alone. Regions a client sends are never rescaled",
+        "time, bench/frame_pooling.py); [1] = the frame alone. Regions a client sends follow object_scales",
     )
     object_scales: list[float] = Field(
         [1.0, 0.71, 0.5, 0.35],  # = encoder.regions.OBJECT_SCALES (a test checks)
