@@ -134,7 +134,8 @@ class AirCodeService:
 
     def objects_of_other_encoders(self, stats: dict | None = None) -> dict[str, int]:
         """Stored objects per encoder other than this server's (``encoder_versions``): other
-        weights, or region-less frames described at other frame scales or pooling. Bulk-imported
+        weights, objects described at other object scales, or region-less frames described at
+        other frame scales or pooling. Bulk-imported
         rows without one count as this server's."""
         per_encoder = (stats or self.store.stats()).get("per_encoder", {})
         return {v: int(n) for v, n in per_encoder.items() if v and v not in self.encoder_versions}

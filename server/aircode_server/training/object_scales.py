@@ -25,19 +25,21 @@ import logging
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.regions import check_frame_scales, object_scales_key
 from ..encoder.weights import card_training_option
-from .data import DatasetError, load_datasets
 from .validate import (
     OBJECT_SCALE_SETS,
     object_scale_rows,
     validation_conf,
     write_chosen_weights,
 )
-from .whiten import load_trained_input, validation_view
+from .whiten import (
+    add_validation_args,
+    load_trained_input,
+    validation_records,
+    validation_view,
+)
 
 logger = logging.getLogger("aircode_server.training")
 
@@ -60,11 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="the weights with the card's object_scales (+ .json beside it)")
     p.add_argument("--object-scales", type=parse_object_scales, nargs="+", required=True, metavar="S+S+...",
                    help="candidate image scales, 1 first, joined by '+' (scale 1 alone is always scored)")
-    p.add_argument("--val-data", action="append", required=True, metavar="PATH[::SPLIT]",
-                   help="validation images, as aircode-db train's --val-data")
-    p.add_argument("--val-max-images", type=int, default=None)
-    p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_validation_args(p)
     return p
 
 
@@ -75,18 +73,10 @@ def object_scales_main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.out.resolve() == args.weights.resolve():
         parser.error(f"--out {args.out} is the input; write the weights with their new card elsewhere")
-    if args.val_max_images is not None and args.val_max_images < 1:
-        parser.error(f"--val-max-images must be >= 1, got {args.val_max_images}")
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    records = validation_records(parser, args)
     model, info = load_trained_input(parser, args.weights, "describing objects at other scales with", frame_whitening_ok=True)
-    try:
-        records = load_datasets(args.val_data, split="val")
-    except DatasetError as exc:
-        logger.error("%s", exc)
+    if records is None:
         return 2
-    if args.val_max_images is not None:
-        records = records[: args.val_max_images]
     card_in = dict(info.model_card or {})
     candidates = list(dict.fromkeys([(1.0,), *args.object_scales]))
 

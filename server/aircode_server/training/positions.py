@@ -27,12 +27,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from ..encoder.aircode import MIN_CENTRE_SIGMA, valid_centre_sigma
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import as_stored, card_training_option
-from .data import DatasetError, load_datasets
 from .validate import (
     build_validation_sets,
     score_validation,
@@ -40,7 +37,9 @@ from .validate import (
     write_chosen_weights,
 )
 from .whiten import (
+    add_validation_args,
     load_trained_input,
+    validation_records,
     validation_view,
     with_centre_sigma,
     with_position_scale,
@@ -63,11 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also candidate centre weights of the pooling (AirCode conf centre_sigma: key-points weighted "
                    f"by exp(-|p|^2 / (2 sigma^2)), p in the box's [-1, 1]; 0 = none, else >= {MIN_CENTRE_SIGMA}), "
                    "each scored with every scale (default: the input's)")
-    p.add_argument("--val-data", action="append", required=True, metavar="PATH[::SPLIT]",
-                   help="validation images (as aircode-db train --val-data)")
-    p.add_argument("--val-max-images", type=int, default=None)
-    p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_validation_args(p)
     return p
 
 
@@ -82,18 +77,10 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
         parser.error(f"--scale values must be > 0, got {args.scale}")
     if args.centre_sigma is not None and not all(valid_centre_sigma(v) for v in args.centre_sigma):
         parser.error(f"--centre-sigma values must be 0 (none) or finite and >= {MIN_CENTRE_SIGMA}, got {args.centre_sigma}")
-    if args.val_max_images is not None and args.val_max_images < 1:
-        parser.error(f"--val-max-images must be >= 1, got {args.val_max_images}")
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    val_records = validation_records(parser, args)
     model, info = load_trained_input(parser, args.weights, "rescaling")
-    try:
-        val_records = load_datasets(args.val_data, split="val")
-    except DatasetError as exc:
-        logger.error("%s", exc)
+    if val_records is None:
         return 2
-    if args.val_max_images is not None:
-        val_records = val_records[: args.val_max_images]
     card_in = dict(info.model_card or {})
     sets = build_validation_sets(val_records, build_keypoint_extractor(info.keypoints), cache_dir=args.cache_dir,
                                  view_conf=validation_view(card_training_option(card_in, "view")))

@@ -227,6 +227,32 @@ def training_and_validation_records(args: argparse.Namespace) -> tuple[list[Imag
     return records, val_records
 
 
+def add_validation_args(p: argparse.ArgumentParser) -> None:
+    """The validation options of a tool that scores a weights file on validation alone
+    (scale-positions, object-scales): --val-data, --val-max-images, --cache-dir and --threads."""
+    p.add_argument("--val-data", action="append", required=True, metavar="PATH[::SPLIT]",
+                   help="validation images (as aircode-db train --val-data)")
+    p.add_argument("--val-max-images", type=int, default=None)
+    p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def validation_records(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[ImageRecord] | None:
+    """The first ``--val-max-images`` images of ``--val-data`` (add_validation_args); exits 2
+    through ``parser`` when --val-max-images is below 1, None (logged) when a dataset cannot be read.
+    Also sets ``--threads``."""
+    if args.val_max_images is not None and args.val_max_images < 1:
+        parser.error(f"--val-max-images must be >= 1, got {args.val_max_images}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        records = load_datasets(args.val_data, split="val")
+    except DatasetError as exc:
+        logger.error("%s", exc)
+        return None
+    return records if args.val_max_images is None else records[: args.val_max_images]
+
+
 def validation_view(view: dict[str, Any]) -> dict[str, Any]:
     """The one training view option a tool validates a file with: its key-point cap per object
     (as average-weights validates)."""
