@@ -169,6 +169,7 @@ def test_end_to_end_tiny_run(tmp_path):
     grid = results["relocalization"]["phototourism grid 2x2"]  # the diagnostic beside the whole-frame protocol
     assert grid["num_queries"] == 13 and grid["grid"]["boxes_per_side"] == 2
     assert 13 < grid["grid"]["regions_encoded"] <= 13 * 5 and "phototourism grid 2x2 R@1" in md
+    assert grid["object_scales"] == [1.0, 0.71, 0.5, 0.35]  # its boxes are regions, described as the service does
     # The statistics: AP intervals from the frame-pair bootstrap, recall intervals and sign tests.
     boot = g1["bootstrap"]
     assert boot["unit"] == "frame pair" and boot["num_blocks"] == 8 and boot["resamples"] == 1000

@@ -293,12 +293,14 @@ def evaluate_retrieval(
     grid: int = 0,
     grid_box: float = 0.4,
     frame_scales: tuple[float, ...] = (1.0,),
+    object_scales: tuple[float, ...] = (1.0,),
 ) -> dict:
     """Whole-frame relocalization recall@k; images with too few key-points never match.
 
     ``frame_scales`` after the first: each whole frame also gets its key-point sets detected on
     the image resized by them (ObjectSet.scales, as EncoderPipeline.frame_scale_sets cuts them),
-    and every method describes it by the normalised sum over its scales.
+    and every method describes it by the normalised sum over its scales. ``object_scales``: the
+    same for each grid box, a region the service describes at its object scales.
 
     ``grid`` > 0: regions = the whole frame + grid x grid boxes of ``grid_box`` of the image's
     width and height (centres evenly spaced, boxes inside the image), scored by the service's
@@ -312,9 +314,8 @@ def evaluate_retrieval(
         for region in [None, *grid_boxes(feats["width"], feats["height"], grid, grid_box)]:
             cut = object_set(feats, region, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
             if not isinstance(cut, str):
-                if region is None:
-                    add_scales(cut, None, lambda s, p=p: features(p, s), frame_scales,
-                               min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+                add_scales(cut, region, lambda s, p=p: features(p, s), frame_scales if region is None else object_scales,
+                           min_keypoints=min_keypoints, max_keypoints=max_keypoints)
                 valid.append(i)
                 sets.append(cut)
     db_rows = np.array([row[p] for p in dataset.database])
@@ -327,6 +328,8 @@ def evaluate_retrieval(
            "images_without_descriptor": len(paths) - len(set(valid)), "notes": list(dataset.notes), "methods": {}}
     if len(frame_scales) > 1:
         out["frame_scales"] = [float(v) for v in frame_scales]
+    if grid > 0 and len(object_scales) > 1:
+        out["object_scales"] = [float(v) for v in object_scales]
     if grid > 0:
         out["grid"] = {"boxes_per_side": int(grid), "box_size": float(grid_box), "regions_encoded": len(sets)}
     for m in methods:

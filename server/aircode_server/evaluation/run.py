@@ -451,6 +451,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
                     ds, methods, features, min_keypoints=args.min_keypoints,
                     max_keypoints=args.max_keypoints_per_object, progress=progress,
                     grid=args.reloc_grid, grid_box=args.reloc_grid_box, frame_scales=frame_scales,
+                    object_scales=object_scales,
                 )
         timing[f"eval {ds.name}"] = time.perf_counter() - t0
     timing["total"] = time.perf_counter() - t_start
