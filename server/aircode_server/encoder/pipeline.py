@@ -286,22 +286,19 @@ class EncoderPipeline:
         the resized frame, positions mapped back, cut and normalised as the frame itself is (the
         same in-frame test, the same cap on the strongest); a scale with fewer than
         ``min_keypoints`` is left out."""
-        spec = prepare_regions(None, *gray.shape)[0]
-        out = []
-        for scale in self.frame_scales[1:]:
-            features = extract_at_scale(self.extractor, gray, scale)
-            inside = self._kept_keypoints(features, spec)
-            if inside.size < self.min_keypoints:
-                continue
-            out.append((normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]))
-        return out
+        return self._sets_at_scales(gray, prepare_regions(None, *gray.shape)[:1], self.frame_scales)[0]
 
     def object_scale_sets(self, gray: np.ndarray, specs: list[Any]) -> list[list[tuple[np.ndarray, np.ndarray]]]:
-        """Each region's key-point sets at ``object_scales`` after the first: detected once per
-        scale on the resized frame, positions mapped back, cut and normalised as the region itself
-        is; a scale where a region keeps fewer than ``min_keypoints`` is left out of its sets."""
+        """Each region's key-point sets at ``object_scales`` after the first, cut as the region
+        itself is; a scale where a region keeps fewer than ``min_keypoints`` is left out of its sets."""
+        return self._sets_at_scales(gray, specs, self.object_scales)
+
+    def _sets_at_scales(self, gray: np.ndarray, specs: list[Any], scales: tuple[float, ...]) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+        """Each of ``specs``' key-point sets at ``scales`` after the first: key-points detected once
+        per scale on the resized frame, positions mapped back to its pixels, each region cut and
+        normalised as at scale 1 (``_kept_keypoints``); fewer than ``min_keypoints`` -> left out."""
         out: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in specs]
-        for scale in self.object_scales[1:]:
+        for scale in scales[1:]:
             features = extract_at_scale(self.extractor, gray, scale)
             for sets, spec in zip(out, specs):
                 inside = self._kept_keypoints(features, spec)
