@@ -457,12 +457,20 @@ def object_scale_rows(
     scales = sorted({v for r in rows for v in r}, reverse=True)
     found: dict[tuple[tuple[float, ...], str], list[dict[str, float]]] = {(r, s): [] for r in rows for s in sets}
     counts: dict[str, int] = {}
+    # Each scale's key-points are computed once for every seed and set, and its views once per seed
+    # for the unbent sets and once for the bent ones, as build_validation_sets shares them: the same pairs.
+    features: dict[float, dict[int, Any]] = {v: {} for v in scales}
     for seed in seeds:
+        views = {(v, bent): SharedViews() for v in scales for bent in (False, True)}
+        for (v, _), shared in views.items():
+            shared.features = features[v]
         for name in sets:
             per_scale = {}
             for v in scales:
+                options = OBJECT_SCALE_SETS[name]
                 pairs = build_validation_pairs(records, ScaledExtractor(extractor, v), cache_dir=cache_dir,
-                                               view_conf=view_conf, conf={"seed": int(seed)}, **OBJECT_SCALE_SETS[name])
+                                               view_conf=view_conf, conf={"seed": int(seed)},
+                                               shared=views[v, bool(options.get("bent"))], **options)
                 pairs = [p for p in pairs if p.object_index >= 0]
                 per_scale[v] = (pairs, encode_pair_side(model, pairs, "a"), encode_pair_side(model, pairs, "b"))
             reference = per_scale[1.0][0]
