@@ -188,7 +188,8 @@ def build_validation_set(
         h, w = gray.shape
         warped, H = warp_view(gray, rng, conf)
         feats_a = features(item.path)
-        feats_b = features.extract(warped, f"warped:{item.path}:{seed}:{gi}:{sorted(conf.items())}")
+        warped_key = f"warped:{item.path}:{seed}:{gi}:{sorted(conf.items())}"
+        feats_b = features.extract(warped, warped_key)
         out.num_images += 1
         for polys in item.polygons:
             mask = _polygon_mask(polys, w, h)
@@ -202,8 +203,7 @@ def build_validation_set(
             if len(object_scales) > 1:
                 cuts = {"min_keypoints": min_keypoints, "max_keypoints": max_keypoints}
                 add_scales(a, {"mask": mask}, lambda s, p=item.path: features(p, s), object_scales, **cuts)
-                key = f"warped:{item.path}:{seed}:{gi}:{sorted(conf.items())}"
-                add_scales(b, {"mask": mask_b}, lambda s, g=warped, k=key: features.extract(g, k, s), object_scales, **cuts)
+                add_scales(b, {"mask": mask_b}, lambda s, g=warped, k=warped_key: features.extract(g, k, s), object_scales, **cuts)
             out.view_a.append(a)
             out.view_b.append(b)
             out.groups.append(gi)
