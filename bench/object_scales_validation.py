@@ -35,28 +35,23 @@ import torch
 from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
 from _machine import machine_line
 from aircode_server.encoder.keypoints import build_keypoint_extractor
-from aircode_server.encoder.regions import check_frame_scales
+from aircode_server.encoder.regions import object_scales_key
 from aircode_server.encoder.weights import (
     card_training_option,
     default_weights_path,
     load_weights,
 )
 from aircode_server.training.data import load_datasets
+from aircode_server.training.object_scales import parse_object_scales
 from aircode_server.training.validate import OBJECT_SCALE_SETS, object_scale_rows
 from aircode_server.training.whiten import validation_view
-
-
-def parse_scales(text: str) -> tuple[float, ...]:
-    try:
-        return check_frame_scales([float(v) for v in text.split("+")], "object")
-    except ValueError as exc:
-        raise SystemExit(f"bad --object-scales {text!r}: {exc}") from None
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
-    parser.add_argument("--object-scales", nargs="+", default=["1", "1+0.71", "1+0.71+0.5", "1+0.71+0.5+0.35"],
+    parser.add_argument("--object-scales", type=parse_object_scales, nargs="+",
+                        default=[(1.0,), (1.0, 0.71), (1.0, 0.71, 0.5), (1.0, 0.71, 0.5, 0.35)],
                         metavar="S+S+...", help="image scales of each object, 1 first, each set its own row")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1234], help="warp seeds (1234 = the trainer's)")
     parser.add_argument("--val-data", default=VALIDATION)
@@ -68,12 +63,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     if args.quick:
-        args.max_images, args.object_scales, args.sets = 3, ["1", "1+0.71"], ["mask"]
+        args.max_images, args.object_scales, args.sets = 3, [(1.0,), (1.0, 0.71)], ["mask"]
     torch.set_num_threads(args.threads)
-    rows = {text: parse_scales(text) for text in args.object_scales}
-    if (1.0,) not in rows.values():
+    rows = {object_scales_key(ss): ss for ss in args.object_scales}
+    if "1" not in rows:  # scale 1, the served encoding before stage 33, is always scored
         rows = {"1": (1.0,), **rows}
-    rows = {("1" if ss == (1.0,) else text): ss for text, ss in rows.items()}
     model, info = load_weights(args.weights or default_weights_path("sift"), keypoints="sift")
     records = load_datasets([args.val_data], split="val")[: args.max_images]
 
