@@ -79,6 +79,15 @@ def test_bench_object_scales_validation_quick_json():
     assert set(two["threshold"]) == {"mask"} and result["objects"]["mask"] > 2
 
 
+def test_bench_sequence_validation_quick_json():
+    result = run_quick("sequence_validation.py")
+    assert result["frames"] == 6 and result["distractors"] == 4 and "cores" in result["machine"]
+    assert {r["method"] for r in result["rows"]} == {"aircode", "meanpool", "vlad"}
+    for r in result["rows"]:
+        assert r["gaps"] == [1, 2] and r["frame_scales"] == [1.0] and r["queries"] == 6
+        assert 0.0 < r["mAP"] <= 1.0 and 0.0 <= r["recall@1"] <= r["recall@5"] <= 1.0
+
+
 def test_bench_sparsity_quick_json():
     (row,) = run_quick("sparsity.py")["rows"]
     assert row["of"] == 2048 and 0 < row["nonzero_per_keypoint"] <= 2048 and 0 < row["fraction_used_per_object"] <= 1

@@ -15,6 +15,7 @@ from aircode_server.evaluation.datasets import (
     load_kitti_tracking,
     load_mot_sequence,
     load_otb,
+    load_sequence,
     read_kitti_tracking_labels,
     read_mot_gt,
     read_otb_rect,
@@ -197,6 +198,28 @@ def test_real_named_datasets():
         "london_bridge", "piazza_san_marco", "st_pauls_cathedral", "united_states_capitol"
     }
     assert all(i not in pos and pos for i, pos in enumerate(photo.positives))
+
+
+def test_load_sequence_gap_bands_and_distractors(tmp_path):
+    names = [f"{t}.png" for t in ("10.5", "11.5", "12.5", "13.5", "14.5")]
+    _write_images(tmp_path / "seq", names)
+    _write_images(tmp_path / "other", ["a.jpg", "b.jpg"])
+    frames = [tmp_path / "seq" / n for n in names]
+    others = [tmp_path / "other" / n for n in ("a.jpg", "b.jpg")]
+    ds = load_sequence(tmp_path / "seq", others, max_gap=2)
+    assert ds.database == [*frames, *others] and ds.queries == frames and ds.exclude_self
+    assert ds.positives[0] == {1, 2} and ds.positives[2] == {0, 1, 3, 4}
+    assert ds.ignore[0] == {3, 4} and ds.ignore[2] == set()  # farther frames: never ranked
+    band = load_sequence(tmp_path / "seq", others, min_gap=2, max_gap=3)
+    assert band.positives[0] == {2, 3} and band.ignore[0] == {1, 4}  # nearer frames ignored too
+    assert all(i not in band.ignore[i] | band.positives[i] for i in range(5))
+    assert len(load_sequence(tmp_path / "seq", others, max_frames=3).queries) == 3
+    with pytest.raises(DatasetError, match="min_gap <= max_gap"):
+        load_sequence(tmp_path / "seq", others, min_gap=3, max_gap=2)
+    with pytest.raises(DatasetError, match="distractors"):
+        load_sequence(tmp_path / "seq", [])
+    with pytest.raises(DatasetError, match="frames of the sequence"):
+        load_sequence(tmp_path / "seq", [frames[0]])
 
 
 def test_unknown_layout_is_a_clear_error(tmp_path):

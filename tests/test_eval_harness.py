@@ -311,6 +311,38 @@ def test_region_scores_rank_images_by_the_services_relocalization_rule():
     assert excluded[0, 0] < -1 and np.allclose(excluded[0, 1], 0.0) and np.allclose(excluded[1], [0.0, 1.0])
 
 
+@needs_shared
+def test_sequence_retrieval_never_ranks_ignored_frames(tmp_path):
+    from aircode_server.evaluation.datasets import load_sequence
+    from aircode_server.evaluation.harness import Method
+    from aircode_server.evaluation.protocol import evaluate_retrieval
+
+    distractors = sorted((SHARED / "coco128" / "images" / "val2017").glob("*.jpg"))[:2]
+    ds = load_sequence(SHARED / "superglue_assets" / "assets" / "freiburg_sequence", distractors, max_gap=1, max_frames=4)
+    assert len(ds.database) == 6 and len(ds.queries) == 4
+    # One row per image (frames 0-3, then the two distractors): frame 2 repeats frame 0 exactly, so it
+    # would outrank frame 0's positive (frame 1) were it ranked; it is 2 frames from 0, ignored.
+    e = np.eye(6, dtype=np.float32)
+    rows = np.stack([e[0], e[0] * 0.6 + e[1] * 0.8, e[0], e[3], e[4], e[5]])
+    seen = []
+
+    def encode(sets):
+        seen.append(len(sets))
+        return rows[: len(sets)]
+
+    features = FeatureCache(EncoderPipeline(allow_untrained=True).extractor, tmp_path / "cache")
+    res = evaluate_retrieval(ds, [Method("hand", encode)], features, progress=False)
+    r = res["methods"]["hand"]
+    assert seen == [6] and res["num_queries"] == 4
+    # Query 0: its positive frame 1 (0.6) first; frames 2 and 3 ignored, the distractors 0 -> rank 1, AP 1
+    # (were frame 2 ranked, its 1.0 would come first: rank 2). Query 1: positives 0 and 2 (0.6), frame 3
+    # ignored -> AP 1. Query 2: positives 1 (0.6) and 3 (0, tied with both distractors) -> AP (1 + 2/4) / 2.
+    # Query 3: positive 2 (0) tied with both distractors -> rank 3, AP 1/3.
+    assert r["ranks"] == [1, 1, 1, 3]
+    assert r["mAP"] == pytest.approx((1 + 1 + 0.75 + 1 / 3) / 4) and r["recall@1"] == 0.75
+    assert len(ds.ignore[0]) == 2  # frames 2 and 3
+
+
 def test_bad_arguments_exit_2(tmp_path, capsys):
     assert eval_main(["--reloc-grid", "-1", "--out", str(tmp_path)]) == 2
     assert "--reloc-grid" in capsys.readouterr().err

@@ -11,6 +11,7 @@ from aircode_server.evaluation.metrics import (
     downsample_curve,
     precision_recall_curve,
     precision_recall_f1,
+    mean_average_precision,
     recall_at_k,
 )
 
@@ -94,6 +95,28 @@ def test_recall_at_k_with_exclusion_and_ties():
     # A positive tied with a negative counts as ranked after it.
     tie = recall_at_k(np.array([[0.5, 0.5]]), np.array([[True, False]]), (1,))
     assert tie["ranks"] == [2]
+
+
+def test_mean_average_precision_by_hand():
+    scores = np.array(
+        [
+            [9.0, 0.9, 0.8, 0.7, 0.6],  # self excluded; ranked: pos, neg, pos, neg -> AP (1 + 2/3) / 2
+            [0.1, 9.0, 0.9, 0.8, 0.95],  # self excluded, col 4 ignored; ranked: neg, pos -> AP 1/2
+            [0.5, 0.5, 9.0, 0.2, 0.1],  # no positive -> left out
+        ]
+    )
+    positives = np.array([[0, 1, 0, 1, 0], [0, 0, 0, 1, 1], [0, 0, 0, 0, 0]], bool)
+    exclude = np.zeros((3, 5), bool)
+    exclude[[0, 1, 2], [0, 1, 2]] = True
+    exclude[1, 4] = True  # a positive that is ignored is neither positive nor negative
+    res = mean_average_precision(scores, positives, exclude)
+    assert res["aps"] == pytest.approx([(1 + 2 / 3) / 2, 1 / 2])
+    assert res["mAP"] == pytest.approx(((1 + 2 / 3) / 2 + 1 / 2) / 2)
+    assert res["num_queries"] == 2 and res["queries_without_positive"] == 1
+    # Without the exclusions the query's own score 9.0 ranks first as a negative.
+    assert mean_average_precision(scores[:1], positives[:1])["mAP"] == pytest.approx((1 / 2 + 2 / 4) / 2)
+    with pytest.raises(ValueError, match="exclude_mask"):
+        mean_average_precision(scores, positives, exclude[:2])
 
 
 def test_downsample_curve_keeps_ends():

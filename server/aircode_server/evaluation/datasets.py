@@ -74,6 +74,8 @@ class RetrievalDataset:
     positives: list[set[int]]  # per query: indices into database showing the same place
     exclude_self: bool = False  # leave-one-out: query i is database image i and never ranked
     notes: list[str] = field(default_factory=list)
+    # per query: database indices never ranked, neither positive nor negative (None: none)
+    ignore: list[set[int]] | None = None
 
 
 # ---------------------------------------------------------------- helpers
@@ -423,6 +425,55 @@ def load_phototourism(root: Path, name: str = "phototourism") -> RetrievalDatase
         notes=[
             f"{name}: {len(images)} images of {len(set(marks))} landmarks, leave-one-out; "
             "positives = other images of the same landmark (file-name prefix)"
+        ],
+    )
+
+
+def load_sequence(
+    root: Path,
+    distractors: list[Path],
+    *,
+    max_gap: int = 3,
+    min_gap: int = 1,
+    max_frames: int | None = None,
+    name: str = "sequence",
+) -> RetrievalDataset:
+    """Same-place retrieval along a camera's path (e.g. a TUM RGB-D sequence), among distractors.
+
+    The frames of ``root``, in file-name order (TUM names are timestamps), each query every
+    other frame and the ``distractors`` (images of other places). Frame j is a positive of
+    frame i when ``min_gap <= |i - j| <= max_gap``; frames farther along the path may still show
+    part of the same place, so they are ignored (never ranked), as are nearer ones (``min_gap`` >
+    1 asks for views from farther apart only), and the distractors are the negatives. The database is the frames, then the distractors; queries are database rows
+    ``0 .. len(frames) - 1`` (leave-one-out). ``max_frames``: the first that many frames only.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"sequence folder {root} does not exist")
+    if not 1 <= min_gap <= max_gap:
+        raise DatasetError(f"the gaps must satisfy 1 <= min_gap <= max_gap, got {min_gap} and {max_gap}")
+    frames = list_images(root)[:max_frames]
+    if len(frames) < 2:
+        raise DatasetError(f"{root} needs at least two frames")
+    distractors = [Path(p) for p in distractors]
+    overlap = {p.resolve() for p in frames} & {p.resolve() for p in distractors}
+    if overlap:
+        raise DatasetError(f"{len(overlap)} distractor(s) are frames of the sequence, e.g. {min(overlap)}")
+    if not distractors:
+        raise DatasetError("a sequence needs distractors: without negatives nothing is ranked")
+    n = len(frames)
+    positives = [{j for j in range(n) if min_gap <= abs(i - j) <= max_gap} for i in range(n)]
+    ignore = [{j for j in range(n) if j != i and j not in positives[i]} for i in range(n)]
+    return RetrievalDataset(
+        name,
+        [*frames, *distractors],
+        frames,
+        positives,
+        exclude_self=True,
+        ignore=ignore,
+        notes=[
+            (f"{name}: {n} frames of {root.name}, leave-one-out; positives = frames {min_gap}-{max_gap} apart, "
+             f"other frames ignored; negatives = {len(distractors)} distractor images")
         ],
     )
 

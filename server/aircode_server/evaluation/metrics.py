@@ -181,3 +181,40 @@ def recall_at_k(
     result["queries_without_positive"] = skipped
     result["ranks"] = ranks
     return result
+
+
+def mean_average_precision(
+    score_matrix: np.ndarray,
+    positive_mask: np.ndarray,
+    exclude_mask: np.ndarray | None = None,
+) -> dict:
+    """Retrieval mean average precision: each query's AP over its ranked database, averaged.
+
+    The same inputs as ``recall_at_k``: excluded entries are never ranked, and queries without a
+    (non-excluded) positive are left out and counted. A query's AP is ``average_precision`` of its
+    row, so ties count as that function counts them. Returns ``{"mAP": float, "num_queries": int,
+    "queries_without_positive": int, "aps": [AP per counted query]}``.
+    """
+    scores = np.asarray(score_matrix, dtype=np.float64)
+    positives = np.asarray(positive_mask, dtype=bool)
+    if scores.ndim != 2 or positives.shape != scores.shape:
+        raise ValueError(
+            f"score_matrix has shape {scores.shape}, positive_mask has shape {positives.shape}; "
+            "expected two equal (Q, M) shapes"
+        )
+    keep = np.ones(scores.shape, bool)
+    if exclude_mask is not None:
+        exclude = np.asarray(exclude_mask, dtype=bool)
+        if exclude.shape != scores.shape:
+            raise ValueError(f"exclude_mask has shape {exclude.shape}, expected {scores.shape}")
+        keep = ~exclude
+    aps: list[float] = []
+    skipped = 0
+    for q in range(scores.shape[0]):
+        labels = positives[q][keep[q]]
+        if not labels.any():
+            skipped += 1
+            continue
+        aps.append(average_precision(scores[q][keep[q]], labels))
+    return {"mAP": float(np.mean(aps)) if aps else 0.0, "num_queries": len(aps),
+            "queries_without_positive": skipped, "aps": aps}

@@ -26,7 +26,15 @@ from tqdm import tqdm
 from ..query.relocalize import relocalize_dense
 from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
 from .harness import FeatureCache, Method, ObjectSet, add_scales, encode_all, object_set
-from .metrics import average_precision, best_f1_threshold, downsample_curve, precision_recall_curve, precision_recall_f1, recall_at_k
+from .metrics import (
+    average_precision,
+    best_f1_threshold,
+    downsample_curve,
+    mean_average_precision,
+    precision_recall_curve,
+    precision_recall_f1,
+    recall_at_k,
+)
 from .stats import paired_bootstrap_ap, retrieval_statistics
 
 # The method the statistics compare every other one against.
@@ -324,6 +332,10 @@ def evaluate_retrieval(
     for qi, pos in enumerate(dataset.positives):
         positives[qi, sorted(pos)] = True
     exclude = np.eye(len(q_rows), len(db_rows), dtype=bool) if dataset.exclude_self else None
+    if dataset.ignore is not None:
+        exclude = np.zeros((len(q_rows), len(db_rows)), bool) if exclude is None else exclude
+        for qi, skip in enumerate(dataset.ignore):
+            exclude[qi, sorted(skip)] = True
     out = {"kind": "retrieval", "num_database": len(db_rows), "num_queries": len(q_rows),
            "images_without_descriptor": len(paths) - len(set(valid)), "notes": list(dataset.notes), "methods": {}}
     if len(frame_scales) > 1:
@@ -336,7 +348,7 @@ def evaluate_retrieval(
         enc = encode_all(m, sets)
         if grid > 0:
             scores = _region_scores(enc, np.asarray(valid), q_rows, db_rows, exclude)
-            out["methods"][m.name] = recall_at_k(scores, positives, ks, exclude)
+            out["methods"][m.name] = _ranked(scores, positives, ks, exclude)
             continue
         full = np.zeros((len(paths), enc.shape[1] if enc.size else 1), np.float32)
         full[valid] = enc
@@ -346,11 +358,17 @@ def evaluate_retrieval(
         missing[valid] = False
         scores[missing[q_rows], :] = -2.0
         scores[:, missing[db_rows]] = -2.0
-        res = recall_at_k(scores, positives, ks, exclude)
-        out["methods"][m.name] = res
+        out["methods"][m.name] = _ranked(scores, positives, ks, exclude)
     # Hit counts, Wilson intervals and the paired sign tests against the reference.
     out["statistics"] = retrieval_statistics(out["methods"], ks, REFERENCE_METHOD)
     return out
+
+
+def _ranked(scores: np.ndarray, positives: np.ndarray, ks: tuple[int, ...], exclude: np.ndarray | None) -> dict:
+    """recall@k with the first-positive ranks, and the mean average precision over the queries."""
+    res = recall_at_k(scores, positives, ks, exclude)
+    res["mAP"] = mean_average_precision(scores, positives, exclude)["mAP"]
+    return res
 
 
 def grid_boxes(width: int, height: int, grid: int, size: float) -> list[dict]:

@@ -1,0 +1,146 @@
+"""Same-place retrieval of whole frames along a real camera path: a validation of multi-view frames.
+
+    python bench/sequence_validation.py                                  # served encoding and the baselines
+    python bench/sequence_validation.py --frame-scales 1 1+0.71+0.5 1+0.71+0.5+0.35 --gaps 3 6-10 11-16
+    python bench/sequence_validation.py --weights runs/x/aircode_sift.pt --weights-name x
+    python bench/sequence_validation.py --quick --json                   # smoke run (CI)
+
+Every figure of the trainer's validation is a homography of one photo against itself; a place
+seen again by a moving camera changes by parallax, occlusion, exposure and blur as well. This
+bench scores that with real frames that no evaluation uses: the 17 frames of
+``superglue_assets/assets/freiburg_sequence`` (TUM RGB-D fr3/long_office_household at ~1 Hz, a
+camera walking around a desk; the dataset README lists them for demos, not evaluation). Each frame
+queries the other frames and the 40 validation images of the trainer (coco128 val2017 images
+1-40, held out of training: other places, the negatives); frames 1 to G apart (``--gaps G``), or
+LOW to HIGH apart (``--gaps LOW-HIGH``: views from farther apart only), are its positives, other
+frames are ignored (the same room, partly overlapping). Every frame is
+described as the service describes a frame posted without regions (its pooling boxes, the
+``--frame-scales``, the frame whitening); mean-pooling and VLAD (the eval's codebook, on coco128
+train2017) get the same key-points at the same scales, as ``aircode-db eval`` gives them. Prints
+mAP (each query's AP over its ranking, averaged), recall@1 and recall@5 per method, scale set and
+gap, and the machine. With one place and 17 queries it cannot rank close methods on its own: it is
+a check that a frame-side change which helps homographies also helps real views.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+for sub in ("server", "schemas"):
+    if str(ROOT / sub) not in sys.path:
+        sys.path.insert(0, str(ROOT / sub))
+
+import torch
+from _datasets import DATASETS, VALIDATION  # bench/ is on sys.path when a script runs
+from _machine import machine_line
+from aircode_server.encoder import EncoderPipeline
+from aircode_server.encoder.regions import FRAME_SCALES, check_frame_scales
+from aircode_server.evaluation.datasets import list_images, load_sequence
+from aircode_server.evaluation.harness import (
+    FeatureCache,
+    Method,
+    aircode_encoder,
+    default_cache_dir,
+    meanpool_encoder,
+    vlad_encoder,
+)
+from aircode_server.evaluation.protocol import evaluate_retrieval
+from aircode_server.evaluation.run import build_parser, train_vlad
+from aircode_server.training.data import load_datasets
+
+SEQUENCE = DATASETS / "superglue_assets" / "assets" / "freiburg_sequence"
+VLAD_TRAIN = DATASETS / "coco128" / "images" / "train2017"
+
+
+def parse_scales(text: str) -> tuple[float, ...]:
+    try:
+        return check_frame_scales([float(v) for v in text.split("+")])
+    except ValueError as exc:
+        raise SystemExit(f"bad --frame-scales {text!r}: {exc}") from None
+
+
+def parse_gaps(text: str) -> tuple[int, int]:
+    low, _, high = text.partition("-")
+    try:
+        gaps = (int(low), int(high)) if high else (1, int(low))
+    except ValueError:
+        raise SystemExit(f"bad --gaps {text!r}: write G or LOW-HIGH, e.g. 3 or 6-10") from None
+    if not 1 <= gaps[0] <= gaps[1]:
+        raise SystemExit(f"bad --gaps {text!r}: need 1 <= LOW <= HIGH")
+    return gaps
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", type=Path, nargs="+", default=None,
+                        help="AirCode weights, each its own rows (default: the shipped file)")
+    parser.add_argument("--sequence", type=Path, default=SEQUENCE, help="folder of a camera path's frames, in name order")
+    parser.add_argument("--distractors", default=VALIDATION,
+                        help="images of other places, the negatives (a dataset spec as --val-data; default the "
+                        "trainer's validation split, of which --max-distractors are used)")
+    parser.add_argument("--max-distractors", type=int, default=40)
+    parser.add_argument("--gaps", type=parse_gaps, nargs="+", default=[(1, 3)], metavar="G|LOW-HIGH",
+                        help="positives: frames 1..G (or LOW..HIGH) apart, other frames ignored; each its own rows")
+    parser.add_argument("--frame-scales", type=parse_scales, nargs="+", default=[tuple(FRAME_SCALES)], metavar="S+S+...",
+                        help="image scales of each frame, each set its own rows (default: the service's)")
+    parser.add_argument("--methods", default="aircode,meanpool,vlad", help="comma list of aircode, meanpool, vlad")
+    parser.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default: the eval's)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="6 frames, 4 distractors, the frame alone, VLAD on 8 images")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    methods_wanted = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = set(methods_wanted) - {"aircode", "meanpool", "vlad"}
+    if unknown or not methods_wanted:
+        raise SystemExit(f"--methods: unknown {sorted(unknown)}" if unknown else "--methods is empty")
+    torch.set_num_threads(args.threads)
+    eval_defaults = build_parser().parse_args([])
+    frames = list_images(args.sequence)
+    distractors = [r.path for r in load_datasets([args.distractors], split="val")[: args.max_distractors]]
+    if args.quick:
+        frames, distractors, args.frame_scales, args.gaps = frames[:6], distractors[:4], [(1.0,)], [(1, 2)]
+    weights = args.weights or [None]
+    pipelines = [EncoderPipeline(weights_path=w, keypoints="sift", num_threads=args.threads,
+                                 max_keypoints_per_object=eval_defaults.max_keypoints_per_object) for w in weights]
+    cache_dir = args.cache_dir or default_cache_dir()
+    features = FeatureCache(pipelines[0].extractor, cache_dir)
+    methods: list[Method] = []
+    if "aircode" in methods_wanted:
+        methods += [Method("aircode" if len(pipelines) == 1 else f"aircode:{p.weights_id}", aircode_encoder(p),
+                           info={"weights_id": p.weights_id}) for p in pipelines]
+    if "meanpool" in methods_wanted:
+        methods.append(Method("meanpool", meanpool_encoder))
+    if "vlad" in methods_wanted:
+        train = list_images(VLAD_TRAIN)[: 8 if args.quick else eval_defaults.vlad_max_images]
+        codebook = train_vlad(train, features, eval_defaults.vlad_words, eval_defaults.seed, cache_dir, progress=not args.json)
+        methods.append(Method("vlad", vlad_encoder(codebook), info={"codebook": codebook.source}))
+    rows = []
+    for low, high in args.gaps:
+        ds = load_sequence(args.sequence, distractors, min_gap=low, max_gap=high, max_frames=len(frames),
+                           name=args.sequence.name)
+        for scales in args.frame_scales:
+            res = evaluate_retrieval(ds, methods, features, max_keypoints=eval_defaults.max_keypoints_per_object,
+                                     progress=not args.json, frame_scales=scales)
+            for name, r in res["methods"].items():
+                rows.append({"method": name, "frame_scales": list(scales), "gaps": [low, high], "mAP": r["mAP"],
+                             "recall@1": r["recall@1"], "recall@5": r["recall@5"], "queries": r["num_queries"]})
+    result = {"machine": machine_line(), "sequence": str(args.sequence), "frames": len(frames),
+              "distractors": len(distractors), "weights": [p.weights_id for p in pipelines], "rows": rows}
+    if args.json:
+        print(json.dumps(result, indent=1))
+    else:
+        print(f"{result['machine']}\n{len(frames)} frames of {args.sequence.name} against each other and "
+              f"{len(distractors)} distractors; weights {', '.join(result['weights'])}")
+        print("| method | image scales | positives (gap) | mAP | R@1 | R@5 |\n|---|---|---:|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['method']} | {'+'.join(f'{v:g}' for v in r['frame_scales'])} | {r['gaps'][0]}-{r['gaps'][1]} | "
+                  f"{r['mAP']:.4f} | {r['recall@1']:.4f} | {r['recall@5']:.4f} |")
+    return result
+
+
+if __name__ == "__main__":
+    main()
