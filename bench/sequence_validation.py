@@ -38,7 +38,7 @@ import torch
 from _datasets import DATASETS, VALIDATION  # bench/ is on sys.path when a script runs
 from _machine import machine_line
 from aircode_server.encoder import EncoderPipeline
-from aircode_server.encoder.regions import FRAME_SCALES, check_frame_scales
+from aircode_server.encoder.regions import FRAME_SCALES
 from aircode_server.evaluation.datasets import list_images, load_sequence
 from aircode_server.evaluation.harness import (
     FeatureCache,
@@ -51,16 +51,10 @@ from aircode_server.evaluation.harness import (
 from aircode_server.evaluation.protocol import evaluate_retrieval
 from aircode_server.evaluation.run import build_parser, train_vlad
 from aircode_server.training.data import load_datasets
+from frame_pooling_validation import parse_scales  # bench/ is on sys.path
 
 SEQUENCE = DATASETS / "superglue_assets" / "assets" / "freiburg_sequence"
 VLAD_TRAIN = DATASETS / "coco128" / "images" / "train2017"
-
-
-def parse_scales(text: str) -> tuple[float, ...]:
-    try:
-        return check_frame_scales([float(v) for v in text.split("+")])
-    except ValueError as exc:
-        raise SystemExit(f"bad --frame-scales {text!r}: {exc}") from None
 
 
 def parse_gaps(text: str) -> tuple[int, int]:

@@ -134,6 +134,25 @@ def downsample_curve(precision: np.ndarray, recall: np.ndarray, max_points: int 
     }
 
 
+def _retrieval_inputs(
+    score_matrix: np.ndarray, positive_mask: np.ndarray, exclude_mask: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Checked (Q, M) scores (float64), positives and exclusions (bool; none excluded when None)."""
+    scores = np.asarray(score_matrix, dtype=np.float64)
+    positives = np.asarray(positive_mask, dtype=bool)
+    if scores.ndim != 2 or positives.shape != scores.shape:
+        raise ValueError(
+            f"score_matrix has shape {scores.shape}, positive_mask has shape {positives.shape}; "
+            "expected two equal (Q, M) shapes"
+        )
+    if exclude_mask is None:
+        return scores, positives, np.zeros(scores.shape, bool)
+    exclude = np.asarray(exclude_mask, dtype=bool)
+    if exclude.shape != scores.shape:
+        raise ValueError(f"exclude_mask has shape {exclude.shape}, expected {scores.shape}")
+    return scores, positives, exclude
+
+
 def recall_at_k(
     score_matrix: np.ndarray,
     positive_mask: np.ndarray,
@@ -148,19 +167,9 @@ def recall_at_k(
     Returns ``{"recall@k": float, ..., "num_queries": int, "queries_without_positive": int,
     "ranks": [first positive rank per counted query, 1-based]}``.
     """
-    scores = np.asarray(score_matrix, dtype=np.float64)
-    positives = np.asarray(positive_mask, dtype=bool)
-    if scores.ndim != 2 or positives.shape != scores.shape:
-        raise ValueError(
-            f"score_matrix has shape {scores.shape}, positive_mask has shape {positives.shape}; "
-            "expected two equal (Q, M) shapes"
-        )
-    if exclude_mask is not None:
-        exclude = np.asarray(exclude_mask, dtype=bool)
-        if exclude.shape != scores.shape:
-            raise ValueError(f"exclude_mask has shape {exclude.shape}, expected {scores.shape}")
-        scores = np.where(exclude, -np.inf, scores)
-        positives = positives & ~exclude
+    scores, positives, exclude = _retrieval_inputs(score_matrix, positive_mask, exclude_mask)
+    scores = np.where(exclude, -np.inf, scores)
+    positives = positives & ~exclude
     ranks: list[int] = []
     skipped = 0
     for q in range(scores.shape[0]):
@@ -195,19 +204,8 @@ def mean_average_precision(
     row, so ties count as that function counts them. Returns ``{"mAP": float, "num_queries": int,
     "queries_without_positive": int, "aps": [AP per counted query]}``.
     """
-    scores = np.asarray(score_matrix, dtype=np.float64)
-    positives = np.asarray(positive_mask, dtype=bool)
-    if scores.ndim != 2 or positives.shape != scores.shape:
-        raise ValueError(
-            f"score_matrix has shape {scores.shape}, positive_mask has shape {positives.shape}; "
-            "expected two equal (Q, M) shapes"
-        )
-    keep = np.ones(scores.shape, bool)
-    if exclude_mask is not None:
-        exclude = np.asarray(exclude_mask, dtype=bool)
-        if exclude.shape != scores.shape:
-            raise ValueError(f"exclude_mask has shape {exclude.shape}, expected {scores.shape}")
-        keep = ~exclude
+    scores, positives, exclude = _retrieval_inputs(score_matrix, positive_mask, exclude_mask)
+    keep = ~exclude
     aps: list[float] = []
     skipped = 0
     for q in range(scores.shape[0]):
