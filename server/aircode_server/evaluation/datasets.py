@@ -444,8 +444,9 @@ def load_sequence(
     other frame and the ``distractors`` (images of other places). Frame j is a positive of
     frame i when ``min_gap <= |i - j| <= max_gap``; frames farther along the path may still show
     part of the same place, so they are ignored (never ranked), as are nearer ones (``min_gap`` >
-    1 asks for views from farther apart only), and the distractors are the negatives. The database is the frames, then the distractors; queries are database rows
-    ``0 .. len(frames) - 1`` (leave-one-out). ``max_frames``: the first that many frames only.
+    1 asks for views from farther apart only), and the distractors are the negatives. The
+    database is the frames, then the distractors; queries are database rows ``0 .. len(frames)
+    - 1`` (leave-one-out). ``max_frames``: the first that many frames only.
     """
     root = Path(root)
     if not root.is_dir():
