@@ -2,7 +2,7 @@
 
     python bench/sequence_validation.py                                  # served encoding and the baselines
     python bench/sequence_validation.py --frame-scales 1 1+0.71+0.5 1+0.71+0.5+0.35 --gaps 3 6-10 11-16
-    python bench/sequence_validation.py --weights runs/x/aircode_sift.pt --weights-name x
+    python bench/sequence_validation.py --methods aircode --weights A/aircode_sift.pt B/aircode_sift.pt
     python bench/sequence_validation.py --quick --json                   # smoke run (CI)
 
 Every figure of the trainer's validation is a homography of one photo against itself; a place
@@ -39,7 +39,7 @@ from _datasets import DATASETS, VALIDATION  # bench/ is on sys.path when a scrip
 from _machine import machine_line
 from aircode_server.encoder import EncoderPipeline
 from aircode_server.encoder.regions import FRAME_SCALES
-from aircode_server.evaluation.datasets import list_images, load_sequence
+from aircode_server.evaluation.datasets import DatasetError, list_images, load_sequence
 from aircode_server.evaluation.harness import (
     FeatureCache,
     Method,
@@ -93,10 +93,16 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"--methods: unknown {sorted(unknown)}" if unknown else "--methods is empty")
     torch.set_num_threads(args.threads)
     eval_defaults = build_parser().parse_args([])
-    frames = list_images(args.sequence)
     distractors = [r.path for r in load_datasets([args.distractors], split="val")[: args.max_distractors]]
+    max_frames = None
     if args.quick:
-        frames, distractors, args.frame_scales, args.gaps = frames[:6], distractors[:4], [(1.0,)], [(1, 2)]
+        max_frames, distractors, args.frame_scales, args.gaps = 6, distractors[:4], [(1.0,)], [(1, 2)]
+    try:  # a missing folder, too few frames, bad gaps: named before the model loads
+        datasets = {gaps: load_sequence(args.sequence, distractors, min_gap=gaps[0], max_gap=gaps[1],
+                                        max_frames=max_frames, name=args.sequence.name) for gaps in args.gaps}
+    except DatasetError as exc:
+        raise SystemExit(f"--sequence: {exc}") from None
+    frames = next(iter(datasets.values())).queries
     weights = args.weights or [None]
     pipelines = [EncoderPipeline(weights_path=w, keypoints="sift", num_threads=args.threads,
                                  max_keypoints_per_object=eval_defaults.max_keypoints_per_object) for w in weights]
@@ -113,9 +119,7 @@ def main(argv: list[str] | None = None) -> dict:
         codebook = train_vlad(train, features, eval_defaults.vlad_words, eval_defaults.seed, cache_dir, progress=not args.json)
         methods.append(Method("vlad", vlad_encoder(codebook), info={"codebook": codebook.source}))
     rows = []
-    for low, high in args.gaps:
-        ds = load_sequence(args.sequence, distractors, min_gap=low, max_gap=high, max_frames=len(frames),
-                           name=args.sequence.name)
+    for (low, high), ds in datasets.items():
         for scales in args.frame_scales:
             res = evaluate_retrieval(ds, methods, features, max_keypoints=eval_defaults.max_keypoints_per_object,
                                      progress=not args.json, frame_scales=scales)
