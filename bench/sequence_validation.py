@@ -34,6 +34,7 @@ for sub in ("server", "schemas"):
     if str(ROOT / sub) not in sys.path:
         sys.path.insert(0, str(ROOT / sub))
 
+import numpy as np
 import torch
 from _datasets import DATASETS, VALIDATION  # bench/ is on sys.path when a script runs
 from _machine import machine_line
@@ -48,7 +49,11 @@ from aircode_server.evaluation.harness import (
     meanpool_encoder,
     vlad_encoder,
 )
-from aircode_server.evaluation.protocol import evaluate_retrieval
+from aircode_server.evaluation.protocol import (
+    evaluate_retrieval,
+    retrieval_masks,
+    retrieval_metrics,
+)
 from aircode_server.evaluation.run import build_parser, train_vlad
 from aircode_server.training.data import load_datasets
 from frame_pooling_validation import parse_scales  # bench/ is on sys.path
@@ -119,13 +124,19 @@ def main(argv: list[str] | None = None) -> dict:
         codebook = train_vlad(train, features, eval_defaults.vlad_words, eval_defaults.seed, cache_dir, progress=not args.json)
         methods.append(Method("vlad", vlad_encoder(codebook), info={"codebook": codebook.source}))
     rows = []
-    for (low, high), ds in datasets.items():
-        for scales in args.frame_scales:
-            res = evaluate_retrieval(ds, methods, features, max_keypoints=eval_defaults.max_keypoints_per_object,
-                                     progress=not args.json, frame_scales=scales)
-            for name, r in res["methods"].items():
+    for scales in args.frame_scales:
+        # The frames are encoded once per scale set: every band ranks the same score matrix by its own labels.
+        matrices: dict[str, np.ndarray] = {}
+        evaluate_retrieval(next(iter(datasets.values())), methods, features, progress=not args.json,
+                           max_keypoints=eval_defaults.max_keypoints_per_object, frame_scales=scales, scores_out=matrices)
+        for (low, high), ds in datasets.items():
+            positives, exclude = retrieval_masks(ds)
+            for name, scores in matrices.items():
+                r = retrieval_metrics(scores, positives, (1, 5), exclude)
                 rows.append({"method": name, "frame_scales": list(scales), "gaps": [low, high], "mAP": r["mAP"],
                              "recall@1": r["recall@1"], "recall@5": r["recall@5"], "queries": r["num_queries"]})
+    bands = list(datasets)
+    rows.sort(key=lambda r: bands.index(tuple(r["gaps"])))  # by band, as asked; stable within it
     result = {"machine": machine_line(), "sequence": str(args.sequence), "frames": len(frames),
               "distractors": len(distractors), "weights": [p.weights_id for p in pipelines], "rows": rows}
     if args.json:

@@ -340,6 +340,17 @@ def test_sequence_retrieval_never_ranks_ignored_frames(tmp_path):
     # Query 3: positive 2 (0) tied with both distractors -> rank 3, AP 1/3.
     assert r["ranks"] == [1, 1, 1, 3]
     assert r["mAP"] == pytest.approx((1 + 1 + 0.75 + 1 / 3) / 4) and r["recall@1"] == 0.75
+    # The score matrix it hands back scores other labels of the same images as a run on them does.
+    from aircode_server.evaluation.protocol import retrieval_masks, retrieval_metrics
+
+    matrices = {}
+    evaluate_retrieval(ds, [Method("hand", encode)], features, progress=False, scores_out=matrices)
+    wider = load_sequence(SHARED / "superglue_assets" / "assets" / "freiburg_sequence", distractors, min_gap=2,
+                          max_gap=3, max_frames=4)
+    positives, exclude = retrieval_masks(wider)
+    again = retrieval_metrics(matrices["hand"], positives, (1, 5), exclude)
+    direct = evaluate_retrieval(wider, [Method("hand", encode)], features, progress=False)["methods"]["hand"]
+    assert again == {k: direct[k] for k in again} and again["ranks"] != r["ranks"]  # (direct adds intervals)
     assert len(ds.ignore[0]) == 2  # frames 2 and 3
 
 

@@ -302,8 +302,13 @@ def evaluate_retrieval(
     grid_box: float = 0.4,
     frame_scales: tuple[float, ...] = (1.0,),
     object_scales: tuple[float, ...] = (1.0,),
+    scores_out: dict[str, np.ndarray] | None = None,
 ) -> dict:
     """Whole-frame relocalization recall@k; images with too few key-points never match.
+
+    ``scores_out``: filled with each method's (queries, database) score matrix, so that a caller
+    can score other labels of the same images (``retrieval_masks``, ``retrieval_metrics``)
+    without encoding them again.
 
     ``frame_scales`` after the first: each whole frame also gets its key-point sets detected on
     the image resized by them (ObjectSet.scales, as EncoderPipeline.frame_scale_sets cuts them),
@@ -328,14 +333,7 @@ def evaluate_retrieval(
                 sets.append(cut)
     db_rows = np.array([row[p] for p in dataset.database])
     q_rows = np.array([row[p] for p in dataset.queries])
-    positives = np.zeros((len(q_rows), len(db_rows)), bool)
-    for qi, pos in enumerate(dataset.positives):
-        positives[qi, sorted(pos)] = True
-    exclude = np.eye(len(q_rows), len(db_rows), dtype=bool) if dataset.exclude_self else None
-    if dataset.ignore is not None:
-        exclude = np.zeros((len(q_rows), len(db_rows)), bool) if exclude is None else exclude
-        for qi, skip in enumerate(dataset.ignore):
-            exclude[qi, sorted(skip)] = True
+    positives, exclude = retrieval_masks(dataset)
     out = {"kind": "retrieval", "num_database": len(db_rows), "num_queries": len(q_rows),
            "images_without_descriptor": len(paths) - len(set(valid)), "notes": list(dataset.notes), "methods": {}}
     if len(frame_scales) > 1:
@@ -348,7 +346,9 @@ def evaluate_retrieval(
         enc = encode_all(m, sets)
         if grid > 0:
             scores = _region_scores(enc, np.asarray(valid), q_rows, db_rows, exclude)
-            out["methods"][m.name] = _ranked(scores, positives, ks, exclude)
+            out["methods"][m.name] = retrieval_metrics(scores, positives, ks, exclude)
+            if scores_out is not None:
+                scores_out[m.name] = scores
             continue
         full = np.zeros((len(paths), enc.shape[1] if enc.size else 1), np.float32)
         full[valid] = enc
@@ -358,13 +358,30 @@ def evaluate_retrieval(
         missing[valid] = False
         scores[missing[q_rows], :] = -2.0
         scores[:, missing[db_rows]] = -2.0
-        out["methods"][m.name] = _ranked(scores, positives, ks, exclude)
+        out["methods"][m.name] = retrieval_metrics(scores, positives, ks, exclude)
+        if scores_out is not None:
+            scores_out[m.name] = scores
     # Hit counts, Wilson intervals and the paired sign tests against the reference.
     out["statistics"] = retrieval_statistics(out["methods"], ks, REFERENCE_METHOD)
     return out
 
 
-def _ranked(scores: np.ndarray, positives: np.ndarray, ks: tuple[int, ...], exclude: np.ndarray | None) -> dict:
+def retrieval_masks(dataset: RetrievalDataset) -> tuple[np.ndarray, np.ndarray | None]:
+    """(queries, database) bool masks of ``dataset``: its positives, and the entries never ranked
+    (the query itself in leave-one-out, and ``ignore``; None when there are none)."""
+    shape = (len(dataset.queries), len(dataset.database))
+    positives = np.zeros(shape, bool)
+    for qi, pos in enumerate(dataset.positives):
+        positives[qi, sorted(pos)] = True
+    exclude = np.eye(*shape, dtype=bool) if dataset.exclude_self else None
+    if dataset.ignore is not None:
+        exclude = np.zeros(shape, bool) if exclude is None else exclude
+        for qi, skip in enumerate(dataset.ignore):
+            exclude[qi, sorted(skip)] = True
+    return positives, exclude
+
+
+def retrieval_metrics(scores: np.ndarray, positives: np.ndarray, ks: tuple[int, ...], exclude: np.ndarray | None) -> dict:
     """recall@k with the first-positive ranks, and the mean average precision over the queries."""
     res = recall_at_k(scores, positives, ks, exclude)
     res["mAP"] = mean_average_precision(scores, positives, exclude)["mAP"]
