@@ -40,7 +40,7 @@ from _datasets import DATASETS, VALIDATION  # bench/ is on sys.path when a scrip
 from _machine import machine_line
 from aircode_server.encoder import EncoderPipeline
 from aircode_server.encoder.regions import FRAME_SCALES
-from aircode_server.evaluation.datasets import DatasetError, list_images, load_sequence
+from aircode_server.evaluation.datasets import DatasetError, load_sequence
 from aircode_server.evaluation.harness import (
     FeatureCache,
     Method,
@@ -54,12 +54,11 @@ from aircode_server.evaluation.protocol import (
     retrieval_masks,
     retrieval_metrics,
 )
-from aircode_server.evaluation.run import build_parser, train_vlad
+from aircode_server.evaluation.run import build_parser, eval_vlad_codebook
 from aircode_server.training.data import load_datasets
 from frame_pooling_validation import parse_scales  # bench/ is on sys.path
 
 SEQUENCE = DATASETS / "superglue_assets" / "assets" / "freiburg_sequence"
-VLAD_TRAIN = DATASETS / "coco128" / "images" / "train2017"
 
 
 def parse_gaps(text: str) -> tuple[int, int]:
@@ -120,8 +119,8 @@ def main(argv: list[str] | None = None) -> dict:
     if "meanpool" in methods_wanted:
         methods.append(Method("meanpool", meanpool_encoder))
     if "vlad" in methods_wanted:
-        train = list_images(VLAD_TRAIN)[: 8 if args.quick else eval_defaults.vlad_max_images]
-        codebook = train_vlad(train, features, eval_defaults.vlad_words, eval_defaults.seed, cache_dir, progress=not args.json)
+        codebook = eval_vlad_codebook(DATASETS, features, cache_dir, max_images=8 if args.quick else None,
+                                      progress=not args.json)
         methods.append(Method("vlad", vlad_encoder(codebook), info={"codebook": codebook.source}))
     rows = []
     for scales in args.frame_scales:

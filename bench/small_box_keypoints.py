@@ -34,7 +34,7 @@ import numpy as np
 from _datasets import DATASETS  # bench/ is on sys.path when a script runs
 from _machine import machine_line
 from aircode_server.encoder import EncoderPipeline
-from aircode_server.evaluation.datasets import list_images, resolve_dataset
+from aircode_server.evaluation.datasets import resolve_dataset
 from aircode_server.evaluation.harness import (
     FeatureCache,
     Method,
@@ -45,7 +45,7 @@ from aircode_server.evaluation.harness import (
     vlad_encoder,
 )
 from aircode_server.evaluation.protocol import cut_annotation, evaluate_matching
-from aircode_server.evaluation.run import build_parser, train_vlad
+from aircode_server.evaluation.run import eval_vlad_codebook
 
 MARGIN = 8  # px of context around the box in the crop
 MAX_FACTOR = 4.0
@@ -111,10 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     features = FeatureCache(pipeline.extractor, args.cache_dir or default_cache_dir())
     # The eval's own VLAD defaults (codebook size, images, seed), so the VLAD row is the eval's.
-    defaults = build_parser()
-    train_images = list_images(args.data_root / "coco128" / "images" / "train2017")[: defaults.get_default("vlad_max_images")]
-    codebook = train_vlad(train_images, features, defaults.get_default("vlad_words"), defaults.get_default("seed"),
-                          args.cache_dir or default_cache_dir(), progress=False)
+    codebook = eval_vlad_codebook(args.data_root, features, args.cache_dir or default_cache_dir(), progress=False)
     methods = [
         Method("aircode", aircode_encoder(pipeline)), Method("meanpool", meanpool_encoder),
         Method("vlad", vlad_encoder(codebook)),

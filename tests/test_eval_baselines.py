@@ -66,3 +66,46 @@ def test_mean_pool_unit_norm_and_empty_rejected():
     np.testing.assert_allclose(mean_pool(d), [2 ** -0.5, 2 ** -0.5], atol=1e-6)
     with pytest.raises(ValueError, match="empty"):
         mean_pool(np.zeros((0, 2), np.float32))
+
+
+class _Features:
+    """Key-point descriptors by image path (a stand-in for FeatureCache at the edge of this unit test)."""
+
+    _tag = "hand-made"
+
+    def __init__(self):
+        self.seen: list[str] = []
+
+    def __call__(self, path):
+        self.seen.append(path.name)
+        rng = np.random.default_rng(sum(path.name.encode()))
+        return {"descriptors": rng.standard_normal((90, 8)).astype(np.float32)}
+
+
+def test_eval_vlad_codebook_is_the_evals_default_codebook(tmp_path):
+    """The benches' VLAD row learns what `aircode-db eval` learns with no VLAD options: its images, words, seed."""
+    from aircode_server.evaluation.run import build_parser, default_vlad_train, eval_vlad_codebook, train_vlad
+
+    folder = default_vlad_train(tmp_path)
+    folder.mkdir(parents=True)
+    for i in range(3):
+        (folder / f"{i:03d}.jpg").write_bytes(b"")
+    (folder / "notes.txt").write_text("not an image")
+    defaults = build_parser()
+    features = _Features()
+    got = eval_vlad_codebook(tmp_path, features, tmp_path / "cache", max_images=2, progress=False)
+    assert features.seen == ["000.jpg", "001.jpg"]  # the first images in name order, the cut honoured
+    assert got.num_words == defaults.get_default("vlad_words")
+    assert got.source.startswith("2 images from ")
+    want = train_vlad(sorted(folder.glob("*.jpg"))[:2], _Features(), defaults.get_default("vlad_words"),
+                      defaults.get_default("seed"), None, progress=False)
+    np.testing.assert_array_equal(got.centers, want.centers)
+    # Cached under the eval's key: a second call reads the file, extracting nothing.
+    again = _Features()
+    np.testing.assert_array_equal(eval_vlad_codebook(tmp_path, again, tmp_path / "cache", max_images=2,
+                                                     progress=False).centers, got.centers)
+    assert again.seen == []
+    # With no cut, every image (up to the eval's --vlad-max-images) is used.
+    everything = _Features()
+    eval_vlad_codebook(tmp_path, everything, None, progress=False)
+    assert everything.seen == ["000.jpg", "001.jpg", "002.jpg"]

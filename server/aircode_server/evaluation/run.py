@@ -233,6 +233,27 @@ def train_vlad(
     return codebook
 
 
+def default_vlad_train(data_root: Path) -> Path:
+    """Where the eval learns its VLAD codebook unless ``--vlad-train`` says otherwise (never an eval set)."""
+    return Path(data_root) / "coco128" / "images" / "train2017"
+
+
+def eval_vlad_codebook(
+    data_root: Path, features: FeatureCache, cache_dir: Path | None, *, max_images: int | None = None,
+    progress: bool = True,
+) -> VladCodebook:
+    """The codebook ``aircode-db eval`` learns when given no VLAD options: its default images, words and seed.
+
+    Benches that put a VLAD row beside the eval's call this, so their row is the eval's baseline (and shares
+    its cache). ``max_images`` cuts the image list shorter (a quick run).
+    """
+    defaults = build_parser()
+    limit = defaults.get_default("vlad_max_images") if max_images is None else min(max_images, defaults.get_default("vlad_max_images"))
+    images = list_images(default_vlad_train(data_root))[:limit]
+    return train_vlad(images, features, defaults.get_default("vlad_words"), defaults.get_default("seed"), cache_dir,
+                      progress=progress)
+
+
 def run_evaluation(args: argparse.Namespace) -> dict:
     """Everything behind eval_main except printing; returns the results dict it wrote."""
     t_start = time.perf_counter()
@@ -335,7 +356,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         methods.append(Method("meanpool", meanpool_encoder))
     if "vlad" in methods_wanted:
         t0 = time.perf_counter()
-        train_dir = Path(args.vlad_train) if args.vlad_train else data_root / "coco128" / "images" / "train2017"
+        train_dir = Path(args.vlad_train) if args.vlad_train else default_vlad_train(data_root)
         if not train_dir.is_dir():
             raise EvalError(f"VLAD training folder {train_dir} does not exist (set --vlad-train)")
         train_images = list_images(train_dir)[: args.vlad_max_images]
