@@ -264,3 +264,35 @@ def test_whiten_frames_cli_at_several_scales_against_a_shipped_whitening(tmp_pat
         main(["whiten-frames", str(tmp_path / "in.pt"), "--out", str(tmp_path / "x.pt"), *common, "--frame-scales", "0.5", "1"])
     assert exc.value.code == 2 and "--frame-scales" in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_bent_frame_pairs_bend_only_the_warped_view(tmp_path):
+    """--bent-seeds' pairs: the same frames and crops, the warped view also bent (other key-points there)."""
+    records = load_datasets([COCO128], split="train")[:3]
+    extractor = build_keypoint_extractor("sift")
+    kw = {"crop": (0.5, 1.0), "seed": 3, "cache_dir": tmp_path / "cache"}
+    plain, bent = frame_pairs(records, extractor, **kw), frame_pairs(records, extractor, bent=True, **kw)
+    assert [p.image_index for p in plain] == [p.image_index for p in bent] and len(plain) >= 2
+    assert all(p.object_index == WHOLE_FRAME_INDEX for p in bent)
+    for p, q in zip(plain, bent):
+        np.testing.assert_array_equal(p.positions_a, q.positions_a)  # the frame itself is not bent
+    assert any(p.positions_b.shape != q.positions_b.shape or not np.allclose(p.positions_b, q.positions_b)
+               for p, q in zip(plain, bent))
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_whiten_frames_cli_fits_on_bent_frame_pairs_too(tmp_path, capsys):
+    torch.manual_seed(3)
+    save_weights(tmp_path / "in.pt", AirCode(TINY_MODEL).eval(), keypoints="sift", trained=True)
+    args = ["whiten-frames", str(tmp_path / "in.pt"), "--min-gain", "-1", "--max-loss", "1", *_common(tmp_path)]
+    assert main([*args, "--out", str(tmp_path / "plain.pt")]) == 0
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / "bent.pt"), "--bent-seeds", "5", "--shrinkage", "1"]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    fw = json.loads((tmp_path / "bent.json").read_text())["frame_whitening"]
+    assert fw["bent_seeds"] == [5] and fw["num_bent_pairs"] == 4 and fw["num_pairs"] == 8 and fw["seeds"] == [5]
+    assert fw["bent_deformation"]["probability"] == 1.0
+    assert "bent seeds [5]" in json.loads((tmp_path / "bent.json").read_text())["training_stages"][-1]["note"]
+    assert "bent_seeds" not in json.loads((tmp_path / "plain.json").read_text())["frame_whitening"]
+    assert printed["weights_id"] != json.loads((tmp_path / "plain.json").read_text())["weights_id"]

@@ -62,6 +62,7 @@ from .validate import (
     encode_pair_side,
     score_validation,
     validation_card,
+    validation_conf,
     write_chosen_weights,
 )
 from .whiten import load_trained_input, training_and_validation_records, validation_view
@@ -104,15 +105,16 @@ def with_frame_whitening(model: AirCode, mean: np.ndarray, basis: np.ndarray, sh
     return copy.eval()
 
 
-def frame_pairs(records, extractor, *, crop, seed: int, cache_dir) -> list:
-    """Whole-frame pairs of ``records``: each frame against a seeded crop of its warped view."""
-    return build_validation_pairs(records, extractor, cache_dir=cache_dir, frames=True,
+def frame_pairs(records, extractor, *, crop, seed: int, cache_dir, bent: bool = False) -> list:
+    """Whole-frame pairs of ``records``: each frame against a seeded crop of its warped view,
+    with ``bent`` also bent by a smooth random displacement field (validation's bent_deformation)."""
+    return build_validation_pairs(records, extractor, cache_dir=cache_dir, frames=True, bent=bent,
                                   conf={"frame_crop": [float(v) for v in crop], "seed": int(seed),
                                         "frame_max_keypoints": MAX_KEYPOINTS_PER_OBJECT})
 
 
 def frame_pair_sides(encoder, records, extractor, *, scales, crop, seed: int, cache_dir,
-                     progress=None) -> tuple[np.ndarray, np.ndarray]:
+                     progress=None, bent: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Both views' unwhitened frame descriptors of ``records``' whole-frame pairs (frame_pairs),
     each the normalised sum of its pooled descriptors at the image ``scales``, as the service
     describes a region-less frame before its frame whitening. A frame with too few key-points at
@@ -123,7 +125,8 @@ def frame_pair_sides(encoder, records, extractor, *, scales, crop, seed: int, ca
             progress.update(1)
         return value
 
-    by_scale = {v: step(frame_pairs(records, ScaledExtractor(extractor, v), crop=crop, seed=seed, cache_dir=cache_dir))
+    by_scale = {v: step(frame_pairs(records, ScaledExtractor(extractor, v), crop=crop, seed=seed, cache_dir=cache_dir,
+                                    bent=bent))
                 for v in scales}
     common = set.intersection(*({p.image_index for p in ps} for ps in by_scale.values()))
     by_scale = [[p for p in ps if p.image_index in common] for ps in by_scale.values()]
@@ -164,6 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_mirror_arg(p, "fit")
     p.add_argument("--seeds", type=int, nargs="+", default=[101, 102],
                    help="warp seeds of the training frame pairs, one pair per image and seed")
+    p.add_argument("--bent-seeds", type=int, nargs="+", default=[],
+                   help="warp seeds of more training frame pairs whose warped view is also bent (a smooth random "
+                   "displacement field, as parallax moves a place's points between two photos; the trainer's bent "
+                   "validation objects' field), one pair per image and seed (default: none)")
     p.add_argument("--fit-crop", type=float, nargs=2, default=[0.3, 1.0], metavar=("LOW", "HIGH"),
                    help="the training pairs' warped crop, LOW-HIGH of the width and height (both validation ranges inside)")
     p.add_argument("--val-seeds", type=int, nargs="+", default=[1234, 1, 2], help="warp seeds of the validation frames")
@@ -236,14 +243,19 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
     progress = not args.no_progress
     steps = 3 * len(scales)  # per seed: each scale's key-points, then its two sides' encoding
     fit_a, fit_b = [], []
-    with tqdm(total=steps * len(args.seeds), desc="training frame pairs", disable=not progress) as bar:
+    fits = [(seed, False) for seed in args.seeds] + [(seed, True) for seed in args.bent_seeds]
+    num_bent = 0
+    with tqdm(total=steps * len(fits), desc="training frame pairs", disable=not progress) as bar:
         sides_of = {"scales": scales, "cache_dir": args.cache_dir, "progress": bar}
-        for seed in args.seeds:
-            side_a, side_b = frame_pair_sides(encoder, records, extractor, crop=args.fit_crop, seed=seed, **sides_of)
+        for seed, bent in fits:
+            side_a, side_b = frame_pair_sides(encoder, records, extractor, crop=args.fit_crop, seed=seed, bent=bent,
+                                              **sides_of)
             fit_a.append(side_a)
             fit_b.append(side_b)
+            num_bent += len(side_a) if bent else 0
     a, b = np.concatenate(fit_a), np.concatenate(fit_b)
-    logger.info("fitting on %d whole-frame pairs of %d training images at image scales %s", len(a), len(records), list(scales))
+    logger.info("fitting on %d whole-frame pairs (%d of them bent) of %d training images at image scales %s", len(a),
+                num_bent, len(records), list(scales))
     val_sides: dict[tuple[float, float], list[tuple[np.ndarray, np.ndarray]]] = {}
     with tqdm(total=steps * len(args.val_seeds) * len(VALIDATION_CROPS), desc="validation frames", disable=not progress) as bar:
         sides_of = {"scales": scales, "cache_dir": args.cache_dir, "progress": bar}
@@ -287,7 +299,8 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
         "note": f"aircode-db whiten-frames: P = (C_S + {shrinkage:g} * mean eigenvalue * I)^(-1/2) of the pooled frame "
         f"descriptors (image scales {'+'.join(f'{v:g}' for v in scales)}) of {len(a)} whole-frame pairs of "
         f"{len(records)} training images (crops {args.fit_crop[0]:g}-"
-        f"{args.fit_crop[1]:g}, seeds {args.seeds}), rank {args.rank}; shrinkage chosen on validation frames among "
+        f"{args.fit_crop[1]:g}, seeds {args.seeds}{f', bent seeds {args.bent_seeds}' if args.bent_seeds else ''}), "
+        f"rank {args.rank}; shrinkage chosen on validation frames among "
         f"{list(candidates)}",
     }
     card = {
@@ -307,6 +320,8 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
             "num_pairs": len(a),
             "frame_scales": list(scales),
             "seeds": list(args.seeds),
+            **({"bent_seeds": list(args.bent_seeds), "num_bent_pairs": num_bent,
+                "bent_deformation": dict(validation_conf["bent_deformation"])} if args.bent_seeds else {}),
             "fit_crop": [float(v) for v in args.fit_crop],
             "rank": int(args.rank),
             "shrinkage": shrinkage,

@@ -113,7 +113,9 @@ def build_validation_pairs(
     and noise are the same, so the two sets differ only in the region type. frames=True
     gives one whole-frame pair per image instead (views.whole_frame_pair with the
     ``frame_max_keypoints`` and ``frame_crop`` of ``conf``), also for images without objects.
-    bent=True bends the warped views as well (``conf["bent_deformation"]``), objects only.
+    bent=True bends the warped views as well (``conf["bent_deformation"]``); the trainer's validation
+    bends objects only (a place does not deform between two visits), and frames=True with bent=True
+    is for fitting (``aircode-db whiten-frames --bent-seeds``: parallax moves a place's points locally).
     neighbours=True gives every object by its box followed by up to ``neighbour_boxes_per_image``
     neighbour boxes per image (views.neighbour_regions; object_index -1, -2, ...), unbent.
     ``shared`` (build_validation_sets) reuses the key-points and views of an earlier call with
@@ -121,8 +123,6 @@ def build_validation_pairs(
     """
     if boxes and frames:
         raise ValueError("give boxes=True or frames=True, not both")
-    if bent and frames:
-        raise ValueError("whole frames are validated unbent; give bent=True with objects only")
     if neighbours and (frames or bent):
         raise ValueError("neighbour boxes are validated unbent and beside objects; give neighbours=True alone or with boxes=True")
     conf = {**validation_conf, **(conf or {})}
