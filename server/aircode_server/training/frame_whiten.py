@@ -8,7 +8,9 @@ serves it (encoder.regions.frame_pooling_sets), and the ways two views of one pl
 on the final, pooled frame descriptors of whole-frame pairs of the training images only, each
 described as the service describes it: the normalised sum of its pooled descriptors at the image
 scales ``--frame-scales`` (default encoder.regions.FRAME_SCALES, the service's default), frames
-that some scale cannot describe left out:
+that some scale cannot describe left out. ``--bent-seeds`` adds pairs whose warped view is also
+bent by a smooth random displacement field (the trainer's bent validation objects' field): two
+photos of a place differ by parallax as well, which moves its points locally as no homography does.
 
     C_S = sum over frame pairs (D_a - D_b)(D_a - D_b)^T / (2 n) = V diag(lambda) V^T
     D'  = normalize(P (D - mu)),  P = (C_S + s * mean(lambda) * I)^(-1/2)
