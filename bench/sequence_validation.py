@@ -18,8 +18,11 @@ described as the service describes a frame posted without regions (its pooling b
 ``--frame-scales``, the frame whitening); mean-pooling and VLAD (the eval's codebook, on coco128
 train2017) get the same key-points at the same scales, as ``aircode-db eval`` gives them. Prints
 mAP (each query's AP over its ranking, averaged), recall@1 and recall@5 per method, scale set and
-gap, and the machine. With one place and 17 queries it cannot rank close methods on its own: it is
-a check that a frame-side change which helps homographies also helps real views.
+gap, and the machine; with more than one method, each band's paired bootstrap over its queries
+(``--bootstrap N`` resamples, the same draws for every method) gives every other method's mAP gain
+on the band's first row with its 95 % interval and the share of resamples where it is ahead. With
+one place and 17 queries it cannot rank close methods on its own (the intervals say how little):
+it is a check that a frame-side change which helps homographies also helps real views.
 """
 
 from __future__ import annotations
@@ -49,12 +52,14 @@ from aircode_server.evaluation.harness import (
     meanpool_encoder,
     vlad_encoder,
 )
+from aircode_server.evaluation.metrics import mean_average_precision
 from aircode_server.evaluation.protocol import (
     evaluate_retrieval,
     retrieval_masks,
     retrieval_metrics,
 )
 from aircode_server.evaluation.run import build_parser, eval_vlad_codebook
+from aircode_server.evaluation.stats import paired_bootstrap_mean
 from aircode_server.training.data import load_datasets
 from frame_pooling_validation import parse_scales  # bench/ is on sys.path
 
@@ -89,12 +94,17 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default: the eval's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="6 frames, 4 distractors, the frame alone, VLAD on 8 images")
+    parser.add_argument("--bootstrap", type=int, default=1000, metavar="N",
+                        help="resamples of the queries for each band's paired intervals of the first method's mAP minus "
+                        "every other's (0: none)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     methods_wanted = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = set(methods_wanted) - {"aircode", "meanpool", "vlad"}
     if unknown or not methods_wanted:
         raise SystemExit(f"--methods: unknown {sorted(unknown)}" if unknown else "--methods is empty")
+    if args.bootstrap < 0:
+        raise SystemExit(f"--bootstrap must be >= 0, got {args.bootstrap}")
     torch.set_num_threads(args.threads)
     eval_defaults = build_parser().parse_args([])
     distractors = [r.path for r in load_datasets([args.distractors], split="val")[: args.max_distractors]]
@@ -130,10 +140,21 @@ def main(argv: list[str] | None = None) -> dict:
                            max_keypoints=eval_defaults.max_keypoints_per_object, frame_scales=scales, scores_out=matrices)
         for (low, high), ds in datasets.items():
             positives, exclude = retrieval_masks(ds)
+            band_rows, aps = [], {}
             for name, scores in matrices.items():
                 r = retrieval_metrics(scores, positives, (1, 5), exclude)
-                rows.append({"method": name, "frame_scales": list(scales), "gaps": [low, high], "mAP": r["mAP"],
-                             "recall@1": r["recall@1"], "recall@5": r["recall@5"], "queries": r["num_queries"]})
+                aps[name] = mean_average_precision(scores, positives, exclude)["aps"]
+                band_rows.append({"method": name, "frame_scales": list(scales), "gaps": [low, high], "mAP": r["mAP"],
+                                  "recall@1": r["recall@1"], "recall@5": r["recall@5"], "queries": r["num_queries"]})
+            if args.bootstrap and len(aps) > 1:
+                # The same queries for every method (the positives are the band's), so the draws are paired.
+                first = band_rows[0]["method"]
+                stats = paired_bootstrap_mean(aps, first, resamples=args.bootstrap, seed=eval_defaults.seed)
+                for row in band_rows[1:]:
+                    vs = stats["vs_reference"][row["method"]]
+                    row["vs_first"] = {"method": first, "gain": 0.0 - vs["diff"], "ci": [0.0 - vs["ci"][1], 0.0 - vs["ci"][0]],
+                                       "share_ahead": 1.0 - vs["share_ahead"], "resamples": args.bootstrap}
+            rows += band_rows
     bands = list(datasets)
     rows.sort(key=lambda r: bands.index(tuple(r["gaps"])))  # by band, as asked; stable within it
     result = {"machine": machine_line(), "sequence": str(args.sequence), "frames": len(frames),
@@ -143,10 +164,17 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         print(f"{result['machine']}\n{len(frames)} frames of {args.sequence.name} against each other and "
               f"{len(distractors)} distractors; weights {', '.join(result['weights'])}")
-        print("| method | image scales | positives (gap) | mAP | R@1 | R@5 |\n|---|---|---:|---:|---:|---:|")
+        paired = any("vs_first" in r for r in rows)
+        extra = (" | mAP gain on the first row of its band [95 % interval] | resamples ahead", "|---:|---:") if paired else ("", "")
+        print(f"| method | image scales | positives (gap) | mAP | R@1 | R@5{extra[0]} |\n|---|---|---:|---:|---:|---:{extra[1]}|")
         for r in rows:
+            cells = ""
+            if paired:
+                vs = r.get("vs_first")
+                cells = (f" | {vs['gain']:+.4f} [{vs['ci'][0]:+.4f}, {vs['ci'][1]:+.4f}] | {100 * vs['share_ahead']:.0f} %"
+                         if vs else " | | ")
             print(f"| {r['method']} | {'+'.join(f'{v:g}' for v in r['frame_scales'])} | {r['gaps'][0]}-{r['gaps'][1]} | "
-                  f"{r['mAP']:.4f} | {r['recall@1']:.4f} | {r['recall@5']:.4f} |")
+                  f"{r['mAP']:.4f} | {r['recall@1']:.4f} | {r['recall@5']:.4f}{cells} |")
     return result
 
 

@@ -86,6 +86,13 @@ def test_bench_sequence_validation_quick_json():
     for r in result["rows"]:
         assert r["gaps"] == [1, 2] and r["frame_scales"] == [1.0] and r["queries"] == 6
         assert 0.0 < r["mAP"] <= 1.0 and 0.0 <= r["recall@1"] <= r["recall@5"] <= 1.0
+    # Paired intervals against the band's first row (aircode), for every other method.
+    first, *others = result["rows"]
+    assert "vs_first" not in first and first["method"] == "aircode"
+    for r in others:
+        vs = r["vs_first"]
+        assert vs["method"] == "aircode" and vs["gain"] == pytest.approx(r["mAP"] - first["mAP"])
+        assert vs["ci"][0] <= vs["gain"] <= vs["ci"][1] and 0.0 <= vs["share_ahead"] <= 1.0
 
 
 def test_bench_sparsity_quick_json():

@@ -9,6 +9,7 @@ from aircode_server.evaluation.metrics import average_precision, recall_at_k
 from aircode_server.evaluation.stats import (
     _weighted_ap,
     paired_bootstrap_ap,
+    paired_bootstrap_mean,
     paired_recall,
     retrieval_statistics,
     sign_test_p,
@@ -111,3 +112,32 @@ def test_bootstrap_rejects_mismatched_inputs():
         paired_bootstrap_ap({"a": np.zeros(3)}, np.zeros(3, bool), np.zeros(3), "a", resamples=0)
     empty = paired_bootstrap_ap({"a": np.zeros(3)}, np.zeros(3, bool), np.zeros(3), "a")
     assert empty["ap_ci"] == {}
+
+
+def test_paired_bootstrap_mean_on_hand_made_queries():
+    ref = np.array([1.0, 1.0, 0.5, 0.5])
+    ahead = ref - 0.25  # behind the reference by 0.25 on every query: every resample says so
+    mixed = np.array([1.0, 1.0, 0.5, 1.0])  # ahead on one query, level on the rest
+    out = paired_bootstrap_mean({"ref": ref, "behind": ahead, "mixed": mixed, "same": ref.copy()}, "ref",
+                                resamples=2000, seed=3)
+    assert out["num_queries"] == 4 and out["unit"] == "query"
+    behind = out["vs_reference"]["behind"]
+    assert behind["diff"] == pytest.approx(0.25) and behind["ci"] == pytest.approx([0.25, 0.25])
+    assert behind["share_ahead"] == 1.0
+    m = out["vs_reference"]["mixed"]
+    assert m["diff"] == pytest.approx(-0.125)
+    # The one query mixed wins is drawn in most resamples (1 - (3/4)^4 = 68 %), never is it behind.
+    assert m["ci"][0] == pytest.approx(-0.375) and m["ci"][1] == pytest.approx(0.0)
+    assert m["share_ahead"] == pytest.approx(0.5 * 0.75**4, abs=0.03)
+    assert out["vs_reference"]["same"]["share_ahead"] == 0.5 and out["vs_reference"]["same"]["ci"] == [0.0, 0.0]
+    lo, hi = out["ci"]["ref"]
+    assert 0.5 <= lo <= ref.mean() <= hi <= 1.0
+    # Paired: the same draws for every method, so a reproducible seed gives the same figures.
+    again = paired_bootstrap_mean({"ref": ref, "behind": ahead, "mixed": mixed, "same": ref.copy()}, "ref",
+                                  resamples=2000, seed=3)
+    assert again == out
+    with pytest.raises(ValueError, match="same queries"):
+        paired_bootstrap_mean({"ref": ref, "short": ref[:3]}, "ref")
+    with pytest.raises(ValueError, match="not among"):
+        paired_bootstrap_mean({"ref": ref}, "other")
+    assert paired_bootstrap_mean({"ref": np.zeros(0)}, "ref")["vs_reference"] == {}

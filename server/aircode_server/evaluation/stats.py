@@ -68,6 +68,51 @@ def paired_recall(ranks_a: list[int], ranks_b: list[int], k: int) -> dict:
     }
 
 
+def paired_bootstrap_mean(
+    values: dict[str, np.ndarray],
+    reference: str,
+    *,
+    resamples: int = 1000,
+    seed: int = 0,
+    confidence: float = CONFIDENCE,
+) -> dict:
+    """Bootstrap of a mean over queries (e.g. mAP from each query's AP): every resample draws as
+    many queries as there are, with replacement, the same draw for every method, so differences are
+    paired. Returns each mean's percentile interval (``ci``) and, for every method but
+    ``reference``, the reference's mean minus its own (``diff``), that difference's interval and the
+    share of resamples where the reference is ahead (``share_ahead``; a tie counts half)."""
+    arrays = {name: np.asarray(v, np.float64) for name, v in values.items()}
+    if reference not in arrays:
+        raise ValueError(f"reference {reference!r} is not among the methods {sorted(arrays)}")
+    if resamples < 1:
+        raise ValueError(f"resamples must be >= 1, got {resamples}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    n = arrays[reference].size
+    if any(v.shape != (n,) for v in arrays.values()):
+        raise ValueError(f"every method needs one value per query, the same queries: got shapes "
+                         f"{ {k: v.shape for k, v in arrays.items()} }")
+    out: dict = {"unit": "query", "num_queries": n, "resamples": resamples, "seed": seed, "confidence": confidence,
+                 "reference": reference, "ci": {}, "vs_reference": {}}
+    if n == 0:
+        return out
+    counts = np.random.default_rng(seed).multinomial(n, np.full(n, 1.0 / n), size=resamples) / n
+    means = {name: counts @ v for name, v in arrays.items()}
+    lo_q, hi_q = 100 * (1 - confidence) / 2, 100 * (1 + confidence) / 2
+    for name, m in means.items():
+        out["ci"][name] = [float(np.percentile(m, lo_q)), float(np.percentile(m, hi_q))]
+    for name, m in means.items():
+        if name == reference:
+            continue
+        delta = means[reference] - m
+        out["vs_reference"][name] = {
+            "diff": float(arrays[reference].mean() - arrays[name].mean()),
+            "ci": [float(np.percentile(delta, lo_q)), float(np.percentile(delta, hi_q))],
+            "share_ahead": float(np.mean(delta > 1e-12) + 0.5 * np.mean(np.abs(delta) <= 1e-12)),
+        }
+    return out
+
+
 def retrieval_statistics(methods: dict[str, dict], ks: tuple[int, ...], reference: str | None,
                          confidence: float = CONFIDENCE) -> dict:
     """Hit counts and Wilson intervals per method and k (added to each ``recall_at_k`` result
