@@ -186,6 +186,15 @@ def test_end_to_end_tiny_run(tmp_path):
     assert t["only_reference"] + t["only_other"] + t["both"] + t["neither"] == 13
     assert "paired bootstrap resamples of the frame pairs" in md and "exact two-sided sign test" in md
     assert f"({photo['methods']['vlad']['hits@1']}/13)" in md
+    # mAP over the queries, with its paired bootstrap over the same queries.
+    maps = stats["mAP"]
+    assert maps["unit"] == "query" and maps["num_queries"] == len(photo["methods"]["vlad"]["aps"]) == 13
+    for m in ("aircode", "meanpool", "vlad"):
+        r = photo["methods"][m]
+        assert r["mAP"] == pytest.approx(np.mean(r["aps"])) and maps["ci"][m][0] <= r["mAP"] <= maps["ci"][m][1]
+    vs = maps["vs_reference"]["vlad"]
+    assert vs["diff"] == pytest.approx(photo["methods"]["aircode"]["mAP"] - photo["methods"]["vlad"]["mAP"])
+    assert "phototourism mAP" in md and "paired bootstrap resamples of the queries" in md
     assert any("subsampled" in n for n in results["notes"])
 
 

@@ -71,8 +71,18 @@ def _sign_test_lines(reloc: dict) -> list[str]:
                 f"{t[k]['only_reference']} vs {t[k]['only_other']}, p = {t[k]['p_value']:.2f}" for k in ks)
             for m, t in st["paired"].items()
         )
-        out.append(f"- {ds}, R@{'/R@'.join(ks)}: Wilson {conf} intervals {cis}. Queries only {_label(ref)} finds vs only "
-                   f"the other finds (exact two-sided sign test): {tests}.")
+        line = (f"- {ds}, R@{'/R@'.join(ks)}: Wilson {conf} intervals {cis}. Queries only {_label(ref)} finds vs only "
+                f"the other finds (exact two-sided sign test): {tests}.")
+        boot = st.get("mAP")
+        if boot and boot.get("ci"):
+            line += (f" mAP {100 * boot['confidence']:g} % intervals ({boot['resamples']} paired bootstrap resamples of the "
+                     f"queries, seed {boot['seed']}): " + "; ".join(f"{_label(m)} {_interval(ci)}" for m, ci in boot["ci"].items()))
+            if boot.get("vs_reference"):
+                line += (f"; {_label(ref)} minus each other method (share of resamples where {_label(ref)} is ahead): "
+                         + "; ".join(f"{_label(m)} {_pct(v['diff'])} {_interval(v['ci'])} ({100 * v['share_ahead']:.0f} %)"
+                                     for m, v in boot["vs_reference"].items()))
+            line += "."
+        out.append(line)
     return out
 
 
@@ -158,14 +168,16 @@ def markdown_report(results: dict) -> str:
                          "best similarity to the image's regions, no threshold).")
             lines.append("")
         dsets = list(results["relocalization"])
-        lines.append("| method | " + " | ".join(f"{ds} R@1 | {ds} R@5" for ds in dsets) + " |")
-        lines.append("|" + "---|" * (1 + 2 * len(dsets)))
+        with_map = all("mAP" in r for res in results["relocalization"].values() for r in res["methods"].values())
+        lines.append("| method | " + " | ".join(f"{ds} R@1 | {ds} R@5" + (f" | {ds} mAP" if with_map else "")
+                                              for ds in dsets) + " |")
+        lines.append("|" + "---|" * (1 + (3 if with_map else 2) * len(dsets)))
         methods = list(next(iter(results["relocalization"].values()))["methods"])
         for m in methods:
             cells = []
             for ds in dsets:
                 r = results["relocalization"][ds]["methods"][m]
-                cells += [_recall_cell(r, 1), _recall_cell(r, 5)]
+                cells += [_recall_cell(r, 1), _recall_cell(r, 5), *([_pct(r["mAP"])] if with_map else [])]
             lines.append(f"| {_label(m)} | " + " | ".join(cells) + " |")
         lines.append("")
         tests = _sign_test_lines(results["relocalization"])

@@ -35,7 +35,7 @@ from .metrics import (
     precision_recall_f1,
     recall_at_k,
 )
-from .stats import paired_bootstrap_ap, retrieval_statistics
+from .stats import paired_bootstrap_ap, paired_bootstrap_mean, retrieval_statistics
 
 # The method the statistics compare every other one against.
 REFERENCE_METHOD = "aircode"
@@ -303,8 +303,14 @@ def evaluate_retrieval(
     frame_scales: tuple[float, ...] = (1.0,),
     object_scales: tuple[float, ...] = (1.0,),
     scores_out: dict[str, np.ndarray] | None = None,
+    bootstrap: int = 1000,
+    seed: int = 0,
 ) -> dict:
     """Whole-frame relocalization recall@k; images with too few key-points never match.
+
+    ``bootstrap`` > 0: that many paired resamples of the queries give every method's mAP a 95 %
+    interval, and the reference's mAP minus each other's its interval (``statistics["mAP"]``,
+    ``stats.paired_bootstrap_mean``); recall@k gets Wilson intervals and sign tests either way.
 
     ``scores_out``: filled with each method's (queries, database) score matrix, so that a caller
     can score other labels of the same images (``retrieval_masks``, ``retrieval_metrics``)
@@ -363,6 +369,9 @@ def evaluate_retrieval(
             scores_out[m.name] = scores
     # Hit counts, Wilson intervals and the paired sign tests against the reference.
     out["statistics"] = retrieval_statistics(out["methods"], ks, REFERENCE_METHOD)
+    if bootstrap > 0 and REFERENCE_METHOD in out["methods"] and len(out["methods"]) > 1:
+        out["statistics"]["mAP"] = paired_bootstrap_mean({name: r["aps"] for name, r in out["methods"].items()},
+                                                         REFERENCE_METHOD, resamples=bootstrap, seed=seed)
     return out
 
 
@@ -382,9 +391,11 @@ def retrieval_masks(dataset: RetrievalDataset) -> tuple[np.ndarray, np.ndarray |
 
 
 def retrieval_metrics(scores: np.ndarray, positives: np.ndarray, ks: tuple[int, ...], exclude: np.ndarray | None) -> dict:
-    """recall@k with the first-positive ranks, and the mean average precision over the queries."""
+    """recall@k with the first-positive ranks, and the mean average precision over the queries
+    (``aps``: each counted query's AP, in query order, the unit of the mAP bootstrap)."""
     res = recall_at_k(scores, positives, ks, exclude)
-    res["mAP"] = mean_average_precision(scores, positives, exclude)["mAP"]
+    m = mean_average_precision(scores, positives, exclude)
+    res["mAP"], res["aps"] = m["mAP"], [float(v) for v in m["aps"]]
     return res
 
 

@@ -110,8 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reloc-grid-box", type=float, default=0.4, metavar="F",
                    help="--reloc-grid box size as a fraction of the image's width and height")
     p.add_argument("--bootstrap", type=int, default=1000, metavar="N",
-                   help="paired bootstrap resamples of the frame pairs behind every matching AP's 95%% interval "
-                   "(0 = none); relocalization always gets Wilson intervals and exact sign tests")
+                   help="paired bootstrap resamples of the frame pairs behind every matching AP's 95%% interval, "
+                   "and of the queries behind every relocalization mAP's (0 = none); relocalization recall always "
+                   "gets Wilson intervals and exact sign tests")
     p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default ~/.cache/aircode-db/eval)")
     p.add_argument("--no-cache", action="store_true", help="do not read or write the disk cache")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -465,6 +466,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             results["relocalization"][ds.name] = evaluate_retrieval(
                 ds, methods, features, min_keypoints=args.min_keypoints,
                 max_keypoints=args.max_keypoints_per_object, progress=progress, frame_scales=frame_scales,
+                bootstrap=args.bootstrap, seed=args.seed,
             )
             if args.reloc_grid:
                 # A diagnostic beside the whole-frame protocol: frames as region grids, ranked by the service's rule.
@@ -472,7 +474,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
                     ds, methods, features, min_keypoints=args.min_keypoints,
                     max_keypoints=args.max_keypoints_per_object, progress=progress,
                     grid=args.reloc_grid, grid_box=args.reloc_grid_box, frame_scales=frame_scales,
-                    object_scales=object_scales,
+                    object_scales=object_scales, bootstrap=args.bootstrap, seed=args.seed,
                 )
         timing[f"eval {ds.name}"] = time.perf_counter() - t0
     timing["total"] = time.perf_counter() - t_start
