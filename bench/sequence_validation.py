@@ -19,7 +19,8 @@ described as the service describes a frame posted without regions (its pooling b
 train2017) get the same key-points at the same scales, as ``aircode-db eval`` gives them. Prints
 mAP (each query's AP over its ranking, averaged), recall@1 and recall@5 per method, scale set and
 gap, and the machine; with more than one method, each band's paired bootstrap over its queries
-(``--bootstrap N`` resamples, the same draws for every method) gives every other method's mAP gain
+(``--bootstrap N`` resamples of stretches of ``--block`` consecutive frames, the same draws for
+every method) gives every other method's mAP gain
 on the band's first row with its 95 % interval and the share of resamples where it is ahead. With
 one place and 17 queries it cannot rank close methods on its own (the intervals say how little):
 it is a check that a frame-side change which helps homographies also helps real views.
@@ -97,6 +98,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--bootstrap", type=int, default=1000, metavar="N",
                         help="resamples of the queries for each band's paired intervals of the first method's mAP minus "
                         "every other's (0: none)")
+    parser.add_argument("--block", type=int, default=3, metavar="L",
+                        help="the bootstrap resamples stretches of L consecutive frames, not single frames: neighbouring "
+                        "frames of one path see the same things, so they are not independent queries (1: single frames)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     methods_wanted = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -105,6 +109,8 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"--methods: unknown {sorted(unknown)}" if unknown else "--methods is empty")
     if args.bootstrap < 0:
         raise SystemExit(f"--bootstrap must be >= 0, got {args.bootstrap}")
+    if args.block < 1:
+        raise SystemExit(f"--block must be >= 1, got {args.block}")
     torch.set_num_threads(args.threads)
     eval_defaults = build_parser().parse_args([])
     distractors = [r.path for r in load_datasets([args.distractors], split="val")[: args.max_distractors]]
@@ -149,11 +155,15 @@ def main(argv: list[str] | None = None) -> dict:
             if args.bootstrap and len(aps) > 1:
                 # The same queries for every method (the positives are the band's), so the draws are paired.
                 first = band_rows[0]["method"]
-                stats = paired_bootstrap_mean(aps, first, resamples=args.bootstrap, seed=eval_defaults.seed)
+                # The queries mean_average_precision counts (those with a positive left), in frame order.
+                counted = np.flatnonzero((positives & ~exclude if exclude is not None else positives).any(axis=1))
+                stats = paired_bootstrap_mean(aps, first, resamples=args.bootstrap, seed=eval_defaults.seed,
+                                              blocks=counted // args.block)
                 for row in band_rows[1:]:
                     vs = stats["vs_reference"][row["method"]]
                     row["vs_first"] = {"method": first, "gain": 0.0 - vs["diff"], "ci": [0.0 - vs["ci"][1], 0.0 - vs["ci"][0]],
-                                       "share_ahead": 1.0 - vs["share_ahead"], "resamples": args.bootstrap}
+                                       "share_ahead": 1.0 - vs["share_ahead"], "resamples": args.bootstrap,
+                                       "block": args.block}
             rows += band_rows
     bands = list(datasets)
     rows.sort(key=lambda r: bands.index(tuple(r["gaps"])))  # by band, as asked; stable within it
@@ -175,6 +185,9 @@ def main(argv: list[str] | None = None) -> dict:
                          if vs else " | | ")
             print(f"| {r['method']} | {'+'.join(f'{v:g}' for v in r['frame_scales'])} | {r['gaps'][0]}-{r['gaps'][1]} | "
                   f"{r['mAP']:.4f} | {r['recall@1']:.4f} | {r['recall@5']:.4f}{cells} |")
+        if paired:
+            print(f"Intervals: {args.bootstrap} paired bootstrap resamples of the band's queries in stretches of "
+                  f"{args.block} consecutive frames.")
     return result
 
 

@@ -91,7 +91,7 @@ def test_bench_sequence_validation_quick_json():
     assert "vs_first" not in first and first["method"] == "aircode"
     for r in others:
         vs = r["vs_first"]
-        assert vs["method"] == "aircode" and vs["gain"] == pytest.approx(r["mAP"] - first["mAP"])
+        assert vs["method"] == "aircode" and vs["gain"] == pytest.approx(r["mAP"] - first["mAP"]) and vs["block"] == 3
         assert vs["ci"][0] <= vs["gain"] <= vs["ci"][1] and 0.0 <= vs["share_ahead"] <= 1.0
 
 

@@ -141,3 +141,19 @@ def test_paired_bootstrap_mean_on_hand_made_queries():
     with pytest.raises(ValueError, match="not among"):
         paired_bootstrap_mean({"ref": ref}, "other")
     assert paired_bootstrap_mean({"ref": np.zeros(0)}, "ref")["vs_reference"] == {}
+
+
+def test_paired_bootstrap_mean_resamples_whole_blocks():
+    """Two blocks of two queries: a resample holds block 0 twice, once or not at all, never one query of it."""
+    ref, other = np.array([1.0, 1.0, 0.0, 0.0]), np.zeros(4)
+    out = paired_bootstrap_mean({"ref": ref, "other": other}, "ref", resamples=4000, seed=1, blocks=[7, 7, 2, 2])
+    assert out["unit"] == "block of queries" and out["num_blocks"] == 2 and out["num_queries"] == 4
+    vs = out["vs_reference"]["other"]
+    assert vs["diff"] == pytest.approx(0.5) and vs["ci"] == [0.0, 1.0]
+    # diff is 1, 0.5 or 0 with chances 1/4, 1/2, 1/4: ahead in 3/4 of the resamples, tied in 1/4.
+    assert vs["share_ahead"] == pytest.approx(0.875, abs=0.02)
+    # Query by query, the same data looks surer: a resample without either 1 (a tie) has chance 1/16 only.
+    single = paired_bootstrap_mean({"ref": ref, "other": other}, "ref", resamples=4000, seed=1)
+    assert single["num_blocks"] == 4 and single["vs_reference"]["other"]["share_ahead"] == pytest.approx(31 / 32, abs=0.01)
+    with pytest.raises(ValueError, match="one id per query"):
+        paired_bootstrap_mean({"ref": ref}, "ref", blocks=[0, 1])

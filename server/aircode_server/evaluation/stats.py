@@ -75,12 +75,15 @@ def paired_bootstrap_mean(
     resamples: int = 1000,
     seed: int = 0,
     confidence: float = CONFIDENCE,
+    blocks: np.ndarray | None = None,
 ) -> dict:
     """Bootstrap of a mean over queries (e.g. mAP from each query's AP): every resample draws as
     many queries as there are, with replacement, the same draw for every method, so differences are
-    paired. Returns each mean's percentile interval (``ci``) and, for every method but
-    ``reference``, the reference's mean minus its own (``diff``), that difference's interval and the
-    share of resamples where the reference is ahead (``share_ahead``; a tie counts half)."""
+    paired. ``blocks`` (one id per query) resamples whole blocks instead, each query weighted by its
+    block's count, for queries that are not independent (neighbouring frames of one camera path).
+    Returns each mean's percentile interval (``ci``) and, for every method but ``reference``, the
+    reference's mean minus its own (``diff``), that difference's interval and the share of
+    resamples where the reference is ahead (``share_ahead``; a tie counts half)."""
     arrays = {name: np.asarray(v, np.float64) for name, v in values.items()}
     if reference not in arrays:
         raise ValueError(f"reference {reference!r} is not among the methods {sorted(arrays)}")
@@ -92,12 +95,19 @@ def paired_bootstrap_mean(
     if any(v.shape != (n,) for v in arrays.values()):
         raise ValueError(f"every method needs one value per query, the same queries: got shapes "
                          f"{ {k: v.shape for k, v in arrays.items()} }")
-    out: dict = {"unit": "query", "num_queries": n, "resamples": resamples, "seed": seed, "confidence": confidence,
-                 "reference": reference, "ci": {}, "vs_reference": {}}
+    block_of = np.arange(n) if blocks is None else np.unique(np.asarray(blocks), return_inverse=True)[1].reshape(-1)
+    if block_of.shape != (n,):
+        raise ValueError(f"blocks needs one id per query ({n}), got {np.shape(blocks)}")
+    num_blocks = int(block_of.max()) + 1 if n else 0
+    out: dict = {"unit": "query" if blocks is None else "block of queries", "num_queries": n, "num_blocks": num_blocks,
+                 "resamples": resamples, "seed": seed, "confidence": confidence, "reference": reference, "ci": {},
+                 "vs_reference": {}}
     if n == 0:
         return out
-    counts = np.random.default_rng(seed).multinomial(n, np.full(n, 1.0 / n), size=resamples) / n
-    means = {name: counts @ v for name, v in arrays.items()}
+    counts = np.random.default_rng(seed).multinomial(num_blocks, np.full(num_blocks, 1.0 / num_blocks), size=resamples)
+    weights = counts[:, block_of].astype(np.float64)
+    weights /= weights.sum(axis=1, keepdims=True)
+    means = {name: weights @ v for name, v in arrays.items()}
     lo_q, hi_q = 100 * (1 - confidence) / 2, 100 * (1 + confidence) / 2
     for name, m in means.items():
         out["ci"][name] = [float(np.percentile(m, lo_q)), float(np.percentile(m, hi_q))]
