@@ -146,17 +146,17 @@ def main(argv: list[str] | None = None) -> dict:
                            max_keypoints=eval_defaults.max_keypoints_per_object, frame_scales=scales, scores_out=matrices)
         for (low, high), ds in datasets.items():
             positives, exclude = retrieval_masks(ds)
-            band_rows, aps = [], {}
+            band_rows, aps, counted = [], {}, None
             for name, scores in matrices.items():
                 r = retrieval_metrics(scores, positives, (1, 5), exclude)
-                aps[name] = mean_average_precision(scores, positives, exclude)["aps"]
+                m = mean_average_precision(scores, positives, exclude)
+                aps[name], counted = m["aps"], np.asarray(m["query_indices"])  # the same queries for every method
                 band_rows.append({"method": name, "frame_scales": list(scales), "gaps": [low, high], "mAP": r["mAP"],
                                   "recall@1": r["recall@1"], "recall@5": r["recall@5"], "queries": r["num_queries"]})
             if args.bootstrap and len(aps) > 1:
                 # The same queries for every method (the positives are the band's), so the draws are paired.
                 first = band_rows[0]["method"]
-                # The queries mean_average_precision counts (those with a positive left), in frame order.
-                counted = np.flatnonzero((positives & ~exclude if exclude is not None else positives).any(axis=1))
+                # The counted queries are frames in path order: a block is a stretch of --block of them.
                 stats = paired_bootstrap_mean(aps, first, resamples=args.bootstrap, seed=eval_defaults.seed,
                                               blocks=counted // args.block)
                 for row in band_rows[1:]:

@@ -113,6 +113,7 @@ def test_mean_average_precision_by_hand():
     assert res["aps"] == pytest.approx([(1 + 2 / 3) / 2, 1 / 2])
     assert res["mAP"] == pytest.approx(((1 + 2 / 3) / 2 + 1 / 2) / 2)
     assert res["num_queries"] == 2 and res["queries_without_positive"] == 1
+    assert res["query_indices"] == [0, 1]  # the rows of its APs; row 2 has no positive
     # Without the exclusions the query's own score 9.0 ranks first as a negative.
     assert mean_average_precision(scores[:1], positives[:1])["mAP"] == pytest.approx((1 / 2 + 2 / 4) / 2)
     with pytest.raises(ValueError, match="exclude_mask"):

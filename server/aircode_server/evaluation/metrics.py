@@ -202,11 +202,12 @@ def mean_average_precision(
     The same inputs as ``recall_at_k``: excluded entries are never ranked, and queries without a
     (non-excluded) positive are left out and counted. A query's AP is ``average_precision`` of its
     row, so ties count as that function counts them. Returns ``{"mAP": float, "num_queries": int,
-    "queries_without_positive": int, "aps": [AP per counted query]}``.
+    "queries_without_positive": int, "aps": [AP per counted query], "query_indices": [its row]}``.
     """
     scores, positives, exclude = _retrieval_inputs(score_matrix, positive_mask, exclude_mask)
     keep = ~exclude
     aps: list[float] = []
+    counted: list[int] = []
     skipped = 0
     for q in range(scores.shape[0]):
         labels = positives[q][keep[q]]
@@ -214,5 +215,6 @@ def mean_average_precision(
             skipped += 1
             continue
         aps.append(average_precision(scores[q][keep[q]], labels))
+        counted.append(q)
     return {"mAP": float(np.mean(aps)) if aps else 0.0, "num_queries": len(aps),
-            "queries_without_positive": skipped, "aps": aps}
+            "queries_without_positive": skipped, "aps": aps, "query_indices": counted}
