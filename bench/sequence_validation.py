@@ -53,12 +53,8 @@ from aircode_server.evaluation.harness import (
     meanpool_encoder,
     vlad_encoder,
 )
-from aircode_server.evaluation.metrics import mean_average_precision
-from aircode_server.evaluation.protocol import (
-    evaluate_retrieval,
-    retrieval_masks,
-    retrieval_metrics,
-)
+from aircode_server.evaluation.metrics import mean_average_precision, recall_at_k
+from aircode_server.evaluation.protocol import evaluate_retrieval, retrieval_masks
 from aircode_server.evaluation.run import build_parser, eval_vlad_codebook
 from aircode_server.evaluation.stats import paired_bootstrap_mean
 from aircode_server.training.data import load_datasets
@@ -148,10 +144,10 @@ def main(argv: list[str] | None = None) -> dict:
             positives, exclude = retrieval_masks(ds)
             band_rows, aps, counted = [], {}, None
             for name, scores in matrices.items():
-                r = retrieval_metrics(scores, positives, (1, 5), exclude)
+                r = recall_at_k(scores, positives, (1, 5), exclude)
                 m = mean_average_precision(scores, positives, exclude)
                 aps[name], counted = m["aps"], np.asarray(m["query_indices"])  # the same queries for every method
-                band_rows.append({"method": name, "frame_scales": list(scales), "gaps": [low, high], "mAP": r["mAP"],
+                band_rows.append({"method": name, "frame_scales": list(scales), "gaps": [low, high], "mAP": m["mAP"],
                                   "recall@1": r["recall@1"], "recall@5": r["recall@5"], "queries": r["num_queries"]})
             if args.bootstrap and len(aps) > 1:
                 # The same queries for every method (the positives are the band's), so the draws are paired.
