@@ -38,25 +38,13 @@ for sub in ("server", "schemas"):
     if str(ROOT / sub) not in sys.path:
         sys.path.insert(0, str(ROOT / sub))
 
-import numpy as np
 import torch
 from _datasets import DATASETS, VALIDATION  # bench/ is on sys.path when a script runs
 from _machine import machine_line
-from aircode_server.encoder import EncoderPipeline
+from _retrieval_bench import Band, build_methods, parse_methods, print_rows, score_bands
 from aircode_server.encoder.regions import FRAME_SCALES
 from aircode_server.evaluation.datasets import DatasetError, load_sequence
-from aircode_server.evaluation.harness import (
-    FeatureCache,
-    Method,
-    aircode_encoder,
-    default_cache_dir,
-    meanpool_encoder,
-    vlad_encoder,
-)
-from aircode_server.evaluation.metrics import mean_average_precision, recall_at_k
-from aircode_server.evaluation.protocol import evaluate_retrieval, retrieval_masks
-from aircode_server.evaluation.run import build_parser, eval_vlad_codebook
-from aircode_server.evaluation.stats import paired_bootstrap_mean
+from aircode_server.evaluation.run import build_parser
 from aircode_server.training.data import load_datasets
 from frame_pooling_validation import parse_scales  # bench/ is on sys.path
 
@@ -99,10 +87,7 @@ def main(argv: list[str] | None = None) -> dict:
                         "frames of one path see the same things, so they are not independent queries (1: single frames)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    methods_wanted = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = set(methods_wanted) - {"aircode", "meanpool", "vlad"}
-    if unknown or not methods_wanted:
-        raise SystemExit(f"--methods: unknown {sorted(unknown)}" if unknown else "--methods is empty")
+    methods_wanted = parse_methods(args.methods)
     if args.bootstrap < 0:
         raise SystemExit(f"--bootstrap must be >= 0, got {args.bootstrap}")
     if args.block < 1:
@@ -119,50 +104,17 @@ def main(argv: list[str] | None = None) -> dict:
     except DatasetError as exc:
         raise SystemExit(f"--sequence: {exc}") from None
     frames = next(iter(datasets.values())).queries
-    weights = args.weights or [None]
-    pipelines = [EncoderPipeline(weights_path=w, keypoints="sift", num_threads=args.threads,
-                                 max_keypoints_per_object=eval_defaults.max_keypoints_per_object) for w in weights]
-    cache_dir = args.cache_dir or default_cache_dir()
-    features = FeatureCache(pipelines[0].extractor, cache_dir)
-    methods: list[Method] = []
-    if "aircode" in methods_wanted:
-        methods += [Method("aircode" if len(pipelines) == 1 else f"aircode:{p.weights_id}", aircode_encoder(p),
-                           info={"weights_id": p.weights_id}) for p in pipelines]
-    if "meanpool" in methods_wanted:
-        methods.append(Method("meanpool", meanpool_encoder))
-    if "vlad" in methods_wanted:
-        codebook = eval_vlad_codebook(DATASETS, features, cache_dir, max_images=8 if args.quick else None,
-                                      progress=not args.json)
-        methods.append(Method("vlad", vlad_encoder(codebook), info={"codebook": codebook.source}))
-    rows = []
-    for scales in args.frame_scales:
-        # The frames are encoded once per scale set: every band ranks the same score matrix by its own labels.
-        matrices: dict[str, np.ndarray] = {}
-        evaluate_retrieval(next(iter(datasets.values())), methods, features, progress=not args.json,
-                           max_keypoints=eval_defaults.max_keypoints_per_object, frame_scales=scales, scores_out=matrices)
-        for (low, high), ds in datasets.items():
-            positives, exclude = retrieval_masks(ds)
-            band_rows, aps, counted = [], {}, None
-            for name, scores in matrices.items():
-                r = recall_at_k(scores, positives, (1, 5), exclude)
-                m = mean_average_precision(scores, positives, exclude)
-                aps[name], counted = m["aps"], np.asarray(m["query_indices"])  # the same queries for every method
-                band_rows.append({"method": name, "frame_scales": list(scales), "gaps": [low, high], "mAP": m["mAP"],
-                                  "recall@1": r["recall@1"], "recall@5": r["recall@5"], "queries": r["num_queries"]})
-            if args.bootstrap and len(aps) > 1:
-                # The same queries for every method (the positives are the band's), so the draws are paired.
-                first = band_rows[0]["method"]
-                # The counted queries are frames in path order: a block is a stretch of --block of them.
-                stats = paired_bootstrap_mean(aps, first, resamples=args.bootstrap, seed=eval_defaults.seed,
-                                              blocks=counted // args.block)
-                for row in band_rows[1:]:
-                    vs = stats["vs_reference"][row["method"]]
-                    row["vs_first"] = {"method": first, "gain": 0.0 - vs["diff"], "ci": [0.0 - vs["ci"][1], 0.0 - vs["ci"][0]],
-                                       "share_ahead": 1.0 - vs["share_ahead"], "resamples": args.bootstrap,
-                                       "block": args.block}
-            rows += band_rows
-    bands = list(datasets)
-    rows.sort(key=lambda r: bands.index(tuple(r["gaps"])))  # by band, as asked; stable within it
+    pipelines, features, methods = build_methods(args.weights, methods_wanted, threads=args.threads,
+                                                 max_keypoints=eval_defaults.max_keypoints_per_object,
+                                                 cache_dir=args.cache_dir, quick=args.quick, progress=not args.json)
+    # The counted queries are frames in path order: a bootstrap block is a stretch of --block of them.
+    bands = [Band(ds, {"gaps": [low, high]}, lambda counted: counted // args.block, {"block": args.block})
+             for (low, high), ds in datasets.items()]
+    rows = score_bands(bands, methods, features, frame_scales=args.frame_scales,
+                       max_keypoints=eval_defaults.max_keypoints_per_object, bootstrap=args.bootstrap,
+                       seed=eval_defaults.seed, progress=not args.json)
+    order = list(datasets)
+    rows.sort(key=lambda r: order.index(tuple(r["gaps"])))  # by band, as asked; stable within it
     result = {"machine": machine_line(), "sequence": str(args.sequence), "frames": len(frames),
               "distractors": len(distractors), "weights": [p.weights_id for p in pipelines], "rows": rows}
     if args.json:
@@ -170,20 +122,9 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         print(f"{result['machine']}\n{len(frames)} frames of {args.sequence.name} against each other and "
               f"{len(distractors)} distractors; weights {', '.join(result['weights'])}")
-        paired = any("vs_first" in r for r in rows)
-        extra = (" | mAP gain on the first row of its band [95 % interval] | resamples ahead", "|---:|---:") if paired else ("", "")
-        print(f"| method | image scales | positives (gap) | mAP | R@1 | R@5{extra[0]} |\n|---|---|---:|---:|---:|---:{extra[1]}|")
-        for r in rows:
-            cells = ""
-            if paired:
-                vs = r.get("vs_first")
-                cells = (f" | {vs['gain']:+.4f} [{vs['ci'][0]:+.4f}, {vs['ci'][1]:+.4f}] | {100 * vs['share_ahead']:.0f} %"
-                         if vs else " | | ")
-            print(f"| {r['method']} | {'+'.join(f'{v:g}' for v in r['frame_scales'])} | {r['gaps'][0]}-{r['gaps'][1]} | "
-                  f"{r['mAP']:.4f} | {r['recall@1']:.4f} | {r['recall@5']:.4f}{cells} |")
-        if paired:
-            print(f"Intervals: {args.bootstrap} paired bootstrap resamples of the band's queries in stretches of "
-                  f"{args.block} consecutive frames.")
+        print_rows(rows, band_title="positives (gap)", band_cell=lambda r: f"{r['gaps'][0]}-{r['gaps'][1]}",
+                   interval_note=f"Intervals: {args.bootstrap} paired bootstrap resamples of the band's queries in "
+                   f"stretches of {args.block} consecutive frames.")
     return result
 
 

@@ -95,6 +95,27 @@ def test_bench_sequence_validation_quick_json():
         assert vs["ci"][0] <= vs["gain"] <= vs["ci"][1] and 0.0 <= vs["share_ahead"] <= 1.0
 
 
+def test_bench_view_groups_validation_quick_json(tmp_path):
+    """The second real-view bench on a manifest of its own (the OpenCV samples are not in CI): any photos
+    will do for the shape of its rows and its group-paired intervals."""
+    photos = sorted(IMAGES.glob("*.jpg"))[-5:]  # the last of the split: never among the first-4 distractors
+    if len(photos) < 5:
+        pytest.skip(f"no dataset images in {IMAGES}")
+    manifest = tmp_path / "views.txt"
+    manifest.write_text(f"one {photos[0].name} {photos[1].name}\ntwo {photos[2].name} {photos[3].name}\n"
+                        f"negatives {photos[4].name}\n")
+    result = run_quick("view_groups_validation.py", "--manifest", str(manifest), "--root", str(IMAGES),
+                       "--methods", "aircode,meanpool")
+    assert result["views"] == 4 and result["negatives"] == 1 and result["distractors"] == 4
+    assert result["groups"] == {"one": [photos[0].name, photos[1].name], "two": [photos[2].name, photos[3].name]}
+    first, second = result["rows"]
+    assert first["method"] == "aircode" and second["method"] == "meanpool" and first["queries"] == 4
+    assert 0.0 < first["mAP"] <= 1.0 and 0.0 <= first["recall@1"] <= first["recall@5"] <= 1.0
+    vs = second["vs_first"]
+    assert vs["block"] == "group" and vs["gain"] == pytest.approx(second["mAP"] - first["mAP"])
+    assert vs["ci"][0] <= vs["gain"] <= vs["ci"][1]
+
+
 def test_bench_sparsity_quick_json():
     (row,) = run_quick("sparsity.py")["rows"]
     assert row["of"] == 2048 and 0 < row["nonzero_per_keypoint"] <= 2048 and 0 < row["fraction_used_per_object"] <= 1

@@ -16,9 +16,11 @@ from aircode_server.evaluation.datasets import (
     load_mot_sequence,
     load_otb,
     load_sequence,
+    load_view_groups,
     read_kitti_tracking_labels,
     read_mot_gt,
     read_otb_rect,
+    read_view_groups,
     resolve_dataset,
 )
 from aircode_server.evaluation.protocol import select_frames
@@ -220,6 +222,65 @@ def test_load_sequence_gap_bands_and_distractors(tmp_path):
         load_sequence(tmp_path / "seq", [])
     with pytest.raises(DatasetError, match="frames of the sequence"):
         load_sequence(tmp_path / "seq", [frames[0]])
+
+
+def test_view_groups_manifest_positives_and_negatives(tmp_path):
+    _write_images(tmp_path / "img", ["a1.png", "a2.png", "b1.png", "b2.png", "b3.png", "n1.jpg", "n2.jpg"])
+    manifest = tmp_path / "views.txt"
+    manifest.write_text("# a comment line\n\nwall a1.png a2.png  # two views of a wall\n"
+                        "desk b1.png b2.png b3.png\nnegatives n1.jpg n2.jpg\n")
+    groups, negatives = read_view_groups(manifest, tmp_path / "img")
+    assert list(groups) == ["wall", "desk"] and [p.name for p in groups["desk"]] == ["b1.png", "b2.png", "b3.png"]
+    assert [p.name for p in negatives] == ["n1.jpg", "n2.jpg"]
+    _write_images(tmp_path / "other", ["x.jpg"])
+    ds = load_view_groups(groups, [*negatives, tmp_path / "other" / "x.jpg"], name="views")
+    views = [*groups["wall"], *groups["desk"]]
+    assert ds.queries == views and ds.database == [*views, *negatives, tmp_path / "other" / "x.jpg"] and ds.exclude_self
+    # The other views of its group, never itself, never a negative.
+    assert ds.positives == [{1}, {0}, {3, 4}, {2, 4}, {2, 3}] and ds.ignore is None
+    # Paths default to the manifest's folder.
+    (tmp_path / "img" / "v.txt").write_text("wall a1.png a2.png\n")
+    assert [p.parent for p in read_view_groups(tmp_path / "img" / "v.txt")[0]["wall"]] == [tmp_path / "img"] * 2
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("wall a1.png\n", "needs at least two images"),
+        ("wall a1.png missing.png\n", "missing.png does not exist"),
+        ("wall a1.png a2.png\nwall b1.png b2.png\n", "listed twice"),
+        ("wall a1.png a2.png\ndesk a2.png b1.png\n", "already in 'wall'"),
+        ("wall a1.png a2.png\nnegatives a1.png\n", "already in 'wall'"),
+        ("negatives a1.png\n# no group\n", "no view group"),
+    ],
+)
+def test_view_groups_manifest_errors_name_the_line(tmp_path, text, message):
+    _write_images(tmp_path, ["a1.png", "a2.png", "b1.png", "b2.png"])
+    manifest = tmp_path / "views.txt"
+    manifest.write_text(text)
+    with pytest.raises(DatasetError, match=message):
+        read_view_groups(manifest)
+
+
+def test_view_groups_need_negatives_and_no_view_as_distractor(tmp_path):
+    _write_images(tmp_path, ["a1.png", "a2.png"])
+    groups = {"wall": [tmp_path / "a1.png", tmp_path / "a2.png"]}
+    with pytest.raises(DatasetError, match="without negatives"):
+        load_view_groups(groups, [])
+    with pytest.raises(DatasetError, match="views of a group"):
+        load_view_groups(groups, [tmp_path / "a2.png"])
+
+
+def test_bench_opencv_manifest_is_well_formed(tmp_path):
+    """The bench's default manifest (bench/opencv_views.txt) parses into its 8 pairs and 15 negatives,
+    read against stand-in files of its names (the images themselves are not in CI)."""
+    manifest = Path(__file__).resolve().parents[1] / "bench" / "opencv_views.txt"
+    for line in manifest.read_text().splitlines():
+        for name in line.split("#", 1)[0].split()[1:]:
+            (tmp_path / name).touch()
+    groups, negatives = read_view_groups(manifest, tmp_path)
+    assert len(groups) == 8 and all(len(v) == 2 for v in groups.values()) and len(negatives) == 15
+    assert {"graf", "leuven", "aero", "box"} <= set(groups)
 
 
 def test_unknown_layout_is_a_clear_error(tmp_path):

@@ -479,6 +479,78 @@ def load_sequence(
     )
 
 
+NEGATIVES = "negatives"  # the manifest name of the images that are nobody's positive
+
+
+def read_view_groups(manifest: Path, root: Path | None = None) -> tuple[dict[str, list[Path]], list[Path]]:
+    """A view-group manifest -> (groups, negatives).
+
+    One line per group: its name, then its images (paths relative to ``root``, default the
+    manifest's folder), the same place or thing photographed from other viewpoints or in other
+    light; the name ``negatives`` lists images that are nobody's positive. Blank lines and ``#``
+    comments are skipped. Every image must exist and appear once; a group needs two images.
+    """
+    manifest = Path(manifest)
+    if not manifest.is_file():
+        raise DatasetError(f"view-group manifest {manifest} does not exist")
+    root = Path(root) if root is not None else manifest.parent
+    groups: dict[str, list[Path]] = {}
+    negatives: list[Path] = []
+    seen: dict[Path, str] = {}
+    for number, line in enumerate(manifest.read_text().splitlines(), 1):
+        words = line.split("#", 1)[0].split()
+        if not words:
+            continue
+        name, files = words[0], words[1:]
+        where = f"{manifest}:{number}"
+        if name in groups or (name == NEGATIVES and negatives):
+            raise DatasetError(f"{where}: {name!r} is listed twice")
+        if name != NEGATIVES and len(files) < 2:
+            raise DatasetError(f"{where}: group {name!r} needs at least two images, got {len(files)}")
+        paths = []
+        for file in files:
+            path = root / file
+            if not path.is_file():
+                raise DatasetError(f"{where}: image {path} does not exist")
+            key = path.resolve()
+            if key in seen:
+                raise DatasetError(f"{where}: {file} is already in {seen[key]!r}")
+            seen[key] = name
+            paths.append(path)
+        if name == NEGATIVES:
+            negatives = paths
+        else:
+            groups[name] = paths
+    if not groups:
+        raise DatasetError(f"{manifest} lists no view group")
+    return groups, negatives
+
+
+def load_view_groups(groups: dict[str, list[Path]], distractors: list[Path], name: str = "views") -> RetrievalDataset:
+    """Same-place retrieval among groups of views: every view queries all other images (leave-one-out),
+    the other views of its group are its positives, other groups' views and the ``distractors`` its
+    negatives. The database is the views in group order, then the distractors."""
+    views = [p for paths in groups.values() for p in paths]
+    group_of = [g for g, paths in enumerate(groups.values()) for _ in paths]
+    distractors = [Path(p) for p in distractors]
+    overlap = {Path(p).resolve() for p in views} & {p.resolve() for p in distractors}
+    if overlap:
+        raise DatasetError(f"{len(overlap)} distractor(s) are views of a group, e.g. {min(overlap)}")
+    if len(groups) < 2 and not distractors:
+        raise DatasetError("one group and no distractors: without negatives nothing is ranked")
+    n = len(views)
+    positives = [{j for j in range(n) if j != i and group_of[j] == group_of[i]} for i in range(n)]
+    return RetrievalDataset(
+        name,
+        [*views, *distractors],
+        views,
+        positives,
+        exclude_self=True,
+        notes=[(f"{name}: {n} views in {len(groups)} groups, leave-one-out; positives = the other views of the group; "
+                f"negatives = other groups and {len(distractors)} distractor images")],
+    )
+
+
 # ---------------------------------------------------------------- resolving names
 
 # Known dataset names -> (path relative to the data root, reader).

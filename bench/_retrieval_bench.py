@@ -1,0 +1,116 @@
+"""Frame retrieval on a validation set, scored by every method with paired intervals: the
+validation benches' shared core (bench/sequence_validation.py, bench/view_groups_validation.py).
+
+A *band* is one labelling of the same queries and database (the sequence bench's gap bands, or the
+one labelling of a set of view groups): the frames are encoded once per scale set and each band
+ranks the same score matrix by its own labels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from _datasets import DATASETS  # bench/ is on sys.path when a script runs
+from aircode_server.encoder import EncoderPipeline
+from aircode_server.evaluation.datasets import RetrievalDataset
+from aircode_server.evaluation.harness import (
+    FeatureCache,
+    Method,
+    aircode_encoder,
+    default_cache_dir,
+    meanpool_encoder,
+    vlad_encoder,
+)
+from aircode_server.evaluation.metrics import mean_average_precision, recall_at_k
+from aircode_server.evaluation.protocol import evaluate_retrieval, retrieval_masks
+from aircode_server.evaluation.run import eval_vlad_codebook
+from aircode_server.evaluation.stats import paired_bootstrap_mean
+
+METHODS = ("aircode", "meanpool", "vlad")
+
+
+def parse_methods(text: str) -> list[str]:
+    wanted = [m.strip() for m in text.split(",") if m.strip()]
+    unknown = set(wanted) - set(METHODS)
+    if unknown or not wanted:
+        raise SystemExit(f"--methods: unknown {sorted(unknown)}" if unknown else "--methods is empty")
+    return wanted
+
+
+def build_methods(weights: list | None, wanted: list[str], *, threads: int, max_keypoints: int, cache_dir=None,
+                  quick: bool = False, progress: bool = True) -> tuple[list[EncoderPipeline], FeatureCache, list[Method]]:
+    """The AirCode pipelines (one per weights file; None: the shipped one), the key-point cache and the
+    methods: AirCode per file, mean-pooling and VLAD (the eval's codebook; 8 images with ``quick``)."""
+    pipelines = [EncoderPipeline(weights_path=w, keypoints="sift", num_threads=threads, max_keypoints_per_object=max_keypoints)
+                 for w in (weights or [None])]
+    cache_dir = cache_dir or default_cache_dir()
+    features = FeatureCache(pipelines[0].extractor, cache_dir)
+    methods: list[Method] = []
+    if "aircode" in wanted:
+        methods += [Method("aircode" if len(pipelines) == 1 else f"aircode:{p.weights_id}", aircode_encoder(p),
+                           info={"weights_id": p.weights_id}) for p in pipelines]
+    if "meanpool" in wanted:
+        methods.append(Method("meanpool", meanpool_encoder))
+    if "vlad" in wanted:
+        codebook = eval_vlad_codebook(DATASETS, features, cache_dir, max_images=8 if quick else None, progress=progress)
+        methods.append(Method("vlad", vlad_encoder(codebook), info={"codebook": codebook.source}))
+    return pipelines, features, methods
+
+
+@dataclass
+class Band:
+    dataset: RetrievalDataset
+    fields: dict  # what each of its rows says of it, e.g. {"gaps": [1, 3]}
+    # counted query indices -> their bootstrap blocks (queries that are not independent share a block)
+    blocks: Callable[[np.ndarray], np.ndarray]
+    info: dict = field(default_factory=dict)
+
+
+def score_bands(bands: list[Band], methods: list[Method], features: FeatureCache, *, frame_scales: list[tuple[float, ...]],
+                max_keypoints: int, bootstrap: int, seed: int, progress: bool) -> list[dict]:
+    """One row per scale set, band and method: mAP, recall@1, recall@5; with more than one method and
+    ``bootstrap`` > 0, every row after its band's first carries ``vs_first``: its mAP gain on the
+    first row's method with a 95 % interval from paired resamples of the band's blocks of queries."""
+    rows = []
+    for scales in frame_scales:
+        matrices: dict[str, np.ndarray] = {}
+        evaluate_retrieval(bands[0].dataset, methods, features, progress=progress, max_keypoints=max_keypoints,
+                           frame_scales=scales, scores_out=matrices)
+        for band in bands:
+            positives, exclude = retrieval_masks(band.dataset)
+            band_rows, aps, counted = [], {}, None
+            for name, scores in matrices.items():
+                r = recall_at_k(scores, positives, (1, 5), exclude)
+                m = mean_average_precision(scores, positives, exclude)
+                aps[name], counted = m["aps"], np.asarray(m["query_indices"])  # the same queries for every method
+                band_rows.append({"method": name, "frame_scales": list(scales), **band.fields, "mAP": m["mAP"],
+                                  "recall@1": r["recall@1"], "recall@5": r["recall@5"], "queries": r["num_queries"]})
+            if bootstrap and len(aps) > 1:
+                # The same queries for every method (the positives are the band's), so the draws are paired.
+                first = band_rows[0]["method"]
+                stats = paired_bootstrap_mean(aps, first, resamples=bootstrap, seed=seed, blocks=band.blocks(counted))
+                for row in band_rows[1:]:
+                    vs = stats["vs_reference"][row["method"]]
+                    row["vs_first"] = {"method": first, "gain": 0.0 - vs["diff"], "ci": [0.0 - vs["ci"][1], 0.0 - vs["ci"][0]],
+                                       "share_ahead": 1.0 - vs["share_ahead"], "resamples": bootstrap, **band.info}
+            rows += band_rows
+    return rows
+
+
+def print_rows(rows: list[dict], *, band_title: str, band_cell: Callable[[dict], str], interval_note: str) -> None:
+    """The rows as a markdown table (a band column titled ``band_title``), and how the intervals were drawn."""
+    paired = any("vs_first" in r for r in rows)
+    extra = (" | mAP gain on the first row of its band [95 % interval] | resamples ahead", "|---:|---:") if paired else ("", "")
+    print(f"| method | image scales | {band_title} | mAP | R@1 | R@5{extra[0]} |\n|---|---|---:|---:|---:|---:{extra[1]}|")
+    for r in rows:
+        cells = ""
+        if paired:
+            vs = r.get("vs_first")
+            cells = (f" | {vs['gain']:+.4f} [{vs['ci'][0]:+.4f}, {vs['ci'][1]:+.4f}] | {100 * vs['share_ahead']:.0f} %"
+                     if vs else " | | ")
+        print(f"| {r['method']} | {'+'.join(f'{v:g}' for v in r['frame_scales'])} | {band_cell(r)} | "
+              f"{r['mAP']:.4f} | {r['recall@1']:.4f} | {r['recall@5']:.4f}{cells} |")
+    if paired:
+        print(interval_note)

@@ -1,0 +1,123 @@
+"""Same-place retrieval of whole frames among groups of real views: a second validation of multi-view frames.
+
+    bash bench/fetch_opencv_samples.sh                                   # once: OpenCV's sample images
+    python bench/view_groups_validation.py                               # served encoding and the baselines
+    python bench/view_groups_validation.py --methods aircode --weights A/aircode_sift.pt B/aircode_sift.pt
+    python bench/view_groups_validation.py --manifest my_views.txt --root my_photos/
+
+bench/sequence_validation.py scores one camera path around one desk. This bench scores other
+places and other changes, with real photos that no evaluation uses: the groups of
+``bench/opencv_views.txt`` (OpenCV's sample images, Debian's opencv-doc: the Oxford Graffiti and
+Leuven pairs, aerial views, stereo pairs, a box alone and in a cluttered scene, optical-flow frames;
+8 groups, 16 views). Each view queries all other images: the other views of its group are its
+positives, other groups' views, the manifest's ``negatives`` and ``--max-distractors`` of the
+trainer's validation images (coco128 val2017 images 1-40, held out of training) its negatives.
+Every image is described as the service describes a frame posted without regions (its pooling
+boxes, the ``--frame-scales``, the frame whitening); mean-pooling and VLAD (the eval's codebook)
+get the same key-points at the same scales, as ``aircode-db eval`` gives them. Prints mAP,
+recall@1 and recall@5 per method and scale set, and the machine; with more than one method, every
+other method's mAP gain on the first row with a 95 % interval from ``--bootstrap`` paired resamples
+of the groups (the views of one group are not independent queries) and the share of resamples
+where it is ahead. Sixteen queries cannot rank close methods on their own: it is a second real-view
+check beside the sequence bench, for a frame-side change that homographies alone would judge.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+for sub in ("server", "schemas"):
+    if str(ROOT / sub) not in sys.path:
+        sys.path.insert(0, str(ROOT / sub))
+
+import numpy as np
+import torch
+from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
+from _machine import machine_line
+from _retrieval_bench import Band, build_methods, parse_methods, print_rows, score_bands
+from aircode_server.encoder.regions import FRAME_SCALES
+from aircode_server.evaluation.datasets import (
+    DatasetError,
+    load_view_groups,
+    read_view_groups,
+)
+from aircode_server.evaluation.run import build_parser
+from aircode_server.training.data import load_datasets
+from frame_pooling_validation import parse_scales  # bench/ is on sys.path
+
+MANIFEST = Path(__file__).resolve().parent / "opencv_views.txt"
+OPENCV_SAMPLES = Path.home() / ".cache" / "aircode-db" / "opencv-doc" / "usr" / "share" / "doc" / "opencv-doc" / "examples" / "data"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", type=Path, nargs="+", default=None,
+                        help="AirCode weights, each its own rows (default: the shipped file)")
+    parser.add_argument("--manifest", type=Path, default=MANIFEST,
+                        help="the view groups: a line per group, its name then its images (default: bench/opencv_views.txt)")
+    parser.add_argument("--root", type=Path, default=None,
+                        help="folder the manifest's images are relative to (default: OpenCV's samples as "
+                        "bench/fetch_opencv_samples.sh unpacks them for the default manifest, else the manifest's folder)")
+    parser.add_argument("--distractors", default=VALIDATION,
+                        help="more images of other places, negatives (a dataset spec as --val-data; default the "
+                        "trainer's validation split, of which --max-distractors are used; 0 of them: none)")
+    parser.add_argument("--max-distractors", type=int, default=40)
+    parser.add_argument("--frame-scales", type=parse_scales, nargs="+", default=[tuple(FRAME_SCALES)], metavar="S+S+...",
+                        help="image scales of each frame, each set its own rows (default: the service's)")
+    parser.add_argument("--methods", default="aircode,meanpool,vlad", help="comma list of aircode, meanpool, vlad")
+    parser.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default: the eval's)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="4 distractors, the frame alone, VLAD on 8 images")
+    parser.add_argument("--bootstrap", type=int, default=1000, metavar="N",
+                        help="paired resamples of the groups for the intervals of every method's mAP gain (0: none)")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    methods_wanted = parse_methods(args.methods)
+    if args.bootstrap < 0:
+        raise SystemExit(f"--bootstrap must be >= 0, got {args.bootstrap}")
+    if args.max_distractors < 0:
+        raise SystemExit(f"--max-distractors must be >= 0, got {args.max_distractors}")
+    root = args.root or (OPENCV_SAMPLES if args.manifest.resolve() == MANIFEST else None)
+    if root is not None and not root.is_dir():
+        hint = " (run bash bench/fetch_opencv_samples.sh first)" if args.root is None else ""
+        raise SystemExit(f"--root: {root} does not exist{hint}")
+    torch.set_num_threads(args.threads)
+    eval_defaults = build_parser().parse_args([])
+    if args.quick:
+        args.max_distractors, args.frame_scales = min(args.max_distractors, 4), [(1.0,)]
+    distractors = ([r.path for r in load_datasets([args.distractors], split="val")[: args.max_distractors]]
+                   if args.max_distractors else [])
+    try:  # a missing image, a one-view group: named before the model loads
+        groups, negatives = read_view_groups(args.manifest, root)
+        dataset = load_view_groups(groups, [*negatives, *distractors], name=args.manifest.stem)
+    except DatasetError as exc:
+        raise SystemExit(f"--manifest: {exc}") from None
+    group_of = np.array([g for g, paths in enumerate(groups.values()) for _ in paths])
+    pipelines, features, methods = build_methods(args.weights, methods_wanted, threads=args.threads,
+                                                 max_keypoints=eval_defaults.max_keypoints_per_object,
+                                                 cache_dir=args.cache_dir, quick=args.quick, progress=not args.json)
+    # A bootstrap block is a group: its views see the same thing, so they are drawn together.
+    band = Band(dataset, {}, lambda counted: group_of[counted], {"block": "group"})
+    rows = score_bands([band], methods, features, frame_scales=args.frame_scales,
+                       max_keypoints=eval_defaults.max_keypoints_per_object, bootstrap=args.bootstrap,
+                       seed=eval_defaults.seed, progress=not args.json)
+    result = {"machine": machine_line(), "manifest": str(args.manifest), "groups": {g: [p.name for p in paths]
+              for g, paths in groups.items()}, "views": len(dataset.queries), "negatives": len(negatives),
+              "distractors": len(distractors), "weights": [p.weights_id for p in pipelines], "rows": rows}
+    if args.json:
+        print(json.dumps(result, indent=1))
+    else:
+        print(f"{result['machine']}\n{result['views']} views in {len(groups)} groups of {args.manifest.name} against "
+              f"each other, {len(negatives)} negatives and {len(distractors)} distractors; weights "
+              f"{', '.join(result['weights'])}")
+        print_rows(rows, band_title="positives", band_cell=lambda r: "same group",
+                   interval_note=f"Intervals: {args.bootstrap} paired bootstrap resamples of the groups.")
+    return result
+
+
+if __name__ == "__main__":
+    main()
