@@ -8,12 +8,15 @@ ranks the same score matrix by its own labels.
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from _datasets import DATASETS  # bench/ is on sys.path when a script runs
 from aircode_server.encoder import EncoderPipeline
+from aircode_server.encoder.regions import FRAME_SCALES
 from aircode_server.evaluation.datasets import RetrievalDataset
 from aircode_server.evaluation.harness import (
     FeatureCache,
@@ -27,8 +30,30 @@ from aircode_server.evaluation.metrics import mean_average_precision, recall_at_
 from aircode_server.evaluation.protocol import evaluate_retrieval, retrieval_masks
 from aircode_server.evaluation.run import eval_vlad_codebook
 from aircode_server.evaluation.stats import paired_bootstrap_mean
+from frame_pooling_validation import parse_scales  # bench/ is on sys.path
 
 METHODS = ("aircode", "meanpool", "vlad")
+
+
+def add_common_args(parser: argparse.ArgumentParser, *, quick_help: str, bootstrap_help: str) -> None:
+    """The options both validation benches take: weights, scales, methods, cache, threads, quick, bootstrap, json."""
+    parser.add_argument("--weights", type=Path, nargs="+", default=None,
+                        help="AirCode weights, each its own rows (default: the shipped file)")
+    parser.add_argument("--frame-scales", type=parse_scales, nargs="+", default=[tuple(FRAME_SCALES)], metavar="S+S+...",
+                        help="image scales of each frame, each set its own rows (default: the service's)")
+    parser.add_argument("--methods", default="aircode,meanpool,vlad", help="comma list of aircode, meanpool, vlad")
+    parser.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default: the eval's)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help=quick_help)
+    parser.add_argument("--bootstrap", type=int, default=1000, metavar="N", help=bootstrap_help)
+    parser.add_argument("--json", action="store_true")
+
+
+def check_common_args(args: argparse.Namespace) -> list[str]:
+    """The methods asked for; exits naming a bad --methods or --bootstrap."""
+    if args.bootstrap < 0:
+        raise SystemExit(f"--bootstrap must be >= 0, got {args.bootstrap}")
+    return parse_methods(args.methods)
 
 
 def parse_methods(text: str) -> list[str]:

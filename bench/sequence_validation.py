@@ -41,12 +41,17 @@ for sub in ("server", "schemas"):
 import torch
 from _datasets import DATASETS, VALIDATION  # bench/ is on sys.path when a script runs
 from _machine import machine_line
-from _retrieval_bench import Band, build_methods, parse_methods, print_rows, score_bands
-from aircode_server.encoder.regions import FRAME_SCALES
+from _retrieval_bench import (
+    Band,
+    add_common_args,
+    build_methods,
+    check_common_args,
+    print_rows,
+    score_bands,
+)
 from aircode_server.evaluation.datasets import DatasetError, load_sequence
 from aircode_server.evaluation.run import build_parser
 from aircode_server.training.data import load_datasets
-from frame_pooling_validation import parse_scales  # bench/ is on sys.path
 
 SEQUENCE = DATASETS / "superglue_assets" / "assets" / "freiburg_sequence"
 
@@ -64,8 +69,6 @@ def parse_gaps(text: str) -> tuple[int, int]:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights", type=Path, nargs="+", default=None,
-                        help="AirCode weights, each its own rows (default: the shipped file)")
     parser.add_argument("--sequence", type=Path, default=SEQUENCE, help="folder of a camera path's frames, in name order")
     parser.add_argument("--distractors", default=VALIDATION,
                         help="images of other places, the negatives (a dataset spec as --val-data; default the "
@@ -73,23 +76,14 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--max-distractors", type=int, default=40)
     parser.add_argument("--gaps", type=parse_gaps, nargs="+", default=[(1, 3)], metavar="G|LOW-HIGH",
                         help="positives: frames 1..G (or LOW..HIGH) apart, other frames ignored; each its own rows")
-    parser.add_argument("--frame-scales", type=parse_scales, nargs="+", default=[tuple(FRAME_SCALES)], metavar="S+S+...",
-                        help="image scales of each frame, each set its own rows (default: the service's)")
-    parser.add_argument("--methods", default="aircode,meanpool,vlad", help="comma list of aircode, meanpool, vlad")
-    parser.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default: the eval's)")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--quick", action="store_true", help="6 frames, 4 distractors, the frame alone, VLAD on 8 images")
-    parser.add_argument("--bootstrap", type=int, default=1000, metavar="N",
-                        help="resamples of the queries for each band's paired intervals of the first method's mAP minus "
-                        "every other's (0: none)")
     parser.add_argument("--block", type=int, default=3, metavar="L",
                         help="the bootstrap resamples stretches of L consecutive frames, not single frames: neighbouring "
                         "frames of one path see the same things, so they are not independent queries (1: single frames)")
-    parser.add_argument("--json", action="store_true")
+    add_common_args(parser, quick_help="6 frames, 4 distractors, the frame alone, VLAD on 8 images",
+                    bootstrap_help="resamples of the queries for each band's paired intervals of the first method's mAP "
+                    "minus every other's (0: none)")
     args = parser.parse_args(argv)
-    methods_wanted = parse_methods(args.methods)
-    if args.bootstrap < 0:
-        raise SystemExit(f"--bootstrap must be >= 0, got {args.bootstrap}")
+    methods_wanted = check_common_args(args)
     if args.block < 1:
         raise SystemExit(f"--block must be >= 1, got {args.block}")
     torch.set_num_threads(args.threads)

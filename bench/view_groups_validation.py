@@ -38,8 +38,14 @@ import numpy as np
 import torch
 from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
 from _machine import machine_line
-from _retrieval_bench import Band, build_methods, parse_methods, print_rows, score_bands
-from aircode_server.encoder.regions import FRAME_SCALES
+from _retrieval_bench import (
+    Band,
+    add_common_args,
+    build_methods,
+    check_common_args,
+    print_rows,
+    score_bands,
+)
 from aircode_server.evaluation.datasets import (
     DatasetError,
     load_view_groups,
@@ -47,7 +53,6 @@ from aircode_server.evaluation.datasets import (
 )
 from aircode_server.evaluation.run import build_parser
 from aircode_server.training.data import load_datasets
-from frame_pooling_validation import parse_scales  # bench/ is on sys.path
 
 MANIFEST = Path(__file__).resolve().parent / "opencv_views.txt"
 OPENCV_SAMPLES = Path.home() / ".cache" / "aircode-db" / "opencv-doc" / "usr" / "share" / "doc" / "opencv-doc" / "examples" / "data"
@@ -55,8 +60,6 @@ OPENCV_SAMPLES = Path.home() / ".cache" / "aircode-db" / "opencv-doc" / "usr" / 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights", type=Path, nargs="+", default=None,
-                        help="AirCode weights, each its own rows (default: the shipped file)")
     parser.add_argument("--manifest", type=Path, default=MANIFEST,
                         help="the view groups: a line per group, its name then its images (default: bench/opencv_views.txt)")
     parser.add_argument("--root", type=Path, default=None,
@@ -66,19 +69,10 @@ def main(argv: list[str] | None = None) -> dict:
                         help="more images of other places, negatives (a dataset spec as --val-data; default the "
                         "trainer's validation split, of which --max-distractors are used; 0 of them: none)")
     parser.add_argument("--max-distractors", type=int, default=40)
-    parser.add_argument("--frame-scales", type=parse_scales, nargs="+", default=[tuple(FRAME_SCALES)], metavar="S+S+...",
-                        help="image scales of each frame, each set its own rows (default: the service's)")
-    parser.add_argument("--methods", default="aircode,meanpool,vlad", help="comma list of aircode, meanpool, vlad")
-    parser.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default: the eval's)")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--quick", action="store_true", help="4 distractors, the frame alone, VLAD on 8 images")
-    parser.add_argument("--bootstrap", type=int, default=1000, metavar="N",
-                        help="paired resamples of the groups for the intervals of every method's mAP gain (0: none)")
-    parser.add_argument("--json", action="store_true")
+    add_common_args(parser, quick_help="4 distractors, the frame alone, VLAD on 8 images",
+                    bootstrap_help="paired resamples of the groups for the intervals of every method's mAP gain (0: none)")
     args = parser.parse_args(argv)
-    methods_wanted = parse_methods(args.methods)
-    if args.bootstrap < 0:
-        raise SystemExit(f"--bootstrap must be >= 0, got {args.bootstrap}")
+    methods_wanted = check_common_args(args)
     if args.max_distractors < 0:
         raise SystemExit(f"--max-distractors must be >= 0, got {args.max_distractors}")
     root = args.root or (OPENCV_SAMPLES if args.manifest.resolve() == MANIFEST else None)
