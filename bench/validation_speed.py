@@ -34,7 +34,7 @@ from aircode_server.encoder.weights import (
 )
 from aircode_server.training import validate
 from aircode_server.training.data import load_datasets
-from aircode_server.training.whiten import validation_view
+from aircode_server.training.validate import validation_view
 
 
 def plain_encode_sets(model: AirCode, sets, batch_objects: int = 64, key: str = "descriptor") -> np.ndarray:

@@ -11,8 +11,9 @@ import torch
 
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.keypoints import build_keypoint_extractor
+from aircode_server.encoder.regions import OBJECT_SCALES
 from aircode_server.encoder.weights import load_weights
-from aircode_server.training.data import ImageRecord, load_dataset
+from aircode_server.training.data import ImageRecord, load_dataset, load_datasets
 from aircode_server.training.losses import aircode_loss
 from aircode_server.training.train import Trainer, build_parser, conf_from_args, hold_out_validation, train_main
 from aircode_server.training.views import WHOLE_FRAME_INDEX
@@ -21,6 +22,7 @@ from aircode_server.training.validate import (
     build_validation_pairs,
     build_validation_sets,
     encode_sets,
+    object_scales_card,
     revisit_metrics,
 )
 
@@ -164,8 +166,26 @@ def test_cli_trains_validates_and_exports(tmp_path):
     history = [json.loads(line) for line in (tmp_path / "runs" / "cli" / "history.jsonl").read_text().splitlines()]
     assert [h["step"] for h in history if h["type"] == "step"] == [1, 2, 3]
     assert [h["step"] for h in history if h["type"] == "validation"] == [0, 2, 3]
+    # The card records the exported objects' threshold at the service's object scales, as
+    # aircode-db object-scales would for the same file and validation images.
+    entry = card["object_scales"]
+    assert set(entry["thresholds"]) == {"1", "1,0.71,0.5,0.35"} and entry["val_data"] == [str(data)]
+    # Scale 1 is the trainer's own mask validation, there of the float32 weights, here of the float16 file.
+    assert entry["thresholds"]["1"] == pytest.approx(card["threshold"], abs=1e-3)
+    val_records = load_datasets([str(data)], split="val")
+    expected = object_scales_card(load_weights(export)[0].optimize_for_inference("fp32"), val_records,
+                                  build_keypoint_extractor("sift"), [OBJECT_SCALES], val_data=[str(data)],
+                                  view_conf={"max_keypoints_per_object": 32})
+    assert entry["thresholds"] == pytest.approx(expected["thresholds"]) and entry["best"] == expected["best"]
+    assert entry["num_val_images"] == card["num_val_images"] == len(val_records)
     # --resume with nothing to resume from is a usage error, not a crash.
     assert train_main(["--data", str(data), "--resume", "--out", str(tmp_path / "empty")]) == 2
+    # --object-scales 1: scale 1 alone, nothing recorded.
+    again = tmp_path / "weights" / "one_scale.pt"
+    assert train_main(["--data", str(data), "--val-data", str(data), "--steps", "1", "--batch-images", "3", "--no-warp-worker",
+                       "--views-per-image", "1", "--threads", "1", "--model-conf", json.dumps(TINY_MODEL),
+                       "--max-keypoints-per-object", "32", "--no-progress", "--export", str(again), "--object-scales", "1"]) == 0
+    assert "object_scales" not in json.loads(again.with_suffix(".json").read_text())
 
 
 def test_average_precision_and_revisit_metrics():

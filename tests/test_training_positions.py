@@ -13,7 +13,7 @@ from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.weights import load_weights, save_weights
 from aircode_server.training.data import load_datasets
-from aircode_server.training.validate import build_validation_sets, score_validation
+from aircode_server.training.validate import build_validation_sets, object_scales_card, score_validation
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 COCO128 = DATASETS / "coco128"
@@ -57,6 +57,30 @@ def test_scale_positions_cli_writes_the_best_scale_with_its_validation_figures(t
     assert main(["scale-positions", str(tmp_path / "in.pt"), "--out", str(tmp_path / "one.pt"), "--scale", "1", *common]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["position_scale"] == 1.0
     assert load_weights(tmp_path / "one.pt")[0].position_encoder[0].weight.equal(source.position_encoder[0].weight)
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_scale_positions_scores_the_object_scales_again_for_its_new_tensors(tmp_path, capsys):
+    """The input's card holds object_scales thresholds of its own tensors; the rescaled file's
+    card holds those of its own, or none with --object-scales 1 (then the card's threshold is the
+    service's default)."""
+    stale = {"thresholds": {"1": 0.5, "1,0.5": 0.42}, "best": [1.0, 0.5]}
+    card = {"view": {"max_keypoints_per_object": 32}, "threshold": 0.9, "object_scales": stale}
+    save_weights(tmp_path / "in.pt", _model(0), keypoints="sift", trained=True, model_card=card)
+    common = ["--val-data", f"{COCO128}::val2017", "--val-max-images", "3", "--cache-dir", str(tmp_path / "cache")]
+    assert main(["scale-positions", str(tmp_path / "in.pt"), "--out", str(tmp_path / "out.pt"), "--scale", "3",
+                 "--object-scales", "1+0.5", *common]) == 0
+    model, info = load_weights(tmp_path / "out.pt")
+    entry = info.model_card["object_scales"]
+    records = load_datasets([f"{COCO128}::val2017"], split="val")[:3]
+    expected = object_scales_card(model.optimize_for_inference("fp32"), records, build_keypoint_extractor("sift"), [(1.0, 0.5)],
+                                  val_data=[f"{COCO128}::val2017"], view_conf=card["view"], cache_dir=tmp_path / "cache")
+    assert entry["thresholds"] == pytest.approx(expected["thresholds"]) and entry["thresholds"] != stale["thresholds"]
+    assert entry["thresholds"]["1"] == pytest.approx(info.model_card["threshold"], abs=1e-3)
+    capsys.readouterr()
+    assert main(["scale-positions", str(tmp_path / "in.pt"), "--out", str(tmp_path / "one.pt"), "--scale", "3",
+                 "--object-scales", "1", *common]) == 0
+    assert "object_scales" not in load_weights(tmp_path / "one.pt")[1].model_card
 
 
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")

@@ -223,6 +223,9 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     assert side["validation_best"]["selection"] == pytest.approx(expected["selection"]) == pytest.approx(printed["selection"])
     assert side["threshold"] == pytest.approx(expected["threshold"])
     assert white["validation_input"]["selection"] == pytest.approx(score_validation(source, *sets)["selection"])
+    # The whitened objects' threshold at the service's object scales, scored on the same images.
+    assert set(side["object_scales"]["thresholds"]) == {"1", "1,0.71,0.5,0.35"}
+    assert side["object_scales"]["thresholds"]["1"] == pytest.approx(side["threshold"], abs=1e-3)
     assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "again.pt"), *common]) == 0
     assert load_weights(tmp_path / "again.pt")[1].id == info.id  # seeded views: the same file again
     # Discriminant reduction: every (shrinkage, dims) pair is scored; all 64 dims is the plain whitening.

@@ -32,7 +32,9 @@ from ..encoder.weights import (
 from .data import DatasetError, load_datasets
 from .train import MODEL_DESCRIPTION
 from .validate import (
+    add_object_scales_arg,
     build_validation_sets,
+    record_object_scales,
     score_validation,
     validation_card,
     write_chosen_weights,
@@ -89,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="validation key-point cap per object (default: the inputs' cards' training view, else 256)")
     p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_object_scales_arg(p, "the mean's")
     return p
 
 
@@ -187,6 +190,8 @@ def average_main(argv: list[str] | None = None) -> int:
         card["keypoint_conf"] = cards[0]["keypoint_conf"]
     if stages:
         card["training_stages"] = stages
+    record_object_scales(card, mean, val_records, extractor, args.object_scales, val_data=args.val_data,
+                         cache_dir=args.cache_dir, view_conf=view)
     weights_id = write_chosen_weights(args.out, mean, keypoints=infos[0].keypoints, card=card)
     print(json.dumps({"weights_id": weights_id, "selection": figures["selection"], "threshold": figures["threshold"],
                       "inputs": {i["weights_id"]: i["validation"]["selection"] for i in inputs}}))

@@ -65,9 +65,10 @@ from .validate import (
     score_validation,
     validation_card,
     validation_conf,
+    validation_view,
     write_chosen_weights,
 )
-from .whiten import load_trained_input, training_and_validation_records, validation_view
+from .whiten import load_trained_input, training_and_validation_records
 
 logger = logging.getLogger("aircode_server.training")
 

@@ -23,33 +23,19 @@ import argparse
 import json
 import logging
 from pathlib import Path
-from typing import Any
 
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.regions import check_frame_scales, object_scales_key
+from ..encoder.regions import object_scales_key
 from ..encoder.weights import card_training_option
 from .validate import (
-    OBJECT_SCALE_SETS,
-    object_scale_rows,
-    validation_conf,
+    object_scales_card,
+    parse_object_scales,
+    validation_view,
     write_chosen_weights,
 )
-from .whiten import (
-    add_validation_args,
-    load_trained_input,
-    validation_records,
-    validation_view,
-)
+from .whiten import add_validation_args, load_trained_input, validation_records
 
 logger = logging.getLogger("aircode_server.training")
-
-
-def parse_object_scales(text: str) -> tuple[float, ...]:
-    """``1+0.71+0.5`` -> (1.0, 0.71, 0.5), checked as EncoderPipeline checks ``object_scales``."""
-    try:
-        return check_frame_scales([float(v) for v in text.split("+")], "object")
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,39 +64,23 @@ def object_scales_main(argv: list[str] | None = None) -> int:
     if records is None:
         return 2
     card_in = dict(info.model_card or {})
-    candidates = list(dict.fromkeys([(1.0,), *args.object_scales]))
 
     def report(seed: int, name: str, scored: dict) -> None:
         logger.info("%s objects: %s", name, ", ".join(f"{object_scales_key(r)} AP {m['ap']:.4f}" for r, m in scored.items()))
 
     try:
-        rows = object_scale_rows(model.optimize_for_inference("fp32"), records, build_keypoint_extractor(info.keypoints),
-                                 candidates, cache_dir=args.cache_dir, on_set=report,
-                                 view_conf=validation_view(card_training_option(card_in, "view")))
+        entry = object_scales_card(model.optimize_for_inference("fp32"), records, build_keypoint_extractor(info.keypoints),
+                                   args.object_scales, val_data=args.val_data, cache_dir=args.cache_dir, on_set=report,
+                                   view_conf=validation_view(card_training_option(card_in, "view")),
+                                   input_weights={"path": str(args.weights), "weights_id": info.id})
     except ValueError as exc:  # fewer than 2 objects in a set
         logger.error("the validation data cannot score object scales: %s", exc)
         return 2
-    best = max(rows, key=lambda r: (r["mean"], -len(r["object_scales"])))  # ties go to fewer scales
-    base = rows[0]
-    entry: dict[str, Any] = {
-        # The service's default min_score for objects described at a key's scales (the mask threshold).
-        "thresholds": {object_scales_key(r["object_scales"]): r["threshold"]["mask"] for r in rows},
-        "candidates": [{**r, "gain": r["mean"] - base["mean"]} for r in rows],
-        "best": best["object_scales"],
-        "sets": list(OBJECT_SCALE_SETS),
-        "protocol": f"aircode-db train's validation objects (seed {validation_conf['seed']}) by mask, by box, and both "
-        "against the warped view bent as well; each object's key-points detected again on both views resized by each "
-        "scale, its descriptor the normalised sum over the scales where it has a pair; thresholds are best-F1 "
-        "(match = score > threshold)",
-        "val_data": list(args.val_data),
-        "num_val_images": len(records),
-        "input": {"path": str(args.weights), "weights_id": info.id},
-    }
     card = {**card_in, "object_scales": entry}
     card.pop("weights_id", None)
     weights_id = write_chosen_weights(args.out, model, keypoints=info.keypoints, card=card)
     if weights_id != info.id:  # the tensors are the input's; only the card is new
         raise RuntimeError(f"wrote {weights_id}, expected the input's id {info.id}")
-    print(json.dumps({"weights_id": weights_id, "best": best["object_scales"], "thresholds": entry["thresholds"],
-                      "mean_ap": {object_scales_key(r["object_scales"]): r["mean"] for r in rows}}))
+    print(json.dumps({"weights_id": weights_id, "best": entry["best"], "thresholds": entry["thresholds"],
+                      "mean_ap": {object_scales_key(r["object_scales"]): r["mean"] for r in entry["candidates"]}}))
     return 0

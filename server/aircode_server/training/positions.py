@@ -31,16 +31,18 @@ from ..encoder.aircode import MIN_CENTRE_SIGMA, valid_centre_sigma
 from ..encoder.keypoints import build_keypoint_extractor
 from ..encoder.weights import as_stored, card_training_option
 from .validate import (
+    add_object_scales_arg,
     build_validation_sets,
+    record_object_scales,
     score_validation,
     validation_card,
+    validation_view,
     write_chosen_weights,
 )
 from .whiten import (
     add_validation_args,
     load_trained_input,
     validation_records,
-    validation_view,
     with_centre_sigma,
     with_position_scale,
 )
@@ -63,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                    f"by exp(-|p|^2 / (2 sigma^2)), p in the box's [-1, 1]; 0 = none, else >= {MIN_CENTRE_SIGMA}), "
                    "each scored with every scale (default: the input's)")
     add_validation_args(p)
+    add_object_scales_arg(p, "the rescaled")
     return p
 
 
@@ -82,7 +85,8 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
     if val_records is None:
         return 2
     card_in = dict(info.model_card or {})
-    sets = build_validation_sets(val_records, build_keypoint_extractor(info.keypoints), cache_dir=args.cache_dir,
+    extractor = build_keypoint_extractor(info.keypoints)
+    sets = build_validation_sets(val_records, extractor, cache_dir=args.cache_dir,
                                  view_conf=validation_view(card_training_option(card_in, "view")))
     if len(sets.masks) < 2:
         logger.error("the validation data gave %d object pairs; need at least 2", len(sets.masks))
@@ -139,6 +143,9 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
         "training_stages": [*(card_in.get("training_stages") or []), stage],
     }
     card.pop("weights_id", None)
+    # The input's card may carry object_scales thresholds of its own tensors: scored again for these.
+    record_object_scales(card, best, val_records, extractor, args.object_scales, val_data=args.val_data,
+                         cache_dir=args.cache_dir, view_conf=card_training_option(card_in, "view"))
     weights_id = write_chosen_weights(args.out, best, keypoints=info.keypoints, card=card)
     print(json.dumps({"weights_id": weights_id, "position_scale": scale, "centre_sigma": sigma, "selection": figures["selection"],
                       "threshold": figures["threshold"], "candidates": candidates}))

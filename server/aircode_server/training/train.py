@@ -37,7 +37,7 @@ import torch
 
 from ..encoder.aircode import TENSORLESS_CONF, AirCode, resolve_precision
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.regions import FRAME_POOLING_GRIDS, describe_frame_pooling, frame_pooling_parts
+from ..encoder.regions import FRAME_POOLING_GRIDS, OBJECT_SCALES, describe_frame_pooling, frame_pooling_parts
 from ..encoder.weights import WeightsError, WeightsInfo, load_weights, save_weights
 from ..process_lock import FolderInUseError, lock_folder
 from .augment import check_deformation_conf
@@ -45,8 +45,10 @@ from .data import DatasetError, ImageRecord, load_datasets, mirror_records
 from .losses import aircode_loss
 from .losses import default_conf as loss_defaults
 from .validate import (
+    add_object_scales_arg,
     build_validation_sets,
     mean_descriptor_baseline,
+    record_object_scales,
     score_validation,
     validation_conf,
     validation_protocol,
@@ -109,6 +111,11 @@ train_conf: dict[str, Any] = {
     "loss": {},  # losses.default_conf overrides
     "view": {},  # views.view_conf overrides
     "validation": {},  # validate.validation_conf overrides
+    # Image scales at which export also scores the exported objects on validation, recording their
+    # match threshold on the card's object_scales (validate.record_object_scales), so that a server
+    # describing objects at them (AIRCODE_OBJECT_SCALES) has a validated default min_score.
+    # [1] = scale 1 alone: nothing recorded.
+    "object_scales": list(OBJECT_SCALES),
     "homography": None,  # augment.homography_conf overrides
     "photometric": None,  # augment.photometric_conf overrides
     "deformation": None,  # augment.deformation_conf overrides (a bend after the homography; off by default)
@@ -210,12 +217,15 @@ class Trainer:
         self.val_bent_box_pairs: list[ObjectPair] = []
         self.val_neighbour_box_pairs: list[ObjectPair] = []
         self.num_val_images = 0
+        self.val_records: list[ImageRecord] = []  # those validation reads (object_scales at export)
         if val_records:
             self.num_val_images = len(val_records)
             (self.val_pairs, self.val_box_pairs, self.val_frame_pairs, self.val_bent_pairs,
              self.val_bent_box_pairs, self.val_neighbour_box_pairs) = build_validation_sets(
                 val_records, extractor, cache_dir=self.cache_dir, view_conf=conf["view"], conf=conf["validation"]
             )
+            cap = {**validation_conf, **conf["validation"]}["max_images"]
+            self.val_records = list(val_records if cap is None else val_records[: int(cap)])
             if len(self.val_pairs) < 2:
                 logger.warning("validation set gave only %d object pairs; validation is off", len(self.val_pairs))
                 self.val_pairs = []
@@ -716,6 +726,9 @@ class Trainer:
             extra["threshold"], extra["box_threshold"] = chosen["threshold"], chosen.get("box_threshold")
         model.eval()
         card = {**self.model_card(summary, exported=exported), **_jsonable(extra)}
+        if self.val_pairs:
+            record_object_scales(card, model, self.val_records, self.extractor, self.conf["object_scales"],
+                                 val_data=self.data_specs.get("val", []), cache_dir=self.cache_dir, view_conf=self.conf["view"])
         # A fine-tune of trained weights exports trained weights whatever it picks; from a random
         # start, only weights past step 0 are trained.
         start_trained = bool((self.initialized_from or {}).get("trained", False))
@@ -858,6 +871,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "recalibration before validation): fine-tune a file whose statistics are part of its calibration")
     parser.add_argument("--val-every", type=int, default=train_conf["val_every"])
     parser.add_argument("--val-max-images", type=int, default=None)
+    add_object_scales_arg(parser, "the exported")
     parser.add_argument("--checkpoint-every", type=int, default=train_conf["checkpoint_every"])
     parser.add_argument("--cache-dir", default=None, help="key-point cache (default OUT/../.cache/keypoints or none)")
     add_mirror_arg(parser, "train")
@@ -962,6 +976,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "loss": {k: v for k, v in loss.items() if v is not None},
         "view": {k: v for k, v in view.items() if v is not None},
         "validation": {"max_images": args.val_max_images} if args.val_max_images else {},
+        "object_scales": list(args.object_scales),
         "deformation": deformation_from_args(args),
     }
 

@@ -8,9 +8,11 @@ the warped-view ones; the pair (i, j) is positive when i == j (the same object).
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import platform
+import time
 from collections.abc import Sequence
 from datetime import datetime, timezone
 from pathlib import Path
@@ -23,11 +25,13 @@ from ..encoder.aircode import AirCode, AirCodeInference
 from ..encoder.regions import (
     FRAME_POOLING_GRIDS,
     MAX_KEYPOINTS_PER_OBJECT,
+    OBJECT_SCALES,
+    check_frame_scales,
     describe_frame_pooling,
     frame_pooling_parts,
     pool_descriptors,
 )
-from ..encoder.weights import save_weights
+from ..encoder.weights import as_stored, save_weights
 from .data import ImageRecord
 from .views import (
     FeatureCache,
@@ -490,3 +494,109 @@ def object_scale_rows(
         row["num_objects"] = dict(counts)
         out.append(row)
     return out
+
+
+def object_scales_card(
+    model: AirCode | AirCodeInference,
+    records: list[ImageRecord],
+    extractor: Any,
+    candidates: Sequence[Sequence[float]],
+    *,
+    val_data: Sequence[str],
+    cache_dir: str | Path | None = None,
+    view_conf: dict[str, Any] | None = None,
+    input_weights: dict[str, Any] | None = None,
+    on_set: Callable[[int, str, dict[tuple[float, ...], dict[str, float]]], None] | None = None,
+) -> dict[str, Any]:
+    """A model card's ``object_scales`` entry: ``candidates`` (each a tuple of image scales, 1
+    first; scale 1 alone is always scored) scored on the validation objects by object_scale_rows,
+    with each one's best-F1 mask threshold under ``thresholds`` (the service's default
+    ``min_score`` for objects described at those scales: AppService.object_scales_threshold).
+    ``best`` is the candidate with the highest mean AP, ties to fewer scales. Written by
+    ``aircode-db object-scales`` and by every tool that writes new object tensors (train,
+    average-weights, whiten, scale-positions), so that the file serves the service's object
+    scales with a threshold validated for them. Raises ValueError when a set has fewer than 2
+    objects."""
+    from ..encoder.regions import object_scales_key
+
+    rows_in = list(dict.fromkeys([(1.0,), *(tuple(float(v) for v in c) for c in candidates)]))
+    rows = object_scale_rows(model, records, extractor, rows_in, cache_dir=cache_dir, on_set=on_set, view_conf=view_conf)
+    best = max(rows, key=lambda r: (r["mean"], -len(r["object_scales"])))  # ties go to fewer scales
+    base = rows[0]
+    entry: dict[str, Any] = {
+        "thresholds": {object_scales_key(r["object_scales"]): r["threshold"]["mask"] for r in rows},
+        "candidates": [{**r, "gain": r["mean"] - base["mean"]} for r in rows],
+        "best": best["object_scales"],
+        "sets": list(OBJECT_SCALE_SETS),
+        "protocol": f"aircode-db train's validation objects (seed {validation_conf['seed']}) by mask, by box, and both "
+        "against the warped view bent as well; each object's key-points detected again on both views resized by each "
+        "scale, its descriptor the normalised sum over the scales where it has a pair; thresholds are best-F1 "
+        "(match = score > threshold)",
+        "val_data": list(val_data),
+        "num_val_images": len(records),
+    }
+    if input_weights is not None:
+        entry["input"] = dict(input_weights)
+    return entry
+
+
+def validation_view(view: dict[str, Any]) -> dict[str, Any]:
+    """The one training view option a tool validates a file with: its key-point cap per object
+    (as average-weights validates)."""
+    return {k: view[k] for k in ("max_keypoints_per_object",) if k in view}
+
+
+def parse_object_scales(text: str) -> tuple[float, ...]:
+    """``1+0.71+0.5`` -> (1.0, 0.71, 0.5), checked as EncoderPipeline checks ``object_scales``."""
+    try:
+        return check_frame_scales([float(v) for v in text.split("+")], "object")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_object_scales_arg(p: argparse.ArgumentParser, what: str) -> None:
+    """``--object-scales`` of a tool that writes new object tensors (record_object_scales)."""
+    from ..encoder.regions import object_scales_key
+
+    p.add_argument("--object-scales", type=parse_object_scales, default=OBJECT_SCALES, metavar="S+S+...",
+                   help=f"also score {what} objects described at these image scales on validation and record their "
+                   "match threshold on the card's object_scales, which a server describing objects at them takes as its "
+                   f"default min_score (default: the service's AIRCODE_OBJECT_SCALES, {object_scales_key(OBJECT_SCALES)}; "
+                   "1 = scale 1 alone, nothing recorded)")
+
+
+def record_object_scales(
+    card: dict[str, Any],
+    model: AirCode,
+    records: list[ImageRecord],
+    extractor: Any,
+    scales: Sequence[float],
+    *,
+    val_data: Sequence[str],
+    cache_dir: str | Path | None = None,
+    view_conf: dict[str, Any] | None = None,
+) -> None:
+    """Set ``card["object_scales"]`` for a file whose object tensors are new (trained, averaged,
+    whitened, positions rescaled): object_scales_card of ``scales`` against scale 1, scored on
+    what the file stores (as_stored: float16). The input's entry, if the card was copied from
+    it, is dropped: its thresholds belong to other tensors. Nothing is recorded at scale 1 alone
+    or without validation records (the card's ``threshold`` is then the service's default), nor
+    when a set has too few objects (logged)."""
+    card.pop("object_scales", None)
+    scales = tuple(float(v) for v in scales)
+    if scales == (1.0,) or not records:
+        return
+    from ..encoder.regions import object_scales_key
+
+    started = time.perf_counter()
+    try:
+        card["object_scales"] = object_scales_card(as_stored(model).optimize_for_inference("fp32"), records, extractor,
+                                                   [scales], val_data=val_data, cache_dir=cache_dir,
+                                                   view_conf=validation_view(view_conf or {}))
+    except ValueError as exc:
+        logger.warning("no match threshold recorded for objects at scales %s: %s", object_scales_key(scales), exc)
+        return
+    entry = card["object_scales"]
+    logger.info("objects at scales %s: validation mean AP %s, threshold %.4f (%.0f s)", object_scales_key(scales),
+                " vs ".join(f"{r['mean']:.4f}" for r in entry["candidates"]), entry["thresholds"][object_scales_key(scales)],
+                time.perf_counter() - started)

@@ -64,10 +64,13 @@ from .train import (
     hold_out_validation,
 )
 from .validate import (
+    add_object_scales_arg,
     build_validation_sets,
     encode_sets,
+    record_object_scales,
     score_validation,
     validation_card,
+    validation_view,
     write_chosen_weights,
 )
 from .views import FeatureCache, ObjectPair, WarpPool, object_pairs, usable_objects
@@ -253,12 +256,6 @@ def validation_records(parser: argparse.ArgumentParser, args: argparse.Namespace
     return records if args.val_max_images is None else records[: args.val_max_images]
 
 
-def validation_view(view: dict[str, Any]) -> dict[str, Any]:
-    """The one training view option a tool validates a file with: its key-point cap per object
-    (as average-weights validates)."""
-    return {k: view[k] for k in ("max_keypoints_per_object",) if k in view}
-
-
 def training_pairs(
     records: list[ImageRecord],
     extractor: Callable[[np.ndarray], dict[str, np.ndarray]],
@@ -331,6 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", type=Path, default=None, help="key-point cache shared with aircode-db train")
     add_mirror_arg(p, "fit the whitening")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_object_scales_arg(p, "the whitened")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -513,6 +511,8 @@ def whiten_main(argv: list[str] | None = None) -> int:
     }
     if "keypoint_conf" in card_in:
         card["keypoint_conf"] = card_in["keypoint_conf"]
+    record_object_scales(card, best, val_records, extractor, args.object_scales, val_data=args.val_data,
+                         cache_dir=args.cache_dir, view_conf=val_view)
     weights_id = write_chosen_weights(args.out, best, keypoints=info.keypoints, card=card)
     print(json.dumps({"weights_id": weights_id, "shrinkage": shrinkage, **({"dims": dims} if args.dims else {}),
                       **({"pool_power": pool_power} if args.pool_power else {}),
