@@ -42,9 +42,7 @@ from aircode_server.encoder.weights import (
     load_weights,
 )
 from aircode_server.training.data import load_datasets
-from aircode_server.training.object_scales import parse_object_scales
-from aircode_server.training.validate import OBJECT_SCALE_SETS, object_scale_rows
-from aircode_server.training.validate import validation_view
+from aircode_server.training.validate import OBJECT_SCALE_SETS, object_scale_rows, parse_object_scales, validation_view
 
 
 def main(argv: list[str] | None = None) -> dict:

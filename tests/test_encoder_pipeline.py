@@ -176,12 +176,13 @@ def test_regions_sum_their_image_scales(rgb, weights_file):
     its key-points cut from those detected on the resized frame, mapped back, each scale's set
     encoded on its own (not pooled); the descriptor is the normalised sum over the scales where it
     keeps enough key-points. Its stored encoder names the scales; at scale 1 alone it is the
-    bare weights id, as before."""
+    bare weights id, as before. (On the extractor's own conf here; the served key-point conf of
+    objects: the next test.)"""
     from aircode_server.encoder.keypoints import extract_at_scale
     from aircode_server.encoder.regions import OBJECT_SCALES
 
-    multi = EncoderPipeline(weights_path=weights_file)
-    alone = EncoderPipeline(weights_path=weights_file, object_scales=[1])
+    multi = EncoderPipeline(weights_path=weights_file, object_keypoint_conf={})
+    alone = EncoderPipeline(weights_path=weights_file, object_scales=[1], object_keypoint_conf={})
     assert multi.object_scales == OBJECT_SCALES == (1.0, 0.71, 0.5, 0.35) and alone.object_scales == (1.0,)
     assert alone.object_encoder_version == alone.weights_id
     assert multi.object_encoder_version == f"{multi.weights_id}+objects:scales=1,0.71,0.5,0.35"
@@ -213,6 +214,46 @@ def test_regions_sum_their_image_scales(rgb, weights_file):
     # Whole frames are untouched by the object scales.
     assert np.abs(multi.encode(rgb).objects[0].descriptor
                   - EncoderPipeline(weights_path=weights_file, object_scales=[1]).encode(rgb).objects[0].descriptor).max() < 1e-6
+
+
+def test_regions_are_cut_from_the_objects_key_points_and_bare_frames_from_their_own(rgb, weights_file):
+    """A frame posted with regions detects its key-points under object_keypoint_conf (served:
+    regions.OBJECT_KEYPOINT_CONF, SIFT's weaker ones too and no cap), at every object scale; a
+    frame posted without regions keeps the extractor's conf. The stored encoder names the conf."""
+    from aircode_server.config import Settings
+    from aircode_server.encoder.keypoints import build_keypoint_extractor
+    from aircode_server.encoder.regions import OBJECT_KEYPOINT_CONF
+
+    served = EncoderPipeline(weights_path=weights_file)
+    plain = EncoderPipeline(weights_path=weights_file, object_keypoint_conf={})
+    assert served.object_keypoint_conf == OBJECT_KEYPOINT_CONF["sift"] == {"contrast_threshold": 0.02, "max_keypoints": -1}
+    assert served.object_extractor.conf == {**served.extractor.conf, **OBJECT_KEYPOINT_CONF["sift"]}
+    assert plain.object_extractor is plain.extractor
+    assert served.object_encoder_version == (
+        f"{served.weights_id}+objects:scales=1,0.71,0.5,0.35;keypoints=contrast_threshold:0.02,max_keypoints:-1")
+    assert served.frame_encoder_version == plain.frame_encoder_version  # frames are described as before
+    # The served conf is the plain one with the objects' extractor: the same descriptors.
+    twin = EncoderPipeline(weights_path=weights_file, object_keypoint_conf={})
+    twin.extractor = twin.object_extractor = build_keypoint_extractor("sift", **OBJECT_KEYPOINT_CONF["sift"])
+    regions = [{"bbox": [100, 80, 420, 400]}, {"bbox": [400, 300, 440, 340]}]
+    got, want, before = (p.encode(rgb, regions) for p in (served, twin, plain))
+    assert got.num_keypoints == want.num_keypoints > before.num_keypoints  # weaker key-points are found too
+    assert [o.num_keypoints for o in got.objects] == [o.num_keypoints for o in want.objects]
+    for a, b in zip(got.objects, want.objects):
+        assert np.abs(a.descriptor - b.descriptor).max() < 1e-5
+    # Bare frames: the extractor's conf, whatever the objects'.
+    assert np.abs(served.encode(rgb).objects[0].descriptor - plain.encode(rgb).objects[0].descriptor).max() < 1e-6
+    # Refused: an unknown key names the setting; the environment sets the conf as JSON.
+    with pytest.raises(ValueError, match="AIRCODE_OBJECT_KEYPOINT_CONF.*unknown sift conf keys"):
+        EncoderPipeline(weights_path=weights_file, object_keypoint_conf={"contrast": 0.02})
+    assert Settings(_env_file=None).object_keypoint_conf is None
+    import os
+
+    os.environ["AIRCODE_OBJECT_KEYPOINT_CONF"] = "{}"
+    try:
+        assert Settings(_env_file=None).object_keypoint_conf == {}
+    finally:
+        del os.environ["AIRCODE_OBJECT_KEYPOINT_CONF"]
 
 
 @pytest.mark.parametrize("what", ["frame", "object"])

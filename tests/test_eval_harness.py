@@ -42,7 +42,9 @@ def test_object_sets_match_pipeline_encode(untrained, tmp_path):
     regions = [{"bbox": [399, 182, 520, 411]}, {"bbox": [282, 201, 374, 385]}]
     served = untrained.encode(rgb, regions)
     assert len(untrained.object_scales) == 4
-    features = FeatureCache(untrained.extractor, tmp_path / "cache")
+    # Regions are cut from the key-points of a frame posted with regions (object_keypoint_conf), as run.py's object features.
+    assert untrained.object_extractor is not untrained.extractor
+    features = FeatureCache(untrained.object_extractor, tmp_path / "cache")
     sets = [add_scales(object_set(features(TUD_FRAME), r), r, lambda s: features(TUD_FRAME, s), untrained.object_scales)
             for r in regions]
     assert all(len(c.scales) == 3 for c in sets)
@@ -53,7 +55,7 @@ def test_object_sets_match_pipeline_encode(untrained, tmp_path):
     plain = aircode_encoder(one)([object_set(features(TUD_FRAME), r) for r in regions])
     np.testing.assert_allclose(plain, np.stack([o.descriptor for o in one.encode(rgb, regions).objects]), atol=1e-5)
     # Second call reads the disk cache and gives identical key-points.
-    again = FeatureCache(untrained.extractor, tmp_path / "cache")(TUD_FRAME)
+    again = FeatureCache(untrained.object_extractor, tmp_path / "cache")(TUD_FRAME)
     np.testing.assert_array_equal(again["keypoints"], features(TUD_FRAME)["keypoints"])
 
 

@@ -92,7 +92,7 @@ def test_average_weights_cli_writes_the_mean_with_its_validation_figures(tmp_pat
     assert side["validation_best"]["selection"] == pytest.approx(expected["selection"])
     assert side["threshold"] == pytest.approx(expected["threshold"])
     # The mean's threshold at the service's object scales, scored on the same images.
-    assert set(side["object_scales"]["thresholds"]) == {"1", "1,0.71,0.5,0.35"}
+    assert set(side["object_scales"]["thresholds"]) == {"1", "1,0.71,0.5,0.35;contrast_threshold:0.02,max_keypoints:-1"}
     assert side["object_scales"]["thresholds"]["1"] == pytest.approx(side["threshold"], abs=1e-3)
     assert printed["inputs"][side["averaged_from"][0]["weights_id"]] == pytest.approx(
         score_validation(load_weights(tmp_path / "a.pt")[0], *sets)["selection"])

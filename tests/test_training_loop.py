@@ -11,7 +11,7 @@ import torch
 
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.keypoints import build_keypoint_extractor
-from aircode_server.encoder.regions import OBJECT_SCALES
+from aircode_server.encoder.regions import OBJECT_KEYPOINT_CONF, OBJECT_SCALES
 from aircode_server.encoder.weights import load_weights
 from aircode_server.training.data import ImageRecord, load_dataset, load_datasets
 from aircode_server.training.losses import aircode_loss
@@ -169,22 +169,24 @@ def test_cli_trains_validates_and_exports(tmp_path):
     # The card records the exported objects' threshold at the service's object scales, as
     # aircode-db object-scales would for the same file and validation images.
     entry = card["object_scales"]
-    assert set(entry["thresholds"]) == {"1", "1,0.71,0.5,0.35"} and entry["val_data"] == [str(data)]
+    assert set(entry["thresholds"]) == {"1", "1,0.71,0.5,0.35;contrast_threshold:0.02,max_keypoints:-1"} and entry["val_data"] == [str(data)]
     # Scale 1 is the trainer's own mask validation, there of the float32 weights, here of the float16 file.
     assert entry["thresholds"]["1"] == pytest.approx(card["threshold"], abs=1e-3)
     val_records = load_datasets([str(data)], split="val")
     expected = object_scales_card(load_weights(export)[0].optimize_for_inference("fp32"), val_records,
                                   build_keypoint_extractor("sift"), [OBJECT_SCALES], val_data=[str(data)],
+                                  keypoint_confs=[OBJECT_KEYPOINT_CONF["sift"]],
                                   view_conf={"max_keypoints_per_object": 32})
     assert entry["thresholds"] == pytest.approx(expected["thresholds"]) and entry["best"] == expected["best"]
     assert entry["num_val_images"] == card["num_val_images"] == len(val_records)
     # --resume with nothing to resume from is a usage error, not a crash.
     assert train_main(["--data", str(data), "--resume", "--out", str(tmp_path / "empty")]) == 2
-    # --object-scales 1: scale 1 alone, nothing recorded.
+    # --object-scales 1 --object-keypoint-conf {}: the region alone on the extractor's conf, nothing recorded.
     again = tmp_path / "weights" / "one_scale.pt"
     assert train_main(["--data", str(data), "--val-data", str(data), "--steps", "1", "--batch-images", "3", "--no-warp-worker",
                        "--views-per-image", "1", "--threads", "1", "--model-conf", json.dumps(TINY_MODEL),
-                       "--max-keypoints-per-object", "32", "--no-progress", "--export", str(again), "--object-scales", "1"]) == 0
+                       "--max-keypoints-per-object", "32", "--no-progress", "--export", str(again), "--object-scales", "1",
+                       "--object-keypoint-conf", "{}"]) == 0
     assert "object_scales" not in json.loads(again.with_suffix(".json").read_text())
 
 

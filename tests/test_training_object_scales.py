@@ -11,6 +11,7 @@ import torch
 from aircode_server.cli import main
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.keypoints import ScaledExtractor, build_keypoint_extractor
+from aircode_server.encoder.regions import OBJECT_KEYPOINT_CONF
 from aircode_server.encoder.weights import load_weights, save_weights
 from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import (
@@ -92,19 +93,33 @@ def test_object_scales_cli_records_each_candidates_threshold_on_the_card(tmp_pat
     assert info.id == source_info.id == printed["weights_id"] == side["weights_id"]  # the same tensors
     assert all(model.state_dict()[k].equal(v) for k, v in source.state_dict().items())
     entry = info.model_card["object_scales"]
-    assert set(entry["thresholds"]) == {"1", "1,0.5"} and entry["thresholds"] == printed["thresholds"]
+    # Each candidate on the extractor's own conf and under the service's key-point conf of objects.
+    served = "1,0.5;contrast_threshold:0.02,max_keypoints:-1"
+    assert set(entry["thresholds"]) == {"1", "1,0.5", served} and entry["thresholds"] == printed["thresholds"]
     assert info.model_card["threshold"] == 0.9 and info.model_card["view"] == card["view"]  # the rest of the card stays
     records = load_datasets([f"{COCO128}::val2017"], split="val")[:3]
     expected = object_scale_rows(source, records, build_keypoint_extractor("sift"), [(1.0,), (1.0, 0.5)],
                                  cache_dir=tmp_path / "cache", view_conf=card["view"])
+    expected += object_scale_rows(source, records, build_keypoint_extractor("sift", **OBJECT_KEYPOINT_CONF["sift"]),
+                                  [(1.0, 0.5)], cache_dir=tmp_path / "cache", view_conf=card["view"])
     assert entry["thresholds"]["1,0.5"] == pytest.approx(expected[1]["threshold"]["mask"])
+    assert entry["thresholds"][served] == pytest.approx(expected[2]["threshold"]["mask"])
     assert [c["mean"] for c in entry["candidates"]] == pytest.approx([r["mean"] for r in expected])
-    assert entry["best"] == max(expected, key=lambda r: r["mean"])["object_scales"]
+    assert [c["key"] for c in entry["candidates"]] == ["1", "1,0.5", served]
+    best = max(range(3), key=lambda i: expected[i]["mean"])
+    assert entry["best"] == expected[best]["object_scales"] and entry["best_key"] == ["1", "1,0.5", served][best]
+    # --keypoint-confs '{}': the extractor's own conf alone.
+    assert main(["object-scales", str(tmp_path / "in.pt"), "--out", str(tmp_path / "own.pt"), "--object-scales", "1+0.5",
+                 "--keypoint-confs", "{}", *common]) == 0
+    assert set(load_weights(tmp_path / "own.pt")[1].model_card["object_scales"]["thresholds"]) == {"1", "1,0.5"}
+    capsys.readouterr()
     # Bad input: a bad scale list or writing over the input exits 2 and writes nothing.
-    for argv in (["--object-scales", "0.5+1"], ["--object-scales", "1+2"]):
+    for argv, message in ((["--object-scales", "0.5+1"], "object scales"), (["--object-scales", "1+2"], "object scales"),
+                          (["--object-scales", "1+0.5", "--keypoint-confs", "[1]"], "JSON object"),
+                          (["--object-scales", "1+0.5", "--keypoint-confs", '{"contrast": 1}'], "unknown sift conf keys")):
         with pytest.raises(SystemExit) as info_exit:
             main(["object-scales", str(tmp_path / "in.pt"), "--out", str(tmp_path / "bad.pt"), *argv, *common])
-        assert info_exit.value.code == 2 and "object scales" in capsys.readouterr().err
+        assert info_exit.value.code == 2 and message in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["object-scales", str(tmp_path / "in.pt"), "--out", str(tmp_path / "in.pt"), "--object-scales", "1+0.5", *common])
     assert not (tmp_path / "bad.pt").exists()

@@ -11,6 +11,7 @@ import torch
 from aircode_server.cli import main
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.keypoints import build_keypoint_extractor
+from aircode_server.encoder.regions import OBJECT_KEYPOINT_CONF
 from aircode_server.encoder.weights import load_weights, save_weights
 from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import build_validation_sets, object_scales_card, score_validation
@@ -74,12 +75,14 @@ def test_scale_positions_scores_the_object_scales_again_for_its_new_tensors(tmp_
     entry = info.model_card["object_scales"]
     records = load_datasets([f"{COCO128}::val2017"], split="val")[:3]
     expected = object_scales_card(model.optimize_for_inference("fp32"), records, build_keypoint_extractor("sift"), [(1.0, 0.5)],
-                                  val_data=[f"{COCO128}::val2017"], view_conf=card["view"], cache_dir=tmp_path / "cache")
+                                  keypoint_confs=[OBJECT_KEYPOINT_CONF["sift"]], val_data=[f"{COCO128}::val2017"],
+                                  view_conf=card["view"], cache_dir=tmp_path / "cache")
+    assert set(entry["thresholds"]) == {"1", "1,0.5;contrast_threshold:0.02,max_keypoints:-1"}  # as the service describes them
     assert entry["thresholds"] == pytest.approx(expected["thresholds"]) and entry["thresholds"] != stale["thresholds"]
     assert entry["thresholds"]["1"] == pytest.approx(info.model_card["threshold"], abs=1e-3)
     capsys.readouterr()
     assert main(["scale-positions", str(tmp_path / "in.pt"), "--out", str(tmp_path / "one.pt"), "--scale", "3",
-                 "--object-scales", "1", *common]) == 0
+                 "--object-scales", "1", "--object-keypoint-conf", "{}", *common]) == 0
     assert "object_scales" not in load_weights(tmp_path / "one.pt")[1].model_card
 
 

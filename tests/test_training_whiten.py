@@ -224,7 +224,7 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     assert side["threshold"] == pytest.approx(expected["threshold"])
     assert white["validation_input"]["selection"] == pytest.approx(score_validation(source, *sets)["selection"])
     # The whitened objects' threshold at the service's object scales, scored on the same images.
-    assert set(side["object_scales"]["thresholds"]) == {"1", "1,0.71,0.5,0.35"}
+    assert set(side["object_scales"]["thresholds"]) == {"1", "1,0.71,0.5,0.35;contrast_threshold:0.02,max_keypoints:-1"}
     assert side["object_scales"]["thresholds"]["1"] == pytest.approx(side["threshold"], abs=1e-3)
     assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "again.pt"), *common]) == 0
     assert load_weights(tmp_path / "again.pt")[1].id == info.id  # seeded views: the same file again

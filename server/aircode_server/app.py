@@ -44,16 +44,20 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
                 "%d stored objects were encoded by other encoders (%s), not %s: their scores against "
                 "this server's queries mean nothing; re-ingest their frames, or serve the weights and "
                 "frame and object settings that made them (AIRCODE_WEIGHTS_PATH, AIRCODE_FRAME_SCALES, AIRCODE_FRAME_POOLING, "
-                "AIRCODE_OBJECT_SCALES)",
+                "AIRCODE_OBJECT_SCALES, AIRCODE_OBJECT_KEYPOINT_CONF)",
                 sum(other.values()), ", ".join(f"{v}: {n}" for v, n in sorted(other.items())),
                 " or ".join(svc.encoder_versions),
             )
-        if settings.min_score is None and tuple(svc.pipeline.object_scales) != (1.0,) and svc.object_scales_threshold is None:
+        plain = tuple(svc.pipeline.object_scales) == (1.0,) and not svc.pipeline.object_keypoint_conf
+        if settings.min_score is None and not plain and svc.object_scales_threshold is None:
+            from aircode_server.encoder.regions import object_encoding_key
+
             log.warning(
-                "the weights' model card has no validated match threshold for objects described at scales %s "
-                "(AIRCODE_OBJECT_SCALES; 'aircode-db object-scales' records one): the default min_score is the "
-                "card's scale-1 threshold %.4g; set AIRCODE_MIN_SCORE to choose another",
-                list(svc.pipeline.object_scales), svc.default_min_score,
+                "the weights' model card has no validated match threshold for objects described as %s "
+                "(image scales;key-point conf: AIRCODE_OBJECT_SCALES, AIRCODE_OBJECT_KEYPOINT_CONF; 'aircode-db "
+                "object-scales' records one): the default min_score is the card's scale-1 threshold %.4g; set "
+                "AIRCODE_MIN_SCORE to choose another",
+                object_encoding_key(svc.pipeline.object_scales, svc.pipeline.object_keypoint_conf), svc.default_min_score,
             )
         try:
             yield

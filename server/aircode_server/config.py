@@ -68,6 +68,14 @@ class Settings(BaseSettings):
         "objects; its default min_score is the weights card's validated threshold for these scales, "
         "'aircode-db object-scales'); [1] = the region alone, as before stage 33, whose objects the bare weights id names",
     )
+    object_keypoint_conf: dict[str, float | int | bool] | None = Field(
+        None,
+        description="key-point options of a frame posted with regions (its regions' key-points, at every object "
+        "scale), as a JSON object of the backend's conf keys; None = the served ones (encoder.regions."
+        "OBJECT_KEYPOINT_CONF; SIFT: contrast_threshold 0.02 and no cap per frame, docs/TRAINING.md stage 34: chosen "
+        "on validation objects); {} = the backend's own conf, as before stage 34. Frames posted without regions "
+        "always use the backend's own",
+    )
     torch_threads: int | None = Field(None, description="torch intra-op threads; None = torch default")
     encoder_precision: Literal["auto", "fp32", "bf16", "int8"] = Field(
         "auto",

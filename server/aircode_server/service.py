@@ -75,6 +75,7 @@ class AirCodeService:
             frame_pooling=FRAME_POOLING_GRIDS if settings.frame_pooling else (),
             frame_scales=settings.frame_scales,
             object_scales=settings.object_scales,
+            object_keypoint_conf=settings.object_keypoint_conf,
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         store = Store(settings.data_dir, dim=2048, **settings.store_options())
@@ -120,16 +121,17 @@ class AirCodeService:
 
     @property
     def object_scales_threshold(self) -> float | None:
-        """The weights card's validated threshold for objects described at this server's object
-        scales (``aircode-db object-scales``), None at scale 1 alone (the card's ``threshold``) or
-        when the card has none for them."""
-        from aircode_server.encoder.regions import object_scales_key
+        """The weights card's validated threshold for objects described as this server describes
+        them (its object scales and key-point conf: ``aircode-db object-scales``), None for the
+        region alone at scale 1 on the extractor's conf (the card's ``threshold``) or when the card
+        has none for them."""
+        from aircode_server.encoder.regions import object_encoding_key
 
-        scales = self.pipeline.object_scales
-        if tuple(scales) == (1.0,):
+        scales, conf = self.pipeline.object_scales, self.pipeline.object_keypoint_conf
+        if tuple(scales) == (1.0,) and not conf:
             return None
         thresholds = ((self.pipeline.model_card or {}).get("object_scales") or {}).get("thresholds") or {}
-        thr = thresholds.get(object_scales_key(scales))
+        thr = thresholds.get(object_encoding_key(scales, conf))
         return None if thr is None else float(thr)
 
     def objects_of_other_encoders(self, stats: dict | None = None) -> dict[str, int]:

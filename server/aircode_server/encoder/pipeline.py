@@ -21,6 +21,7 @@ from .regions import (
     FRAME_POOLING_GRIDS,
     FRAME_SCALES,
     MAX_KEYPOINTS_PER_OBJECT,
+    OBJECT_KEYPOINT_CONF,
     OBJECT_SCALES,
     check_frame_pooling,
     check_frame_scales,
@@ -113,6 +114,10 @@ class EncoderPipeline:
             resized by each scale after the first, each scale's set is encoded, and the object's
             descriptor is their normalised sum (a scale where the region keeps fewer than
             ``min_keypoints`` is left out). (1,) = the region alone, as before stage 33.
+        object_keypoint_conf: key-point conf overrides for a frame posted with regions (the
+            key-points its regions are cut from, at every object scale; regions.OBJECT_KEYPOINT_CONF),
+            None = the served ones for ``keypoints``; {} = ``keypoint_conf`` alone, as before
+            stage 34. A frame posted without regions always uses ``keypoint_conf``.
     """
 
     def __init__(
@@ -132,6 +137,7 @@ class EncoderPipeline:
         frame_pooling: Any = FRAME_POOLING_GRIDS,
         frame_scales: Any = FRAME_SCALES,
         object_scales: Any = OBJECT_SCALES,
+        object_keypoint_conf: dict[str, Any] | None = None,
     ):
         if keypoints not in KEYPOINT_DIMS:
             raise ValueError(f"unknown key-points backend {keypoints!r}; known: {sorted(KEYPOINT_DIMS)}")
@@ -161,6 +167,17 @@ class EncoderPipeline:
             extractor_conf.setdefault("weights_path", superpoint_weights)
             extractor_conf.setdefault("device", device)
         self.extractor = build_keypoint_extractor(keypoints, **extractor_conf)
+        self.object_keypoint_conf: dict[str, Any] = dict(
+            OBJECT_KEYPOINT_CONF.get(keypoints, {}) if object_keypoint_conf is None else object_keypoint_conf
+        )
+        # The regions' key-points (unknown keys fail here, as keypoint_conf's do).
+        try:
+            self.object_extractor = (
+                build_keypoint_extractor(keypoints, **{**extractor_conf, **self.object_keypoint_conf})
+                if self.object_keypoint_conf else self.extractor
+            )
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"object_keypoint_conf (AIRCODE_OBJECT_KEYPOINT_CONF) {self.object_keypoint_conf}: {exc}") from None
 
         path = Path(weights_path) if weights_path is not None else default_weights_path(keypoints)
         if path.is_file() or weights_path is not None:
@@ -204,8 +221,9 @@ class EncoderPipeline:
     @property
     def object_encoder_version(self) -> str:
         """The encoder of an object's (a sent region's) descriptor: the weights id, plus its
-        ``object_encoding`` (image scales) when it is described at more than its own scale."""
-        extra = object_encoding(self.object_scales)
+        ``object_encoding`` (image scales, key-point conf) when it is described otherwise than
+        alone on the extractor's conf."""
+        extra = object_encoding(self.object_scales, self.object_keypoint_conf)
         return self.weights_id if extra is None else f"{self.weights_id}+{extra}"
 
     @property
@@ -286,20 +304,23 @@ class EncoderPipeline:
         the resized frame, positions mapped back, cut and normalised as the frame itself is (the
         same in-frame test, the same cap on the strongest); a scale with fewer than
         ``min_keypoints`` is left out."""
-        return self._sets_at_scales(gray, prepare_regions(None, *gray.shape)[:1], self.frame_scales)[0]
+        return self._sets_at_scales(gray, prepare_regions(None, *gray.shape)[:1], self.frame_scales, self.extractor)[0]
 
     def object_scale_sets(self, gray: np.ndarray, specs: list[Any]) -> list[list[tuple[np.ndarray, np.ndarray]]]:
-        """Each region's key-point sets at ``object_scales`` after the first, cut as the region
-        itself is; a scale where a region keeps fewer than ``min_keypoints`` is left out of its sets."""
-        return self._sets_at_scales(gray, specs, self.object_scales)
+        """Each region's key-point sets at ``object_scales`` after the first (``object_extractor``'s
+        key-points), cut as the region itself is; a scale where a region keeps fewer than
+        ``min_keypoints`` is left out of its sets."""
+        return self._sets_at_scales(gray, specs, self.object_scales, self.object_extractor)
 
-    def _sets_at_scales(self, gray: np.ndarray, specs: list[Any], scales: tuple[float, ...]) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+    def _sets_at_scales(
+        self, gray: np.ndarray, specs: list[Any], scales: tuple[float, ...], extractor: Any
+    ) -> list[list[tuple[np.ndarray, np.ndarray]]]:
         """Each of ``specs``' key-point sets at ``scales`` after the first: key-points detected once
         per scale on the resized frame, positions mapped back to its pixels, each region cut and
         normalised as at scale 1 (``_kept_keypoints``); fewer than ``min_keypoints`` -> left out."""
         out: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in specs]
         for scale in scales[1:]:
-            features = extract_at_scale(self.extractor, gray, scale)
+            features = extract_at_scale(extractor, gray, scale)
             for sets, spec in zip(out, specs):
                 inside = self._kept_keypoints(features, spec)
                 if inside.size >= self.min_keypoints:
@@ -327,7 +348,8 @@ class EncoderPipeline:
         gray = to_gray(image)
         height, width = gray.shape
         specs = prepare_regions(regions, height, width)
-        features = self.extractor(gray)
+        # Regions are cut from the objects' key-points (object_keypoint_conf), a bare frame from its own.
+        features = (self.extractor if regions is None else self.object_extractor)(gray)
         frame = EncodedFrame(width=int(width), height=int(height), num_keypoints=int(features["keypoints"].shape[0]))
 
         pending = []

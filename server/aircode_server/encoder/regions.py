@@ -49,6 +49,18 @@ FRAME_SCALES: tuple[float, ...] = (1.0, 0.71, 0.5, 0.35)
 # alone, the encoding before stage 33 and the one the bare weights id names.
 OBJECT_SCALES: tuple[float, ...] = (1.0, 0.71, 0.5, 0.35)
 
+# Key-point options of an object (a frame posted with regions), per backend: overrides of the
+# extractor's conf for the key-points regions are cut from, at every object scale. A frame posted
+# without regions keeps the extractor's own conf. SIFT: weaker key-points too (contrast threshold
+# 0.02, OpenCV's default 0.04) and no cap on their number per frame (2048 otherwise), so a small or
+# weakly textured object has more key-points to describe it, and fewer objects are too poor to
+# describe at all; a well textured one keeps its max_keypoints_per_object strongest, the same as
+# before. Chosen on the trainer's validation objects at the four object scales (stage 34: mean AP of
+# masks, boxes and both bent 0.9375 -> 0.9461 over seeds 1234, 1, 2, every set gaining; the cap
+# alone +0.0002; bench/keypoint_conf_validation.py, docs/TRAINING.md). {} = the extractor's conf,
+# the encoding before stage 34.
+OBJECT_KEYPOINT_CONF: dict[str, dict[str, Any]] = {"sift": {"contrast_threshold": 0.02, "max_keypoints": -1}}
+
 OUTSIDE_IMAGE = "region lies outside the image"
 EMPTY_MASK = "region mask covers no pixel of the image"
 
@@ -203,10 +215,32 @@ def object_scales_key(scales: Any) -> str:
     return ",".join(f"{float(v):g}" for v in scales)
 
 
-def object_encoding(scales: tuple[float, ...]) -> str | None:
-    """How an object (a sent region) is described beyond the weights: ``objects:scales=1,0.71``,
-    or None at scale 1 alone, which the bare weights id has always named."""
-    return None if tuple(scales) == (1.0,) else f"objects:scales={object_scales_key(scales)}"
+def keypoint_conf_key(conf: dict[str, Any] | None) -> str:
+    """Key-point conf overrides in a few characters, ``contrast_threshold:0.02,max_keypoints:-1``
+    (sorted by name): how stored encodings and model cards name them; "" for none."""
+
+    def value(v: Any) -> str:
+        return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+
+    return ",".join(f"{k}:{value(v)}" for k, v in sorted((conf or {}).items()))
+
+
+def object_encoding_key(scales: Any, keypoint_conf: dict[str, Any] | None = None) -> str:
+    """An object encoding's key on a model card's ``object_scales`` thresholds: its image scales,
+    ``1,0.71,0.5``, then ``;`` and its key-point conf overrides when it has any."""
+    extra = keypoint_conf_key(keypoint_conf)
+    return object_scales_key(scales) + (f";{extra}" if extra else "")
+
+
+def object_encoding(scales: tuple[float, ...], keypoint_conf: dict[str, Any] | None = None) -> str | None:
+    """How an object (a sent region) is described beyond the weights:
+    ``objects:scales=1,0.71;keypoints=contrast_threshold:0.02,max_keypoints:-1`` (each part only
+    when it differs from the region alone at scale 1 on the extractor's conf), or None for that
+    plain encoding, which the bare weights id has always named."""
+    parts = [] if tuple(scales) == (1.0,) else [f"scales={object_scales_key(scales)}"]
+    if keypoint_conf:
+        parts.append(f"keypoints={keypoint_conf_key(keypoint_conf)}")
+    return f"objects:{';'.join(parts)}" if parts else None
 
 
 def frame_encoding(scales: tuple[float, ...], grids: tuple[tuple[int, float], ...]) -> str:

@@ -305,6 +305,7 @@ def evaluate_retrieval(
     scores_out: dict[str, np.ndarray] | None = None,
     bootstrap: int = 1000,
     seed: int = 0,
+    object_features: FeatureCache | None = None,
 ) -> dict:
     """Whole-frame relocalization recall@k; images with too few key-points never match.
 
@@ -323,7 +324,9 @@ def evaluate_retrieval(
 
     ``grid`` > 0: regions = the whole frame + grid x grid boxes of ``grid_box`` of the image's
     width and height (centres evenly spaced, boxes inside the image), scored by the service's
-    relocalization rule (see the module docstring)."""
+    relocalization rule (see the module docstring). The grid boxes, regions, are cut from
+    ``object_features`` (the service's key-points of a frame posted with regions; None = ``features``),
+    the whole frame from ``features``."""
     paths = list(dict.fromkeys([*dataset.database, *dataset.queries]))
     row = {p: i for i, p in enumerate(paths)}
     sets: list[ObjectSet] = []
@@ -331,9 +334,12 @@ def evaluate_retrieval(
     for i, p in enumerate(tqdm(paths, desc=f"{dataset.name} key-points", disable=not progress, leave=False)):
         feats = features(p)
         for region in [None, *grid_boxes(feats["width"], feats["height"], grid, grid_box)]:
-            cut = object_set(feats, region, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+            source = features if region is None or object_features is None else object_features
+            cut = object_set(feats if source is features else source(p), region, min_keypoints=min_keypoints,
+                             max_keypoints=max_keypoints)
             if not isinstance(cut, str):
-                add_scales(cut, region, lambda s, p=p: features(p, s), frame_scales if region is None else object_scales,
+                add_scales(cut, region, lambda s, p=p, source=source: source(p, s),
+                           frame_scales if region is None else object_scales,
                            min_keypoints=min_keypoints, max_keypoints=max_keypoints)
                 valid.append(i)
                 sets.append(cut)

@@ -102,6 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "encoder.regions.OBJECT_SCALES; '1' = the region alone, the protocol before stage 33). Every method, "
                    "baselines included, describes an object by the normalised sum of its descriptors over these scales, "
                    "from the same key-points")
+    p.add_argument("--object-keypoint-conf", type=_keypoint_conf, default=None, metavar="JSON",
+                   help="key-point conf overrides of an object's key-points, as the service's AIRCODE_OBJECT_KEYPOINT_CONF "
+                   "(default: the service's, encoder.regions.OBJECT_KEYPOINT_CONF; '{}' = the frames' conf, the protocol "
+                   "before stage 34); every method gets the same key-points. Whole frames keep the frames' conf")
     p.add_argument("--min-keypoints", type=int, default=5, help="objects with fewer key-points are not encoded")
     p.add_argument("--seed", type=int, default=0, help="seed of every subsampling and warp")
     p.add_argument("--reloc-grid", type=int, default=0, metavar="N",
@@ -179,14 +183,28 @@ def model_card_threshold(card: dict | None) -> float | None:
     return None
 
 
-def card_threshold_at(card: dict | None, object_scales: tuple[float, ...]) -> float | None:
-    """The operating threshold a model card states for objects described at ``object_scales``: its
-    validated one for them (``object_scales.thresholds``, aircode-db object-scales) when they are
-    more than scale 1 and it has one, else ``model_card_threshold``, as the service picks its default."""
-    from aircode_server.encoder.regions import object_scales_key
+def _keypoint_conf(text: str) -> dict:
+    """--object-keypoint-conf: a JSON object."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"need a JSON object of key-point conf keys, got {text}")
+    return value
 
-    if card and tuple(object_scales) != (1.0,):
-        thr = ((card.get("object_scales") or {}).get("thresholds") or {}).get(object_scales_key(object_scales))
+
+def card_threshold_at(
+    card: dict | None, object_scales: tuple[float, ...], keypoint_conf: dict | None = None
+) -> float | None:
+    """The operating threshold a model card states for objects described at ``object_scales`` under
+    ``keypoint_conf``: its validated one for them (``object_scales.thresholds``, aircode-db
+    object-scales) when they are more than the region alone at scale 1 and it has one, else
+    ``model_card_threshold``, as the service picks its default."""
+    from aircode_server.encoder.regions import object_encoding_key
+
+    if card and (tuple(object_scales) != (1.0,) or keypoint_conf):
+        thr = ((card.get("object_scales") or {}).get("thresholds") or {}).get(object_encoding_key(object_scales, keypoint_conf))
         if isinstance(thr, (int, float)):
             return float(thr)
     return model_card_threshold(card)
@@ -310,8 +328,16 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         frame_pooling=() if args.no_frame_pooling else FRAME_POOLING_GRIDS,
         frame_scales=frame_scales,
         object_scales=object_scales,
+        object_keypoint_conf=args.object_keypoint_conf,
         precision=resolve_precision(args.precision),
     )
+    try:
+        from aircode_server.encoder.keypoints import build_keypoint_extractor
+
+        if args.object_keypoint_conf:  # a typo in a key fails here, in a second
+            build_keypoint_extractor(args.keypoints, **args.object_keypoint_conf)
+    except ValueError as exc:
+        raise EvalError(f"--object-keypoint-conf: {exc}") from exc
     try:
         pipeline = EncoderPipeline(weights_path=args.weights, **pipeline_conf)
         if not pipeline.trained:
@@ -342,6 +368,9 @@ def run_evaluation(args: argparse.Namespace) -> dict:
 
     cache_dir = None if args.no_cache else Path(args.cache_dir or default_cache_dir())
     features = FeatureCache(base.extractor, cache_dir)
+    # Objects (annotated regions, relocalization grid boxes) are cut from the key-points the service
+    # detects on a frame posted with regions; whole frames from a frame's own.
+    object_features = features if base.object_extractor is base.extractor else FeatureCache(base.object_extractor, cache_dir)
 
     methods: list[Method] = []
     if "aircode" in methods_wanted:
@@ -374,8 +403,9 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         calibrate_path = default_val if default_val.is_dir() else None
     else:
         calibrate_path = Path(calibrate_spec) if explicit_calibration else None
-    card_thr = {f"aircode:{name}": card_threshold_at(other.model_card, object_scales) for name, other in compared.items()}
-    card_thr["aircode"] = card_threshold_at(pipeline.model_card, object_scales) if pipeline is not None else None
+    object_conf = base.object_keypoint_conf
+    card_thr = {f"aircode:{name}": card_threshold_at(other.model_card, object_scales, object_conf) for name, other in compared.items()}
+    card_thr["aircode"] = card_threshold_at(pipeline.model_card, object_scales, object_conf) if pipeline is not None else None
     to_calibrate = []
     for m in methods:
         has_card = m.name in card_thr  # a trained AirCode row: its weights' card may hold the threshold
@@ -394,7 +424,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
 
         _check_disjoint("--calibrate", [v.path for v in load_validation_images(calibrate_path)], eval_images)
         val = build_validation_set(
-            calibrate_path, features, max_images=args.calibrate_max_images, max_objects=args.calibrate_max_objects,
+            calibrate_path, object_features, max_images=args.calibrate_max_images, max_objects=args.calibrate_max_objects,
             seed=args.seed, min_keypoints=args.min_keypoints, max_keypoints=args.max_keypoints_per_object,
             progress=progress, object_scales=object_scales,
         )
@@ -420,6 +450,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             },
             "keypoints": args.keypoints,
             "extractor_conf": getattr(base.extractor, "conf", {}),
+            "object_keypoint_conf": dict(base.object_keypoint_conf),  # overrides for objects (regions)
             "gaps": gaps,
             "gap_meaning": "frame t paired with frame t+d (d-1 frames between them; d=1 = consecutive frames)",
             "datasets": [d.name for d in datasets],
@@ -449,7 +480,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             print(f"evaluating {ds.name}", flush=True)
         if isinstance(ds, MatchingDataset):
             res = evaluate_matching(
-                ds, methods, features, gaps, max_frames=max_frames, max_pairs=max_pairs, seed=args.seed,
+                ds, methods, object_features, gaps, max_frames=max_frames, max_pairs=max_pairs, seed=args.seed,
                 min_keypoints=args.min_keypoints, max_keypoints=args.max_keypoints_per_object, progress=progress,
                 bootstrap=args.bootstrap, object_scales=object_scales,
             )
@@ -474,12 +505,14 @@ def run_evaluation(args: argparse.Namespace) -> dict:
                     ds, methods, features, min_keypoints=args.min_keypoints,
                     max_keypoints=args.max_keypoints_per_object, progress=progress,
                     grid=args.reloc_grid, grid_box=args.reloc_grid_box, frame_scales=frame_scales,
-                    object_scales=object_scales, bootstrap=args.bootstrap, seed=args.seed,
+                    object_scales=object_scales, bootstrap=args.bootstrap, seed=args.seed, object_features=object_features,
                 )
         timing[f"eval {ds.name}"] = time.perf_counter() - t0
     timing["total"] = time.perf_counter() - t_start
     results["timing_s"] = timing
-    results["keypoint_cache"] = {"dir": str(cache_dir) if cache_dir else None, "hits": features.hits, "misses": features.misses}
+    caches = {id(c): c for c in (features, object_features)}.values()
+    results["keypoint_cache"] = {"dir": str(cache_dir) if cache_dir else None, "hits": sum(c.hits for c in caches),
+                                 "misses": sum(c.misses for c in caches)}
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -191,6 +191,7 @@ def average_main(argv: list[str] | None = None) -> int:
     if stages:
         card["training_stages"] = stages
     record_object_scales(card, mean, val_records, extractor, args.object_scales, val_data=args.val_data,
+                         keypoint_conf=args.object_keypoint_conf,
                          cache_dir=args.cache_dir, view_conf=view)
     weights_id = write_chosen_weights(args.out, mean, keypoints=infos[0].keypoints, card=card)
     print(json.dumps({"weights_id": weights_id, "selection": figures["selection"], "threshold": figures["threshold"],

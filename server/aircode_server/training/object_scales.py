@@ -25,10 +25,11 @@ import logging
 from pathlib import Path
 
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.regions import object_scales_key
+from ..encoder.regions import OBJECT_KEYPOINT_CONF, object_scales_key
 from ..encoder.weights import card_training_option
 from .validate import (
     object_scales_card,
+    parse_keypoint_conf,
     parse_object_scales,
     validation_view,
     write_chosen_weights,
@@ -48,6 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="the weights with the card's object_scales (+ .json beside it)")
     p.add_argument("--object-scales", type=parse_object_scales, nargs="+", required=True, metavar="S+S+...",
                    help="candidate image scales, 1 first, joined by '+' (scale 1 alone is always scored)")
+    p.add_argument("--keypoint-confs", type=parse_keypoint_conf, nargs="+", default=None, metavar="JSON",
+                   help="the objects' key-point conf overrides each candidate is scored under, as the service's "
+                   "AIRCODE_OBJECT_KEYPOINT_CONF ({} = the extractor's own conf; default: {} and the service's served "
+                   "overrides for the weights' backend)")
     add_validation_args(p)
     return p
 
@@ -64,13 +69,20 @@ def object_scales_main(argv: list[str] | None = None) -> int:
     if records is None:
         return 2
     card_in = dict(info.model_card or {})
+    extractor = build_keypoint_extractor(info.keypoints)
+    confs = [{}, OBJECT_KEYPOINT_CONF.get(info.keypoints, {})] if args.keypoint_confs is None else args.keypoint_confs
+    for conf in confs:
+        try:
+            build_keypoint_extractor(info.keypoints, **{**extractor.conf, **conf})
+        except ValueError as exc:
+            parser.error(f"--keypoint-confs {json.dumps(conf)}: {exc}")
 
     def report(seed: int, name: str, scored: dict) -> None:
         logger.info("%s objects: %s", name, ", ".join(f"{object_scales_key(r)} AP {m['ap']:.4f}" for r, m in scored.items()))
 
     try:
-        entry = object_scales_card(model.optimize_for_inference("fp32"), records, build_keypoint_extractor(info.keypoints),
-                                   args.object_scales, val_data=args.val_data, cache_dir=args.cache_dir, on_set=report,
+        entry = object_scales_card(model.optimize_for_inference("fp32"), records, extractor, args.object_scales,
+                                   keypoint_confs=confs, val_data=args.val_data, cache_dir=args.cache_dir, on_set=report,
                                    view_conf=validation_view(card_training_option(card_in, "view")),
                                    input_weights={"path": str(args.weights), "weights_id": info.id})
     except ValueError as exc:  # fewer than 2 objects in a set
@@ -81,6 +93,6 @@ def object_scales_main(argv: list[str] | None = None) -> int:
     weights_id = write_chosen_weights(args.out, model, keypoints=info.keypoints, card=card)
     if weights_id != info.id:  # the tensors are the input's; only the card is new
         raise RuntimeError(f"wrote {weights_id}, expected the input's id {info.id}")
-    print(json.dumps({"weights_id": weights_id, "best": entry["best"], "thresholds": entry["thresholds"],
-                      "mean_ap": {object_scales_key(r["object_scales"]): r["mean"] for r in entry["candidates"]}}))
+    print(json.dumps({"weights_id": weights_id, "best": entry["best"], "best_key": entry["best_key"],
+                      "thresholds": entry["thresholds"], "mean_ap": {r["key"]: r["mean"] for r in entry["candidates"]}}))
     return 0

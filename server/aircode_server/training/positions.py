@@ -145,6 +145,7 @@ def scale_positions_main(argv: list[str] | None = None) -> int:
     card.pop("weights_id", None)
     # The input's card may carry object_scales thresholds of its own tensors: scored again for these.
     record_object_scales(card, best, val_records, extractor, args.object_scales, val_data=args.val_data,
+                         keypoint_conf=args.object_keypoint_conf,
                          cache_dir=args.cache_dir, view_conf=card_training_option(card_in, "view"))
     weights_id = write_chosen_weights(args.out, best, keypoints=info.keypoints, card=card)
     print(json.dumps({"weights_id": weights_id, "position_scale": scale, "centre_sigma": sigma, "selection": figures["selection"],

@@ -116,6 +116,7 @@ train_conf: dict[str, Any] = {
     # describing objects at them (AIRCODE_OBJECT_SCALES) has a validated default min_score.
     # [1] = scale 1 alone: nothing recorded.
     "object_scales": list(OBJECT_SCALES),
+    "object_keypoint_conf": None,  # and under these key-point conf overrides (None = encoder.regions.OBJECT_KEYPOINT_CONF)
     "homography": None,  # augment.homography_conf overrides
     "photometric": None,  # augment.photometric_conf overrides
     "deformation": None,  # augment.deformation_conf overrides (a bend after the homography; off by default)
@@ -728,7 +729,8 @@ class Trainer:
         card = {**self.model_card(summary, exported=exported), **_jsonable(extra)}
         if self.val_pairs:
             record_object_scales(card, model, self.val_records, self.extractor, self.conf["object_scales"],
-                                 val_data=self.data_specs.get("val", []), cache_dir=self.cache_dir, view_conf=self.conf["view"])
+                                 val_data=self.data_specs.get("val", []), keypoint_conf=self.conf["object_keypoint_conf"],
+                                 cache_dir=self.cache_dir, view_conf=self.conf["view"])
         # A fine-tune of trained weights exports trained weights whatever it picks; from a random
         # start, only weights past step 0 are trained.
         start_trained = bool((self.initialized_from or {}).get("trained", False))
@@ -977,6 +979,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "view": {k: v for k, v in view.items() if v is not None},
         "validation": {"max_images": args.val_max_images} if args.val_max_images else {},
         "object_scales": list(args.object_scales),
+        "object_keypoint_conf": args.object_keypoint_conf,
         "deformation": deformation_from_args(args),
     }
 

@@ -503,35 +503,51 @@ def object_scales_card(
     candidates: Sequence[Sequence[float]],
     *,
     val_data: Sequence[str],
+    keypoint_confs: Sequence[dict[str, Any]] = ({},),
     cache_dir: str | Path | None = None,
     view_conf: dict[str, Any] | None = None,
     input_weights: dict[str, Any] | None = None,
     on_set: Callable[[int, str, dict[tuple[float, ...], dict[str, float]]], None] | None = None,
 ) -> dict[str, Any]:
-    """A model card's ``object_scales`` entry: ``candidates`` (each a tuple of image scales, 1
-    first; scale 1 alone is always scored) scored on the validation objects by object_scale_rows,
-    with each one's best-F1 mask threshold under ``thresholds`` (the service's default
-    ``min_score`` for objects described at those scales: AppService.object_scales_threshold).
-    ``best`` is the candidate with the highest mean AP, ties to fewer scales. Written by
-    ``aircode-db object-scales`` and by every tool that writes new object tensors (train,
-    average-weights, whiten, scale-positions), so that the file serves the service's object
-    scales with a threshold validated for them. Raises ValueError when a set has fewer than 2
+    """A model card's ``object_scales`` entry: every ``candidates`` (each a tuple of image scales,
+    1 first) under every ``keypoint_confs`` (the extractor's conf overrides for the objects'
+    key-points, as the service's ``object_keypoint_conf``; {} = its own) scored on the validation
+    objects by object_scale_rows, with each one's best-F1 mask threshold under ``thresholds``,
+    keyed by regions.object_encoding_key (the service's default ``min_score`` for objects described
+    so: AirCodeService.object_scales_threshold). Scale 1 on the extractor's own conf, the card's
+    ``threshold``, is always scored, and each candidate's ``gain`` is over it (under another
+    key-point conf on the objects that conf can describe, which may be more). ``best`` (its
+    scales) and ``best_key`` name the candidate with the highest mean AP, ties to fewer scales.
+    Written by ``aircode-db object-scales`` and by every tool that writes new object tensors
+    (train, average-weights, whiten, scale-positions), so that the file serves the service's
+    objects with a threshold validated for them. Raises ValueError when a set has fewer than 2
     objects."""
-    from ..encoder.regions import object_scales_key
+    from ..encoder.keypoints import build_keypoint_extractor
+    from ..encoder.regions import keypoint_conf_key, object_encoding_key
 
-    rows_in = list(dict.fromkeys([(1.0,), *(tuple(float(v) for v in c) for c in candidates)]))
-    rows = object_scale_rows(model, records, extractor, rows_in, cache_dir=cache_dir, on_set=on_set, view_conf=view_conf)
-    best = max(rows, key=lambda r: (r["mean"], -len(r["object_scales"])))  # ties go to fewer scales
-    base = rows[0]
+    scales_in = [tuple(float(v) for v in c) for c in candidates]
+    requested = {keypoint_conf_key(c): dict(c) for c in keypoint_confs}
+    rows: list[dict[str, Any]] = []
+    for name, conf in {"": {}, **requested}.items():
+        # The extractor's own conf: scale 1 always, the candidates when it is asked for.
+        wanted = list(dict.fromkeys([*([(1.0,)] if not name else []), *(scales_in if name in requested else [])]))
+        if not wanted:
+            continue
+        objects = build_keypoint_extractor(extractor.name, **{**extractor.conf, **conf}) if conf else extractor
+        for r in object_scale_rows(model, records, objects, wanted, cache_dir=cache_dir, on_set=on_set, view_conf=view_conf):
+            rows.append({**r, "keypoint_conf": conf, "key": object_encoding_key(r["object_scales"], conf)})
+    best = max(rows, key=lambda r: (r["mean"], -len(r["object_scales"]), -len(r["keypoint_conf"])))
+    base = rows[0]  # scale 1 on the extractor's own conf
     entry: dict[str, Any] = {
-        "thresholds": {object_scales_key(r["object_scales"]): r["threshold"]["mask"] for r in rows},
+        "thresholds": {r["key"]: r["threshold"]["mask"] for r in rows},
         "candidates": [{**r, "gain": r["mean"] - base["mean"]} for r in rows],
         "best": best["object_scales"],
+        "best_key": best["key"],
         "sets": list(OBJECT_SCALE_SETS),
         "protocol": f"aircode-db train's validation objects (seed {validation_conf['seed']}) by mask, by box, and both "
-        "against the warped view bent as well; each object's key-points detected again on both views resized by each "
-        "scale, its descriptor the normalised sum over the scales where it has a pair; thresholds are best-F1 "
-        "(match = score > threshold)",
+        "against the warped view bent as well; each object's key-points detected again (under the candidate's "
+        "key-point conf) on both views resized by each scale, its descriptor the normalised sum over the scales where "
+        "it has a pair; thresholds are best-F1 (match = score > threshold), keyed scales[;key-point conf]",
         "val_data": list(val_data),
         "num_val_images": len(records),
     }
@@ -555,14 +571,33 @@ def parse_object_scales(text: str) -> tuple[float, ...]:
 
 
 def add_object_scales_arg(p: argparse.ArgumentParser, what: str) -> None:
-    """``--object-scales`` of a tool that writes new object tensors (record_object_scales)."""
-    from ..encoder.regions import object_scales_key
+    """``--object-scales`` and ``--object-keypoint-conf`` of a tool that writes new object tensors
+    (record_object_scales)."""
+    from ..encoder.regions import (
+        OBJECT_KEYPOINT_CONF,
+        keypoint_conf_key,
+        object_scales_key,
+    )
 
     p.add_argument("--object-scales", type=parse_object_scales, default=OBJECT_SCALES, metavar="S+S+...",
                    help=f"also score {what} objects described at these image scales on validation and record their "
-                   "match threshold on the card's object_scales, which a server describing objects at them takes as its "
+                   "match threshold on the card's object_scales, which a server describing objects so takes as its "
                    f"default min_score (default: the service's AIRCODE_OBJECT_SCALES, {object_scales_key(OBJECT_SCALES)}; "
-                   "1 = scale 1 alone, nothing recorded)")
+                   "1 with --object-keypoint-conf {} = the region alone, nothing recorded)")
+    p.add_argument("--object-keypoint-conf", type=parse_keypoint_conf, default=None, metavar="JSON",
+                   help="the objects' key-point conf overrides for that score (default: the service's "
+                   f"AIRCODE_OBJECT_KEYPOINT_CONF, for SIFT {keypoint_conf_key(OBJECT_KEYPOINT_CONF['sift'])}; {{}} = none)")
+
+
+def parse_keypoint_conf(text: str) -> dict[str, Any]:
+    """``'{"contrast_threshold": 0.02}'`` -> a dict (a JSON object), else an argparse error."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"need a JSON object of key-point conf keys, got {text}")
+    return value
 
 
 def record_object_scales(
@@ -573,30 +608,34 @@ def record_object_scales(
     scales: Sequence[float],
     *,
     val_data: Sequence[str],
+    keypoint_conf: dict[str, Any] | None = None,
     cache_dir: str | Path | None = None,
     view_conf: dict[str, Any] | None = None,
 ) -> None:
     """Set ``card["object_scales"]`` for a file whose object tensors are new (trained, averaged,
-    whitened, positions rescaled): object_scales_card of ``scales`` against scale 1, scored on
-    what the file stores (as_stored: float16). The input's entry, if the card was copied from
-    it, is dropped: its thresholds belong to other tensors. Nothing is recorded at scale 1 alone
-    or without validation records (the card's ``threshold`` is then the service's default), nor
-    when a set has too few objects (logged)."""
+    whitened, positions rescaled): object_scales_card of ``scales`` under ``keypoint_conf`` (None =
+    the service's regions.OBJECT_KEYPOINT_CONF for the extractor's backend) against scale 1, scored
+    on what the file stores (as_stored: float16). The input's entry, if the card was copied from
+    it, is dropped: its thresholds belong to other tensors. Nothing is recorded for the region
+    alone at scale 1 on the extractor's conf or without validation records (the card's
+    ``threshold`` is then the service's default), nor when a set has too few objects (logged)."""
+    from ..encoder.regions import OBJECT_KEYPOINT_CONF, object_encoding_key
+
     card.pop("object_scales", None)
     scales = tuple(float(v) for v in scales)
-    if scales == (1.0,) or not records:
+    conf = dict(OBJECT_KEYPOINT_CONF.get(extractor.name, {}) if keypoint_conf is None else keypoint_conf)
+    if (scales == (1.0,) and not conf) or not records:
         return
-    from ..encoder.regions import object_scales_key
-
+    key = object_encoding_key(scales, conf)
     started = time.perf_counter()
     try:
         card["object_scales"] = object_scales_card(as_stored(model).optimize_for_inference("fp32"), records, extractor,
-                                                   [scales], val_data=val_data, cache_dir=cache_dir,
+                                                   [scales], keypoint_confs=[conf], val_data=val_data, cache_dir=cache_dir,
                                                    view_conf=validation_view(view_conf or {}))
     except ValueError as exc:
-        logger.warning("no match threshold recorded for objects at scales %s: %s", object_scales_key(scales), exc)
+        logger.warning("no match threshold recorded for objects described as %s: %s", key, exc)
         return
     entry = card["object_scales"]
-    logger.info("objects at scales %s: validation mean AP %s, threshold %.4f (%.0f s)", object_scales_key(scales),
-                " vs ".join(f"{r['mean']:.4f}" for r in entry["candidates"]), entry["thresholds"][object_scales_key(scales)],
+    logger.info("objects described as %s: validation mean AP %s, threshold %.4f (%.0f s)", key,
+                " vs ".join(f"{r['mean']:.4f}" for r in entry["candidates"]), entry["thresholds"][key],
                 time.perf_counter() - started)

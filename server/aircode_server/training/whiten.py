@@ -512,6 +512,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
     if "keypoint_conf" in card_in:
         card["keypoint_conf"] = card_in["keypoint_conf"]
     record_object_scales(card, best, val_records, extractor, args.object_scales, val_data=args.val_data,
+                         keypoint_conf=args.object_keypoint_conf,
                          cache_dir=args.cache_dir, view_conf=val_view)
     weights_id = write_chosen_weights(args.out, best, keypoints=info.keypoints, card=card)
     print(json.dumps({"weights_id": weights_id, "shrinkage": shrinkage, **({"dims": dims} if args.dims else {}),

@@ -1,0 +1,151 @@
+"""Validation AP of objects whose key-points come from another SIFT configuration (more per frame, weaker ones).
+
+    python bench/keypoint_conf_validation.py --cache-dir runs/.cache/keypoints \\
+        --confs '{"max_keypoints": 4096}' '{"max_keypoints": -1}' '{"max_keypoints": -1, "contrast_threshold": 0.02}'
+
+The service keeps a frame's strongest SIFT key-points (``max_keypoints``, 2048) and a region takes
+those inside it, its ``max_keypoints_per_object`` strongest. A small or weakly textured object in a
+textured frame then gets few key-points, or fewer than 5 and is skipped. Each ``--confs`` candidate
+(SiftExtractor conf overrides) detects the key-points of the trainer's validation images and their
+warped views again; the objects are described as the service describes a region, at
+``--object-scales`` (the served 1+0.71+0.5+0.35: each scale's key-points detected on the resized view
+under the same conf, the normalised sum over scales). Every candidate is scored on **the same objects**
+as the served conf (those usable under it, matched by image and instance index), by mask, by box and
+both against bent views, over ``--seeds``; it prints each set's AP, the mean, the gain over the served
+conf in the same run, and how many objects each conf can describe at all (its coverage).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+for sub in ("server", "schemas"):
+    if str(ROOT / sub) not in sys.path:
+        sys.path.insert(0, str(ROOT / sub))
+
+import numpy as np
+import torch
+from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
+from _machine import machine_line
+from aircode_server.encoder.keypoints import ScaledExtractor, build_keypoint_extractor
+from aircode_server.encoder.regions import OBJECT_SCALES, object_scales_key
+from aircode_server.encoder.weights import card_training_option, default_weights_path, load_weights
+from aircode_server.training.data import load_datasets
+from aircode_server.training.validate import (
+    OBJECT_SCALE_SETS,
+    SharedViews,
+    build_validation_pairs,
+    encode_pair_side,
+    parse_object_scales,
+    revisit_metrics,
+    sum_objects_over_scales,
+    validation_view,
+)
+from tqdm import tqdm
+
+
+def describe(model, records, extractor, scales, *, seed, name, view_conf, cache_dir, shared):
+    """{(image, object): (view-a row, view-b row)} of one set, the objects described at ``scales``."""
+    per_scale = []
+    for v in scales:
+        pairs = build_validation_pairs(records, ScaledExtractor(extractor, v), cache_dir=cache_dir, view_conf=view_conf,
+                                       conf={"seed": int(seed)}, shared=shared[v, bool(OBJECT_SCALE_SETS[name].get("bent"))],
+                                       **OBJECT_SCALE_SETS[name])
+        pairs = [p for p in pairs if p.object_index >= 0]
+        per_scale.append((pairs, encode_pair_side(model, pairs, "a"), encode_pair_side(model, pairs, "b")))
+    reference = per_scale[0][0]
+    a, b = sum_objects_over_scales(reference, per_scale)
+    return {(p.image_index, p.object_index): (a[i], b[i]) for i, p in enumerate(reference)}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
+    parser.add_argument("--confs", nargs="+", required=True, metavar="JSON",
+                        help="candidate SIFT conf overrides, e.g. '{\"max_keypoints\": -1}' (the served conf is always scored)")
+    parser.add_argument("--object-scales", type=parse_object_scales, default=OBJECT_SCALES, metavar="S+S+...")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1234], help="warp seeds (1234 = the trainer's)")
+    parser.add_argument("--val-data", default=VALIDATION)
+    parser.add_argument("--max-images", type=int, default=40)
+    parser.add_argument("--cache-dir", default=None, help="key-point cache of the trainer (runs/.cache/keypoints)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--sets", nargs="+", choices=sorted(OBJECT_SCALE_SETS), default=list(OBJECT_SCALE_SETS))
+    parser.add_argument("--quick", action="store_true", help="3 images, scales 1+0.71, the mask set")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        confs = {"served": {}, **{text: json.loads(text) for text in args.confs}}
+        extractors = {label: build_keypoint_extractor("sift", **conf) for label, conf in confs.items()}
+    except (json.JSONDecodeError, TypeError, ValueError) as exc:
+        parser.error(f"--confs: {exc}")
+    if args.quick:
+        args.max_images, args.object_scales, args.sets = 3, (1.0, 0.71), ["mask"]
+    torch.set_num_threads(args.threads)
+    model, info = load_weights(args.weights or default_weights_path("sift"), keypoints="sift")
+    inference = model.optimize_for_inference("fp32")
+    records = load_datasets([args.val_data], split="val")[: args.max_images]
+    view_conf = validation_view(card_training_option(info.model_card, "view"))
+
+    found: dict[tuple[str, str], list[dict[str, float]]] = {(c, s): [] for c in confs for s in args.sets}
+    coverage: dict[tuple[str, str], int] = {}
+    features = {(c, v): {} for c in confs for v in args.object_scales}  # key-points once per conf and scale
+    bar = tqdm(total=len(args.seeds) * len(args.sets) * len(confs), desc="sets", file=sys.stderr)
+    for seed in args.seeds:
+        shared = {}
+        for c in confs:
+            shared[c] = {(v, bent): SharedViews() for v in args.object_scales for bent in (False, True)}
+            for (v, _), views in shared[c].items():
+                views.features = features[c, v]
+        for name in args.sets:
+            rows = {}
+            for c, extractor in extractors.items():
+                rows[c] = describe(inference, records, extractor, args.object_scales, seed=seed, name=name,
+                                   view_conf=view_conf, cache_dir=args.cache_dir, shared=shared[c])
+                coverage[c, name] = len(rows[c])
+                bar.update(1)
+            keys = list(rows["served"])  # the served conf's objects, in its order
+            for c in confs:
+                missing = [k for k in keys if k not in rows[c]]
+                if missing:
+                    raise SystemExit(f"conf {c} cannot describe {len(missing)} of the served objects ({name}), e.g. {missing[0]}")
+                a = np.stack([rows[c][k][0] for k in keys])
+                b = np.stack([rows[c][k][1] for k in keys])
+                found[c, name].append(revisit_metrics(a, b))
+            print(f"seed {seed} {name}: " + ", ".join(f"{c} {found[c, name][-1]['ap']:.4f}" for c in confs),
+                  file=sys.stderr, flush=True)
+    bar.close()
+    table = []
+    for c in confs:
+        ap = {s: float(np.mean([m["ap"] for m in found[c, s]])) for s in args.sets}
+        table.append({"conf": c, "ap": ap, "mean": float(np.mean(list(ap.values()))),
+                      "threshold": {s: float(np.mean([m["threshold"] for m in found[c, s]])) for s in args.sets},
+                      "coverage": {s: coverage[c, s] for s in args.sets}})
+    base = table[0]
+    for r in table:
+        r["gain"] = r["mean"] - base["mean"]
+        r["gain_by_set"] = {s: r["ap"][s] - base["ap"][s] for s in args.sets}
+    result = {"weights_id": info.id, "machine": machine_line(), "images": len(records), "seeds": args.seeds,
+              "object_scales": list(args.object_scales), "objects": base["coverage"], "rows": table}
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"# {result['machine']}; weights {info.id}; {len(records)} images, seeds {args.seeds}, "
+              f"objects at scales {object_scales_key(args.object_scales)}, the served conf's objects {base['coverage']}")
+        print("| SIFT conf | " + " | ".join(args.sets) + " | mean | gain | objects it describes |")
+        print("|---|" + "---:|" * (len(args.sets) + 3))
+        for r in table:
+            print(f"| {r['conf']} | " + " | ".join(f"{r['ap'][s]:.4f} ({r['gain_by_set'][s]:+.4f})" for s in args.sets)
+                  + f" | {r['mean']:.4f} | {r['gain']:+.4f} | "
+                  + ", ".join(f"{s} {r['coverage'][s]}" for s in args.sets) + " |")
+        print("\nbest-F1 thresholds (match = score > threshold; the mask one is the service's min_score):")
+        for r in table:
+            print(f"  {r['conf']}: " + ", ".join(f"{s} {r['threshold'][s]:.4f}" for s in args.sets))
+    return result
+
+
+if __name__ == "__main__":
+    main()
