@@ -7,11 +7,13 @@
 Frames are real: coco128 val2017 images with their annotated instances posted as polygon regions
 (as a detector's masks would be, at most ``--max-regions`` per frame). Each repetition encodes
 every frame through ``EncoderPipeline.encode`` (key-points, regions, AirCode: the whole request
-minus decoding and the store) twice, at object scales 1 and at the service's
-(encoder.regions.OBJECT_SCALES), in random order so both see the same load; times are medians
-over frames and repetitions, the ratio is the median of the ratios paired within a frame and
-repetition. The SIFT on the resized copies is the part of the extra time that does not depend on
-how many objects the frame has.
+minus decoding and the store) three times, in random order so all see the same load: at object
+scale 1 on the extractor's own key-point conf (the encoding before stage 33), at the service's
+object scales (encoder.regions.OBJECT_SCALES, stage 33), and as the service describes objects now,
+at those scales under the objects' key-point conf (encoder.regions.OBJECT_KEYPOINT_CONF: more,
+weaker key-points, stage 34). Times are medians over frames and repetitions, a ratio is the median
+of the ratios paired within a frame and repetition. The SIFT on the resized copies is the part of
+the extra time that does not depend on how many objects the frame has.
 """
 
 from __future__ import annotations
@@ -72,13 +74,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     frames = frames_with_regions(args.val_data, args.frames, args.max_regions)
     variants = {
-        "scale 1": EncoderPipeline(weights_path=args.weights, precision=args.precision, object_scales=[1]),
-        "object scales": EncoderPipeline(weights_path=args.weights, precision=args.precision, object_scales=OBJECT_SCALES),
+        "scale 1": EncoderPipeline(weights_path=args.weights, precision=args.precision, object_scales=[1], object_keypoint_conf={}),
+        "object scales": EncoderPipeline(weights_path=args.weights, precision=args.precision, object_scales=OBJECT_SCALES,
+                                         object_keypoint_conf={}),
+        "served": EncoderPipeline(weights_path=args.weights, precision=args.precision),  # + OBJECT_KEYPOINT_CONF
     }
-    sift = EncoderPipeline(weights_path=args.weights, precision=args.precision).extractor
+    sift, object_sift = variants["served"].extractor, variants["served"].object_extractor
     rng = np.random.default_rng(0)
     times: dict[str, list[float]] = {name: [] for name in variants}
-    ratios, sift_times, sift_extra = [], [], []
+    ratios, served_ratios, sift_times, sift_extra, object_sift_times = [], [], [], [], []
     for gray, regions in frames:  # warm-up
         for pipeline in variants.values():
             pipeline.encode(gray, regions)
@@ -91,9 +95,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 took[name] = time.perf_counter() - start
                 times[name].append(took[name])
             ratios.append(took["object scales"] / took["scale 1"])
+            served_ratios.append(took["served"] / took["object scales"])
             start = time.perf_counter()
             sift(gray)
             sift_times.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            object_sift(gray)
+            object_sift_times.append(time.perf_counter() - start)
             start = time.perf_counter()
             for scale in OBJECT_SCALES[1:]:
                 extract_at_scale(sift, gray, scale)
@@ -107,9 +115,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "regions_per_frame": statistics.mean(len(r) for _, r in frames),
         "reps": args.reps,
         "object_scales": list(OBJECT_SCALES),
+        "object_keypoint_conf": variants["served"].object_keypoint_conf,
         "ms_per_frame": {name: 1000 * statistics.median(t) for name, t in times.items()},
         "ratio": statistics.median(ratios),
+        "served_vs_object_scales": statistics.median(served_ratios),
         "sift_ms": 1000 * statistics.median(sift_times),
+        "object_sift_ms": 1000 * statistics.median(object_sift_times),
         "sift_other_scales_ms": 1000 * statistics.median(sift_extra),
     }
     if args.json:
@@ -118,10 +129,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"# {result['machine']}; weights {result['weights_id']}; {result['precision']}, {args.threads} threads; "
               f"{len(frames)} frames, {result['regions_per_frame']:.1f} regions each, {args.reps} reps")
         scales = "+".join(f"{v:g}" for v in OBJECT_SCALES)
-        print(f"| scale 1 ms/frame | at {scales} ms/frame | ratio | SIFT ms/frame | SIFT at the other scales ms/frame |")
-        print("|---:|---:|---:|---:|---:|")
+        conf = ", ".join(f"{k} {v}" for k, v in result["object_keypoint_conf"].items()) or "the extractor's"
+        print(f"| scale 1 ms/frame | at {scales} ms/frame | ratio | at {scales}, key-points: {conf} ms/frame | ratio to the "
+              "one before | SIFT ms/frame | SIFT at the other scales ms/frame | SIFT under the objects' conf ms/frame |")
+        print("|---:|---:|---:|---:|---:|---:|---:|---:|")
         print(f"| {result['ms_per_frame']['scale 1']:.1f} | {result['ms_per_frame']['object scales']:.1f} | "
-              f"{result['ratio']:.2f}x | {result['sift_ms']:.1f} | {result['sift_other_scales_ms']:.1f} |")
+              f"{result['ratio']:.2f}x | {result['ms_per_frame']['served']:.1f} | {result['served_vs_object_scales']:.2f}x | "
+              f"{result['sift_ms']:.1f} | {result['sift_other_scales_ms']:.1f} | {result['object_sift_ms']:.1f} |")
     return result
 
 

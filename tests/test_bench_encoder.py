@@ -68,6 +68,24 @@ def test_bench_object_scales_quick_json():
     assert result["object_scales"] == [1.0, 0.71, 0.5, 0.35] and result["frames"] == 2 and result["regions_per_frame"] >= 1
     assert 0 < result["ms_per_frame"]["scale 1"] and 0 < result["ms_per_frame"]["object scales"]
     assert result["ratio"] > 0 and result["sift_ms"] > 0 and result["sift_other_scales_ms"] > 0
+    # As the service describes objects now: under the objects' key-point conf too.
+    assert result["object_keypoint_conf"] == {"contrast_threshold": 0.02, "max_keypoints": -1}
+    assert result["ms_per_frame"]["served"] > 0 and result["served_vs_object_scales"] > 0 and result["object_sift_ms"] > 0
+
+
+def test_bench_keypoint_conf_validation_quick_json():
+    """Each SIFT conf is scored on the served conf's objects; a conf that cannot describe them all is refused."""
+    result = run_quick("keypoint_conf_validation.py", "--confs", '{"max_keypoints": -1, "contrast_threshold": 0.02}')
+    served, weaker = result["rows"]
+    assert result["images"] == 3 and served["conf"] == "served" and served["gain"] == 0.0
+    assert 0.0 <= weaker["ap"]["mask"] <= 1.0 and weaker["gain"] == pytest.approx(weaker["ap"]["mask"] - served["ap"]["mask"])
+    assert weaker["coverage"]["mask"] >= served["coverage"]["mask"] == result["objects"]["mask"] > 2
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "keypoint_conf_validation.py"), "--quick", "--threads", "1",
+                           "--confs", '{"max_keypoints": 20}'], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode != 0 and "cannot describe" in proc.stderr
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "keypoint_conf_validation.py"), "--quick",
+                           "--confs", '{"contrast": 1}'], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 2 and "unknown sift conf keys" in proc.stderr
 
 
 def test_bench_object_scales_validation_quick_json():

@@ -180,5 +180,13 @@ def test_frame_encoding_names_scales_and_pooling():
     assert object_encoding((1.0,)) is None  # the bare weights id names objects at scale 1
     assert object_encoding((1.0, 0.71, 0.5)) == "objects:scales=1,0.71,0.5"
     assert object_scales_key([1, 0.5]) == "1,0.5"
+    from aircode_server.encoder.regions import keypoint_conf_key, object_encoding_key
+
+    conf = {"max_keypoints": -1, "contrast_threshold": 0.02}
+    assert object_encoding((1.0,), conf) == "objects:keypoints=contrast_threshold:0.02,max_keypoints:-1"
+    assert object_encoding((1.0, 0.5), conf) == "objects:scales=1,0.5;keypoints=contrast_threshold:0.02,max_keypoints:-1"
+    assert object_encoding((1.0,), {}) is None and keypoint_conf_key({}) == "" and keypoint_conf_key({"root_sift": True}) == "root_sift:True"
+    assert object_encoding_key((1.0, 0.5), conf) == "1,0.5;contrast_threshold:0.02,max_keypoints:-1"
+    assert object_encoding_key((1.0, 0.5), {}) == object_encoding_key((1.0, 0.5)) == "1,0.5"  # stage 33's keys
     assert frame_encoding((1.0,), ()) == "frames:scales=1;pool=none"
     assert frame_encoding((1.0, 0.5), ((2, 0.6),)) != frame_encoding((1.0, 0.5), ((2, 0.7),))

@@ -151,8 +151,9 @@ def test_region_less_relocalization_ranks_by_default(live, scenes):
     assert default[0].score == pytest.approx(ranked[0].score)
     assert db.relocalize(query, map_id="scannet", min_score=0.99).candidates == []  # a named threshold applies
     health = db.health()
-    # Regions are described at the object scales, whose validated threshold the card holds.
-    threshold = health.model_card["object_scales"]["thresholds"]["1,0.71,0.5,0.35"]
+    # Regions are described at the object scales under the objects' key-point conf, whose
+    # validated threshold the card holds.
+    threshold = health.model_card["object_scales"]["thresholds"]["1,0.71,0.5,0.35;contrast_threshold:0.02,max_keypoints:-1"]
     assert health.min_score == pytest.approx(threshold) and threshold != health.model_card["threshold"]
     view = changed_view(scenes[0], seed=200)
     boxes = {"regions": [{"bbox": b} for b in view.boxes], "top_n": 4, "map_id": "lab"}

@@ -10,8 +10,11 @@ best-F1 threshold at four scales is not its threshold at one. This tool scores e
 against bent views: validate.object_scale_rows) and writes the weights again with the card's
 ``object_scales``: every candidate's figures and thresholds, so that a server that describes
 objects at one of them takes its default ``min_score`` from there (the best-F1 mask threshold on
-validation, as the card's ``threshold`` is for scale 1). It ranks the candidates by their mean AP
-and says which it would serve; the served default stays ``OBJECT_SCALES`` in the code.
+validation, as the card's ``threshold`` is for scale 1). Each candidate is scored under each
+``--keypoint-confs`` (the objects' key-point conf overrides, ``AIRCODE_OBJECT_KEYPOINT_CONF``;
+default: the extractor's own and the service's, encoder.regions.OBJECT_KEYPOINT_CONF), its
+thresholds keyed ``scales[;key-point conf]`` (regions.object_encoding_key). It ranks the candidates
+by their mean AP and says which it would serve; the served defaults stay in the code.
 
     aircode-db object-scales in.pt --out out.pt --object-scales 1 1+0.71 1+0.71+0.5 1+0.71+0.5+0.35 \\
         --val-data ../shared/datasets/coco128::val2017 --val-max-images 40
