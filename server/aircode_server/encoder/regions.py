@@ -225,6 +225,21 @@ def keypoint_conf_key(conf: dict[str, Any] | None) -> str:
     return ",".join(f"{k}:{value(v)}" for k, v in sorted((conf or {}).items()))
 
 
+def parse_keypoint_conf(text: str) -> dict[str, Any]:
+    """A command line's key-point conf overrides, ``'{"contrast_threshold": 0.02}'`` -> a dict (a
+    JSON object; its keys are checked where an extractor is built), else an argparse error."""
+    import argparse
+    import json
+
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"need a JSON object of key-point conf keys, got {text}")
+    return value
+
+
 def object_encoding_key(scales: Any, keypoint_conf: dict[str, Any] | None = None) -> str:
     """An object encoding's key on a model card's ``object_scales`` thresholds: its image scales,
     ``1,0.71,0.5``, then ``;`` and its key-point conf overrides when it has any."""

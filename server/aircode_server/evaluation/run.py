@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from aircode_server.encoder.regions import parse_keypoint_conf
+
 from .baselines import VladCodebook
 from .calibration import build_validation_set, calibrate_threshold
 from .datasets import DatasetError, MatchingDataset, RetrievalDataset, list_images, resolve_dataset
@@ -102,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "encoder.regions.OBJECT_SCALES; '1' = the region alone, the protocol before stage 33). Every method, "
                    "baselines included, describes an object by the normalised sum of its descriptors over these scales, "
                    "from the same key-points")
-    p.add_argument("--object-keypoint-conf", type=_keypoint_conf, default=None, metavar="JSON",
+    p.add_argument("--object-keypoint-conf", type=parse_keypoint_conf, default=None, metavar="JSON",
                    help="key-point conf overrides of an object's key-points, as the service's AIRCODE_OBJECT_KEYPOINT_CONF "
                    "(default: the service's, encoder.regions.OBJECT_KEYPOINT_CONF; '{}' = the frames' conf, the protocol "
                    "before stage 34); every method gets the same key-points. Whole frames keep the frames' conf")
@@ -181,17 +183,6 @@ def model_card_threshold(card: dict | None) -> float | None:
             if isinstance(v, (int, float)) and -1.0 <= float(v) <= 1.0:
                 return float(v)
     return None
-
-
-def _keypoint_conf(text: str) -> dict:
-    """--object-keypoint-conf: a JSON object."""
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"need a JSON object of key-point conf keys, got {text}")
-    return value
 
 
 def card_threshold_at(

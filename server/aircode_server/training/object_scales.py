@@ -28,11 +28,14 @@ import logging
 from pathlib import Path
 
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.regions import OBJECT_KEYPOINT_CONF, object_scales_key
+from ..encoder.regions import (
+    OBJECT_KEYPOINT_CONF,
+    object_scales_key,
+    parse_keypoint_conf,
+)
 from ..encoder.weights import card_training_option
 from .validate import (
     object_scales_card,
-    parse_keypoint_conf,
     parse_object_scales,
     validation_view,
     write_chosen_weights,

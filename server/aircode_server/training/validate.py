@@ -577,6 +577,7 @@ def add_object_scales_arg(p: argparse.ArgumentParser, what: str) -> None:
         OBJECT_KEYPOINT_CONF,
         keypoint_conf_key,
         object_scales_key,
+        parse_keypoint_conf,
     )
 
     p.add_argument("--object-scales", type=parse_object_scales, default=OBJECT_SCALES, metavar="S+S+...",
@@ -587,17 +588,6 @@ def add_object_scales_arg(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--object-keypoint-conf", type=parse_keypoint_conf, default=None, metavar="JSON",
                    help="the objects' key-point conf overrides for that score (default: the service's "
                    f"AIRCODE_OBJECT_KEYPOINT_CONF, for SIFT {keypoint_conf_key(OBJECT_KEYPOINT_CONF['sift'])}; {{}} = none)")
-
-
-def parse_keypoint_conf(text: str) -> dict[str, Any]:
-    """``'{"contrast_threshold": 0.02}'`` -> a dict (a JSON object), else an argparse error."""
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"need a JSON object of key-point conf keys, got {text}")
-    return value
 
 
 def record_object_scales(
