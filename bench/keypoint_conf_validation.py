@@ -31,15 +31,18 @@ import numpy as np
 import torch
 from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
 from _machine import machine_line
-from aircode_server.encoder.keypoints import ScaledExtractor, build_keypoint_extractor
+from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.regions import OBJECT_SCALES, object_scales_key
-from aircode_server.encoder.weights import card_training_option, default_weights_path, load_weights
+from aircode_server.encoder.weights import (
+    card_training_option,
+    default_weights_path,
+    load_weights,
+)
 from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import (
     OBJECT_SCALE_SETS,
     SharedViews,
-    build_validation_pairs,
-    encode_pair_side,
+    object_scale_sides,
     parse_object_scales,
     revisit_metrics,
     sum_objects_over_scales,
@@ -48,17 +51,12 @@ from aircode_server.training.validate import (
 from tqdm import tqdm
 
 
-def describe(model, records, extractor, scales, *, seed, name, view_conf, cache_dir, shared):
+def describe(model, records, extractor, scales, *, seed, name, view_conf, cache_dir, views):
     """{(image, object): (view-a row, view-b row)} of one set, the objects described at ``scales``."""
-    per_scale = []
-    for v in scales:
-        pairs = build_validation_pairs(records, ScaledExtractor(extractor, v), cache_dir=cache_dir, view_conf=view_conf,
-                                       conf={"seed": int(seed)}, shared=shared[v, bool(OBJECT_SCALE_SETS[name].get("bent"))],
-                                       **OBJECT_SCALE_SETS[name])
-        pairs = [p for p in pairs if p.object_index >= 0]
-        per_scale.append((pairs, encode_pair_side(model, pairs, "a"), encode_pair_side(model, pairs, "b")))
-    reference = per_scale[0][0]
-    a, b = sum_objects_over_scales(reference, per_scale)
+    per_scale = object_scale_sides(model, records, extractor, scales, name, seed=seed, views=views,
+                                   cache_dir=cache_dir, view_conf=view_conf)
+    reference = per_scale[scales[0]][0]
+    a, b = sum_objects_over_scales(reference, [per_scale[v] for v in scales])
     return {(p.image_index, p.object_index): (a[i], b[i]) for i, p in enumerate(reference)}
 
 
@@ -104,7 +102,7 @@ def main(argv: list[str] | None = None) -> dict:
             rows = {}
             for c, extractor in extractors.items():
                 rows[c] = describe(inference, records, extractor, args.object_scales, seed=seed, name=name,
-                                   view_conf=view_conf, cache_dir=args.cache_dir, shared=shared[c])
+                                   view_conf=view_conf, cache_dir=args.cache_dir, views=shared[c])
                 coverage[c, name] = len(rows[c])
                 bar.update(1)
             keys = list(rows["served"])  # the served conf's objects, in its order

@@ -431,6 +431,34 @@ def sum_objects_over_scales(
     return sums[0].astype(np.float32), sums[1].astype(np.float32)
 
 
+def object_scale_sides(
+    model: AirCode | AirCodeInference,
+    records: list[ImageRecord],
+    extractor: Any,
+    scales: Sequence[float],
+    name: str,
+    *,
+    seed: int,
+    views: dict[tuple[float, bool], SharedViews],
+    cache_dir: str | Path | None = None,
+    view_conf: dict[str, Any] | None = None,
+) -> dict[float, tuple[list[ObjectPair], np.ndarray, np.ndarray]]:
+    """The validation objects of set ``name`` (OBJECT_SCALE_SETS) at each image scale: {scale:
+    (pairs, view-a rows, view-b rows)}, key-points detected on both views resized by the scale
+    (keypoints.ScaledExtractor), the views of ``seed`` shared through ``views[scale, bent]``;
+    sum_objects_over_scales sums them into the objects' descriptors."""
+    from ..encoder.keypoints import ScaledExtractor
+
+    options = OBJECT_SCALE_SETS[name]
+    out = {}
+    for v in scales:
+        pairs = build_validation_pairs(records, ScaledExtractor(extractor, v), cache_dir=cache_dir, view_conf=view_conf,
+                                       conf={"seed": int(seed)}, shared=views[v, bool(options.get("bent"))], **options)
+        pairs = [p for p in pairs if p.object_index >= 0]
+        out[v] = (pairs, encode_pair_side(model, pairs, "a"), encode_pair_side(model, pairs, "b"))
+    return out
+
+
 def object_scale_rows(
     model: AirCode | AirCodeInference,
     records: list[ImageRecord],
@@ -453,8 +481,6 @@ def object_scale_rows(
     score > threshold; the mask one is the service's default ``min_score`` for that encoding) and
     ``recall_at_1``, each the mean over ``seeds``; ``mean`` (of the sets' APs) and ``num_objects``
     per set. ``on_set(seed, set name, {row: metrics})`` reports each set as it is scored."""
-    from ..encoder.keypoints import ScaledExtractor
-
     rows = [tuple(float(v) for v in r) for r in rows]
     if any(not r or r[0] != 1.0 for r in rows):
         raise ValueError(f"every row's image scales must start at 1, got {rows}")
@@ -469,14 +495,8 @@ def object_scale_rows(
         for (v, _), shared in views.items():
             shared.features = features[v]
         for name in sets:
-            per_scale = {}
-            for v in scales:
-                options = OBJECT_SCALE_SETS[name]
-                pairs = build_validation_pairs(records, ScaledExtractor(extractor, v), cache_dir=cache_dir,
-                                               view_conf=view_conf, conf={"seed": int(seed)},
-                                               shared=views[v, bool(options.get("bent"))], **options)
-                pairs = [p for p in pairs if p.object_index >= 0]
-                per_scale[v] = (pairs, encode_pair_side(model, pairs, "a"), encode_pair_side(model, pairs, "b"))
+            per_scale = object_scale_sides(model, records, extractor, scales, name, seed=seed, views=views,
+                                           cache_dir=cache_dir, view_conf=view_conf)
             reference = per_scale[1.0][0]
             counts[name] = len(reference)
             scored = {}
