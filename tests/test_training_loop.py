@@ -59,6 +59,9 @@ def _conf(**overrides):
         "checkpoint_every": 0,
         "model": TINY_MODEL,
         "view": {"max_keypoints_per_object": 32, "max_objects_per_image": 4},
+        # Export records no object_scales (the region alone, the extractor's conf): the CLI test checks them.
+        "object_scales": [1.0],
+        "object_keypoint_conf": {},
     }
     conf.update(overrides)
     return conf
