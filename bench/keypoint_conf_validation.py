@@ -3,16 +3,19 @@
     python bench/keypoint_conf_validation.py --cache-dir runs/.cache/keypoints \\
         --confs '{"max_keypoints": 4096}' '{"max_keypoints": -1}' '{"max_keypoints": -1, "contrast_threshold": 0.02}'
 
-The service keeps a frame's strongest SIFT key-points (``max_keypoints``, 2048) and a region takes
-those inside it, its ``max_keypoints_per_object`` strongest. A small or weakly textured object in a
-textured frame then gets few key-points, or fewer than 5 and is skipped. Each ``--confs`` candidate
+On the extractor's own conf a frame keeps its strongest SIFT key-points (``max_keypoints``, 2048) and
+a region takes those inside it, its ``max_keypoints_per_object`` strongest. A small or weakly textured
+object in a textured frame then gets few key-points, or fewer than 5 and is skipped. (Since stage 34
+the service cuts regions from encoder.regions.OBJECT_KEYPOINT_CONF's key-points instead, chosen with
+this bench.) Each ``--confs`` candidate
 (SiftExtractor conf overrides) detects the key-points of the trainer's validation images and their
 warped views again; the objects are described as the service describes a region, at
 ``--object-scales`` (the served 1+0.71+0.5+0.35: each scale's key-points detected on the resized view
 under the same conf, the normalised sum over scales). Every candidate is scored on **the same objects**
-as the served conf (those usable under it, matched by image and instance index), by mask, by box and
-both against bent views, over ``--seeds``; it prints each set's AP, the mean, the gain over the served
-conf in the same run, and how many objects each conf can describe at all (its coverage).
+as the extractor's own conf, row ``own`` (those usable under it, matched by image and instance index),
+by mask, by box and both against bent views, over ``--seeds``; it prints each set's AP, the mean, the
+gain over ``own`` in the same run, and how many objects each conf can describe at all (its coverage).
+Without ``--confs`` the candidate is the served OBJECT_KEYPOINT_CONF.
 """
 
 from __future__ import annotations
@@ -32,7 +35,11 @@ import torch
 from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
 from _machine import machine_line
 from aircode_server.encoder.keypoints import build_keypoint_extractor
-from aircode_server.encoder.regions import OBJECT_SCALES, object_scales_key
+from aircode_server.encoder.regions import (
+    OBJECT_KEYPOINT_CONF,
+    OBJECT_SCALES,
+    object_scales_key,
+)
 from aircode_server.encoder.weights import (
     card_training_option,
     default_weights_path,
@@ -63,8 +70,9 @@ def describe(model, records, extractor, scales, *, seed, name, view_conf, cache_
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
-    parser.add_argument("--confs", nargs="+", required=True, metavar="JSON",
-                        help="candidate SIFT conf overrides, e.g. '{\"max_keypoints\": -1}' (the served conf is always scored)")
+    parser.add_argument("--confs", nargs="+", default=[json.dumps(OBJECT_KEYPOINT_CONF["sift"])], metavar="JSON",
+                        help="candidate SIFT conf overrides, e.g. '{\"max_keypoints\": -1}' (default: the served objects'; "
+                        "the extractor's own conf, row 'own', is always scored)")
     parser.add_argument("--object-scales", type=parse_object_scales, default=OBJECT_SCALES, metavar="S+S+...")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1234], help="warp seeds (1234 = the trainer's)")
     parser.add_argument("--val-data", default=VALIDATION)
@@ -76,7 +84,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     try:
-        confs = {"served": {}, **{text: json.loads(text) for text in args.confs}}
+        confs = {"own": {}, **{text: json.loads(text) for text in args.confs}}
         extractors = {label: build_keypoint_extractor("sift", **conf) for label, conf in confs.items()}
     except (json.JSONDecodeError, TypeError, ValueError) as exc:
         parser.error(f"--confs: {exc}")
@@ -105,11 +113,11 @@ def main(argv: list[str] | None = None) -> dict:
                                    view_conf=view_conf, cache_dir=args.cache_dir, views=shared[c])
                 coverage[c, name] = len(rows[c])
                 bar.update(1)
-            keys = list(rows["served"])  # the served conf's objects, in its order
+            keys = list(rows["own"])  # the own conf's objects, in its order
             for c in confs:
                 missing = [k for k in keys if k not in rows[c]]
                 if missing:
-                    raise SystemExit(f"conf {c} cannot describe {len(missing)} of the served objects ({name}), e.g. {missing[0]}")
+                    raise SystemExit(f"conf {c} cannot describe {len(missing)} of the own conf's objects ({name}), e.g. {missing[0]}")
                 a = np.stack([rows[c][k][0] for k in keys])
                 b = np.stack([rows[c][k][1] for k in keys])
                 found[c, name].append(revisit_metrics(a, b))
@@ -132,7 +140,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(json.dumps(result, indent=2))
     else:
         print(f"# {result['machine']}; weights {info.id}; {len(records)} images, seeds {args.seeds}, "
-              f"objects at scales {object_scales_key(args.object_scales)}, the served conf's objects {base['coverage']}")
+              f"objects at scales {object_scales_key(args.object_scales)}, the own conf's objects {base['coverage']}")
         print("| SIFT conf | " + " | ".join(args.sets) + " | mean | gain | objects it describes |")
         print("|---|" + "---:|" * (len(args.sets) + 3))
         for r in table:

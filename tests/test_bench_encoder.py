@@ -74,17 +74,18 @@ def test_bench_object_scales_quick_json():
 
 
 def test_bench_keypoint_conf_validation_quick_json():
-    """Each SIFT conf is scored on the served conf's objects; a conf that cannot describe them all is refused."""
-    result = run_quick("keypoint_conf_validation.py", "--confs", '{"max_keypoints": -1, "contrast_threshold": 0.02}')
-    served, weaker = result["rows"]
-    assert result["images"] == 3 and served["conf"] == "served" and served["gain"] == 0.0
-    assert 0.0 <= weaker["ap"]["mask"] <= 1.0 and weaker["gain"] == pytest.approx(weaker["ap"]["mask"] - served["ap"]["mask"])
-    assert weaker["coverage"]["mask"] >= served["coverage"]["mask"] == result["objects"]["mask"] > 2
+    """Each SIFT conf is scored on the extractor's own conf's objects; a conf that cannot describe them all is refused."""
+    result = run_quick("keypoint_conf_validation.py")  # the candidate: the served objects' conf
+    own, weaker = result["rows"]
+    assert weaker["conf"] == '{"contrast_threshold": 0.02, "max_keypoints": -1}'
+    assert result["images"] == 3 and own["conf"] == "own" and own["gain"] == 0.0
+    assert 0.0 <= weaker["ap"]["mask"] <= 1.0 and weaker["gain"] == pytest.approx(weaker["ap"]["mask"] - own["ap"]["mask"])
+    assert weaker["coverage"]["mask"] >= own["coverage"]["mask"] == result["objects"]["mask"] > 2
     proc = subprocess.run([sys.executable, str(ROOT / "bench" / "keypoint_conf_validation.py"), "--quick", "--threads", "1",
-                           "--confs", '{"max_keypoints": 20}'], capture_output=True, text=True, timeout=300, cwd=ROOT)
+                           "--confs", '{"max_keypoints": 20}'], capture_output=True, text=True, timeout=300, cwd=ROOT, check=False)
     assert proc.returncode != 0 and "cannot describe" in proc.stderr
     proc = subprocess.run([sys.executable, str(ROOT / "bench" / "keypoint_conf_validation.py"), "--quick",
-                           "--confs", '{"contrast": 1}'], capture_output=True, text=True, timeout=300, cwd=ROOT)
+                           "--confs", '{"contrast": 1}'], capture_output=True, text=True, timeout=300, cwd=ROOT, check=False)
     assert proc.returncode == 2 and "unknown sift conf keys" in proc.stderr
 
 
