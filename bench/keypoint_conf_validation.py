@@ -31,29 +31,20 @@ for sub in ("server", "schemas"):
         sys.path.insert(0, str(ROOT / sub))
 
 import numpy as np
-import torch
-from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
 from _machine import machine_line
+from _object_bench import add_object_validation_args, load_object_validation
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.regions import (
     OBJECT_KEYPOINT_CONF,
     OBJECT_SCALES,
     object_scales_key,
 )
-from aircode_server.encoder.weights import (
-    card_training_option,
-    default_weights_path,
-    load_weights,
-)
-from aircode_server.training.data import load_datasets
 from aircode_server.training.validate import (
-    OBJECT_SCALE_SETS,
     SharedViews,
     object_scale_sides,
     parse_object_scales,
     revisit_metrics,
     sum_objects_over_scales,
-    validation_view,
 )
 from tqdm import tqdm
 
@@ -69,19 +60,12 @@ def describe(model, records, extractor, scales, *, seed, name, view_conf, cache_
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
+    add_object_validation_args(parser)
     parser.add_argument("--confs", nargs="+", default=[json.dumps(OBJECT_KEYPOINT_CONF["sift"])], metavar="JSON",
                         help="candidate SIFT conf overrides, e.g. '{\"max_keypoints\": -1}' (default: the served objects'; "
                         "the extractor's own conf, row 'own', is always scored)")
     parser.add_argument("--object-scales", type=parse_object_scales, default=OBJECT_SCALES, metavar="S+S+...")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1234], help="warp seeds (1234 = the trainer's)")
-    parser.add_argument("--val-data", default=VALIDATION)
-    parser.add_argument("--max-images", type=int, default=40)
-    parser.add_argument("--cache-dir", default=None, help="key-point cache of the trainer (runs/.cache/keypoints)")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--sets", nargs="+", choices=sorted(OBJECT_SCALE_SETS), default=list(OBJECT_SCALE_SETS))
     parser.add_argument("--quick", action="store_true", help="3 images, scales 1+0.71, the mask set")
-    parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     try:
         confs = {"own": {}, **{text: json.loads(text) for text in args.confs}}
@@ -90,11 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--confs: {exc}")
     if args.quick:
         args.max_images, args.object_scales, args.sets = 3, (1.0, 0.71), ["mask"]
-    torch.set_num_threads(args.threads)
-    model, info = load_weights(args.weights or default_weights_path("sift"), keypoints="sift")
-    inference = model.optimize_for_inference("fp32")
-    records = load_datasets([args.val_data], split="val")[: args.max_images]
-    view_conf = validation_view(card_training_option(info.model_card, "view"))
+    inference, info, records, view_conf = load_object_validation(args)
 
     found: dict[tuple[str, str], list[dict[str, float]]] = {(c, s): [] for c in confs for s in args.sets}
     coverage: dict[tuple[str, str], int] = {}

@@ -10,7 +10,9 @@ object-scales`` scores the same rows and records their thresholds on the model c
 row ``1+0.71+0.5`` detects the key-points again on both views resized by each scale
 (``ScaledExtractor``), encodes each object's key-points inside its region at that scale as its own
 set, and describes the object by the normalised sum over the scales where it has a pair
-(``pool_over_scales``); ``1`` is the service's encoding of a region. The objects are those of scale
+(``pool_over_scales``); ``1`` is the service's encoding of a region before stage 33. All on the
+extractor's own key-points, as before stage 34 (bench/keypoint_conf_validation.py scores the objects'
+key-point conf the service now cuts regions from). The objects are those of scale
 1 (the served pairs), matched across scales by image and instance index; one without a pair at a
 smaller scale (too few key-points there) is described by the scales it has. The neighbour-box set
 of the trainer is left out: its boxes are drawn against each scale's own key-points, so they are
@@ -31,52 +33,34 @@ for sub in ("server", "schemas"):
     if str(ROOT / sub) not in sys.path:
         sys.path.insert(0, str(ROOT / sub))
 
-import torch
-from _datasets import VALIDATION  # bench/ is on sys.path when a script runs
 from _machine import machine_line
+from _object_bench import add_object_validation_args, load_object_validation
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.regions import object_scales_key
-from aircode_server.encoder.weights import (
-    card_training_option,
-    default_weights_path,
-    load_weights,
-)
-from aircode_server.training.data import load_datasets
-from aircode_server.training.validate import OBJECT_SCALE_SETS, object_scale_rows, parse_object_scales, validation_view
+from aircode_server.training.validate import object_scale_rows, parse_object_scales
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights", default=None, help="AirCode weights (default: the shipped file)")
+    add_object_validation_args(parser)
     parser.add_argument("--object-scales", type=parse_object_scales, nargs="+",
                         default=[(1.0,), (1.0, 0.71), (1.0, 0.71, 0.5), (1.0, 0.71, 0.5, 0.35)],
                         metavar="S+S+...", help="image scales of each object, 1 first, each set its own row")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1234], help="warp seeds (1234 = the trainer's)")
-    parser.add_argument("--val-data", default=VALIDATION)
-    parser.add_argument("--max-images", type=int, default=40)
-    parser.add_argument("--cache-dir", default=None, help="key-point cache of the trainer (runs/.cache/keypoints)")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--sets", nargs="+", choices=sorted(OBJECT_SCALE_SETS), default=list(OBJECT_SCALE_SETS))
     parser.add_argument("--quick", action="store_true", help="3 images, two rows, the mask set")
-    parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     if args.quick:
         args.max_images, args.object_scales, args.sets = 3, [(1.0,), (1.0, 0.71)], ["mask"]
-    torch.set_num_threads(args.threads)
     rows = {object_scales_key(ss): ss for ss in args.object_scales}
     if "1" not in rows:  # scale 1, the served encoding before stage 33, is always scored
         rows = {"1": (1.0,), **rows}
-    model, info = load_weights(args.weights or default_weights_path("sift"), keypoints="sift")
-    records = load_datasets([args.val_data], split="val")[: args.max_images]
+    model, info, records, view_conf = load_object_validation(args)
 
     def report(seed: int, name: str, scored: dict) -> None:
         print(f"seed {seed} {name}: " + ", ".join(f"{'+'.join(f'{v:g}' for v in r)} {m['ap']:.4f}" for r, m in scored.items()),
               file=sys.stderr, flush=True)
 
-    table = object_scale_rows(model.optimize_for_inference("fp32"), records, build_keypoint_extractor("sift"),
-                              list(rows.values()), cache_dir=args.cache_dir, seeds=args.seeds, sets=args.sets, on_set=report,
-                              # the weights' own key-point cap per object, as the trainer and its tools validate
-                              view_conf=validation_view(card_training_option(info.model_card, "view")))
+    table = object_scale_rows(model, records, build_keypoint_extractor("sift"), list(rows.values()), cache_dir=args.cache_dir,
+                              seeds=args.seeds, sets=args.sets, on_set=report, view_conf=view_conf)
     base = table[list(rows).index("1")]
     for r in table:
         r["gain"] = r["mean"] - base["mean"]
