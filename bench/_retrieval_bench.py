@@ -16,7 +16,11 @@ from pathlib import Path
 import numpy as np
 from _datasets import DATASETS  # bench/ is on sys.path when a script runs
 from aircode_server.encoder import EncoderPipeline
-from aircode_server.encoder.regions import FRAME_SCALES
+from aircode_server.encoder.regions import (
+    FRAME_SCALES,
+    keypoint_conf_key,
+    parse_keypoint_conf,
+)
 from aircode_server.evaluation.datasets import RetrievalDataset
 from aircode_server.evaluation.harness import (
     FeatureCache,
@@ -42,6 +46,9 @@ def add_common_args(parser: argparse.ArgumentParser, *, quick_help: str, bootstr
     parser.add_argument("--frame-scales", type=parse_scales, nargs="+", default=[tuple(FRAME_SCALES)], metavar="S+S+...",
                         help="image scales of each frame, each set its own rows (default: the service's)")
     parser.add_argument("--methods", default="aircode,meanpool,vlad", help="comma list of aircode, meanpool, vlad")
+    parser.add_argument("--keypoint-confs", type=parse_keypoint_conf, nargs="+", default=[{}], metavar="JSON",
+                        help="SIFT settings of every method's key-points (overrides of the extractor's conf, "
+                        "as AIRCODE_KEYPOINT_CONF), each its own rows, named after it; default {} (the extractor's own)")
     parser.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default: the eval's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help=quick_help)
@@ -56,6 +63,15 @@ def check_common_args(args: argparse.Namespace) -> list[str]:
     return parse_methods(args.methods)
 
 
+@dataclass
+class Variant:
+    """One key-point conf's methods and their key-point cache; rows name its methods ``method kp=CONF``
+    (regions.keypoint_conf_key; ``own`` for the extractor's own) when more than one conf is scored."""
+    conf: dict
+    features: FeatureCache
+    methods: list[Method]
+
+
 def parse_methods(text: str) -> list[str]:
     wanted = [m.strip() for m in text.split(",") if m.strip()]
     unknown = set(wanted) - set(METHODS)
@@ -65,23 +81,30 @@ def parse_methods(text: str) -> list[str]:
 
 
 def build_methods(weights: list | None, wanted: list[str], *, threads: int, max_keypoints: int, cache_dir=None,
-                  quick: bool = False, progress: bool = True) -> tuple[list[EncoderPipeline], FeatureCache, list[Method]]:
-    """The AirCode pipelines (one per weights file; None: the shipped one), the key-point cache and the
-    methods: AirCode per file, mean-pooling and VLAD (the eval's codebook; 8 images with ``quick``)."""
-    pipelines = [EncoderPipeline(weights_path=w, keypoints="sift", num_threads=threads, max_keypoints_per_object=max_keypoints)
-                 for w in (weights or [None])]
+                  quick: bool = False, progress: bool = True,
+                  keypoint_confs: list[dict] | None = None) -> tuple[list[EncoderPipeline], list[Variant]]:
+    """The AirCode pipelines (one per weights file; None: the shipped one) and, per key-point conf
+    (default: the extractor's own), its key-point cache and methods: AirCode per file, mean-pooling and
+    VLAD (the eval's codebook on that conf's key-points; 8 images with ``quick``)."""
     cache_dir = cache_dir or default_cache_dir()
-    features = FeatureCache(pipelines[0].extractor, cache_dir)
-    methods: list[Method] = []
-    if "aircode" in wanted:
-        methods += [Method("aircode" if len(pipelines) == 1 else f"aircode:{p.weights_id}", aircode_encoder(p),
-                           info={"weights_id": p.weights_id}) for p in pipelines]
-    if "meanpool" in wanted:
-        methods.append(Method("meanpool", meanpool_encoder))
-    if "vlad" in wanted:
-        codebook = eval_vlad_codebook(DATASETS, features, cache_dir, max_images=8 if quick else None, progress=progress)
-        methods.append(Method("vlad", vlad_encoder(codebook), info={"codebook": codebook.source}))
-    return pipelines, features, methods
+    first: list[EncoderPipeline] = []  # the weights ids are the same for every conf
+    variants: list[Variant] = []
+    for conf in keypoint_confs or [{}]:
+        pipelines = [EncoderPipeline(weights_path=w, keypoints="sift", num_threads=threads, max_keypoints_per_object=max_keypoints,
+                                     keypoint_conf=conf) for w in (weights or [None])]
+        features = FeatureCache(pipelines[0].extractor, cache_dir)
+        methods: list[Method] = []
+        if "aircode" in wanted:
+            methods += [Method("aircode" if len(pipelines) == 1 else f"aircode:{p.weights_id}", aircode_encoder(p),
+                               info={"weights_id": p.weights_id}) for p in pipelines]
+        if "meanpool" in wanted:
+            methods.append(Method("meanpool", meanpool_encoder))
+        if "vlad" in wanted:
+            codebook = eval_vlad_codebook(DATASETS, features, cache_dir, max_images=8 if quick else None, progress=progress)
+            methods.append(Method("vlad", vlad_encoder(codebook), info={"codebook": codebook.source}))
+        first = first or pipelines
+        variants.append(Variant(dict(conf), features, methods))
+    return first, variants
 
 
 @dataclass
@@ -93,16 +116,24 @@ class Band:
     info: dict = field(default_factory=dict)
 
 
-def score_bands(bands: list[Band], methods: list[Method], features: FeatureCache, *, frame_scales: list[tuple[float, ...]],
+def score_bands(bands: list[Band], variants: list[Variant], *, frame_scales: list[tuple[float, ...]],
                 max_keypoints: int, bootstrap: int, seed: int, progress: bool) -> list[dict]:
-    """One row per scale set, band and method: mAP, recall@1, recall@5; with more than one method and
-    ``bootstrap`` > 0, every row after its band's first carries ``vs_first``: its mAP gain on the
-    first row's method with a 95 % interval from paired resamples of the band's blocks of queries."""
+    """One row per scale set, band, key-point conf and method: mAP, recall@1, recall@5; with more than
+    one row per band and ``bootstrap`` > 0, every row after its band's first carries ``vs_first``: its
+    mAP gain on the first row's with a 95 % interval from paired resamples of the band's blocks of
+    queries (every conf ranks the same queries: one without a descriptor never matches)."""
     rows = []
     for scales in frame_scales:
         matrices: dict[str, np.ndarray] = {}
-        evaluate_retrieval(bands[0].dataset, methods, features, progress=progress, max_keypoints=max_keypoints,
-                           frame_scales=scales, scores_out=matrices)
+        confs: dict[str, dict] = {}
+        for variant in variants:
+            found: dict[str, np.ndarray] = {}
+            evaluate_retrieval(bands[0].dataset, variant.methods, variant.features, progress=progress,
+                               max_keypoints=max_keypoints, frame_scales=scales, scores_out=found)
+            label = keypoint_conf_key(variant.conf)
+            for name, scores in found.items():
+                key = f"{name} kp={label or 'own'}" if len(variants) > 1 else name
+                matrices[key], confs[key] = scores, variant.conf
         for band in bands:
             positives, exclude = retrieval_masks(band.dataset)
             band_rows, aps, counted = [], {}, None
@@ -110,7 +141,7 @@ def score_bands(bands: list[Band], methods: list[Method], features: FeatureCache
                 r = recall_at_k(scores, positives, (1, 5), exclude)
                 m = mean_average_precision(scores, positives, exclude)
                 aps[name], counted = m["aps"], np.asarray(m["query_indices"])  # the same queries for every method
-                band_rows.append({"method": name, "frame_scales": list(scales), **band.fields, "mAP": m["mAP"],
+                band_rows.append({"method": name, "keypoint_conf": confs[name], "frame_scales": list(scales), **band.fields, "mAP": m["mAP"],
                                   "recall@1": r["recall@1"], "recall@5": r["recall@5"], "queries": r["num_queries"]})
             if bootstrap and len(aps) > 1:
                 # The same queries for every method (the positives are the band's), so the draws are paired.

@@ -3,6 +3,8 @@
     python bench/frame_pooling_validation.py                       # the configurations docs/TRAINING.md lists
     python bench/frame_pooling_validation.py --configs none 2x2@0.6+3x3@0.4 --seeds 1234
     python bench/frame_pooling_validation.py --quick --json        # smoke run (CI)
+    python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --frame-scales 1+0.71+0.5+0.35 \
+        --keypoint-confs '{}' '{"contrast_threshold": 0.02}'   # other SIFT settings for frames
     python bench/frame_pooling_validation.py --frame-crop 0.3 0.6 --frame-max-keypoints 512 1024   # harder frames
     python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --centre-sigma 1 0 1.5   # frames' centre weight
     python bench/frame_pooling_validation.py --configs 2x2@0.7+3x3@0.4 --frame-scales 1 1+0.71+0.5+0.35   # image scales
@@ -28,6 +30,8 @@ row's own, as served), each its own rows: a frame pooled over fewer boxes at its
 costs fewer encoder sets. ``--second-view-scale`` detects the warped view's key-points on it
 resized by each factor (at every frame scale, times it), as a camera of lower resolution sees the
 place, each factor its own rows: how the frame descriptor holds across cameras.
+``--keypoint-confs`` detects both views' key-points under other SIFT settings, each its own rows,
+scored on the frames every conf describes.
 """
 
 from __future__ import annotations
@@ -51,11 +55,18 @@ from aircode_server.encoder.regions import (
     MAX_KEYPOINTS_PER_OBJECT,
     check_frame_pooling,
     check_frame_scales,
+    keypoint_conf_key,
+    parse_keypoint_conf,
     pool_over_scales,
 )
 from aircode_server.encoder.weights import default_weights_path, load_weights
 from aircode_server.training.data import load_datasets
-from aircode_server.training.validate import build_validation_pairs, encode_pair_side, revisit_metrics, validation_conf
+from aircode_server.training.validate import (
+    build_validation_pairs,
+    encode_pair_side,
+    revisit_metrics,
+    validation_conf,
+)
 from aircode_server.training.whiten import with_centre_sigma
 
 DEFAULT_CONFIGS = ["none", "2x2@0.6", "3x3@0.4", "2x2@0.6+3x3@0.4", "2x2@0.6+3x3@0.4+4x4@0.3",
@@ -112,6 +123,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--second-view-scale", type=float, nargs="+", default=[1.0], metavar="F",
                         help="resolution of the warped view's camera: its key-points detected on it resized by F "
                         "(times each frame scale), each value its own rows (default 1: the same camera)")
+    parser.add_argument("--keypoint-confs", type=parse_keypoint_conf, nargs="+", default=[{}], metavar="JSON",
+                        help="SIFT settings of both views' key-points (overrides of the extractor's conf), each its own "
+                        "rows; default {} (the extractor's own); every row scores the frames all of them describe")
     parser.add_argument("--quick", action="store_true", help="3 images, one seed, two configurations")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
@@ -130,26 +144,26 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"--centre-sigma: each value must be 0 or >= {MIN_CENTRE_SIGMA}, got {sigmas}")
     encoders = {s: with_centre_sigma(model, s).optimize_for_inference("fp32") for s in sigmas}
     records = load_datasets([args.val_data], split="val")[: args.max_images]
-    extractor = build_keypoint_extractor("sift")
+    extractors = {keypoint_conf_key(c) or "own": build_keypoint_extractor("sift", **c) for c in args.keypoint_confs}
     caps = args.frame_max_keypoints or [MAX_KEYPOINTS_PER_OBJECT]
     conf: dict = {} if args.frame_crop is None else {"frame_crop": [float(v) for v in args.frame_crop]}
     cameras = list(dict.fromkeys(args.second_view_scale))
-    scores: dict[tuple[str, int, float, str, str, float], list[tuple[float, float]]] = {
-        (c, k, s, f, o, cam): [] for k in caps for s in sigmas for c in configs for f in scale_sets for o in scale_configs
-        for cam in cameras}
+    scores: dict[tuple[str, str, int, float, str, str, float], list[tuple[float, float]]] = {
+        (kp, c, k, s, f, o, cam): [] for kp in extractors for k in caps for s in sigmas for c in configs for f in scale_sets
+        for o in scale_configs for cam in cameras}
     frames_scored = []
     for seed in args.seeds:
         for cap in caps:
             # (scale, camera): side a at the scale; side b (the warped view) at the scale times the camera's
             # resolution. The same seed draws the same warps and crops whatever the extractor.
-            pairs = {(v, cam): build_validation_pairs(records, ScaledExtractor(extractor, v * cam), cache_dir=args.cache_dir,
-                                                      frames=True, conf={**conf, "seed": seed, "frame_max_keypoints": cap})
-                     for v in scales for cam in {1.0, *cameras}}
-            # Frames with too few key-points at a scale drop out of that scale's pairs: keep those all scales have.
-            common = set.intersection(*({p.image_index for p in ps} for ps in pairs.values()))
-            pairs = {k: [p for p in ps if p.image_index in common] for k, ps in pairs.items()}
+            every = {(kp, v, cam): build_validation_pairs(records, ScaledExtractor(extractor, v * cam), cache_dir=args.cache_dir,
+                                                          frames=True, conf={**conf, "seed": seed, "frame_max_keypoints": cap})
+                     for kp, extractor in extractors.items() for v in scales for cam in {1.0, *cameras}}
+            # Frames with too few key-points at a scale (or conf) drop out of its pairs: keep those all of them have.
+            common = set.intersection(*({p.image_index for p in ps} for ps in every.values()))
             frames_scored.append(len(common))
-            for sigma, encoder in encoders.items():
+            for kp, sigma, encoder in ((kp, sigma, encoder) for kp in extractors for sigma, encoder in encoders.items()):
+                pairs = {(v, cam): [p for p in ps if p.image_index in common] for (k, v, cam), ps in every.items() if k == kp}
                 for name, grids in configs.items():
                     # Every pair is a whole frame, so each side is pooled over ``grids`` (at scales
                     # below 1 over each --scale-configs entry, ``grids`` for 'same').
@@ -169,23 +183,23 @@ def main(argv: list[str] | None = None) -> dict:
                                 if encoder.frame_whitening_rank:
                                     ab = [encoder.whiten_frames(x) for x in ab]  # once, after the sum, as the service
                                 r = revisit_metrics(*ab)
-                                scores[name, cap, sigma, text, other, cam].append((r["ap"], r["recall_at_1"]))
+                                scores[kp, name, cap, sigma, text, other, cam].append((r["ap"], r["recall_at_1"]))
     crop = conf.get("frame_crop", validation_conf["frame_crop"])
     result = {"weights_id": info.id, "frames": len(records), "frames_scored": frames_scored, "seeds": args.seeds,
               "frame_crop": crop,
-              "rows": [{"config": c, "frame_max_keypoints": k, "centre_sigma": sigma, "frame_scales": list(scale_sets[f]),
+              "rows": [{"keypoint_conf": kp, "config": c, "frame_max_keypoints": k, "centre_sigma": sigma, "frame_scales": list(scale_sets[f]),
                         "scale_config": o, "second_view_scale": cam,
                         "frame_ap": float(np.mean([s[0] for s in v])),
-                        "frame_recall_at_1": float(np.mean([s[1] for s in v]))} for (c, k, sigma, f, o, cam), v in scores.items()]}
+                        "frame_recall_at_1": float(np.mean([s[1] for s in v]))} for (kp, c, k, sigma, f, o, cam), v in scores.items()]}
     if args.json:
         print(json.dumps(result, indent=1))
     else:
         print(f"weights {info.id}; {len(records)} validation frames ({frames_scored} scored per seed) against "
               f"{crop[0]:g}-{crop[1]:g} crops of their warped views, seeds {args.seeds} (mean over seeds)")
-        print("| pooling | key-points per frame | centre sigma | image scales | pooling below scale 1 | second view's "
-              "resolution | frame AP | frame R@1 |\n|---|---:|---:|---|---|---:|---:|---:|")
+        print("| key-point conf | pooling | key-points per frame | centre sigma | image scales | pooling below scale 1 | second view's "
+              "resolution | frame AP | frame R@1 |\n|---|---|---:|---:|---|---|---:|---:|---:|")
         for r in result["rows"]:
-            print(f"| {r['config']} | {r['frame_max_keypoints']} | {r['centre_sigma']:g} | "
+            print(f"| {r['keypoint_conf']} | {r['config']} | {r['frame_max_keypoints']} | {r['centre_sigma']:g} | "
                   f"{'+'.join(f'{v:g}' for v in r['frame_scales'])} | {r['scale_config']} | {r['second_view_scale']:g} | "
                   f"{r['frame_ap']:.4f} | "
                   f"{r['frame_recall_at_1']:.4f} |")

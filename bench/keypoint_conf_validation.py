@@ -115,12 +115,14 @@ def main(argv: list[str] | None = None) -> dict:
         r["gain"] = r["mean"] - base["mean"]
         r["gain_by_set"] = {s: r["ap"][s] - base["ap"][s] for s in args.sets}
     result = {"weights_id": info.id, "machine": machine_line(), "images": len(records), "seeds": args.seeds,
+              "max_keypoints_per_object": view_conf.get("max_keypoints_per_object"),
               "object_scales": list(args.object_scales), "objects": base["coverage"], "rows": table}
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(f"# {result['machine']}; weights {info.id}; {len(records)} images, seeds {args.seeds}, "
-              f"objects at scales {object_scales_key(args.object_scales)}, the own conf's objects {base['coverage']}")
+              f"objects at scales {object_scales_key(args.object_scales)} cut at {result['max_keypoints_per_object']} key-points, "
+              f"the own conf's objects {base['coverage']}")
         print("| SIFT conf | " + " | ".join(args.sets) + " | mean | gain | objects it describes |")
         print("|---|" + "---:|" * (len(args.sets) + 3))
         for r in table:

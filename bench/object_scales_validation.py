@@ -67,11 +67,13 @@ def main(argv: list[str] | None = None) -> dict:
         r["gain_by_set"] = {s: r["ap"][s] - base["ap"][s] for s in args.sets}
     counts = table[0]["num_objects"]
     result = {"weights_id": info.id, "machine": machine_line(), "images": len(records), "seeds": args.seeds,
+              "max_keypoints_per_object": view_conf.get("max_keypoints_per_object"),
               "objects": counts, "rows": table}
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        print(f"# {result['machine']}; weights {info.id}; {len(records)} images, seeds {args.seeds}, objects {counts}")
+        print(f"# {result['machine']}; weights {info.id}; {len(records)} images, seeds {args.seeds}, objects {counts} cut at "
+              f"{result['max_keypoints_per_object']} key-points")
         print("| object scales | " + " | ".join(args.sets) + " | mean | gain |")
         print("|---|" + "---:|" * (len(args.sets) + 2))
         for r in table:

@@ -3,6 +3,7 @@
     python bench/sequence_validation.py                                  # served encoding and the baselines
     python bench/sequence_validation.py --frame-scales 1 1+0.71+0.5 1+0.71+0.5+0.35 --gaps 3 6-10 11-16
     python bench/sequence_validation.py --methods aircode --weights A/aircode_sift.pt B/aircode_sift.pt
+    python bench/sequence_validation.py --methods aircode --keypoint-confs '{}' '{"contrast_threshold": 0.02}'
     python bench/sequence_validation.py --quick --json                   # smoke run (CI)
 
 Every figure of the trainer's validation is a homography of one photo against itself; a place
@@ -98,13 +99,13 @@ def main(argv: list[str] | None = None) -> dict:
     except DatasetError as exc:
         raise SystemExit(f"--sequence: {exc}") from None
     frames = next(iter(datasets.values())).queries
-    pipelines, features, methods = build_methods(args.weights, methods_wanted, threads=args.threads,
-                                                 max_keypoints=eval_defaults.max_keypoints_per_object,
-                                                 cache_dir=args.cache_dir, quick=args.quick, progress=not args.json)
+    pipelines, variants = build_methods(args.weights, methods_wanted, threads=args.threads,
+                                        max_keypoints=eval_defaults.max_keypoints_per_object, cache_dir=args.cache_dir,
+                                        quick=args.quick, progress=not args.json, keypoint_confs=args.keypoint_confs)
     # The counted queries are frames in path order: a bootstrap block is a stretch of --block of them.
     bands = [Band(ds, {"gaps": [low, high]}, lambda counted: counted // args.block, {"block": args.block})
              for (low, high), ds in datasets.items()]
-    rows = score_bands(bands, methods, features, frame_scales=args.frame_scales,
+    rows = score_bands(bands, variants, frame_scales=args.frame_scales,
                        max_keypoints=eval_defaults.max_keypoints_per_object, bootstrap=args.bootstrap,
                        seed=eval_defaults.seed, progress=not args.json)
     order = list(datasets)

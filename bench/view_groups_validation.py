@@ -91,12 +91,12 @@ def main(argv: list[str] | None = None) -> dict:
     except DatasetError as exc:
         raise SystemExit(f"--manifest: {exc}") from None
     group_of = np.array([g for g, paths in enumerate(groups.values()) for _ in paths])
-    pipelines, features, methods = build_methods(args.weights, methods_wanted, threads=args.threads,
-                                                 max_keypoints=eval_defaults.max_keypoints_per_object,
-                                                 cache_dir=args.cache_dir, quick=args.quick, progress=not args.json)
+    pipelines, variants = build_methods(args.weights, methods_wanted, threads=args.threads,
+                                        max_keypoints=eval_defaults.max_keypoints_per_object, cache_dir=args.cache_dir,
+                                        quick=args.quick, progress=not args.json, keypoint_confs=args.keypoint_confs)
     # A bootstrap block is a group: its views see the same thing, so they are drawn together.
     band = Band(dataset, {}, lambda counted: group_of[counted], {"block": "group"})
-    rows = score_bands([band], methods, features, frame_scales=args.frame_scales,
+    rows = score_bands([band], variants, frame_scales=args.frame_scales,
                        max_keypoints=eval_defaults.max_keypoints_per_object, bootstrap=args.bootstrap,
                        seed=eval_defaults.seed, progress=not args.json)
     result = {"machine": machine_line(), "manifest": str(args.manifest), "groups": {g: [p.name for p in paths]

@@ -81,6 +81,10 @@ def test_bench_keypoint_conf_validation_quick_json():
     assert result["images"] == 3 and own["conf"] == "own" and own["gain"] == 0.0
     assert 0.0 <= weaker["ap"]["mask"] <= 1.0 and weaker["gain"] == pytest.approx(weaker["ap"]["mask"] - own["ap"]["mask"])
     assert weaker["coverage"]["mask"] >= own["coverage"]["mask"] == result["objects"]["mask"] > 2
+    assert result["max_keypoints_per_object"] == 128  # the weights' training view's cap, as the trainer validates
+    capped = run_quick("keypoint_conf_validation.py", "--max-keypoints-per-object", "6")
+    assert capped["max_keypoints_per_object"] == 6 and capped["objects"] == result["objects"]
+    assert capped["rows"][0]["ap"]["mask"] != own["ap"]["mask"]  # 6 of an object's key-points describe it otherwise
     proc = subprocess.run([sys.executable, str(ROOT / "bench" / "keypoint_conf_validation.py"), "--quick", "--threads", "1",
                            "--confs", '{"max_keypoints": 20}'], capture_output=True, text=True, timeout=300, cwd=ROOT, check=False)
     assert proc.returncode != 0 and "cannot describe" in proc.stderr
@@ -112,6 +116,25 @@ def test_bench_sequence_validation_quick_json():
         vs = r["vs_first"]
         assert vs["method"] == "aircode" and vs["gain"] == pytest.approx(r["mAP"] - first["mAP"]) and vs["block"] == 3
         assert vs["ci"][0] <= vs["gain"] <= vs["ci"][1] and 0.0 <= vs["share_ahead"] <= 1.0
+
+
+def test_bench_sequence_validation_scores_key_point_confs_side_by_side():
+    """--keypoint-confs: each SIFT conf its own rows, named after it, paired against the first; the
+    extractor's own ({}) is the default run's."""
+    result = run_quick("sequence_validation.py", "--methods", "aircode", "--keypoint-confs", "{}",
+                       '{"contrast_threshold": 0.02}')
+    own, weaker = result["rows"]
+    assert own["method"] == "aircode kp=own" and own["keypoint_conf"] == {}
+    assert weaker["method"] == "aircode kp=contrast_threshold:0.02" and weaker["keypoint_conf"] == {"contrast_threshold": 0.02}
+    assert weaker["vs_first"]["gain"] == pytest.approx(weaker["mAP"] - own["mAP"]) and weaker["queries"] == own["queries"]
+    (default,) = run_quick("sequence_validation.py", "--methods", "aircode")["rows"]
+    assert default["method"] == "aircode" and default["mAP"] == own["mAP"] and default["recall@1"] == own["recall@1"]
+
+
+def test_bench_sequence_validation_names_a_bad_key_point_conf():
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "sequence_validation.py"), "--keypoint-confs", "[0.02]"],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 2 and "--keypoint-confs" in proc.stderr and "JSON object" in proc.stderr
 
 
 def test_bench_view_groups_validation_quick_json(tmp_path):
@@ -156,6 +179,18 @@ def test_bench_frame_pooling_validation_takes_harder_crops_and_key_point_caps():
         ("none", 64), ("2x2@0.6+3x3@0.4", 64), ("none", 512), ("2x2@0.6+3x3@0.4", 512)]
     # 64 key-points per frame is a different (smaller) set than 512, so its scores are its own.
     assert all(0.0 <= r["frame_ap"] <= 1.0 for r in result["rows"])
+
+
+def test_bench_frame_pooling_validation_takes_key_point_confs():
+    """--keypoint-confs: each SIFT conf its own rows on the frames every conf describes; the
+    extractor's own ({}) gives the default run's figures."""
+    rows = run_quick("frame_pooling_validation.py", "--keypoint-confs", "{}", '{"contrast_threshold": 0.02}')["rows"]
+    assert [(r["keypoint_conf"], r["config"]) for r in rows] == [
+        ("own", "none"), ("own", "2x2@0.6+3x3@0.4"), ("contrast_threshold:0.02", "none"),
+        ("contrast_threshold:0.02", "2x2@0.6+3x3@0.4")]
+    default = run_quick("frame_pooling_validation.py")["rows"]
+    assert [r["keypoint_conf"] for r in default] == ["own", "own"] and rows[:2] == default
+    assert all(0.0 <= r["frame_ap"] <= 1.0 for r in rows)
 
 
 def test_bench_frame_pooling_validation_takes_frame_centre_weights():
