@@ -7,12 +7,13 @@
 Frames are real: coco128 val2017 images with their annotated instances posted as polygon regions
 (as a detector's masks would be, at most ``--max-regions`` per frame). Each repetition encodes
 every frame through ``EncoderPipeline.encode`` (key-points, regions, AirCode: the whole request
-minus decoding and the store) three times, in random order so all see the same load: at object
+minus decoding and the store) four times, in random order so all see the same load: at object
 scale 1 on the extractor's own key-point conf (the encoding before stage 33), at the service's
-object scales (encoder.regions.OBJECT_SCALES, stage 33), and as the service describes objects now,
-at those scales under the objects' key-point conf (encoder.regions.OBJECT_KEYPOINT_CONF: more,
-weaker key-points, stage 34). Times are medians over frames and repetitions, a ratio is the median
-of the ratios paired within a frame and repetition. The SIFT on the resized copies is the part of
+object scales (encoder.regions.OBJECT_SCALES, stage 33), at those scales under the objects'
+key-point conf (encoder.regions.OBJECT_KEYPOINT_CONF: more, weaker key-points, stage 34), each an
+object's 512 strongest key-points, and as the service describes objects now, each its 128 strongest
+(encoder.regions.OBJECT_MAX_KEYPOINTS, stage 35). Times are medians over frames and repetitions, a
+ratio is the median of the ratios paired within a frame and repetition. The SIFT on the resized copies is the part of
 the extra time that does not depend on how many objects the frame has.
 """
 
@@ -39,7 +40,7 @@ from _datasets import VALIDATION
 from _machine import machine_line
 from aircode_server.encoder.keypoints import extract_at_scale
 from aircode_server.encoder.pipeline import EncoderPipeline
-from aircode_server.encoder.regions import OBJECT_SCALES
+from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT, OBJECT_SCALES
 from aircode_server.training.data import load_datasets, read_record_gray
 from tqdm import tqdm
 
@@ -73,16 +74,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         args.frames, args.reps = 2, 1
     torch.set_num_threads(args.threads)
     frames = frames_with_regions(args.val_data, args.frames, args.max_regions)
+    before = {"weights_path": args.weights, "precision": args.precision, "object_max_keypoints": MAX_KEYPOINTS_PER_OBJECT}
     variants = {
-        "scale 1": EncoderPipeline(weights_path=args.weights, precision=args.precision, object_scales=[1], object_keypoint_conf={}),
-        "object scales": EncoderPipeline(weights_path=args.weights, precision=args.precision, object_scales=OBJECT_SCALES,
-                                         object_keypoint_conf={}),
-        "served": EncoderPipeline(weights_path=args.weights, precision=args.precision),  # + OBJECT_KEYPOINT_CONF
+        "scale 1": EncoderPipeline(**before, object_scales=[1], object_keypoint_conf={}),
+        "object scales": EncoderPipeline(**before, object_scales=OBJECT_SCALES, object_keypoint_conf={}),
+        "stage 34": EncoderPipeline(**before),  # + OBJECT_KEYPOINT_CONF
+        "served": EncoderPipeline(weights_path=args.weights, precision=args.precision),  # + OBJECT_MAX_KEYPOINTS
     }
     sift, object_sift = variants["served"].extractor, variants["served"].object_extractor
     rng = np.random.default_rng(0)
     times: dict[str, list[float]] = {name: [] for name in variants}
-    ratios, served_ratios, sift_times, sift_extra, object_sift_times = [], [], [], [], []
+    ratios, conf_ratios, served_ratios, sift_times, sift_extra, object_sift_times = [], [], [], [], [], []
     for gray, regions in frames:  # warm-up
         for pipeline in variants.values():
             pipeline.encode(gray, regions)
@@ -95,7 +97,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 took[name] = time.perf_counter() - start
                 times[name].append(took[name])
             ratios.append(took["object scales"] / took["scale 1"])
-            served_ratios.append(took["served"] / took["object scales"])
+            conf_ratios.append(took["stage 34"] / took["object scales"])
+            served_ratios.append(took["served"] / took["stage 34"])
             start = time.perf_counter()
             sift(gray)
             sift_times.append(time.perf_counter() - start)
@@ -116,9 +119,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "reps": args.reps,
         "object_scales": list(OBJECT_SCALES),
         "object_keypoint_conf": variants["served"].object_keypoint_conf,
+        "object_max_keypoints": variants["served"].object_max_keypoints,
         "ms_per_frame": {name: 1000 * statistics.median(t) for name, t in times.items()},
         "ratio": statistics.median(ratios),
-        "served_vs_object_scales": statistics.median(served_ratios),
+        "conf_vs_object_scales": statistics.median(conf_ratios),
+        "served_vs_stage_34": statistics.median(served_ratios),
         "sift_ms": 1000 * statistics.median(sift_times),
         "object_sift_ms": 1000 * statistics.median(object_sift_times),
         "sift_other_scales_ms": 1000 * statistics.median(sift_extra),
@@ -130,11 +135,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{len(frames)} frames, {result['regions_per_frame']:.1f} regions each, {args.reps} reps")
         scales = "+".join(f"{v:g}" for v in OBJECT_SCALES)
         conf = ", ".join(f"{k} {v}" for k, v in result["object_keypoint_conf"].items()) or "the extractor's"
+        cap = result["object_max_keypoints"]
         print(f"| scale 1 ms/frame | at {scales} ms/frame | ratio | at {scales}, key-points: {conf} ms/frame | ratio to the "
-              "one before | SIFT ms/frame | SIFT at the other scales ms/frame | SIFT under the objects' conf ms/frame |")
-        print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+              f"one before | the same, {cap} key-points per object (served) ms/frame | ratio to the one before | "
+              "SIFT ms/frame | SIFT at the other scales ms/frame | SIFT under the objects' conf ms/frame |")
+        print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         print(f"| {result['ms_per_frame']['scale 1']:.1f} | {result['ms_per_frame']['object scales']:.1f} | "
-              f"{result['ratio']:.2f}x | {result['ms_per_frame']['served']:.1f} | {result['served_vs_object_scales']:.2f}x | "
+              f"{result['ratio']:.2f}x | {result['ms_per_frame']['stage 34']:.1f} | {result['conf_vs_object_scales']:.2f}x | "
+              f"{result['ms_per_frame']['served']:.1f} | {result['served_vs_stage_34']:.2f}x | "
               f"{result['sift_ms']:.1f} | {result['sift_other_scales_ms']:.1f} | {result['object_sift_ms']:.1f} |")
     return result
 

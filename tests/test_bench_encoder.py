@@ -70,7 +70,9 @@ def test_bench_object_scales_quick_json():
     assert result["ratio"] > 0 and result["sift_ms"] > 0 and result["sift_other_scales_ms"] > 0
     # As the service describes objects now: under the objects' key-point conf too.
     assert result["object_keypoint_conf"] == {"contrast_threshold": 0.02, "max_keypoints": -1}
-    assert result["ms_per_frame"]["served"] > 0 and result["served_vs_object_scales"] > 0 and result["object_sift_ms"] > 0
+    assert result["ms_per_frame"]["stage 34"] > 0 and result["conf_vs_object_scales"] > 0 and result["object_sift_ms"] > 0
+    # ... and each object cut at its 128 strongest key-points (stage 35).
+    assert result["object_max_keypoints"] == 128 and result["ms_per_frame"]["served"] > 0 and result["served_vs_stage_34"] > 0
 
 
 def test_bench_keypoint_conf_validation_quick_json():
@@ -133,7 +135,7 @@ def test_bench_sequence_validation_scores_key_point_confs_side_by_side():
 
 def test_bench_sequence_validation_names_a_bad_key_point_conf():
     proc = subprocess.run([sys.executable, str(ROOT / "bench" / "sequence_validation.py"), "--keypoint-confs", "[0.02]"],
-                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+                          capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
     assert proc.returncode == 2 and "--keypoint-confs" in proc.stderr and "JSON object" in proc.stderr
 
 

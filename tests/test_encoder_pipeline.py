@@ -8,11 +8,14 @@ import cv2
 import numpy as np
 import pytest
 import torch
-
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.errors import WeightsError
 from aircode_server.encoder.pipeline import EncoderPipeline
-from aircode_server.encoder.regions import keypoints_in_region, normalize_positions, prepare_regions
+from aircode_server.encoder.regions import (
+    keypoints_in_region,
+    normalize_positions,
+    prepare_regions,
+)
 from aircode_server.encoder.weights import default_weights_path, save_weights
 
 COCO = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "coco128" / "images" / "train2017"
@@ -48,7 +51,7 @@ def weights_file(tmp_path_factory) -> Path:
 
 def test_encode_real_frame_with_regions_and_skips(rgb, weights_file):
     # Objects at their own scale only: the sum over image scales has its own test below.
-    pipeline = EncoderPipeline(weights_path=weights_file, max_keypoints_per_object=200, object_scales=[1])
+    pipeline = EncoderPipeline(weights_path=weights_file, object_max_keypoints=200, object_scales=[1])
     assert pipeline.trained and pipeline.weights_id.startswith("aircode-sift128-")
     assert pipeline.keypoints_name == "sift" and pipeline.descriptor_dim == 2048
     regions = [
@@ -103,8 +106,9 @@ def test_region_less_frame_is_pooled_over_its_grid_boxes(rgb, weights_file):
     grid boxes' (frame_pooling_sets); frame_pooling=() and a whole-image box give the one set."""
     from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, frame_pooling_sets
 
-    # At one image scale, frames and objects: the scales have their own tests below.
-    pooled = EncoderPipeline(weights_path=weights_file, frame_scales=(1.0,), object_scales=(1.0,))
+    # At one image scale, frames and objects: the scales have their own tests below. Objects keep a
+    # frame's 512 key-points here, so that a whole-image box is the frame's own set (the cap: its own test).
+    pooled = EncoderPipeline(weights_path=weights_file, frame_scales=(1.0,), object_scales=(1.0,), object_max_keypoints=512)
     single = EncoderPipeline(weights_path=weights_file, frame_pooling=(), frame_scales=(1.0,), object_scales=(1.0,))
     assert pooled.frame_pooling == FRAME_POOLING_GRIDS and single.frame_pooling == ()
     features = pooled.extractor(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
@@ -176,13 +180,13 @@ def test_regions_sum_their_image_scales(rgb, weights_file):
     its key-points cut from those detected on the resized frame, mapped back, each scale's set
     encoded on its own (not pooled); the descriptor is the normalised sum over the scales where it
     keeps enough key-points. Its stored encoder names the scales; at scale 1 alone it is the
-    bare weights id, as before. (On the extractor's own conf here; the served key-point conf of
-    objects: the next test.)"""
+    bare weights id, as before. (On the extractor's own conf and at 512 key-points here; the served
+    key-point conf and cap of objects: the next tests.)"""
     from aircode_server.encoder.keypoints import extract_at_scale
     from aircode_server.encoder.regions import OBJECT_SCALES
 
-    multi = EncoderPipeline(weights_path=weights_file, object_keypoint_conf={})
-    alone = EncoderPipeline(weights_path=weights_file, object_scales=[1], object_keypoint_conf={})
+    multi = EncoderPipeline(weights_path=weights_file, object_keypoint_conf={}, object_max_keypoints=512)
+    alone = EncoderPipeline(weights_path=weights_file, object_scales=[1], object_keypoint_conf={}, object_max_keypoints=512)
     assert multi.object_scales == OBJECT_SCALES == (1.0, 0.71, 0.5, 0.35) and alone.object_scales == (1.0,)
     assert alone.object_encoder_version == alone.weights_id
     assert multi.object_encoder_version == f"{multi.weights_id}+objects:scales=1,0.71,0.5,0.35"
@@ -225,12 +229,12 @@ def test_regions_are_cut_from_the_objects_key_points_and_bare_frames_from_their_
     from aircode_server.encoder.regions import OBJECT_KEYPOINT_CONF
 
     served = EncoderPipeline(weights_path=weights_file)
-    plain = EncoderPipeline(weights_path=weights_file, object_keypoint_conf={})
+    plain = EncoderPipeline(weights_path=weights_file, object_keypoint_conf={})  # both cut objects at 128 key-points
     assert served.object_keypoint_conf == OBJECT_KEYPOINT_CONF["sift"] == {"contrast_threshold": 0.02, "max_keypoints": -1}
     assert served.object_extractor.conf == {**served.extractor.conf, **OBJECT_KEYPOINT_CONF["sift"]}
     assert plain.object_extractor is plain.extractor
     assert served.object_encoder_version == (
-        f"{served.weights_id}+objects:scales=1,0.71,0.5,0.35;keypoints=contrast_threshold:0.02,max_keypoints:-1")
+        f"{served.weights_id}+objects:scales=1,0.71,0.5,0.35;keypoints=contrast_threshold:0.02,max_keypoints:-1;cap=128")
     assert served.frame_encoder_version == plain.frame_encoder_version  # frames are described as before
     # The served conf is the plain one with the objects' extractor: the same descriptors.
     twin = EncoderPipeline(weights_path=weights_file, object_keypoint_conf={})
@@ -254,6 +258,43 @@ def test_regions_are_cut_from_the_objects_key_points_and_bare_frames_from_their_
         assert Settings(_env_file=None).object_keypoint_conf == {}
     finally:
         del os.environ["AIRCODE_OBJECT_KEYPOINT_CONF"]
+
+
+def test_regions_keep_their_strongest_key_points_as_the_weights_were_trained(rgb, weights_file, monkeypatch, tmp_path):
+    """An object (a region a client sends) keeps its OBJECT_MAX_KEYPOINTS (128) strongest key-points at
+    every object scale, as many as the weights were trained with; a frame posted without regions keeps
+    max_keypoints_per_object (512). The stored encoder names a cap other than 512."""
+    from aircode_server.config import Settings
+    from aircode_server.encoder.regions import (
+        MAX_KEYPOINTS_PER_OBJECT,
+        OBJECT_MAX_KEYPOINTS,
+    )
+    from pydantic import ValidationError
+
+    served = EncoderPipeline(weights_path=weights_file)
+    wide = EncoderPipeline(weights_path=weights_file, object_max_keypoints=MAX_KEYPOINTS_PER_OBJECT)
+    assert served.object_max_keypoints == OBJECT_MAX_KEYPOINTS == 128 and served.max_keypoints_per_object == 512
+    assert served.object_encoder_version == wide.object_encoder_version + ";cap=128"
+    regions = [{"bbox": [0, 0, 640, 480]}, {"bbox": [400, 300, 440, 340]}]  # the whole image; a small box
+    got, before = served.encode(rgb, regions), wide.encode(rgb, regions)
+    assert before.objects[0].num_keypoints > 128 == got.objects[0].num_keypoints
+    assert got.objects[1].num_keypoints == before.objects[1].num_keypoints < 128  # a small box keeps all it has
+    assert np.abs(got.objects[1].descriptor - before.objects[1].descriptor).max() < 1e-5
+    assert np.abs(got.objects[0].descriptor - before.objects[0].descriptor).max() > 1e-3
+    # Each scale's set is cut at the cap too: the same as encoding the 128 strongest at every scale.
+    for sets in served.object_scale_sets(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), prepare_regions(regions, 480, 640)[:1]):
+        assert all(1 <= len(positions) <= 128 for positions, _ in sets)
+    # A frame without regions keeps its 512, whatever the objects' cap.
+    frame = served.encode(rgb)
+    assert frame.objects[0].num_keypoints == 512
+    assert np.abs(frame.objects[0].descriptor - wide.encode(rgb).objects[0].descriptor).max() < 1e-6
+    with pytest.raises(ValueError, match=r"object_max_keypoints \(4\) must be >= min_keypoints"):
+        EncoderPipeline(weights_path=weights_file, object_max_keypoints=4)
+    monkeypatch.setenv("AIRCODE_OBJECT_MAX_KEYPOINTS", "256")
+    assert Settings(data_dir=tmp_path).object_max_keypoints == 256
+    monkeypatch.setenv("AIRCODE_OBJECT_MAX_KEYPOINTS", "3")
+    with pytest.raises(ValidationError, match="object_max_keypoints"):
+        Settings(data_dir=tmp_path)
 
 
 @pytest.mark.parametrize("what", ["frame", "object"])
@@ -380,3 +421,42 @@ def test_superpoint_backend_end_to_end(tmp_path, rgb):
         EncoderPipeline(keypoints="sift", weights_path=weights)
     with pytest.raises(WeightsError, match="weights_path"):
         EncoderPipeline(keypoints="superpoint", weights_path=weights)
+
+
+def test_the_default_min_score_is_the_cards_only_at_the_cap_it_validated(tmp_path, caplog):
+    """The card's thresholds were validated on objects cut at its training view's cap (128); the
+    server cuts objects there by default, so its default min_score is the card's threshold for its
+    object encoding. Served at another cap (AIRCODE_OBJECT_MAX_KEYPOINTS), no threshold of the card
+    was chosen for its objects: it falls back to the card's plain one and says so at start."""
+    from aircode_server.app import create_app
+    from aircode_server.config import Settings
+    from aircode_server.encoder.regions import (
+        OBJECT_KEYPOINT_CONF,
+        OBJECT_SCALES,
+        object_encoding_key,
+    )
+    from aircode_server.service import AirCodeService
+    from fastapi.testclient import TestClient
+
+    try:
+        served = AirCodeService.open(Settings(data_dir=tmp_path / "served"))
+        wide = AirCodeService.open(Settings(data_dir=tmp_path / "wide", object_max_keypoints=512))
+        try:
+            card = served.model_card
+            key = object_encoding_key(OBJECT_SCALES, OBJECT_KEYPOINT_CONF["sift"])
+            assert served.object_validation_cap == wide.object_validation_cap == served.pipeline.object_max_keypoints == 128
+            assert served.object_cap_validated and not wide.object_cap_validated
+            assert served.default_min_score == pytest.approx(card["object_scales"]["thresholds"][key])
+            assert wide.object_scales_threshold is None and wide.default_min_score == pytest.approx(card["threshold"])
+        finally:
+            served.close()
+            wide.close()
+        for name, cap, warned in (("quiet", 128, False), ("loud", 512, True)):
+            caplog.clear()
+            app = create_app(Settings(data_dir=tmp_path / name, object_max_keypoints=cap))
+            with caplog.at_level("WARNING", logger="aircode_server"), TestClient(app) as client:
+                assert client.get("/healthz").json()["object_encoder"].endswith(";cap=128") == (cap == 128)
+            said = "objects are cut at 512 key-points (AIRCODE_OBJECT_MAX_KEYPOINTS), but the weights' model card validated"
+            assert (said in caplog.text) == warned
+    finally:
+        torch.set_flush_denormal(False)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from aircode_schemas.models import Region
-
 from aircode_server.encoder.regions import (
     FRAME_POOLING_GRIDS,
     FRAME_SCALES,
@@ -102,6 +101,17 @@ def test_the_settings_default_key_point_cap_is_the_encoders():
 
     assert tuple(Settings.model_fields["object_scales"].default) == OBJECT_SCALES
     assert validation_conf["frame_max_keypoints"] == MAX_KEYPOINTS_PER_OBJECT  # frames validate as the service cuts them
+    from aircode_server.encoder.regions import OBJECT_MAX_KEYPOINTS
+    from aircode_server.encoder.weights import (
+        card_training_option,
+        default_weights_path,
+        load_weights,
+    )
+
+    assert Settings.model_fields["object_max_keypoints"].default == OBJECT_MAX_KEYPOINTS
+    # Objects are served cut as the shipped weights were trained and validated (their card's thresholds hold there).
+    _, info = load_weights(default_weights_path("sift"), keypoints="sift")
+    assert card_training_option(info.model_card, "view")["max_keypoints_per_object"] == OBJECT_MAX_KEYPOINTS
 
 
 def test_frame_pooling_sets_cut_the_grid_boxes_and_renormalise():

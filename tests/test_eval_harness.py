@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from aircode_server.encoder import AirCode, EncoderPipeline, save_weights
 from aircode_server.evaluation.harness import (
     FeatureCache,
@@ -44,15 +43,17 @@ def test_object_sets_match_pipeline_encode(untrained, tmp_path):
     assert len(untrained.object_scales) == 4
     # Regions are cut from the key-points of a frame posted with regions (object_keypoint_conf), as run.py's object features.
     assert untrained.object_extractor is not untrained.extractor
+    # Each keeps its object_max_keypoints strongest (128), as run.py cuts objects.
+    cap = untrained.object_max_keypoints
     features = FeatureCache(untrained.object_extractor, tmp_path / "cache")
-    sets = [add_scales(object_set(features(TUD_FRAME), r), r, lambda s: features(TUD_FRAME, s), untrained.object_scales)
-            for r in regions]
-    assert all(len(c.scales) == 3 for c in sets)
+    sets = [add_scales(object_set(features(TUD_FRAME), r, max_keypoints=cap), r, lambda s: features(TUD_FRAME, s),
+                       untrained.object_scales, max_keypoints=cap) for r in regions]
+    assert all(len(c.scales) == 3 for c in sets) and max(len(c.positions) for c in sets) == cap
     ours = aircode_encoder(untrained)(sets)
     np.testing.assert_allclose(ours, np.stack([o.descriptor for o in served.objects]), atol=1e-5)
     # At scale 1 alone, one set per region, as before.
     one = EncoderPipeline(allow_untrained=True, object_scales=[1])
-    plain = aircode_encoder(one)([object_set(features(TUD_FRAME), r) for r in regions])
+    plain = aircode_encoder(one)([object_set(features(TUD_FRAME), r, max_keypoints=cap) for r in regions])
     np.testing.assert_allclose(plain, np.stack([o.descriptor for o in one.encode(rgb, regions).objects]), atol=1e-5)
     # Second call reads the disk cache and gives identical key-points.
     again = FeatureCache(untrained.object_extractor, tmp_path / "cache")(TUD_FRAME)

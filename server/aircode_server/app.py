@@ -44,12 +44,19 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
                 "%d stored objects were encoded by other encoders (%s), not %s: their scores against "
                 "this server's queries mean nothing; re-ingest their frames, or serve the weights and "
                 "frame and object settings that made them (AIRCODE_WEIGHTS_PATH, AIRCODE_FRAME_SCALES, AIRCODE_FRAME_POOLING, "
-                "AIRCODE_OBJECT_SCALES, AIRCODE_OBJECT_KEYPOINT_CONF)",
+                "AIRCODE_OBJECT_SCALES, AIRCODE_OBJECT_KEYPOINT_CONF, AIRCODE_OBJECT_MAX_KEYPOINTS)",
                 sum(other.values()), ", ".join(f"{v}: {n}" for v, n in sorted(other.items())),
                 " or ".join(svc.encoder_versions),
             )
         plain = tuple(svc.pipeline.object_scales) == (1.0,) and not svc.pipeline.object_keypoint_conf
-        if settings.min_score is None and not plain and svc.object_scales_threshold is None:
+        if settings.min_score is None and not svc.object_cap_validated:
+            log.warning(
+                "objects are cut at %d key-points (AIRCODE_OBJECT_MAX_KEYPOINTS), but the weights' model card "
+                "validated its match thresholds at %d: the default min_score %.4g was not chosen for these "
+                "objects; set AIRCODE_MIN_SCORE to choose one",
+                svc.pipeline.object_max_keypoints, svc.object_validation_cap, svc.default_min_score,
+            )
+        elif settings.min_score is None and not plain and svc.object_scales_threshold is None:
             from aircode_server.encoder.regions import object_encoding_key
 
             log.warning(

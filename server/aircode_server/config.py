@@ -43,7 +43,19 @@ class Settings(BaseSettings):
         "no threshold. The objects' threshold (min_score) was chosen on object pairs, and whole frames of one place "
         "seen from far apart score below it (a ScanNet same-place pair: 0.116 against 0.193)",
     )
-    max_keypoints_per_object: int = Field(512, ge=5)  # = encoder.regions.MAX_KEYPOINTS_PER_OBJECT (a test checks)
+    max_keypoints_per_object: int = Field(
+        512,  # = encoder.regions.MAX_KEYPOINTS_PER_OBJECT (a test checks)
+        ge=5,
+        description="strongest key-points a frame posted without regions keeps (its whole-frame set and each pooling "
+        "box; attention is O(n^2)). Regions a client sends follow object_max_keypoints",
+    )
+    object_max_keypoints: int = Field(
+        128,  # = encoder.regions.OBJECT_MAX_KEYPOINTS (a test checks)
+        ge=5,
+        description="strongest key-points an object (a region a client sends) keeps, at every object scale: as many "
+        "as the weights were trained and validated with (docs/TRAINING.md stage 35: chosen on validation objects; "
+        "the model card's thresholds hold for its training view's cap); 512 = the encoding before stage 35",
+    )
     min_keypoints: int = Field(5, ge=1)
     frame_pooling: bool = Field(
         True,

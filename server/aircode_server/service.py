@@ -76,6 +76,7 @@ class AirCodeService:
             frame_scales=settings.frame_scales,
             object_scales=settings.object_scales,
             object_keypoint_conf=settings.object_keypoint_conf,
+            object_max_keypoints=settings.object_max_keypoints,
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         store = Store(settings.data_dir, dim=2048, **settings.store_options())
@@ -120,15 +121,33 @@ class AirCodeService:
         return float(thr) if thr is not None else FALLBACK_MIN_SCORE
 
     @property
+    def object_validation_cap(self) -> int | None:
+        """The key-point cap per object at which the weights card's thresholds were validated (its
+        training view's ``max_keypoints_per_object``, as the trainer and ``aircode-db object-scales``
+        cut objects), None when the card does not say."""
+        from aircode_server.encoder.weights import card_training_option
+
+        cap = card_training_option(self.pipeline.model_card, "view").get("max_keypoints_per_object")
+        return None if cap is None else int(cap)
+
+    @property
+    def object_cap_validated(self) -> bool:
+        """Whether this server cuts objects at the key-point cap the card's thresholds were validated at
+        (or the card does not say at which)."""
+        cap = self.object_validation_cap
+        return cap is None or cap == self.pipeline.object_max_keypoints
+
+    @property
     def object_scales_threshold(self) -> float | None:
         """The weights card's validated threshold for objects described as this server describes
-        them (its object scales and key-point conf: ``aircode-db object-scales``), None for the
-        region alone at scale 1 on the extractor's conf (the card's ``threshold``) or when the card
-        has none for them."""
+        them (its object scales and key-point conf: ``aircode-db object-scales``; at the card's
+        validation cap, ``object_validation_cap``), None for the region alone at scale 1 on the
+        extractor's conf (the card's ``threshold``), when the card has none for them, or when this
+        server cuts objects at another cap (AIRCODE_OBJECT_MAX_KEYPOINTS)."""
         from aircode_server.encoder.regions import object_encoding_key
 
         scales, conf = self.pipeline.object_scales, self.pipeline.object_keypoint_conf
-        if tuple(scales) == (1.0,) and not conf:
+        if (tuple(scales) == (1.0,) and not conf) or not self.object_cap_validated:
             return None
         thresholds = ((self.pipeline.model_card or {}).get("object_scales") or {}).get("thresholds") or {}
         thr = thresholds.get(object_encoding_key(scales, conf))

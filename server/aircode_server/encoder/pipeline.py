@@ -21,6 +21,7 @@ from .regions import (
     FRAME_POOLING_GRIDS,
     FRAME_SCALES,
     MAX_KEYPOINTS_PER_OBJECT,
+    OBJECT_MAX_KEYPOINTS,
     OBJECT_KEYPOINT_CONF,
     OBJECT_SCALES,
     check_frame_pooling,
@@ -88,7 +89,8 @@ class EncoderPipeline:
         keypoints: key-points backend, "sift" (shipped weights) or "superpoint".
         weights_path: AirCode weights file; None = the shipped file for ``keypoints``.
         superpoint_weights: superpoint_v1.pth-layout state dict (needed for "superpoint").
-        max_keypoints_per_object: strongest key-points kept per object (attention is O(n^2)).
+        max_keypoints_per_object: strongest key-points a region-less frame's set (and each of its
+            pooling boxes) keeps (attention is O(n^2)).
         min_keypoints: objects with fewer key-points are skipped (the paper uses 5).
         num_threads: torch CPU threads (None = leave torch's setting alone).
         allow_untrained: with no weights file, use a seeded random init (trained=False)
@@ -118,6 +120,9 @@ class EncoderPipeline:
             key-points its regions are cut from, at every object scale; regions.OBJECT_KEYPOINT_CONF),
             None = the served ones for ``keypoints``; {} = ``keypoint_conf`` alone, as before
             stage 34. A frame posted without regions always uses ``keypoint_conf``.
+        object_max_keypoints: strongest key-points an object (a region a client sends) keeps, at
+            every object scale (regions.OBJECT_MAX_KEYPOINTS, as the weights were trained); None =
+            that; ``max_keypoints_per_object`` (512) = the encoding before stage 35.
     """
 
     def __init__(
@@ -138,15 +143,16 @@ class EncoderPipeline:
         frame_scales: Any = FRAME_SCALES,
         object_scales: Any = OBJECT_SCALES,
         object_keypoint_conf: dict[str, Any] | None = None,
+        object_max_keypoints: int | None = None,
     ):
         if keypoints not in KEYPOINT_DIMS:
             raise ValueError(f"unknown key-points backend {keypoints!r}; known: {sorted(KEYPOINT_DIMS)}")
         if min_keypoints < 1:
             raise ValueError(f"min_keypoints must be >= 1, got {min_keypoints}")
-        if max_keypoints_per_object < min_keypoints:
-            raise ValueError(
-                f"max_keypoints_per_object ({max_keypoints_per_object}) must be >= min_keypoints ({min_keypoints})"
-            )
+        object_max_keypoints = OBJECT_MAX_KEYPOINTS if object_max_keypoints is None else int(object_max_keypoints)
+        for name, cap in (("max_keypoints_per_object", max_keypoints_per_object), ("object_max_keypoints", object_max_keypoints)):
+            if cap < min_keypoints:
+                raise ValueError(f"{name} ({cap}) must be >= min_keypoints ({min_keypoints})")
         if precision not in PRECISIONS:
             raise ValueError(f"unknown precision {precision!r}; known: {list(PRECISIONS)}")
         if num_threads is not None:
@@ -159,6 +165,7 @@ class EncoderPipeline:
         self.precision = precision
         self.keypoints_name = keypoints
         self.max_keypoints_per_object = int(max_keypoints_per_object)
+        self.object_max_keypoints = object_max_keypoints
         self.min_keypoints = int(min_keypoints)
         self.device = torch.device(device)
 
@@ -223,7 +230,7 @@ class EncoderPipeline:
         """The encoder of an object's (a sent region's) descriptor: the weights id, plus its
         ``object_encoding`` (image scales, key-point conf) when it is described otherwise than
         alone on the extractor's conf."""
-        extra = object_encoding(self.object_scales, self.object_keypoint_conf)
+        extra = object_encoding(self.object_scales, self.object_keypoint_conf, self.object_max_keypoints)
         return self.weights_id if extra is None else f"{self.weights_id}+{extra}"
 
     @property
@@ -304,16 +311,17 @@ class EncoderPipeline:
         the resized frame, positions mapped back, cut and normalised as the frame itself is (the
         same in-frame test, the same cap on the strongest); a scale with fewer than
         ``min_keypoints`` is left out."""
-        return self._sets_at_scales(gray, prepare_regions(None, *gray.shape)[:1], self.frame_scales, self.extractor)[0]
+        return self._sets_at_scales(gray, prepare_regions(None, *gray.shape)[:1], self.frame_scales, self.extractor,
+                                    self.max_keypoints_per_object)[0]
 
     def object_scale_sets(self, gray: np.ndarray, specs: list[Any]) -> list[list[tuple[np.ndarray, np.ndarray]]]:
         """Each region's key-point sets at ``object_scales`` after the first (``object_extractor``'s
         key-points), cut as the region itself is; a scale where a region keeps fewer than
         ``min_keypoints`` is left out of its sets."""
-        return self._sets_at_scales(gray, specs, self.object_scales, self.object_extractor)
+        return self._sets_at_scales(gray, specs, self.object_scales, self.object_extractor, self.object_max_keypoints)
 
     def _sets_at_scales(
-        self, gray: np.ndarray, specs: list[Any], scales: tuple[float, ...], extractor: Any
+        self, gray: np.ndarray, specs: list[Any], scales: tuple[float, ...], extractor: Any, cap: int
     ) -> list[list[tuple[np.ndarray, np.ndarray]]]:
         """Each of ``specs``' key-point sets at ``scales`` after the first: key-points detected once
         per scale on the resized frame, positions mapped back to its pixels, each region cut and
@@ -322,18 +330,18 @@ class EncoderPipeline:
         for scale in scales[1:]:
             features = extract_at_scale(extractor, gray, scale)
             for sets, spec in zip(out, specs):
-                inside = self._kept_keypoints(features, spec)
+                inside = self._kept_keypoints(features, spec, cap)
                 if inside.size >= self.min_keypoints:
                     sets.append((normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]))
         return out
 
-    def _kept_keypoints(self, features: dict[str, np.ndarray], spec: Any) -> np.ndarray:
-        """Indices of the key-points inside ``spec`` that an object keeps: all of them, or the
-        strongest ``max_keypoints_per_object`` (in index order) when there are more."""
+    def _kept_keypoints(self, features: dict[str, np.ndarray], spec: Any, cap: int) -> np.ndarray:
+        """Indices of the key-points inside ``spec`` that a set keeps: all of them, or the strongest
+        ``cap`` (in index order) when there are more."""
         inside = keypoints_in_region(features["keypoints"], spec)
-        if inside.size > self.max_keypoints_per_object:
+        if inside.size > cap:
             # Extractor rows are sorted by descending score, so the first ones are the strongest.
-            strongest = np.argsort(-features["scores"][inside], kind="stable")[: self.max_keypoints_per_object]
+            strongest = np.argsort(-features["scores"][inside], kind="stable")[:cap]
             inside = np.sort(inside[strongest])
         return inside
 
@@ -358,7 +366,8 @@ class EncoderPipeline:
             if spec.skip_reason is not None:
                 frame.skipped.append(SkippedRegion(spec.index, spec.skip_reason))
                 continue
-            inside = self._kept_keypoints(features, spec)
+            inside = self._kept_keypoints(features, spec, self.max_keypoints_per_object if regions is None
+                                          else self.object_max_keypoints)
             if inside.size < self.min_keypoints:
                 frame.skipped.append(
                     SkippedRegion(

@@ -61,6 +61,16 @@ OBJECT_SCALES: tuple[float, ...] = (1.0, 0.71, 0.5, 0.35)
 # the encoding before stage 34.
 OBJECT_KEYPOINT_CONF: dict[str, dict[str, Any]] = {"sift": {"contrast_threshold": 0.02, "max_keypoints": -1}}
 
+# Strongest key-points an object (a region a client sends) keeps, at every object scale: as many as
+# the weights were trained and validated with (the training view's max_keypoints_per_object, 128),
+# not the 512 a region-less frame keeps. A large object's 128 strongest describe it better than its
+# 512 strongest do for weights that never saw such sets, and cost a sixteenth of the attention.
+# Chosen on the trainer's validation objects at the served scales and key-points (stage 35: mean AP
+# of masks, boxes and both bent 0.9318 at 512 -> 0.9412 at 256 -> 0.9461 at 128 over seeds 1234, 1,
+# 2, every set gaining; bench/keypoint_conf_validation.py --max-keypoints-per-object,
+# docs/TRAINING.md). MAX_KEYPOINTS_PER_OBJECT = the encoding before stage 35.
+OBJECT_MAX_KEYPOINTS = 128
+
 OUTSIDE_IMAGE = "region lies outside the image"
 EMPTY_MASK = "region mask covers no pixel of the image"
 
@@ -247,14 +257,19 @@ def object_encoding_key(scales: Any, keypoint_conf: dict[str, Any] | None = None
     return object_scales_key(scales) + (f";{extra}" if extra else "")
 
 
-def object_encoding(scales: tuple[float, ...], keypoint_conf: dict[str, Any] | None = None) -> str | None:
+def object_encoding(
+    scales: tuple[float, ...], keypoint_conf: dict[str, Any] | None = None, max_keypoints: int = MAX_KEYPOINTS_PER_OBJECT
+) -> str | None:
     """How an object (a sent region) is described beyond the weights:
-    ``objects:scales=1,0.71;keypoints=contrast_threshold:0.02,max_keypoints:-1`` (each part only
-    when it differs from the region alone at scale 1 on the extractor's conf), or None for that
-    plain encoding, which the bare weights id has always named."""
+    ``objects:scales=1,0.71;keypoints=contrast_threshold:0.02,max_keypoints:-1;cap=128`` (each part
+    only when it differs from the region alone at scale 1 on the extractor's conf, cut at
+    MAX_KEYPOINTS_PER_OBJECT key-points), or None for that plain encoding, which the bare weights id
+    has always named."""
     parts = [] if tuple(scales) == (1.0,) else [f"scales={object_scales_key(scales)}"]
     if keypoint_conf:
         parts.append(f"keypoints={keypoint_conf_key(keypoint_conf)}")
+    if int(max_keypoints) != MAX_KEYPOINTS_PER_OBJECT:
+        parts.append(f"cap={int(max_keypoints)}")
     return f"objects:{';'.join(parts)}" if parts else None
 
 

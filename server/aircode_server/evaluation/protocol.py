@@ -306,6 +306,7 @@ def evaluate_retrieval(
     bootstrap: int = 1000,
     seed: int = 0,
     object_features: FeatureCache | None = None,
+    object_max_keypoints: int | None = None,
 ) -> dict:
     """Whole-frame relocalization recall@k; images with too few key-points never match.
 
@@ -326,7 +327,8 @@ def evaluate_retrieval(
     width and height (centres evenly spaced, boxes inside the image), scored by the service's
     relocalization rule (see the module docstring). The grid boxes, regions, are cut from
     ``object_features`` (the service's key-points of a frame posted with regions; None = ``features``),
-    the whole frame from ``features``."""
+    the whole frame from ``features``, and each keeps its ``object_max_keypoints`` strongest (the
+    service's cap for regions; None = ``max_keypoints``, the whole frame's)."""
     paths = list(dict.fromkeys([*dataset.database, *dataset.queries]))
     row = {p: i for i, p in enumerate(paths)}
     sets: list[ObjectSet] = []
@@ -335,12 +337,13 @@ def evaluate_retrieval(
         feats = features(p)
         for region in [None, *grid_boxes(feats["width"], feats["height"], grid, grid_box)]:
             source = features if region is None or object_features is None else object_features
+            cap = max_keypoints if region is None or object_max_keypoints is None else object_max_keypoints
             cut = object_set(feats if source is features else source(p), region, min_keypoints=min_keypoints,
-                             max_keypoints=max_keypoints)
+                             max_keypoints=cap)
             if not isinstance(cut, str):
                 add_scales(cut, region, lambda s, p=p, source=source: source(p, s),
                            frame_scales if region is None else object_scales,
-                           min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+                           min_keypoints=min_keypoints, max_keypoints=cap)
                 valid.append(i)
                 sets.append(cut)
     db_rows = np.array([row[p] for p in dataset.database])

@@ -26,7 +26,13 @@ from aircode_server.encoder.regions import parse_keypoint_conf
 
 from .baselines import VladCodebook
 from .calibration import build_validation_set, calibrate_threshold
-from .datasets import DatasetError, MatchingDataset, RetrievalDataset, list_images, resolve_dataset
+from .datasets import (
+    DatasetError,
+    MatchingDataset,
+    RetrievalDataset,
+    list_images,
+    resolve_dataset,
+)
 from .harness import (
     FeatureCache,
     Method,
@@ -91,7 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=0,
                    help="frames encoded per sequence: one seeded window of this many (0 = all annotated frames)")
     p.add_argument("--max-pairs", type=int, default=0, help="frame pairs per gap per sequence (0 = all in the window)")
-    p.add_argument("--max-keypoints-per-object", type=int, default=512, help="strongest key-points kept per object")
+    p.add_argument("--max-keypoints-per-object", type=int, default=512,
+                   help="strongest key-points a whole frame (and each of its pooling boxes) keeps, as the service's "
+                   "AIRCODE_MAX_KEYPOINTS_PER_OBJECT")
+    p.add_argument("--object-max-keypoints", type=int, default=None, metavar="N",
+                   help="strongest key-points an object (an annotated region, a grid box) keeps at every object scale, "
+                   "as the service's AIRCODE_OBJECT_MAX_KEYPOINTS (default: the service's, encoder.regions."
+                   "OBJECT_MAX_KEYPOINTS; 512 = the protocol before stage 35); every method gets the same key-points")
     p.add_argument("--no-frame-pooling", action="store_true",
                    help="encode a region-less frame as one AirCode set, not pooled over its grids of boxes as the "
                    "service pools it (the protocol before frame pooling)")
@@ -272,7 +284,11 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     gaps = _parse_gaps(args.gaps)
     if args.bootstrap < 0:
         raise EvalError(f"--bootstrap must be >= 0, got {args.bootstrap}")
-    from aircode_server.encoder.regions import FRAME_SCALES, OBJECT_SCALES, check_frame_scales
+    from aircode_server.encoder.regions import (
+        FRAME_SCALES,
+        OBJECT_SCALES,
+        check_frame_scales,
+    )
 
     try:
         frame_scales = check_frame_scales(FRAME_SCALES if args.frame_scales is None else args.frame_scales)
@@ -306,10 +322,15 @@ def run_evaluation(args: argparse.Namespace) -> dict:
 
     from aircode_server.encoder import EncoderPipeline, WeightsError
     from aircode_server.encoder.aircode import resolve_precision
-    from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, describe_frame_pooling
+    from aircode_server.encoder.regions import (
+        FRAME_POOLING_GRIDS,
+        OBJECT_MAX_KEYPOINTS,
+        describe_frame_pooling,
+    )
 
     t0 = time.perf_counter()
     pipeline = None
+    object_cap = OBJECT_MAX_KEYPOINTS if args.object_max_keypoints is None else args.object_max_keypoints
     pipeline_conf = dict(
         keypoints=args.keypoints,
         superpoint_weights=args.superpoint_weights,
@@ -320,6 +341,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         frame_scales=frame_scales,
         object_scales=object_scales,
         object_keypoint_conf=args.object_keypoint_conf,
+        object_max_keypoints=object_cap,
         precision=resolve_precision(args.precision),
     )
     try:
@@ -416,7 +438,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         _check_disjoint("--calibrate", [v.path for v in load_validation_images(calibrate_path)], eval_images)
         val = build_validation_set(
             calibrate_path, object_features, max_images=args.calibrate_max_images, max_objects=args.calibrate_max_objects,
-            seed=args.seed, min_keypoints=args.min_keypoints, max_keypoints=args.max_keypoints_per_object,
+            seed=args.seed, min_keypoints=args.min_keypoints, max_keypoints=object_cap,
             progress=progress, object_scales=object_scales,
         )
         for m in to_calibrate:
@@ -447,7 +469,8 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             "datasets": [d.name for d in datasets],
             "max_frames": max_frames,
             "max_pairs": max_pairs,
-            "max_keypoints_per_object": args.max_keypoints_per_object,
+            "max_keypoints_per_object": args.max_keypoints_per_object,  # whole frames
+            "object_max_keypoints": object_cap,  # objects and grid boxes
             "aircode_frame_pooling": describe_frame_pooling(pipeline_conf["frame_pooling"]),
             "frame_scales": list(frame_scales),
             "object_scales": list(object_scales),
@@ -472,7 +495,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         if isinstance(ds, MatchingDataset):
             res = evaluate_matching(
                 ds, methods, object_features, gaps, max_frames=max_frames, max_pairs=max_pairs, seed=args.seed,
-                min_keypoints=args.min_keypoints, max_keypoints=args.max_keypoints_per_object, progress=progress,
+                min_keypoints=args.min_keypoints, max_keypoints=object_cap, progress=progress,
                 bootstrap=args.bootstrap, object_scales=object_scales,
             )
             results["matching"][ds.name] = res
@@ -497,6 +520,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
                     max_keypoints=args.max_keypoints_per_object, progress=progress,
                     grid=args.reloc_grid, grid_box=args.reloc_grid_box, frame_scales=frame_scales,
                     object_scales=object_scales, bootstrap=args.bootstrap, seed=args.seed, object_features=object_features,
+                    object_max_keypoints=object_cap,
                 )
         timing[f"eval {ds.name}"] = time.perf_counter() - t0
     timing["total"] = time.perf_counter() - t_start
