@@ -199,7 +199,9 @@ def test_coco_segmentations_become_polygons_when_they_are_one_polygon(tmp_path, 
 def test_ingest_posts_regions_so_revisit_finds_the_objects(tmp_path, sequence, capsys):
     folder, scenes = sequence
     dets = _coco(folder / "dets.json", scenes, [0, 1, 2], polygons=[2])
-    srv = ServerProcess(tmp_path / "data", extra_env=ops_server_env(AIRCODE_FRAME_SCALES="[1]")).start()
+    # Objects keep up to 512 key-points here, so that a box's count below is not the 128 cap.
+    env = ops_server_env(AIRCODE_FRAME_SCALES="[1]", AIRCODE_OBJECT_MAX_KEYPOINTS="512")
+    srv = ServerProcess(tmp_path / "data", extra_env=env).start()
     try:
         manifest = folder / "m.jsonl"
         assert main([str(folder / "rgb"), "--url", srv.url, "--robot-id", "r1", "--regions", str(dets), "--min-score", "0.5",
