@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from itertools import product
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -162,7 +163,7 @@ def main(argv: list[str] | None = None) -> dict:
             # Frames with too few key-points at a scale (or conf) drop out of its pairs: keep those all of them have.
             common = set.intersection(*({p.image_index for p in ps} for ps in every.values()))
             frames_scored.append(len(common))
-            for kp, sigma, encoder in ((kp, sigma, encoder) for kp in extractors for sigma, encoder in encoders.items()):
+            for kp, (sigma, encoder) in product(extractors, encoders.items()):
                 pairs = {(v, cam): [p for p in ps if p.image_index in common] for (k, v, cam), ps in every.items() if k == kp}
                 for name, grids in configs.items():
                     # Every pair is a whole frame, so each side is pooled over ``grids`` (at scales
