@@ -128,6 +128,23 @@ def test_model_card_threshold_lookup():
     assert model_card_threshold(None) is None
 
 
+def test_card_threshold_holds_only_at_the_cap_the_card_validated():
+    """The card's thresholds were chosen on objects cut at its training view's cap: an eval cutting
+    objects otherwise gets none of them (and calibrates), as the service then holds none validated."""
+    from aircode_server.evaluation.run import card_threshold_at
+
+    card = {"threshold": 0.12, "view": {"max_keypoints_per_object": 128},
+            "object_scales": {"thresholds": {"1,0.5": 0.19, "1,0.5;contrast_threshold:0.02": 0.17}}}
+    assert card_threshold_at(card, (1.0, 0.5)) == card_threshold_at(card, (1.0, 0.5), None, 128) == 0.19
+    assert card_threshold_at(card, (1.0, 0.5), {"contrast_threshold": 0.02}, 128) == 0.17
+    assert card_threshold_at(card, (1.0,), {}, 128) == 0.12 and card_threshold_at(card, (1.0, 0.7), {}, 128) == 0.12
+    assert card_threshold_at(card, (1.0, 0.5), None, 512) is None and card_threshold_at(card, (1.0,), {}, 512) is None
+    # A card that does not say its cap (whitened from one that does: its own view is looked up).
+    assert card_threshold_at({"threshold": 0.12}, (1.0,), {}, 512) == 0.12
+    whitened = {"threshold": 0.13, "whitened_from": {"model_card": {"view": {"max_keypoints_per_object": 256}}}}
+    assert card_threshold_at(whitened, (1.0,), {}, 256) == 0.13 and card_threshold_at(whitened, (1.0,), {}, 128) is None
+
+
 @needs_shared
 def test_end_to_end_tiny_run(tmp_path):
     torch.manual_seed(0)

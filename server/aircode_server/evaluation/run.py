@@ -198,14 +198,21 @@ def model_card_threshold(card: dict | None) -> float | None:
 
 
 def card_threshold_at(
-    card: dict | None, object_scales: tuple[float, ...], keypoint_conf: dict | None = None
+    card: dict | None, object_scales: tuple[float, ...], keypoint_conf: dict | None = None,
+    max_keypoints: int | None = None,
 ) -> float | None:
     """The operating threshold a model card states for objects described at ``object_scales`` under
     ``keypoint_conf``: its validated one for them (``object_scales.thresholds``, aircode-db
     object-scales) when they are more than the region alone at scale 1 and it has one, else
-    ``model_card_threshold``, as the service picks its default."""
+    ``model_card_threshold``, as the service picks its default. None when ``max_keypoints`` (the
+    objects' cut) is not the cap the card validated its thresholds at (its training view's), as the
+    service then holds none of them validated: the eval calibrates instead."""
     from aircode_server.encoder.regions import object_encoding_key
+    from aircode_server.encoder.weights import card_training_option
 
+    validated_cap = card_training_option(card, "view").get("max_keypoints_per_object")
+    if max_keypoints is not None and validated_cap is not None and int(validated_cap) != int(max_keypoints):
+        return None
     if card and (tuple(object_scales) != (1.0,) or keypoint_conf):
         thr = ((card.get("object_scales") or {}).get("thresholds") or {}).get(object_encoding_key(object_scales, keypoint_conf))
         if isinstance(thr, (int, float)):
@@ -417,8 +424,10 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     else:
         calibrate_path = Path(calibrate_spec) if explicit_calibration else None
     object_conf = base.object_keypoint_conf
-    card_thr = {f"aircode:{name}": card_threshold_at(other.model_card, object_scales, object_conf) for name, other in compared.items()}
-    card_thr["aircode"] = card_threshold_at(pipeline.model_card, object_scales, object_conf) if pipeline is not None else None
+    card_thr = {f"aircode:{name}": card_threshold_at(other.model_card, object_scales, object_conf, object_cap)
+                for name, other in compared.items()}
+    card_thr["aircode"] = (card_threshold_at(pipeline.model_card, object_scales, object_conf, object_cap)
+                           if pipeline is not None else None)
     to_calibrate = []
     for m in methods:
         has_card = m.name in card_thr  # a trained AirCode row: its weights' card may hold the threshold
