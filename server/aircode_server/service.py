@@ -125,10 +125,9 @@ class AirCodeService:
         """The key-point cap per object at which the weights card's thresholds were validated (its
         training view's ``max_keypoints_per_object``, as the trainer and ``aircode-db object-scales``
         cut objects), None when the card does not say."""
-        from aircode_server.encoder.weights import card_training_option
+        from aircode_server.encoder.weights import card_validation_cap
 
-        cap = card_training_option(self.pipeline.model_card, "view").get("max_keypoints_per_object")
-        return None if cap is None else int(cap)
+        return card_validation_cap(self.pipeline.model_card)
 
     @property
     def object_cap_validated(self) -> bool:

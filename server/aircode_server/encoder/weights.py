@@ -103,6 +103,14 @@ def card_training_option(card: dict[str, Any] | None, key: str) -> dict[str, Any
     return {}
 
 
+def card_validation_cap(card: dict[str, Any] | None) -> int | None:
+    """The key-point cap per object a model card's thresholds were validated at: its training view's
+    ``max_keypoints_per_object`` (as the trainer and ``aircode-db object-scales`` cut objects), None
+    when the card does not say."""
+    cap = card_training_option(card, "view").get("max_keypoints_per_object")
+    return None if cap is None else int(cap)
+
+
 def weights_id_for(model: AirCode, *, keypoints: str, trained: bool) -> str:
     """The id save_weights would give this model (used for in-memory untrained models too)."""
     return _make_id(keypoints, model.descriptor_dim, _storable_state(model), trained, dict(model.conf))

@@ -208,10 +208,10 @@ def card_threshold_at(
     objects' cut) is not the cap the card validated its thresholds at (its training view's), as the
     service then holds none of them validated: the eval calibrates instead."""
     from aircode_server.encoder.regions import object_encoding_key
-    from aircode_server.encoder.weights import card_training_option
+    from aircode_server.encoder.weights import card_validation_cap
 
-    validated_cap = card_training_option(card, "view").get("max_keypoints_per_object")
-    if max_keypoints is not None and validated_cap is not None and int(validated_cap) != int(max_keypoints):
+    validated_cap = card_validation_cap(card)
+    if max_keypoints is not None and validated_cap is not None and validated_cap != int(max_keypoints):
         return None
     if card and (tuple(object_scales) != (1.0,) or keypoint_conf):
         thr = ((card.get("object_scales") or {}).get("thresholds") or {}).get(object_encoding_key(object_scales, keypoint_conf))
