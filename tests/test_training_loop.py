@@ -128,6 +128,18 @@ def test_resume_refuses_another_model_conf(records, extractor, tmp_path):
         other.load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")
 
 
+def test_resume_refuses_another_keypoint_conf(records, extractor, tmp_path):
+    trainer = Trainer(records[:2], extractor=extractor, conf=_conf(steps=1), cache_dir=tmp_path / "c", out_dir=tmp_path / "run")
+    trainer.fit(progress=False)
+    weaker = build_keypoint_extractor("sift", **{**extractor.conf, "contrast_threshold": 0.02})
+    other = Trainer(records[:2], extractor=weaker, conf=_conf(steps=2), cache_dir=tmp_path / "c")
+    with pytest.raises(ValueError, match="key-point conf"):
+        other.load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")
+    same = Trainer(records[:2], extractor=extractor, conf=_conf(steps=2), cache_dir=tmp_path / "c")
+    same.load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")
+    assert same.step == 1
+
+
 def _tiny_coco(root: Path, split: str, names: list[str]) -> Path:
     """A COCO-layout folder (annotations/instances_<split>.json + images/<split>/) over real coco128 files."""
     raw = json.loads((COCO128 / "coco_json" / "instances_train2017.json").read_text())
@@ -191,6 +203,17 @@ def test_cli_trains_validates_and_exports(tmp_path):
                        "--max-keypoints-per-object", "32", "--no-progress", "--export", str(again), "--object-scales", "1",
                        "--object-keypoint-conf", "{}"]) == 0
     assert "object_scales" not in json.loads(again.with_suffix(".json").read_text())
+    # --keypoint-conf: the views are detected with it (here the served objects' SIFT conf) and the card says so.
+    served = tmp_path / "weights" / "served_keypoints.pt"
+    argv = ["--data", str(data), "--val-data", str(data), "--steps", "1", "--batch-images", "3", "--no-warp-worker",
+            "--views-per-image", "1", "--threads", "1", "--model-conf", json.dumps(TINY_MODEL),
+            "--max-keypoints-per-object", "32", "--no-progress", "--object-scales", "1", "--object-keypoint-conf", "{}"]
+    assert train_main([*argv, "--export", str(served), "--keypoint-conf", json.dumps(OBJECT_KEYPOINT_CONF["sift"])]) == 0
+    conf = json.loads(served.with_suffix(".json").read_text())["keypoint_conf"]
+    assert conf == {**build_keypoint_extractor("sift").conf, **OBJECT_KEYPOINT_CONF["sift"]}
+    # A key the extractor does not know is refused before anything trains.
+    assert train_main([*argv, "--export", str(tmp_path / "weights" / "bad.pt"), "--keypoint-conf", '{"nope": 1}']) == 2
+    assert not (tmp_path / "weights" / "bad.pt").exists()
 
 
 def test_average_precision_and_revisit_metrics():

@@ -327,6 +327,16 @@ def test_whiten_cli_writes_the_validation_chosen_whitening(tmp_path, capsys):
     assert mirrored["num_pairs"] > white["num_pairs"]
     assert mirrored["validation_input"]["selection"] == pytest.approx(white["validation_input"]["selection"])
     assert load_weights(tmp_path / "mirror.pt")[1].id != info.id
+    # --keypoint-conf: the fit's and its validation's key-points; the card keeps the input's training conf
+    # and records the fit's.
+    assert white["keypoint_conf"] == build_keypoint_extractor("sift").conf
+    assert main(["whiten", str(tmp_path / "in.pt"), "--out", str(tmp_path / "weak.pt"), *common,
+                 "--keypoint-conf", '{"contrast_threshold": 0.02, "max_keypoints": -1}']) == 0
+    weak = json.loads((tmp_path / "weak.json").read_text())
+    assert weak["whitening"]["keypoint_conf"] == {**build_keypoint_extractor("sift").conf, "contrast_threshold": 0.02,
+                                                  "max_keypoints": -1}
+    assert weak["keypoint_conf"] == card["keypoint_conf"]
+    assert load_weights(tmp_path / "weak.pt")[1].id != info.id  # other key-points, another fit
 
 
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
@@ -362,6 +372,8 @@ def test_whiten_cli_refuses_bad_requests(tmp_path, capsys):
         (["in.pt", *out, *data, "--subsample-probability", "-1"], "--subsample-probability"),
         (["in.pt", *out, *data, "--subsample-keypoints", "3", "9"], "--subsample-keypoints"),
         (["in.pt", *out, *data, "--deform-grid", "0", "3"], "deformation grid"),
+        (["in.pt", *out, *data, "--keypoint-conf", '{"nope": 1}'], "--keypoint-conf"),
+        (["in.pt", *out, *data, "--keypoint-conf", "[1]"], "--keypoint-conf"),
     ]
     for argv, message in cases:
         if argv[0] in {"in.pt", "raw.pt", "junk.pt", "pow.pt", "opow.pt"}:

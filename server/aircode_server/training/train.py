@@ -37,7 +37,13 @@ import torch
 
 from ..encoder.aircode import TENSORLESS_CONF, AirCode, resolve_precision
 from ..encoder.keypoints import build_keypoint_extractor
-from ..encoder.regions import FRAME_POOLING_GRIDS, OBJECT_SCALES, describe_frame_pooling, frame_pooling_parts
+from ..encoder.regions import (
+    FRAME_POOLING_GRIDS,
+    OBJECT_SCALES,
+    describe_frame_pooling,
+    frame_pooling_parts,
+    parse_keypoint_conf,
+)
 from ..encoder.weights import WeightsError, WeightsInfo, load_weights, save_weights
 from ..process_lock import FolderInUseError, lock_folder
 from .augment import check_deformation_conf
@@ -488,6 +494,7 @@ class Trainer:
             "baseline": self.baseline,
             "step_seconds": self.step_seconds,
             "keypoints": self.keypoints,
+            "keypoint_conf": dict(getattr(self.extractor, "conf", {})),
             "image_keys": [image.record.key for image in self.images],
             "validation_set": self.validation_signature(),
             "initialized_from": self.initialized_from,
@@ -550,6 +557,11 @@ class Trainer:
             raise ValueError(f"{path} is not an aircode-db training checkpoint")
         if state["keypoints"] != self.keypoints:
             raise ValueError(f"{path} was trained with key-points {state['keypoints']!r}, this run uses {self.keypoints!r}")
+        ours = dict(getattr(self.extractor, "conf", {}))
+        if "keypoint_conf" in state and state["keypoint_conf"] != ours:
+            # Cached views and the optimizer's moments belong to the key-points the run began with.
+            raise ValueError(f"{path} was trained with key-point conf {state['keypoint_conf']}, this run "
+                             f"detects with {ours} (resume with the same --keypoint-conf)")
         self._require_model_conf(path, state["model_conf"])
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
@@ -833,6 +845,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="validation set (repeatable); default split 'val'")
     parser.add_argument("--keypoints", default="sift", choices=["sift", "superpoint"])
     parser.add_argument("--superpoint-weights", default=None, help="superpoint_v1.pth-layout state dict (for --keypoints superpoint)")
+    parser.add_argument("--keypoint-conf", type=parse_keypoint_conf, default={}, metavar="JSON",
+                        help="the training and validation views' key-point conf overrides, e.g. the served "
+                        "objects' '{\"contrast_threshold\": 0.02, \"max_keypoints\": -1}' for SIFT; recorded on "
+                        "the card as keypoint_conf (default {}: the extractor's own)")
     parser.add_argument("--steps", type=int, default=train_conf["steps"])
     parser.add_argument("--batch-images", type=int, default=train_conf["batch_images"])
     parser.add_argument("--lr", type=float, default=train_conf["lr"])
@@ -1187,7 +1203,11 @@ def train_main(argv: list[str] | None = None) -> int:
             logger.info("model conf from --init-weights: %s", inherited)
         conf["model"].update(inherited)
     extractor_conf = {"weights_path": args.superpoint_weights} if args.keypoints == "superpoint" else {}
-    extractor = build_keypoint_extractor(args.keypoints, **extractor_conf)
+    try:
+        extractor = build_keypoint_extractor(args.keypoints, **{**extractor_conf, **args.keypoint_conf})
+    except (TypeError, ValueError) as exc:
+        logger.error("--keypoint-conf %s: %s", json.dumps(args.keypoint_conf), exc)
+        return 2
     trainer = Trainer(
         records,
         extractor=extractor,

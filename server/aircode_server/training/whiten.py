@@ -45,6 +45,7 @@ from tqdm import tqdm
 
 from ..encoder.aircode import AirCode, power_normalise
 from ..encoder.keypoints import build_keypoint_extractor
+from ..encoder.regions import parse_keypoint_conf
 from ..encoder.weights import (
     WeightsError,
     as_stored,
@@ -301,6 +302,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-images", type=int, default=None, help="fit on the first N training images only")
     p.add_argument("--val-max-images", type=int, default=None)
     p.add_argument("--views-per-image", type=int, default=3, help="warped views per training image")
+    p.add_argument("--keypoint-conf", type=parse_keypoint_conf, default={}, metavar="JSON",
+                   help="key-point conf overrides of the fitting and validation views, as aircode-db train "
+                   "--keypoint-conf (default {}: the extractor's own); a warning says when they differ from the "
+                   "input card's keypoint_conf")
     p.add_argument("--shrinkage", type=float, nargs="+", default=list(DEFAULT_SHRINKAGE),
                    help="candidate shrinkages (times the mean eigenvalue); validation picks one")
     p.add_argument("--dims", type=int, nargs="+", default=None, metavar="K",
@@ -385,7 +390,14 @@ def whiten_main(argv: list[str] | None = None) -> int:
     bend = {**card_training_option(card_in, "deformation"), **(deformation_from_args(args) or {})} or None
     if bend is not None and not check_deformation_conf(bend)["probability"] > 0:
         bend = None  # --deform-probability 0: no bends
-    extractor = build_keypoint_extractor(info.keypoints)
+    try:
+        extractor = build_keypoint_extractor(info.keypoints, **args.keypoint_conf)
+    except (TypeError, ValueError) as exc:
+        parser.error(f"--keypoint-conf {json.dumps(args.keypoint_conf)}: {exc}")
+    trained_on = card_in.get("keypoint_conf")
+    if isinstance(trained_on, dict) and trained_on != dict(extractor.conf):
+        logger.warning("%s was trained on key-points %s; this fit detects with %s (--keypoint-conf)",
+                       args.weights, json.dumps(trained_on, sort_keys=True), json.dumps(dict(extractor.conf), sort_keys=True))
     sets = build_validation_sets(val_records, extractor, cache_dir=args.cache_dir, view_conf=val_view)
     if len(sets[0]) < 2:
         logger.error("the validation data gave %d object pairs; need at least 2", len(sets[0]))
@@ -511,6 +523,7 @@ def whiten_main(argv: list[str] | None = None) -> int:
     }
     if "keypoint_conf" in card_in:
         card["keypoint_conf"] = card_in["keypoint_conf"]
+    card["whitening"]["keypoint_conf"] = dict(extractor.conf)  # the key-points the fit and its validation saw
     record_object_scales(card, best, val_records, extractor, args.object_scales, val_data=args.val_data,
                          keypoint_conf=args.object_keypoint_conf,
                          cache_dir=args.cache_dir, view_conf=val_view)
