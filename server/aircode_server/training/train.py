@@ -494,12 +494,17 @@ class Trainer:
             "baseline": self.baseline,
             "step_seconds": self.step_seconds,
             "keypoints": self.keypoints,
-            "keypoint_conf": dict(getattr(self.extractor, "conf", {})),
+            "keypoint_conf": self.keypoint_conf,
             "image_keys": [image.record.key for image in self.images],
             "validation_set": self.validation_signature(),
             "initialized_from": self.initialized_from,
             "average": self.average,
         }
+
+    @property
+    def keypoint_conf(self) -> dict[str, Any]:
+        """The extractor's conf, which the checkpoint and the card record ({} when it has none)."""
+        return dict(getattr(self.extractor, "conf", {}))
 
     def validation_signature(self) -> list:
         """What makes two runs' validation figures comparable: the same objects and key-point sets."""
@@ -557,7 +562,7 @@ class Trainer:
             raise ValueError(f"{path} is not an aircode-db training checkpoint")
         if state["keypoints"] != self.keypoints:
             raise ValueError(f"{path} was trained with key-points {state['keypoints']!r}, this run uses {self.keypoints!r}")
-        ours = dict(getattr(self.extractor, "conf", {}))
+        ours = self.keypoint_conf
         if "keypoint_conf" in state and state["keypoint_conf"] != ours:
             # Cached views and the optimizer's moments belong to the key-points the run began with.
             raise ValueError(f"{path} was trained with key-point conf {state['keypoint_conf']}, this run "
@@ -758,7 +763,7 @@ class Trainer:
             {
                 "model": MODEL_DESCRIPTION,
                 "keypoints": self.keypoints,
-                "keypoint_conf": getattr(self.extractor, "conf", {}),
+                "keypoint_conf": self.keypoint_conf,
                 "model_conf": dict(self.model.conf),
                 "exported": exported,
                 "data": self.data_specs.get("train", []),
