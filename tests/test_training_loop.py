@@ -982,3 +982,19 @@ def test_validation_sets_read_shared_views_and_encode_as_the_eval_model_does(rec
         assert model.training  # left as it was
         # A given inference copy is used as it is (evaluate_model builds one for both sides).
         assert np.array_equal(encode_sets(model.optimize_for_inference("fp32"), sets, batch_objects=3, key=key), got)
+
+
+def test_negative_temperature_trains_and_the_card_records_it(records, extractor, tmp_path, capsys):
+    torch.set_num_threads(1)
+    trainer = Trainer(records[:2], extractor=extractor, conf=_conf(steps=2, loss={"negative_temperature": 0.05}),
+                      cache_dir=tmp_path / "c")
+    summary = trainer.fit(progress=False)
+    assert summary["steps"] == 2 and all(np.isfinite(h["total"]) for h in trainer.history)
+    assert trainer.model_card(summary, exported="last")["loss"]["negative_temperature"] == 0.05
+    conf = conf_from_args(build_parser().parse_args(["--data", "x", "--negative-temperature", "0.03"]))
+    assert conf["loss"] == {"negative_temperature": 0.03}
+    assert conf_from_args(build_parser().parse_args(["--data", "x"]))["loss"] == {}
+    with pytest.raises(SystemExit) as exc:
+        train_main(["--data", "x", "--negative-temperature", "-0.1"])
+    assert exc.value.code == 2
+    assert "--negative-temperature" in capsys.readouterr().err

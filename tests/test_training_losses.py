@@ -168,3 +168,43 @@ def test_matching_loss_searches_the_hardest_negative_in_a_memory_of_earlier_batc
         matching_loss(a, b, memory=torch.zeros(2, 3))
     with pytest.raises(ValueError, match="memory_excluded"):
         matching_loss(a, b, memory=memory, memory_excluded=torch.zeros(2, 2, dtype=torch.bool))
+
+
+def test_negative_temperature_weights_the_near_hardest_negatives_and_zero_is_the_paper():
+    # Object 0's negatives: object 1 at cosine 0.6 (the hardest) and object 2 at 0.55 (near-hardest); 3 is far.
+    a = F.normalize(torch.tensor([[1.0, 0.0, 0.0, 0.0], [0.6, 0.8, 0.0, 0.0], [0.55, 0.0, 0.835, 0.0],
+                                  [0.0, 0.0, 0.0, 1.0]]), dim=-1)
+    paper = matching_loss(a, a.clone())
+    assert float(matching_loss(a, a.clone(), negative_temperature=0.0)["negative"]) == float(paper["negative"])
+    # tau -> 0 is the hardest negative; tau > 0 never exceeds it, as each row's weights sum to 1.
+    assert float(matching_loss(a, a.clone(), negative_temperature=1e-4)["negative"]) == pytest.approx(
+        float(paper["negative"]), abs=1e-6)
+    soft = matching_loss(a, a.clone(), negative_temperature=0.05)
+    assert 0.0 < float(soft["negative"]) < float(paper["negative"])
+    assert float(soft["hardest_negative_score"]) == pytest.approx(float(paper["hardest_negative_score"]))
+    with pytest.raises(ValueError, match="negative_temperature"):
+        matching_loss(a, a.clone(), negative_temperature=-0.1)
+    assert float(aircode_loss(a, a.clone(), torch.rand(8, 3, 6), torch.ones(8, 3, dtype=torch.bool),
+                              negative_temperature=0.05)["negative"]) == pytest.approx(float(soft["negative"]))
+
+
+def test_negative_temperature_reaches_memory_negatives():
+    a = F.normalize(torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), dim=-1)
+    memory = F.normalize(torch.tensor([[0.9, 0.0, 0.436], [0.85, 0.0, -0.527]]), dim=-1)
+    plain = matching_loss(a, a.clone(), memory=memory)
+    soft = matching_loss(a, a.clone(), memory=memory, negative_temperature=0.05)
+    # Row a_0's negatives at 0.9 and 0.85 are both memory rows: the soft term weighs both, below the hardest.
+    assert 0.0 < float(soft["negative"]) < float(plain["negative"])
+    # The gradient on a_0: the paper's term pushes it from its hardest negative only (along memory row 0);
+    # the soft term from the near-hardest one too (a component along memory row 1 apart from row 0).
+    apart = F.normalize(memory[1] - (memory[1] @ memory[0]) * memory[0], dim=0)
+    along = {}
+    for tau in (0.0, 0.05):
+        x = a.clone().requires_grad_(True)
+        matching_loss(x, a.clone(), memory=memory, negative_temperature=tau)["negative"].backward()
+        along[tau] = float(x.grad[0] @ apart)
+    assert along[0.0] == pytest.approx(0.0, abs=1e-7)
+    assert along[0.05] > 1e-3
+    excluded = torch.ones(4, 2, dtype=torch.bool)
+    assert float(matching_loss(a, a.clone(), memory=memory, memory_excluded=excluded,
+                               negative_temperature=0.05)["negative"]) == pytest.approx(0.0, abs=1e-7)

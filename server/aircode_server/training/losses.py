@@ -18,6 +18,7 @@ default_conf: dict[str, Any] = {
     "negative_margin": 0.2,  # negatives are pushed below this similarity: max(0, S - margin)
     "positive_weight": 0.5,  # weight of the positive term (AirCode config)
     "negative_weight": 1.0,  # weight of the hardest-negative term
+    "negative_temperature": 0.0,  # 0: the paper's hardest negative; tau > 0: hinges weighted by softmax(S / tau)
     "sparse_weight": 0.1,  # weight of L_s (mean of L2-normalised location features)
     "dense_weight": 10.0,  # weight of L_d; note its floor: the term cannot reach 0 in 2048-d
     "dense_delta": 0.1,  # delta of L_d = max(0, delta - mean(normalize(sum_i x^L_i)))
@@ -35,6 +36,7 @@ def matching_loss(
     *,
     positive_margin: float = 1.0,
     negative_margin: float = 0.2,
+    negative_temperature: float = 0.0,
     not_negative: torch.Tensor | None = None,
     memory: torch.Tensor | None = None,
     memory_excluded: torch.Tensor | None = None,
@@ -50,6 +52,10 @@ def matching_loss(
     ``memory``: optional (m, D) L2-normalised descriptors of earlier batches (no gradient), extra
     negatives for the hardest-negative search (a cross-batch memory); ``memory_excluded``:
     (2n, m) bool, True where memory row j is not a negative of row i of [a; b] (the same image).
+    ``negative_temperature``: 0 takes the single hardest negative (the paper); tau > 0 averages the
+    hinges max(0, S_j - nm) of all negatives j (batch and memory) with weights softmax_j(S_j / tau),
+    held fixed: never more than the hardest one's hinge, the near-hardest ones trained too (tau -> 0
+    is the paper's).
     """
     _check("descriptors_a", descriptors_a, 2)
     if descriptors_b.shape != descriptors_a.shape:
@@ -57,6 +63,8 @@ def matching_loss(
     n = descriptors_a.shape[0]
     if n == 0:
         raise ValueError("matching_loss needs at least one object, got descriptors of shape (0, D)")
+    if not negative_temperature >= 0.0:
+        raise ValueError(f"negative_temperature must be >= 0 (0 = the hardest negative), got {negative_temperature}")
     if not_negative is not None and tuple(not_negative.shape) != (n, n):
         raise ValueError(f"not_negative has shape {tuple(not_negative.shape)}, expected {(n, n)}")
     positive_scores = (descriptors_a * descriptors_b).sum(dim=-1)
@@ -78,7 +86,6 @@ def matching_loss(
     if not_negative is not None:
         excluded = same_object | not_negative.to(device=both.device, dtype=torch.bool).repeat(2, 2)
     negative_scores = scores.masked_fill(excluded, float("-inf"))
-    hardest = negative_scores.max(dim=1).values
     if memory is not None and memory.shape[0] > 0:
         if memory.dim() != 2 or memory.shape[1] != both.shape[1]:
             raise ValueError(f"memory has shape {tuple(memory.shape)}, expected (m, {both.shape[1]})")
@@ -87,10 +94,19 @@ def matching_loss(
             if tuple(memory_excluded.shape) != tuple(from_memory.shape):
                 raise ValueError(f"memory_excluded has shape {tuple(memory_excluded.shape)}, expected {tuple(from_memory.shape)}")
             from_memory = from_memory.masked_fill(memory_excluded.to(device=both.device, dtype=torch.bool), float("-inf"))
-        hardest = torch.maximum(hardest, from_memory.max(dim=1).values)
+        negative_scores = torch.cat([negative_scores, from_memory], dim=1)
+    hardest = negative_scores.max(dim=1).values
     # An object whose every other object is excluded has no negative: it adds 0.
-    hardest = hardest.masked_fill(torch.isinf(hardest), negative_margin)
-    negative = F.relu(hardest - negative_margin).mean()
+    none = torch.isinf(hardest)
+    hardest = hardest.masked_fill(none, negative_margin)
+    if negative_temperature > 0.0:
+        # Each negative's hinge, weighted by softmax(S / tau) over the row's negatives (weights without gradient):
+        # never above the hardest one's hinge, and the near-hardest negatives are pushed down too.
+        weights = torch.softmax(negative_scores.masked_fill(none[:, None], 0.0).detach() / negative_temperature, dim=1)
+        hinges = F.relu(negative_scores - negative_margin).masked_fill(torch.isinf(negative_scores), 0.0)
+        negative = (weights * hinges).sum(dim=1).masked_fill(none, 0.0).mean()
+    else:
+        negative = F.relu(hardest - negative_margin).mean()
     off = scores[~excluded]
     return {
         "positive": positive,
@@ -157,6 +173,7 @@ def aircode_loss(
         descriptors_b,
         positive_margin=merged["positive_margin"],
         negative_margin=merged["negative_margin"],
+        negative_temperature=merged["negative_temperature"],
         not_negative=not_negative,
         memory=memory,
         memory_excluded=memory_excluded,

@@ -944,6 +944,9 @@ def build_parser() -> argparse.ArgumentParser:
         parser.add_argument(f"--{name}-margin", type=float, default=None, metavar="S",
                             help=f"cosine margin of the {name} term (default {loss_defaults[name + '_margin']}; a whitened "
                             "file's similarities sit lower: see docs/TRAINING.md stage 19)")
+    parser.add_argument("--negative-temperature", type=float, default=None, metavar="TAU",
+                        help="the negative term over all negatives, each one's hinge weighted by softmax(S / TAU), so the "
+                        "near-hardest ones train too (default 0: the paper's single hardest negative)")
     parser.add_argument("--model-conf", default=None, help="JSON AirCode conf overrides, e.g. '{\"head_dim\": 64}'")
     parser.add_argument("--no-progress", action="store_true")
     return parser
@@ -952,6 +955,7 @@ def build_parser() -> argparse.ArgumentParser:
 def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
     loss = {f"{n}_weight": getattr(args, f"{n}_weight") for n in ("positive", "negative", "sparse", "dense")}
     loss.update({f"{n}_margin": getattr(args, f"{n}_margin") for n in ("positive", "negative")})
+    loss["negative_temperature"] = args.negative_temperature
     view = {
         "max_keypoints_per_object": args.max_keypoints_per_object,
         "max_objects_per_image": args.max_objects_per_image,
@@ -1150,6 +1154,8 @@ def train_main(argv: list[str] | None = None) -> int:
         value = getattr(args, name)
         if value is not None and not -1.0 <= value <= 1.0:
             parser.error(f"--{name.replace('_', '-')} is a cosine similarity: it must lie in [-1, 1], got {value}")
+    if args.negative_temperature is not None and not args.negative_temperature >= 0.0:
+        parser.error(f"--negative-temperature must be >= 0 (0 = the hardest negative), got {args.negative_temperature}")
     if args.lr_warmup < 0:
         parser.error(f"--lr-warmup must be >= 0, got {args.lr_warmup}")
     if args.init_weights is not None and not Path(args.init_weights).is_file():
