@@ -28,8 +28,14 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parents[1]
+for sub in ("server", "schemas"):
+    if str(ROOT / sub) not in sys.path:
+        sys.path.insert(0, str(ROOT / sub))
+
 import cv2
 import numpy as np
+from aircode_server.evaluation.protocol import box_iou
 
 DEFAULTS = {
     "history": 300,  # MOG2 frames of background memory
@@ -44,6 +50,7 @@ DEFAULTS = {
     "max_area_change": 1.4,  # box area ratio between consecutive frames, either way
     "min_length": 11,  # frames: d = 10 needs 11
 }
+TOUCH_IOU = 0.05  # two blobs of consecutive frames this overlapping touch: a link needs exactly one each way
 
 
 @dataclass
@@ -52,15 +59,9 @@ class Track:
     boxes: dict[int, tuple[int, int, int, int]] = field(default_factory=dict)  # frame index -> x, y, w, h
 
 
-def _iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
-    ax, ay, aw, ah = a
-    bx, by, bw, bh = b
-    w = min(ax + aw, bx + bw) - max(ax, bx)
-    h = min(ay + ah, by + bh) - max(ay, by)
-    if w <= 0 or h <= 0:
-        return 0.0
-    inter = w * h
-    return inter / float(aw * ah + bw * bh - inter)
+def _corners(boxes: list[tuple[int, int, int, int]]) -> np.ndarray:
+    """x, y, w, h boxes -> (n, 4) [x0, y0, x1, y1], the layout of the eval's box_iou."""
+    return np.array([[x, y, x + w, y + h] for x, y, w, h in boxes], np.float64).reshape(-1, 4)
 
 
 def foreground_blobs(mask: np.ndarray, conf: dict) -> tuple[list[tuple[int, int, int, int]], list[tuple[int, int, int, int]]]:
@@ -86,30 +87,30 @@ def foreground_blobs(mask: np.ndarray, conf: dict) -> tuple[list[tuple[int, int,
 def link_tracks(frames: list[tuple[list, list]], conf: dict) -> list[Track]:
     """Tracks from per-frame (clean, every) blob lists; a link must be one-to-one among all blobs."""
     tracks: list[Track] = []
-    open_tracks: dict[int, Track] = {}  # index of the clean box in the previous frame -> its track
     previous_clean: list = []
     previous_every: list = []
+    previous_tracks: list[Track] = []  # the track of each previous clean box
     for t, (clean, every) in enumerate(frames):
-        now: dict[int, Track] = {}
+        back = box_iou(_corners(clean), _corners(previous_every)) > TOUCH_IOU  # which previous blobs each box touches
+        forward = box_iou(_corners(previous_clean), _corners(every)) > TOUCH_IOU  # which blobs each previous box touches
+        link = box_iou(_corners(clean), _corners(previous_clean))
+        now: list[Track] = []
         for j, box in enumerate(clean):
             chosen = None
-            overlapping_prev = [p for p in previous_every if _iou(p, box) > 0.05]
-            if len(overlapping_prev) == 1:
-                for i, prev in enumerate(previous_clean):
-                    if prev != overlapping_prev[0] or i not in open_tracks:
-                        continue
-                    forward = [c for c in every if _iou(prev, c) > 0.05]
-                    ratio = (box[2] * box[3]) / float(prev[2] * prev[3])
-                    if (len(forward) == 1 and _iou(prev, box) >= conf["link_iou"]
-                            and 1 / conf["max_area_change"] <= ratio <= conf["max_area_change"]):
-                        chosen = open_tracks[i]
-                    break
+            touching = np.flatnonzero(back[j])
+            if len(touching) == 1 and previous_every[touching[0]] in previous_clean:
+                i = previous_clean.index(previous_every[touching[0]])
+                prev = previous_clean[i]
+                ratio = (box[2] * box[3]) / float(prev[2] * prev[3])
+                if (forward[i].sum() == 1 and link[j, i] >= conf["link_iou"]
+                        and 1 / conf["max_area_change"] <= ratio <= conf["max_area_change"]):
+                    chosen = previous_tracks[i]
             if chosen is None:
                 chosen = Track(track_id=len(tracks) + 1)
                 tracks.append(chosen)
             chosen.boxes[t] = box
-            now[j] = chosen
-        open_tracks, previous_clean, previous_every = now, clean, every
+            now.append(chosen)
+        previous_clean, previous_every, previous_tracks = clean, every, now
     kept = [tr for tr in tracks if len(tr.boxes) >= conf["min_length"]]
     for new_id, tr in enumerate(kept, start=1):
         tr.track_id = new_id
