@@ -101,10 +101,11 @@ def matching_loss(
     hardest = hardest.masked_fill(none, negative_margin)
     if negative_temperature > 0.0:
         # Each negative's hinge, weighted by softmax(S / tau) over the row's negatives (weights without gradient):
-        # never above the hardest one's hinge, and the near-hardest negatives are pushed down too.
+        # never above the hardest one's hinge, and the near-hardest negatives are pushed down too. An excluded
+        # pair (S = -inf) has weight 0 and hinge 0; a row with no negative at all gets uniform weights (not
+        # softmax's NaN) over hinges that are all 0, so it adds 0.
         weights = torch.softmax(negative_scores.masked_fill(none[:, None], 0.0).detach() / negative_temperature, dim=1)
-        hinges = F.relu(negative_scores - negative_margin).masked_fill(torch.isinf(negative_scores), 0.0)
-        negative = (weights * hinges).sum(dim=1).masked_fill(none, 0.0).mean()
+        negative = (weights * F.relu(negative_scores - negative_margin)).sum(dim=1).mean()
     else:
         negative = F.relu(hardest - negative_margin).mean()
     off = scores[~excluded]
