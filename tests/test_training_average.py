@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import pytest
 import torch
-
 from aircode_server.cli import main
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.weights import load_weights, save_weights
@@ -55,7 +55,8 @@ def test_average_states_is_the_element_wise_mean():
 
 
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
-def test_average_weights_cli_writes_the_mean_with_its_validation_figures(tmp_path, capsys):
+def test_average_weights_cli_writes_the_mean_with_its_validation_figures(tmp_path, capsys, caplog):
+    caplog.set_level(logging.INFO)
     a, b = _model(0), _model(1)
     view = {"max_keypoints_per_object": 32, "whole_frame_probability": 1.0}
     bend = {"probability": 0.5, "grid": [3, 8], "amplitude": 0.07}
@@ -94,6 +95,12 @@ def test_average_weights_cli_writes_the_mean_with_its_validation_figures(tmp_pat
     # The mean's threshold at the service's object scales, scored on the same images.
     assert set(side["object_scales"]["thresholds"]) == {"1", "1,0.71,0.5,0.35;contrast_threshold:0.02,max_keypoints:-1"}
     assert side["object_scales"]["thresholds"]["1"] == pytest.approx(side["threshold"], abs=1e-3)
+    # The log names the served encoding's figure first, then the region alone on the extractor's own key-points.
+    served_key = "1,0.71,0.5,0.35;contrast_threshold:0.02,max_keypoints:-1"
+    means = {c["key"]: c["mean"] for c in side["object_scales"]["candidates"]}
+    line = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("objects described as"))
+    assert line.startswith(f"objects described as {served_key}: validation mean AP {means[served_key]:.4f} (")
+    assert f"1: {means['1']:.4f})" in line
     assert printed["inputs"][side["averaged_from"][0]["weights_id"]] == pytest.approx(
         score_validation(load_weights(tmp_path / "a.pt")[0], *sets)["selection"])
     assert main([*inputs, "--out", str(tmp_path / "again.pt"), *val]) == 0

@@ -646,6 +646,8 @@ def record_object_scales(
         logger.warning("no match threshold recorded for objects described as %s: %s", key, exc)
         return
     entry = card["object_scales"]
-    logger.info("objects described as %s: validation mean AP %s, threshold %.4f (%.0f s)", key,
-                " vs ".join(f"{r['mean']:.4f}" for r in entry["candidates"]), entry["thresholds"][key],
-                time.perf_counter() - started)
+    means = {r["key"]: r["mean"] for r in entry["candidates"]}
+    base = entry["candidates"][0]  # scale 1 on the extractor's own conf, scored first
+    logger.info("objects described as %s: validation mean AP %.4f (the region alone on the extractor's own "
+                "key-points, %s: %.4f), threshold %.4f (%.0f s)", key, means[key], base["key"], base["mean"],
+                entry["thresholds"][key], time.perf_counter() - started)
