@@ -15,7 +15,9 @@ under the same conf, the normalised sum over scales). Every candidate is scored 
 as the extractor's own conf, row ``own`` (those usable under it, matched by image and instance index),
 by mask, by box and both against bent views, over ``--seeds``; it prints each set's AP, the mean, the
 gain over ``own`` in the same run, and how many objects each conf can describe at all (its coverage).
-Without ``--confs`` the candidate is the served OBJECT_KEYPOINT_CONF.
+Without ``--confs`` the candidate is the served OBJECT_KEYPOINT_CONF. ``--box-ownership`` scores each
+candidate again with the boxes of each view sharing out their overlaps (row ``CONF+own``: the served
+cut since regions.BOX_KEYPOINT_OWNERSHIP; masks are cut as before).
 """
 
 from __future__ import annotations
@@ -65,6 +67,9 @@ def main(argv: list[str] | None = None) -> dict:
                         help="candidate SIFT conf overrides, e.g. '{\"max_keypoints\": -1}' (default: the served objects'; "
                         "the extractor's own conf, row 'own', is always scored)")
     parser.add_argument("--object-scales", type=parse_object_scales, default=OBJECT_SCALES, metavar="S+S+...")
+    parser.add_argument("--box-ownership", action="store_true",
+                        help="also score each candidate with the key-points of partly overlapping boxes shared out "
+                        "(regions.owned_keypoints; row 'CONF+own'); masks are unchanged")
     parser.add_argument("--quick", action="store_true", help="3 images, scales 1+0.71, the mask set")
     args = parser.parse_args(argv)
     try:
@@ -75,11 +80,15 @@ def main(argv: list[str] | None = None) -> dict:
     if args.quick:
         args.max_images, args.object_scales, args.sets = 3, (1.0, 0.71), ["mask"]
     inference, info, records, view_conf = load_object_validation(args)
+    # Each row: (its extractor's conf label, its view); the ownership rows share their conf's key-points.
+    rows_of = {c: (c, view_conf) for c in confs}
+    if args.box_ownership:
+        rows_of.update({f"{c}+own": (c, {**view_conf, "box_keypoint_ownership": True}) for c in confs if c != "own"})
 
-    found: dict[tuple[str, str], list[dict[str, float]]] = {(c, s): [] for c in confs for s in args.sets}
+    found: dict[tuple[str, str], list[dict[str, float]]] = {(c, s): [] for c in rows_of for s in args.sets}
     coverage: dict[tuple[str, str], int] = {}
     features = {(c, v): {} for c in confs for v in args.object_scales}  # key-points once per conf and scale
-    bar = tqdm(total=len(args.seeds) * len(args.sets) * len(confs), desc="sets", file=sys.stderr)
+    bar = tqdm(total=len(args.seeds) * len(args.sets) * len(rows_of), desc="sets", file=sys.stderr)
     for seed in args.seeds:
         shared = {}
         for c in confs:
@@ -88,24 +97,24 @@ def main(argv: list[str] | None = None) -> dict:
                 views.features = features[c, v]
         for name in args.sets:
             rows = {}
-            for c, extractor in extractors.items():
-                rows[c] = describe(inference, records, extractor, args.object_scales, seed=seed, name=name,
-                                   view_conf=view_conf, cache_dir=args.cache_dir, views=shared[c])
+            for c, (label, view) in rows_of.items():
+                rows[c] = describe(inference, records, extractors[label], args.object_scales, seed=seed, name=name,
+                                   view_conf=view, cache_dir=args.cache_dir, views=shared[label])
                 coverage[c, name] = len(rows[c])
                 bar.update(1)
             keys = list(rows["own"])  # the own conf's objects, in its order
-            for c in confs:
+            for c in rows_of:
                 missing = [k for k in keys if k not in rows[c]]
                 if missing:
                     raise SystemExit(f"conf {c} cannot describe {len(missing)} of the own conf's objects ({name}), e.g. {missing[0]}")
                 a = np.stack([rows[c][k][0] for k in keys])
                 b = np.stack([rows[c][k][1] for k in keys])
                 found[c, name].append(revisit_metrics(a, b))
-            print(f"seed {seed} {name}: " + ", ".join(f"{c} {found[c, name][-1]['ap']:.4f}" for c in confs),
+            print(f"seed {seed} {name}: " + ", ".join(f"{c} {found[c, name][-1]['ap']:.4f}" for c in rows_of),
                   file=sys.stderr, flush=True)
     bar.close()
     table = []
-    for c in confs:
+    for c in rows_of:
         ap = {s: float(np.mean([m["ap"] for m in found[c, s]])) for s in args.sets}
         table.append({"conf": c, "ap": ap, "mean": float(np.mean(list(ap.values()))),
                       "threshold": {s: float(np.mean([m["threshold"] for m in found[c, s]])) for s in args.sets},

@@ -185,8 +185,9 @@ def test_regions_sum_their_image_scales(rgb, weights_file):
     from aircode_server.encoder.keypoints import extract_at_scale
     from aircode_server.encoder.regions import OBJECT_SCALES
 
-    multi = EncoderPipeline(weights_path=weights_file, object_keypoint_conf={}, object_max_keypoints=512)
-    alone = EncoderPipeline(weights_path=weights_file, object_scales=[1], object_keypoint_conf={}, object_max_keypoints=512)
+    multi = EncoderPipeline(weights_path=weights_file, object_keypoint_conf={}, object_max_keypoints=512, box_ownership=False)
+    alone = EncoderPipeline(weights_path=weights_file, object_scales=[1], object_keypoint_conf={}, object_max_keypoints=512,
+                            box_ownership=False)
     assert multi.object_scales == OBJECT_SCALES == (1.0, 0.71, 0.5, 0.35) and alone.object_scales == (1.0,)
     assert alone.object_encoder_version == alone.weights_id
     assert multi.object_encoder_version == f"{multi.weights_id}+objects:scales=1,0.71,0.5,0.35"
@@ -234,7 +235,7 @@ def test_regions_are_cut_from_the_objects_key_points_and_bare_frames_from_their_
     assert served.object_extractor.conf == {**served.extractor.conf, **OBJECT_KEYPOINT_CONF["sift"]}
     assert plain.object_extractor is plain.extractor
     assert served.object_encoder_version == (
-        f"{served.weights_id}+objects:scales=1,0.71,0.5,0.35;keypoints=contrast_threshold:0.02,max_keypoints:-1;cap=128")
+        f"{served.weights_id}+objects:scales=1,0.71,0.5,0.35;keypoints=contrast_threshold:0.02,max_keypoints:-1;cap=128;boxes=owned")
     assert served.frame_encoder_version == plain.frame_encoder_version  # frames are described as before
     # The served conf is the plain one with the objects' extractor: the same descriptors.
     twin = EncoderPipeline(weights_path=weights_file, object_keypoint_conf={})
@@ -274,7 +275,7 @@ def test_regions_keep_their_strongest_key_points_as_the_weights_were_trained(rgb
     served = EncoderPipeline(weights_path=weights_file)
     wide = EncoderPipeline(weights_path=weights_file, object_max_keypoints=MAX_KEYPOINTS_PER_OBJECT)
     assert served.object_max_keypoints == OBJECT_MAX_KEYPOINTS == 128 and served.max_keypoints_per_object == 512
-    assert served.object_encoder_version == wide.object_encoder_version + ";cap=128"
+    assert served.object_encoder_version == wide.object_encoder_version.replace(";boxes=owned", ";cap=128;boxes=owned")
     regions = [{"bbox": [0, 0, 640, 480]}, {"bbox": [400, 300, 440, 340]}]  # the whole image; a small box
     got, before = served.encode(rgb, regions), wide.encode(rgb, regions)
     assert before.objects[0].num_keypoints > 128 == got.objects[0].num_keypoints
@@ -455,8 +456,58 @@ def test_the_default_min_score_is_the_cards_only_at_the_cap_it_validated(tmp_pat
             caplog.clear()
             app = create_app(Settings(data_dir=tmp_path / name, object_max_keypoints=cap))
             with caplog.at_level("WARNING", logger="aircode_server"), TestClient(app) as client:
-                assert client.get("/healthz").json()["object_encoder"].endswith(";cap=128") == (cap == 128)
+                assert client.get("/healthz").json()["object_encoder"].endswith(";cap=128;boxes=owned") == (cap == 128)
             said = "objects are cut at 512 key-points (AIRCODE_OBJECT_MAX_KEYPOINTS), but the weights' model card validated"
             assert (said in caplog.text) == warned
     finally:
         torch.set_flush_denormal(False)
+
+
+def test_boxes_posted_together_share_out_their_overlap(rgb, weights_file, monkeypatch, tmp_path):
+    """Two partly overlapping boxes of one frame (people side by side) each keep the key-points of the
+    overlap that lie deeper in them, at every object scale; a box overlapping no other, a box nested
+    in another and a mask region are described as alone. The stored encoder says so."""
+    from aircode_server.config import Settings
+    from aircode_server.encoder.regions import (
+        BOX_KEYPOINT_OWNERSHIP,
+        box_neighbours,
+        owned_keypoints,
+    )
+
+    # No cap on key-points per object, so that the counts show what each box keeps.
+    owning = EncoderPipeline(weights_path=weights_file, object_max_keypoints=10**5)
+    alone = EncoderPipeline(weights_path=weights_file, object_max_keypoints=10**5, box_ownership=False)
+    assert owning.box_ownership is BOX_KEYPOINT_OWNERSHIP is True and alone.box_ownership is False
+    assert owning.object_encoder_version == alone.object_encoder_version + ";boxes=owned"
+    assert EncoderPipeline(weights_path=weights_file).object_encoder_version.endswith(";cap=128;boxes=owned")
+    left, right, lone, inner = [60, 60, 300, 400], [150, 60, 390, 400], [480, 300, 620, 470], [220, 150, 280, 250]
+    mask = np.zeros((480, 640), bool)
+    mask[100:380, 250:400] = True  # overlaps both boxes, and keeps all its key-points
+    regions = [{"bbox": left}, {"bbox": right}, {"bbox": lone}, {"bbox": inner}, {"mask": mask}]
+    got, before = owning.encode(rgb, regions), alone.encode(rgb, regions)
+    assert [o.region_index for o in got.objects] == [o.region_index for o in before.objects] == [0, 1, 2, 3, 4]
+    for k in (0, 1):  # the overlapping pair: each gives the other part of the overlap
+        assert got.objects[k].num_keypoints < before.objects[k].num_keypoints
+        # (this file's untrained-like descriptors move little; the same key-points would give < 1e-5)
+        assert np.abs(got.objects[k].descriptor - before.objects[k].descriptor).max() > 1e-4
+    for k in (2, 3, 4):  # alone, nested in left and right, a mask
+        assert got.objects[k].num_keypoints == before.objects[k].num_keypoints
+        assert np.abs(got.objects[k].descriptor - before.objects[k].descriptor).max() < 1e-5
+    # The scale-1 set is exactly the owned key-points ...
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    specs = prepare_regions(regions, 480, 640)
+    near = box_neighbours(specs)
+    assert near[0] == [[150.0, 60.0, 390.0, 400.0], [480.0, 300.0, 620.0, 470.0], [220.0, 150.0, 280.0, 250.0]]
+    assert near[4] == []
+    features = owning.object_extractor(gray)
+    inside = keypoints_in_region(features["keypoints"], specs[0])
+    owned = owned_keypoints(features["keypoints"], inside, specs[0].bbox, near[0])
+    assert got.objects[0].num_keypoints == owned.size < inside.size == before.objects[0].num_keypoints
+    # ... and every other scale's set shares out the overlap too.
+    for shared_sets, whole_sets in zip(owning.object_scale_sets(gray, specs[:2], near[:2]),
+                                       owning.object_scale_sets(gray, specs[:2])):
+        assert len(shared_sets) == len(whole_sets) == 3
+        assert all(len(a) <= len(b) for (a, _), (b, _) in zip(shared_sets, whole_sets))
+        assert sum(len(a) for a, _ in shared_sets) < sum(len(b) for b, _ in whole_sets)
+    monkeypatch.setenv("AIRCODE_BOX_KEYPOINT_OWNERSHIP", "false")
+    assert Settings(data_dir=tmp_path).box_keypoint_ownership is False

@@ -12,6 +12,7 @@ from aircode_server.encoder.regions import (
     frame_encoding,
     keypoints_in_region,
     normalize_positions,
+    owned_keypoints,
     prepare_regions,
 )
 
@@ -100,6 +101,9 @@ def test_the_settings_default_key_point_cap_is_the_encoders():
     from aircode_server.encoder.regions import OBJECT_SCALES
 
     assert tuple(Settings.model_fields["object_scales"].default) == OBJECT_SCALES
+    from aircode_server.encoder.regions import BOX_KEYPOINT_OWNERSHIP
+
+    assert Settings.model_fields["box_keypoint_ownership"].default is BOX_KEYPOINT_OWNERSHIP
     assert validation_conf["frame_max_keypoints"] == MAX_KEYPOINTS_PER_OBJECT  # frames validate as the service cuts them
     from aircode_server.encoder.regions import OBJECT_MAX_KEYPOINTS
     from aircode_server.encoder.weights import (
@@ -189,6 +193,8 @@ def test_frame_encoding_names_scales_and_pooling():
 
     assert object_encoding((1.0,)) is None  # the bare weights id names objects at scale 1
     assert object_encoding((1.0, 0.71, 0.5)) == "objects:scales=1,0.71,0.5"
+    assert object_encoding((1.0,), box_ownership=True) == "objects:boxes=owned"
+    assert object_encoding((1.0, 0.5), None, 128, True) == "objects:scales=1,0.5;cap=128;boxes=owned"
     assert object_scales_key([1, 0.5]) == "1,0.5"
     from aircode_server.encoder.regions import keypoint_conf_key, object_encoding_key
 
@@ -200,3 +206,33 @@ def test_frame_encoding_names_scales_and_pooling():
     assert object_encoding_key((1.0, 0.5), {}) == object_encoding_key((1.0, 0.5)) == "1,0.5"  # stage 33's keys
     assert frame_encoding((1.0,), ()) == "frames:scales=1;pool=none"
     assert frame_encoding((1.0, 0.5), ((2, 0.6),)) != frame_encoding((1.0, 0.5), ((2, 0.7),))
+
+
+def test_owned_keypoints_splits_the_overlap_of_side_by_side_boxes():
+    # Two 40-wide boxes overlapping on x in [30, 40]: a point goes to the box it lies deeper in.
+    left, right = [0.0, 0.0, 40.0, 40.0], [30.0, 0.0, 70.0, 40.0]
+    points = np.array([[20, 20], [32, 20], [38, 20], [35, 20], [60, 20]], np.float32)
+    in_left = keypoints_in_region(points, prepare_regions([{"bbox": left}], 100, 100)[0])
+    in_right = keypoints_in_region(points, prepare_regions([{"bbox": right}], 100, 100)[0])
+    assert in_left.tolist() == [0, 1, 2, 3] and in_right.tolist() == [1, 2, 3, 4]
+    # x = 32: 0.6 deep in left (|32-20|/20), 0.9 in right (|32-50|/20) -> left; x = 38 -> right;
+    # x = 35 lies 0.75 deep in both: a tie stays in both.
+    assert owned_keypoints(points, in_left, left, [right]).tolist() == [0, 1, 3]
+    assert owned_keypoints(points, in_right, right, [left]).tolist() == [2, 3, 4]
+    # Without other boxes nothing changes; points outside the other box are never taken.
+    assert owned_keypoints(points, in_left, left, []).tolist() == in_left.tolist()
+    assert owned_keypoints(points, in_left, left, [[80.0, 80.0, 99.0, 99.0]]).tolist() == in_left.tolist()
+
+
+def test_owned_keypoints_keeps_nested_boxes_whole_and_never_starves_a_box():
+    person, bag = [0.0, 0.0, 40.0, 80.0], [15.0, 30.0, 25.0, 50.0]
+    points = np.array([[20, 40], [16, 31], [5, 5], [35, 40]], np.float32)
+    in_person = np.arange(4)
+    # The bag lies inside the person: both keep everything, even where the other is deeper.
+    assert owned_keypoints(points, in_person, person, [bag]).tolist() == [0, 1, 2, 3]
+    assert owned_keypoints(points, np.array([0, 1]), bag, [person]).tolist() == [0, 1]
+    # A box that would keep fewer than min_keypoints keeps all its own.
+    right = [10.0, 0.0, 50.0, 80.0]
+    assert owned_keypoints(points, in_person, person, [right]).tolist() == [0, 1, 2]  # (35, 40) lies deeper in right
+    assert owned_keypoints(points, in_person, person, [right], min_keypoints=4).tolist() == [0, 1, 2, 3]
+    assert owned_keypoints(points, np.zeros(0, np.int64), person, [right]).size == 0

@@ -61,6 +61,37 @@ def test_object_sets_match_pipeline_encode(untrained, tmp_path):
 
 
 @needs_shared
+@needs_shared
+def test_overlapping_boxes_share_out_their_key_points_as_the_pipeline(untrained, tmp_path):
+    """With the frame's other boxes (protocol.frame_box_neighbours) the eval cuts two overlapping
+    boxes as the server does (box_ownership), at every object scale; without them as each alone."""
+    from aircode_server.encoder.regions import box_neighbours, prepare_regions
+    from aircode_server.evaluation.datasets import ObjectAnnotation
+    from aircode_server.evaluation.protocol import frame_box_neighbours
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(TUD_FRAME).convert("RGB"))
+    regions = [{"bbox": [399, 182, 520, 411]}, {"bbox": [330, 190, 450, 400]}]
+    assert untrained.box_ownership
+    served = untrained.encode(rgb, regions)
+    cap = untrained.object_max_keypoints
+    features = FeatureCache(untrained.object_extractor, tmp_path / "cache")
+    height, width = rgb.shape[:2]
+    near = box_neighbours(prepare_regions(regions, height, width))
+    objs = [ObjectAnnotation(TUD_FRAME, f"tud/{i}", tuple(float(v) for v in r["bbox"])) for i, r in enumerate(regions)]
+    davis = ObjectAnnotation(TUD_FRAME, "davis/0", None, mask_path=TUD_FRAME)  # a mask annotation takes no part
+    assert frame_box_neighbours([*objs, davis], height, width)[2] == []
+    assert frame_box_neighbours(objs, height, width) == near == [[[330.0, 190.0, 450.0, 400.0]], [[399.0, 182.0, 520.0, 411.0]]]
+    sets = [add_scales(object_set(features(TUD_FRAME), r, max_keypoints=cap, others=o), r,
+                       lambda s: features(TUD_FRAME, s), untrained.object_scales, max_keypoints=cap, others=o)
+            for r, o in zip(regions, near)]
+    np.testing.assert_allclose(aircode_encoder(untrained)(sets), np.stack([o.descriptor for o in served.objects]), atol=1e-5)
+    every = 10**6  # uncapped, to count what each box keeps
+    owned = [object_set(features(TUD_FRAME), r, max_keypoints=every, others=o) for r, o in zip(regions, near)]
+    alone = [object_set(features(TUD_FRAME), r, max_keypoints=every) for r in regions]
+    assert all(len(a.positions) < len(b.positions) for a, b in zip(owned, alone))
+
+
 def test_whole_frames_at_their_image_scales_match_the_pipeline(tmp_path):
     """A whole frame with its other image scales (ObjectSet.scales, from the key-point cache at
     each scale) gets the server's multi-scale descriptor; the baselines sum over the same scales."""

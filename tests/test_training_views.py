@@ -159,6 +159,33 @@ def test_box_regions_take_the_background_keypoints_too(record, extractor):
     assert sum(len(p.positions_b) for p in boxes) > sum(len(p.positions_b) for p in masks)
 
 
+def test_boxes_share_out_their_overlaps_only_when_asked(record, extractor):
+    """box_keypoint_ownership cuts the boxed objects of each view as the service cuts boxes posted
+    together (regions.owned_keypoints against the view's other objects' boxes); masks never."""
+    from aircode_server.encoder.regions import owned_keypoints
+
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 10_000, "mask_augment": False}
+    image = usable_objects(record, features, conf)
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    boxes = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "box_probability": 1.0})
+    owned = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "box_probability": 1.0, "box_keypoint_ownership": True})
+    assert [p.object_index for p in owned] == [p.object_index for p in boxes]
+    counts = [(len(o.positions_a), len(b.positions_a), len(o.positions_b), len(b.positions_b)) for o, b in zip(owned, boxes)]
+    assert all(oa <= ba and ob <= bb for oa, ba, ob, bb in counts)
+    assert any(oa < ba for oa, ba, _, _ in counts) and any(ob < bb for _, _, ob, bb in counts)
+    # View a: exactly the key-points of the object's box that lie deeper in it than in any partly overlapping other box.
+    k = next(i for i, (oa, ba, _, _) in enumerate(counts) if oa < ba)
+    box = image.boxes[k]
+    inside = keypoints_in_region(features["keypoints"], prepare_regions([{"bbox": box}], record.height, record.width)[0])
+    expected = owned_keypoints(features["keypoints"], inside, box, [b for j, b in enumerate(image.boxes) if j != k], 5)
+    assert len(owned[k].positions_a) == len(expected)
+    masks = {"box_probability": 0.0, "box_keypoint_ownership": True}
+    plain = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "box_probability": 0.0})
+    for a, b in zip(object_pairs(0, image, view, np.random.default_rng(0), {**conf, **masks}), plain):
+        assert np.array_equal(a.positions_a, b.positions_a) and np.array_equal(a.positions_b, b.positions_b)
+
+
 def test_random_regions_are_new_objects_with_few_shared_keypoints(record, extractor):
     features = FeatureCache(extractor)(record)
     conf = {"max_keypoints_per_object": 10_000, "random_regions_per_image": 3, "random_region_min_keypoints": 8}

@@ -56,6 +56,14 @@ class Settings(BaseSettings):
         "as the weights were trained and validated with (docs/TRAINING.md stage 35: chosen on validation objects; "
         "the model card's thresholds hold for its training view's cap); 512 = the encoding before stage 35",
     )
+    box_keypoint_ownership: bool = Field(
+        True,  # = encoder.regions.BOX_KEYPOINT_OWNERSHIP (a test checks)
+        description="box regions posted together share out the key-points where two of them partly overlap (people "
+        "side by side): each goes to the box it lies deeper in, a tie to both; a box inside another (a bag on a "
+        "person) and mask or polygon regions keep every key-point inside them, and a box is never left with fewer "
+        "than min_keypoints (docs/TRAINING.md 'After stage 35, fourth round': chosen on validation objects). "
+        "False = each box describes every key-point inside it, as before",
+    )
     min_keypoints: int = Field(5, ge=1)
     frame_pooling: bool = Field(
         True,

@@ -77,6 +77,7 @@ class AirCodeService:
             object_scales=settings.object_scales,
             object_keypoint_conf=settings.object_keypoint_conf,
             object_max_keypoints=settings.object_max_keypoints,
+            box_ownership=settings.box_keypoint_ownership,
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         store = Store(settings.data_dir, dim=2048, **settings.store_options())

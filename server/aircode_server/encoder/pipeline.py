@@ -18,12 +18,14 @@ from .aircode import PRECISIONS, AirCode, AirCodeInference
 from .errors import WeightsError
 from .keypoints import KEYPOINT_DIMS, build_keypoint_extractor, extract_at_scale
 from .regions import (
+    BOX_KEYPOINT_OWNERSHIP,
     FRAME_POOLING_GRIDS,
     FRAME_SCALES,
     MAX_KEYPOINTS_PER_OBJECT,
     OBJECT_KEYPOINT_CONF,
     OBJECT_MAX_KEYPOINTS,
     OBJECT_SCALES,
+    box_neighbours,
     check_frame_pooling,
     check_frame_scales,
     frame_encoding,
@@ -31,6 +33,7 @@ from .regions import (
     keypoints_in_region,
     normalize_positions,
     object_encoding,
+    owned_keypoints,
     pool_descriptors,
     pool_with_extras,
     prepare_regions,
@@ -123,6 +126,10 @@ class EncoderPipeline:
         object_max_keypoints: strongest key-points an object (a region a client sends) keeps, at
             every object scale (regions.OBJECT_MAX_KEYPOINTS, as the weights were trained); None =
             that; ``max_keypoints_per_object`` (512) = the encoding before stage 35.
+        box_ownership: box regions posted together share out the key-points where two of them
+            partly overlap, each to the box it lies deeper in (regions.owned_keypoints; nested boxes,
+            masks and polygons keep all theirs), at every object scale, before the cap
+            (regions.BOX_KEYPOINT_OWNERSHIP); False = each box keeps every key-point inside it.
     """
 
     def __init__(
@@ -144,6 +151,7 @@ class EncoderPipeline:
         object_scales: Any = OBJECT_SCALES,
         object_keypoint_conf: dict[str, Any] | None = None,
         object_max_keypoints: int | None = None,
+        box_ownership: bool = BOX_KEYPOINT_OWNERSHIP,
     ):
         if keypoints not in KEYPOINT_DIMS:
             raise ValueError(f"unknown key-points backend {keypoints!r}; known: {sorted(KEYPOINT_DIMS)}")
@@ -166,6 +174,7 @@ class EncoderPipeline:
         self.keypoints_name = keypoints
         self.max_keypoints_per_object = int(max_keypoints_per_object)
         self.object_max_keypoints = object_max_keypoints
+        self.box_ownership = bool(box_ownership)
         self.min_keypoints = int(min_keypoints)
         self.device = torch.device(device)
 
@@ -230,7 +239,7 @@ class EncoderPipeline:
         """The encoder of an object's (a sent region's) descriptor: the weights id, plus its
         ``object_encoding`` (image scales, key-point conf) when it is described otherwise than
         alone on the extractor's conf."""
-        extra = object_encoding(self.object_scales, self.object_keypoint_conf, self.object_max_keypoints)
+        extra = object_encoding(self.object_scales, self.object_keypoint_conf, self.object_max_keypoints, self.box_ownership)
         return self.weights_id if extra is None else f"{self.weights_id}+{extra}"
 
     @property
@@ -314,31 +323,41 @@ class EncoderPipeline:
         return self._sets_at_scales(gray, prepare_regions(None, *gray.shape)[:1], self.frame_scales, self.extractor,
                                     self.max_keypoints_per_object)[0]
 
-    def object_scale_sets(self, gray: np.ndarray, specs: list[Any]) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+    def object_scale_sets(
+        self, gray: np.ndarray, specs: list[Any], others: list[list[list[float]]] | None = None,
+    ) -> list[list[tuple[np.ndarray, np.ndarray]]]:
         """Each region's key-point sets at ``object_scales`` after the first (``object_extractor``'s
-        key-points), cut as the region itself is; a scale where a region keeps fewer than
-        ``min_keypoints`` is left out of its sets."""
-        return self._sets_at_scales(gray, specs, self.object_scales, self.object_extractor, self.object_max_keypoints)
+        key-points), cut as the region itself is (``others[i]``: the boxes region i shares out its
+        overlaps with, ``box_ownership``); a scale where a region keeps fewer than ``min_keypoints``
+        is left out of its sets."""
+        return self._sets_at_scales(gray, specs, self.object_scales, self.object_extractor, self.object_max_keypoints, others)
 
     def _sets_at_scales(
-        self, gray: np.ndarray, specs: list[Any], scales: tuple[float, ...], extractor: Any, cap: int
+        self, gray: np.ndarray, specs: list[Any], scales: tuple[float, ...], extractor: Any, cap: int,
+        others: list[list[list[float]]] | None = None,
     ) -> list[list[tuple[np.ndarray, np.ndarray]]]:
         """Each of ``specs``' key-point sets at ``scales`` after the first: key-points detected once
         per scale on the resized frame, positions mapped back to its pixels, each region cut and
         normalised as at scale 1 (``_kept_keypoints``); fewer than ``min_keypoints`` -> left out."""
         out: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in specs]
+        boxes = others if others is not None else [[] for _ in specs]
         for scale in scales[1:]:
             features = extract_at_scale(extractor, gray, scale)
-            for sets, spec in zip(out, specs):
-                inside = self._kept_keypoints(features, spec, cap)
+            for sets, spec, near in zip(out, specs, boxes):
+                inside = self._kept_keypoints(features, spec, cap, near)
                 if inside.size >= self.min_keypoints:
                     sets.append((normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]))
         return out
 
-    def _kept_keypoints(self, features: dict[str, np.ndarray], spec: Any, cap: int) -> np.ndarray:
-        """Indices of the key-points inside ``spec`` that a set keeps: all of them, or the strongest
-        ``cap`` (in index order) when there are more."""
+    def _kept_keypoints(
+        self, features: dict[str, np.ndarray], spec: Any, cap: int, others: list[list[float]] | None = None,
+    ) -> np.ndarray:
+        """Indices of the key-points inside ``spec`` that a set keeps: all of them (less those it
+        shares out to ``others``, regions.owned_keypoints), or the strongest ``cap`` (in index order)
+        when there are more."""
         inside = keypoints_in_region(features["keypoints"], spec)
+        if others:
+            inside = owned_keypoints(features["keypoints"], inside, spec.bbox, others, self.min_keypoints)
         if inside.size > cap:
             # Extractor rows are sorted by descending score, so the first ones are the strongest.
             strongest = np.argsort(-features["scores"][inside], kind="stable")[:cap]
@@ -360,14 +379,16 @@ class EncoderPipeline:
         features = (self.extractor if regions is None else self.object_extractor)(gray)
         frame = EncodedFrame(width=int(width), height=int(height), num_keypoints=int(features["keypoints"].shape[0]))
 
+        # The boxes each region shares out its overlaps with (none for a region-less frame).
+        near = box_neighbours(specs) if regions is not None and self.box_ownership else [[] for _ in specs]
         pending = []
         sets = []
-        for spec in specs:
+        for spec, others in zip(specs, near):
             if spec.skip_reason is not None:
                 frame.skipped.append(SkippedRegion(spec.index, spec.skip_reason))
                 continue
             inside = self._kept_keypoints(features, spec, self.max_keypoints_per_object if regions is None
-                                          else self.object_max_keypoints)
+                                          else self.object_max_keypoints, others)
             if inside.size < self.min_keypoints:
                 frame.skipped.append(
                     SkippedRegion(
@@ -378,15 +399,15 @@ class EncoderPipeline:
                 continue
             positions = normalize_positions(features["keypoints"][inside], spec.bbox)
             sets.append((positions, features["descriptors"][inside]))
-            pending.append((spec, int(inside.size)))
+            pending.append((spec, int(inside.size), others))
 
         scale_sets = None
         if regions is None and sets and len(self.frame_scales) > 1:
             scale_sets = [self.frame_scale_sets(gray)]
         elif regions is not None and sets and len(self.object_scales) > 1:
-            scale_sets = self.object_scale_sets(gray, [spec for spec, _ in pending])
+            scale_sets = self.object_scale_sets(gray, [spec for spec, _, _ in pending], [others for _, _, others in pending])
         descriptors = self.encode_objects(sets, [regions is None] * len(sets), scale_sets)
-        for (spec, count), descriptor in zip(pending, descriptors):
+        for (spec, count, _), descriptor in zip(pending, descriptors):
             frame.objects.append(
                 EncodedObject(
                     region_index=spec.index,

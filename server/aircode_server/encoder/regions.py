@@ -70,6 +70,12 @@ OBJECT_KEYPOINT_CONF: dict[str, dict[str, Any]] = {"sift": {"contrast_threshold"
 # 2, every set gaining; bench/keypoint_conf_validation.py --max-keypoints-per-object,
 # docs/TRAINING.md). MAX_KEYPOINTS_PER_OBJECT = the encoding before stage 35.
 OBJECT_MAX_KEYPOINTS = 128
+# Whether the box regions of one frame share out the key-points where two of them partly overlap
+# (owned_keypoints: each goes to the box it lies deeper in), as the service describes them. Two people
+# side by side have overlapping detector boxes, and each box otherwise describes its neighbour's half
+# of the overlap too. Chosen on the trainer's validation objects at the served scales and key-points
+# (docs/TRAINING.md, "After stage 35, fourth round"; bench/keypoint_conf_validation.py --box-ownership).
+BOX_KEYPOINT_OWNERSHIP = True
 
 OUTSIDE_IMAGE = "region lies outside the image"
 EMPTY_MASK = "region mask covers no pixel of the image"
@@ -186,6 +192,53 @@ def keypoints_in_region(keypoints: np.ndarray, spec: RegionSpec) -> np.ndarray:
     return np.flatnonzero(inside).astype(np.int64)
 
 
+def _centrality(points: np.ndarray, bbox: list[float]) -> np.ndarray:
+    """max(|dx| / half-width, |dy| / half-height) of (n, 2) pixel points: 0 at the box centre, 1 on its edge."""
+    x0, y0, x1, y1 = (float(v) for v in bbox)
+    half = np.maximum(np.array([(x1 - x0) / 2, (y1 - y0) / 2]), 0.5)
+    return np.abs((np.asarray(points, np.float64) - [(x0 + x1) / 2, (y0 + y1) / 2]) / half).max(axis=1)
+
+
+def _contains(outer: list[float], inner: list[float]) -> bool:
+    return outer[0] <= inner[0] and outer[1] <= inner[1] and outer[2] >= inner[2] and outer[3] >= inner[3]
+
+
+def owned_keypoints(
+    keypoints: np.ndarray, inside: np.ndarray, bbox: list[float], others: list[list[float]], min_keypoints: int = 1,
+) -> np.ndarray:
+    """``inside`` (indices into the (N, 2) ``keypoints`` of a box region ``bbox``) less those that lie
+    more centrally in one of ``others``, the boxes posted with it, that partly overlap it.
+
+    Two boxes of one frame that partly overlap (people side by side) would otherwise both describe
+    the key-points of the overlap; each such key-point goes to the box it lies deeper in (the smaller
+    max(|dx| / half-width, |dy| / half-height)), a tie to both. A box nested in the other, or holding
+    it, shares everything: a bag on a person keeps its key-points, and so does the person. A box
+    left with fewer than ``min_keypoints`` keeps all of ``inside``: sharing never makes a region
+    too poor to describe."""
+    inside = np.asarray(inside, np.int64)
+    if inside.size == 0:
+        return inside
+    points = np.asarray(keypoints)[inside]
+    depth = _centrality(points, bbox)
+    keep = np.ones(inside.size, bool)
+    for other in others:
+        if _contains(bbox, other) or _contains(other, bbox):
+            continue
+        keep &= ~(_centrality(points, other) < depth)
+    return inside[keep] if int(keep.sum()) >= min_keypoints else inside
+
+
+def box_neighbours(specs: list[RegionSpec], boxed: list[bool] | None = None) -> list[list[list[float]]]:
+    """For each of ``specs`` (the regions of one frame) the boxes of the other box regions posted with
+    it, owned_keypoints' ``others``; [] for a mask or polygon region, which keeps every key-point
+    inside it and takes none from a box, and for a region that cannot be described. ``boxed``: which
+    regions are boxes (default: those without a mask)."""
+    boxed = [s.mask is None for s in specs] if boxed is None else list(boxed)
+    usable = [b and s.skip_reason is None for s, b in zip(specs, boxed)]
+    boxes = [(i, list(s.bbox)) for i, s in enumerate(specs) if usable[i]]
+    return [[b for j, b in boxes if j != i] if usable[i] else [] for i in range(len(specs))]
+
+
 def normalize_positions(keypoints: np.ndarray, bbox: list[float]) -> np.ndarray:
     """(n, 2) pixel [x, y] -> (n, 2) float32 in [-1, 1], origin at the box centre, per-axis half-size = 1."""
     keypoints = np.asarray(keypoints, dtype=np.float32)
@@ -258,18 +311,21 @@ def object_encoding_key(scales: Any, keypoint_conf: dict[str, Any] | None = None
 
 
 def object_encoding(
-    scales: tuple[float, ...], keypoint_conf: dict[str, Any] | None = None, max_keypoints: int = MAX_KEYPOINTS_PER_OBJECT
+    scales: tuple[float, ...], keypoint_conf: dict[str, Any] | None = None, max_keypoints: int = MAX_KEYPOINTS_PER_OBJECT,
+    box_ownership: bool = False,
 ) -> str | None:
     """How an object (a sent region) is described beyond the weights:
-    ``objects:scales=1,0.71;keypoints=contrast_threshold:0.02,max_keypoints:-1;cap=128`` (each part
-    only when it differs from the region alone at scale 1 on the extractor's conf, cut at
-    MAX_KEYPOINTS_PER_OBJECT key-points), or None for that plain encoding, which the bare weights id
-    has always named."""
+    ``objects:scales=1,0.71;keypoints=contrast_threshold:0.02,max_keypoints:-1;cap=128;boxes=owned``
+    (each part only when it differs from the region alone at scale 1 on the extractor's conf, cut at
+    MAX_KEYPOINTS_PER_OBJECT key-points, boxes not sharing out their overlaps), or None for that plain
+    encoding, which the bare weights id has always named."""
     parts = [] if tuple(scales) == (1.0,) else [f"scales={object_scales_key(scales)}"]
     if keypoint_conf:
         parts.append(f"keypoints={keypoint_conf_key(keypoint_conf)}")
     if int(max_keypoints) != MAX_KEYPOINTS_PER_OBJECT:
         parts.append(f"cap={int(max_keypoints)}")
+    if box_ownership:
+        parts.append("boxes=owned")
     return f"objects:{';'.join(parts)}" if parts else None
 
 

@@ -18,6 +18,7 @@ import numpy as np
 from PIL import Image
 
 from aircode_server.encoder import keypoints_in_region, normalize_positions, prepare_regions
+from aircode_server.encoder.regions import owned_keypoints
 from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT, pool_with_extras
 from aircode_server.encoder.keypoints import extract_at_scale
 from aircode_server.encoder.pipeline import to_gray
@@ -140,16 +141,21 @@ def object_set(
     *,
     min_keypoints: int = 5,
     max_keypoints: int = MAX_KEYPOINTS_PER_OBJECT,
+    others: list[list[float]] | None = None,
 ) -> ObjectSet | str:
     """Cut one region's key-points as EncoderPipeline.encode does, or return why not.
 
     ``region``: a region dict for prepare_regions (bbox / polygon / mask), None = whole
     frame. Same clipping, same in-region test, same cap on the strongest key-points.
+    ``others``: the boxes of the frame's other box regions, which a box region shares out its
+    overlaps with (regions.owned_keypoints, the service's box_ownership; regions.box_neighbours).
     """
     spec = prepare_regions(None if region is None else [region], features["height"], features["width"])[0]
     if spec.skip_reason is not None:
         return spec.skip_reason
     inside = keypoints_in_region(features["keypoints"], spec)
+    if others and region is not None and spec.mask is None:
+        inside = owned_keypoints(features["keypoints"], inside, spec.bbox, others, min_keypoints)
     if inside.size < min_keypoints:
         return f"only {inside.size} key-points inside the region (minimum {min_keypoints})"
     if inside.size > max_keypoints:
@@ -167,13 +173,16 @@ def add_scales(
     *,
     min_keypoints: int = 5,
     max_keypoints: int = MAX_KEYPOINTS_PER_OBJECT,
+    others: list[list[float]] | None = None,
 ) -> ObjectSet:
     """``cut`` (``region``'s set at scale 1; None = the whole frame) with its sets at ``scales``
     after the first in ``cut.scales``: the same region cut from ``features_at(scale)``, the image's
     key-points detected on it resized by the scale, as EncoderPipeline cuts a frame's or an object's
-    other scales; a scale where the region keeps fewer than ``min_keypoints`` is left out."""
+    other scales (sharing out its overlaps with ``others`` as at scale 1); a scale where the region
+    keeps fewer than ``min_keypoints`` is left out."""
     for scale in scales[1:]:
-        other = object_set(features_at(scale), region, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+        other = object_set(features_at(scale), region, min_keypoints=min_keypoints, max_keypoints=max_keypoints,
+                           others=others)
         if not isinstance(other, str):
             cut.scales.append((other.positions, other.descriptors))
     return cut

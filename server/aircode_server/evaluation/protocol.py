@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..encoder.regions import box_neighbours, prepare_regions
 from ..query.relocalize import relocalize_dense
 from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
 from .harness import FeatureCache, Method, ObjectSet, add_scales, encode_all, object_set
@@ -95,10 +96,23 @@ def region_of(obj: ObjectAnnotation) -> dict:
     return {"bbox": list(obj.bbox), "label": obj.label}
 
 
-def cut_annotation(obj: ObjectAnnotation, features: dict, *, min_keypoints: int, max_keypoints: int) -> ObjectSet | str:
+def cut_annotation(
+    obj: ObjectAnnotation, features: dict, *, min_keypoints: int, max_keypoints: int, others: list | None = None,
+) -> ObjectSet | str:
     """An annotation's key-point set from its frame's key-points, as the server cuts a region
-    (``evaluate_matching``'s default ``cut``; a diagnostic may pass another)."""
-    return object_set(features, region_of(obj), min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+    (``evaluate_matching``'s default ``cut``; a diagnostic may pass another). ``others``: the
+    boxes its box shares out overlaps with (``frame_box_neighbours``)."""
+    return object_set(features, region_of(obj), min_keypoints=min_keypoints, max_keypoints=max_keypoints, others=others)
+
+
+def frame_box_neighbours(objs: list[ObjectAnnotation], height: int, width: int) -> list[list[list[float]]]:
+    """For each annotation of one frame the boxes of the frame's other box annotations, as the
+    service shares out the overlaps of the boxes posted together (regions.box_neighbours); [] for
+    an annotation given by its mask."""
+    boxed = [o.mask_path is None and o.bbox is not None for o in objs]
+    # A mask annotation takes part as a non-box (its stand-in box is never read).
+    specs = prepare_regions([{"bbox": list(o.bbox) if b else [0, 0, 1, 1]} for o, b in zip(objs, boxed)], height, width)
+    return box_neighbours(specs, boxed)
 
 
 OVERLAP_IOU = 0.2  # negative pairs whose boxes overlap more than this are counted apart (see box_iou)
@@ -151,8 +165,12 @@ def evaluate_matching(
     cut: Callable[..., ObjectSet | str] = cut_annotation,
     bootstrap: int = 1000,
     object_scales: tuple[float, ...] = (1.0,),
+    box_ownership: bool = False,
 ) -> dict:
     """Object matching over frame pairs (t, t+d); see the module docstring.
+
+    ``box_ownership``: the boxes of one frame share out their overlaps as the service's
+    (EncoderPipeline.box_ownership; ``cut`` gets ``others``), every method alike.
 
     ``object_scales`` after the first: each object also gets its region's key-point sets cut from
     the frame's key-points detected on it resized by them (harness.add_scales, as
@@ -193,9 +211,15 @@ def evaluate_matching(
         )
         for t in tqdm(frames, desc=f"{dataset.name}/{seq.name[:20]} key-points", disable=not progress, leave=False):
             rows = []
-            for obj in seq.frames[t]:
+            near = None
+            for k, obj in enumerate(seq.frames[t]):
                 feats = features(obj.image_path)
-                got = cut(obj, feats, min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+                extra = {}
+                if box_ownership:
+                    if near is None:
+                        near = frame_box_neighbours(seq.frames[t], feats["height"], feats["width"])
+                    extra = {"others": near[k]}
+                got = cut(obj, feats, min_keypoints=min_keypoints, max_keypoints=max_keypoints, **extra)
                 if isinstance(got, str):
                     skipped += 1
                     reason = f"fewer than {min_keypoints} key-points" if got.startswith("only") else got
@@ -203,7 +227,7 @@ def evaluate_matching(
                     continue
                 if len(object_scales) > 1:
                     add_scales(got, region_of(obj), lambda s, p=obj.image_path: features(p, s), object_scales,
-                               min_keypoints=min_keypoints, max_keypoints=max_keypoints)
+                               min_keypoints=min_keypoints, max_keypoints=max_keypoints, **extra)
                 rows.append(len(sets))
                 entries.append((si, t, obj.identity))
                 folders.append(str(Path(obj.image_path).parent))
@@ -307,6 +331,7 @@ def evaluate_retrieval(
     seed: int = 0,
     object_features: FeatureCache | None = None,
     object_max_keypoints: int | None = None,
+    box_ownership: bool = False,
 ) -> dict:
     """Whole-frame relocalization recall@k; images with too few key-points never match.
 
@@ -328,22 +353,27 @@ def evaluate_retrieval(
     relocalization rule (see the module docstring). The grid boxes, regions, are cut from
     ``object_features`` (the service's key-points of a frame posted with regions; None = ``features``),
     the whole frame from ``features``, and each keeps its ``object_max_keypoints`` strongest (the
-    service's cap for regions; None = ``max_keypoints``, the whole frame's)."""
+    service's cap for regions; None = ``max_keypoints``, the whole frame's); with ``box_ownership`` the
+    grid boxes share out their overlaps as the service's boxes posted together do (the whole frame,
+    holding them all, keeps every key-point)."""
     paths = list(dict.fromkeys([*dataset.database, *dataset.queries]))
     row = {p: i for i, p in enumerate(paths)}
     sets: list[ObjectSet] = []
     valid: list[int] = []  # the image of each set
     for i, p in enumerate(tqdm(paths, desc=f"{dataset.name} key-points", disable=not progress, leave=False)):
         feats = features(p)
-        for region in [None, *grid_boxes(feats["width"], feats["height"], grid, grid_box)]:
+        boxes = grid_boxes(feats["width"], feats["height"], grid, grid_box)
+        near = (box_neighbours(prepare_regions(boxes, feats["height"], feats["width"])) if box_ownership
+                else [[] for _ in boxes])
+        for region, others in zip([None, *boxes], [[], *near]):
             source = features if region is None or object_features is None else object_features
             cap = max_keypoints if region is None or object_max_keypoints is None else object_max_keypoints
             cut = object_set(feats if source is features else source(p), region, min_keypoints=min_keypoints,
-                             max_keypoints=cap)
+                             max_keypoints=cap, others=others)
             if not isinstance(cut, str):
                 add_scales(cut, region, lambda s, p=p, source=source: source(p, s),
                            frame_scales if region is None else object_scales,
-                           min_keypoints=min_keypoints, max_keypoints=cap)
+                           min_keypoints=min_keypoints, max_keypoints=cap, others=others)
                 valid.append(i)
                 sets.append(cut)
     db_rows = np.array([row[p] for p in dataset.database])

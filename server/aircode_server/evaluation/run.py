@@ -104,6 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="strongest key-points an object (an annotated region, a grid box) keeps at every object scale, "
                    "as the service's AIRCODE_OBJECT_MAX_KEYPOINTS (default: the service's, encoder.regions."
                    "OBJECT_MAX_KEYPOINTS; 512 = the protocol before stage 35); every method gets the same key-points")
+    p.add_argument("--no-box-ownership", action="store_true",
+                   help="each annotated box (and grid box) keeps every key-point inside it, instead of sharing out the "
+                   "overlaps of a frame's boxes as the service's AIRCODE_BOX_KEYPOINT_OWNERSHIP does (the protocol "
+                   "before it); every method gets the same key-points")
     p.add_argument("--no-frame-pooling", action="store_true",
                    help="encode a region-less frame as one AirCode set, not pooled over its grids of boxes as the "
                    "service pools it (the protocol before frame pooling)")
@@ -349,6 +353,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
         object_scales=object_scales,
         object_keypoint_conf=args.object_keypoint_conf,
         object_max_keypoints=object_cap,
+        box_ownership=not args.no_box_ownership,
         precision=resolve_precision(args.precision),
     )
     try:
@@ -480,6 +485,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             "max_pairs": max_pairs,
             "max_keypoints_per_object": args.max_keypoints_per_object,  # whole frames
             "object_max_keypoints": object_cap,  # objects and grid boxes
+            "box_ownership": pipeline_conf["box_ownership"],  # the boxes of a frame share out their overlaps
             "aircode_frame_pooling": describe_frame_pooling(pipeline_conf["frame_pooling"]),
             "frame_scales": list(frame_scales),
             "object_scales": list(object_scales),
@@ -505,7 +511,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             res = evaluate_matching(
                 ds, methods, object_features, gaps, max_frames=max_frames, max_pairs=max_pairs, seed=args.seed,
                 min_keypoints=args.min_keypoints, max_keypoints=object_cap, progress=progress,
-                bootstrap=args.bootstrap, object_scales=object_scales,
+                bootstrap=args.bootstrap, object_scales=object_scales, box_ownership=pipeline_conf["box_ownership"],
             )
             results["matching"][ds.name] = res
             cut = [s for s in res["sampling"] if s["frames_used"] < s["annotated_frames"]]
@@ -529,7 +535,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
                     max_keypoints=args.max_keypoints_per_object, progress=progress,
                     grid=args.reloc_grid, grid_box=args.reloc_grid_box, frame_scales=frame_scales,
                     object_scales=object_scales, bootstrap=args.bootstrap, seed=args.seed, object_features=object_features,
-                    object_max_keypoints=object_cap,
+                    object_max_keypoints=object_cap, box_ownership=pipeline_conf["box_ownership"],
                 )
         timing[f"eval {ds.name}"] = time.perf_counter() - t0
     timing["total"] = time.perf_counter() - t_start

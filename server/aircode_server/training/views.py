@@ -26,7 +26,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..encoder.regions import RegionSpec, keypoints_in_region, normalize_positions, prepare_regions
+from ..encoder.regions import RegionSpec, keypoints_in_region, normalize_positions, owned_keypoints, prepare_regions
 from .augment import (
     apply_homography,
     augment_mask,
@@ -78,6 +78,10 @@ view_conf: dict[str, Any] = {
     # Detector boxes of people walking side by side overlap: on MOT about half of the negative
     # pairs are such boxes, and random boxes (random_region_max_overlap) never train them.
     "neighbour_regions_per_image": 0,
+    # Boxed objects of one view cut as the service cuts the boxes posted together
+    # (regions.owned_keypoints): a key-point in two partly overlapping boxes goes to the one it
+    # lies deeper in. The other boxes are the view's other objects (the warped view's unaugmented).
+    "box_keypoint_ownership": False,
     "neighbour_region_shift": [0.3, 0.7],
     "neighbour_region_max_overlap": 0.7,  # max shared key-points / the smaller set, vs every object
     # Chance that an image also trains as one whole-frame object (all its key-points, the
@@ -660,7 +664,12 @@ def object_pairs(
     features_a, features_b = image.features, view.features
     bend = view.deformation
     maps = deformation_maps(bend, record.height, record.width) if bend is not None else None  # once per view
-    for object_index, mask, mask_keypoints, box_keypoints, box_a in candidates:
+    owning = bool(conf["box_keypoint_ownership"])
+    if owning:
+        boxes_a = [list(c[4]) for c in candidates]
+        boxes_b = [_mask_region(deform_mask(warp_mask(c[1], view.homography), bend, maps)) for c in candidates]
+        boxes_b = [None if b.skip_reason is not None else list(b.bbox) for b in boxes_b]
+    for position, (object_index, mask, mask_keypoints, box_keypoints, box_a) in enumerate(candidates):
         warped = deform_mask(warp_mask(mask, view.homography), bend, maps)
         if conf["mask_augment"]:
             warped = augment_mask(warped, rng, mask_conf)
@@ -676,6 +685,10 @@ def object_pairs(
         if inside_b.size < conf["min_keypoints"]:
             continue
         limit = int(conf["max_keypoints_per_object"])
+        boxed = use_box or object_index < 0  # random and neighbour boxes are boxes in both views
+        if owning and boxed:
+            others_b = [b for j, b in enumerate(boxes_b) if j != position and b is not None]
+            inside_b = owned_keypoints(features_b["keypoints"], inside_b, spec.bbox, others_b, conf["min_keypoints"])
         points_b, descriptors_b = None, None
         if use_box and object_index >= 0 and conf["box_context_shift"] > 0 and rng.random() < conf["box_context_shift"]:
             moved = shift_box_context(features_b, spec, mask_spec, rng, conf["box_context_shift_range"], limit)
@@ -684,13 +697,17 @@ def object_pairs(
         if points_b is None:
             inside_b = _strongest(inside_b, features_b["scores"], limit)
             points_b, descriptors_b = features_b["keypoints"][inside_b], features_b["descriptors"][inside_b]
-        boxed = use_box or object_index < 0  # random and neighbour boxes are boxes in both views
         if boxed and conf["occlusion_probability"] > 0 and rng.random() < conf["occlusion_probability"]:
             hidden = occlude_box(points_b, descriptors_b, spec.bbox, features_b, rng, conf["occlusion_size"], limit,
                                  height=record.height, width=record.width)
             if hidden is not None and hidden[0].shape[0] >= conf["min_keypoints"]:
                 points_b, descriptors_b = hidden
         inside_a = box_keypoints if use_box else mask_keypoints
+        if owning and boxed:
+            in_box = keypoints_in_region(features_a["keypoints"], _box_region(box_a, record.height, record.width))
+            others_a = [b for j, b in enumerate(boxes_a) if j != position]
+            owned = owned_keypoints(features_a["keypoints"], in_box, box_a, others_a, conf["min_keypoints"])
+            inside_a = _strongest(owned, features_a["scores"], limit)
         points_a, descriptors_a = features_a["keypoints"][inside_a], features_a["descriptors"][inside_a]
         if conf["subsample_probability"] > 0 and rng.random() < conf["subsample_probability"]:
             points_a, descriptors_a = subsample_keypoints(points_a, descriptors_a, rng, conf)
