@@ -194,6 +194,7 @@ def test_end_to_end_tiny_run(tmp_path):
     assert results["config"]["frame_scales"] == [1.0, 0.71, 0.5, 0.35]
     assert results["relocalization"]["phototourism"]["frame_scales"] == [1.0, 0.71, 0.5, 0.35]
     assert results["config"]["object_scales"] == results["matching"]["mot"]["object_scales"] == [1.0, 0.71, 0.5, 0.35]
+    assert results["config"]["box_ownership"] is True  # MOT's boxes of a frame share out their overlaps, as served
     assert (out / "pr_curves.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "ap_by_gap.png").read_bytes()[:4] == b"\x89PNG"
     md = (out / "results.md").read_text()
