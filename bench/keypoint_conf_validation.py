@@ -17,7 +17,8 @@ by mask, by box and both against bent views, over ``--seeds``; it prints each se
 gain over ``own`` in the same run, and how many objects each conf can describe at all (its coverage).
 Without ``--confs`` the candidate is the served OBJECT_KEYPOINT_CONF. ``--box-ownership`` scores each
 candidate again with the boxes of each view sharing out their overlaps (row ``CONF+own``: the served
-cut since regions.BOX_KEYPOINT_OWNERSHIP; masks are cut as before).
+cut since regions.BOX_KEYPOINT_OWNERSHIP; masks are cut as before). ``--box-jitter F`` moves each edge
+of every box of the warped views by up to F of its size, as a detector's boxes miss their objects.
 """
 
 from __future__ import annotations
@@ -70,6 +71,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--box-ownership", action="store_true",
                         help="also score each candidate with the key-points of partly overlapping boxes shared out "
                         "(regions.owned_keypoints; row 'CONF+own'); masks are unchanged")
+    parser.add_argument("--box-jitter", type=float, default=0.0, metavar="F",
+                        help="move each edge of every box of the warped view by up to F of its size, as a detector's "
+                        "box misses its object (views' box_jitter; every row; 0 = the exact boxes)")
     parser.add_argument("--quick", action="store_true", help="3 images, scales 1+0.71, the mask set")
     args = parser.parse_args(argv)
     try:
@@ -80,6 +84,10 @@ def main(argv: list[str] | None = None) -> dict:
     if args.quick:
         args.max_images, args.object_scales, args.sets = 3, (1.0, 0.71), ["mask"]
     inference, info, records, view_conf = load_object_validation(args)
+    if not 0.0 <= args.box_jitter < 0.5:
+        parser.error(f"--box-jitter must lie in [0, 0.5), got {args.box_jitter}")
+    if args.box_jitter:
+        view_conf = {**view_conf, "box_jitter": args.box_jitter}
     # Each row: (its extractor's conf label, its view); the ownership rows share their conf's key-points.
     rows_of = {c: (c, view_conf) for c in confs}
     if args.box_ownership:
@@ -125,13 +133,14 @@ def main(argv: list[str] | None = None) -> dict:
         r["gain_by_set"] = {s: r["ap"][s] - base["ap"][s] for s in args.sets}
     result = {"weights_id": info.id, "machine": machine_line(), "images": len(records), "seeds": args.seeds,
               "max_keypoints_per_object": view_conf.get("max_keypoints_per_object"),
-              "object_scales": list(args.object_scales), "objects": base["coverage"], "rows": table}
+              "object_scales": list(args.object_scales), "box_jitter": args.box_jitter, "objects": base["coverage"],
+              "rows": table}
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(f"# {result['machine']}; weights {info.id}; {len(records)} images, seeds {args.seeds}, "
               f"objects at scales {object_scales_key(args.object_scales)} cut at {result['max_keypoints_per_object']} key-points, "
-              f"the own conf's objects {base['coverage']}")
+              f"the own conf's objects {base['coverage']}" + (f", boxes jittered by {args.box_jitter:g}" if args.box_jitter else ""))
         print("| SIFT conf | " + " | ".join(args.sets) + " | mean | gain | objects it describes |")
         print("|---|" + "---:|" * (len(args.sets) + 3))
         for r in table:

@@ -186,6 +186,24 @@ def test_boxes_share_out_their_overlaps_only_when_asked(record, extractor):
         assert np.array_equal(a.positions_a, b.positions_a) and np.array_equal(a.positions_b, b.positions_b)
 
 
+def test_box_jitter_moves_only_the_warped_views_boxes_and_is_repeatable(record, extractor):
+    features = FeatureCache(extractor)(record)
+    conf = {"max_keypoints_per_object": 10_000, "mask_augment": False, "box_probability": 1.0}
+    image = usable_objects(record, features, conf)
+    view = WarpPool([record], extractor, seed=1).refresh(0, 0)
+    exact = object_pairs(0, image, view, np.random.default_rng(0), conf)
+    moved = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "box_jitter": 0.2})
+    again = object_pairs(0, image, view, np.random.default_rng(0), {**conf, "box_jitter": 0.2})
+    assert [p.object_index for p in moved] == [p.object_index for p in exact]
+    assert all(np.array_equal(m.positions_a, e.positions_a) for m, e in zip(moved, exact))  # the original view's boxes are exact
+    assert any(len(m.positions_b) != len(e.positions_b) for m, e in zip(moved, exact))
+    assert all(np.array_equal(m.positions_b, a.positions_b) for m, a in zip(moved, again))
+    masks = {**conf, "box_probability": 0.0}
+    for m, e in zip(object_pairs(0, image, view, np.random.default_rng(0), {**masks, "box_jitter": 0.2}),
+                    object_pairs(0, image, view, np.random.default_rng(0), masks)):
+        assert np.array_equal(m.positions_b, e.positions_b)  # masks are never jittered
+
+
 def test_random_regions_are_new_objects_with_few_shared_keypoints(record, extractor):
     features = FeatureCache(extractor)(record)
     conf = {"max_keypoints_per_object": 10_000, "random_regions_per_image": 3, "random_region_min_keypoints": 8}

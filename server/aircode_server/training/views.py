@@ -78,12 +78,17 @@ view_conf: dict[str, Any] = {
     # Detector boxes of people walking side by side overlap: on MOT about half of the negative
     # pairs are such boxes, and random boxes (random_region_max_overlap) never train them.
     "neighbour_regions_per_image": 0,
+    "neighbour_region_shift": [0.3, 0.7],
+    "neighbour_region_max_overlap": 0.7,  # max shared key-points / the smaller set, vs every object
     # Boxed objects of one view cut as the service cuts the boxes posted together
     # (regions.owned_keypoints): a key-point in two partly overlapping boxes goes to the one it
     # lies deeper in. The other boxes are the view's other objects (the warped view's unaugmented).
     "box_keypoint_ownership": False,
-    "neighbour_region_shift": [0.3, 0.7],
-    "neighbour_region_max_overlap": 0.7,  # max shared key-points / the smaller set, vs every object
+    # A detector's box misses its object a little, and differently in every frame: each edge of a
+    # boxed object's warped-view box moved by up to this fraction of the box's size (drawn per image,
+    # view and object from their own generator, so the pairs' other draws stay the same). 0 = the
+    # warped mask's exact box.
+    "box_jitter": 0.0,
     # Chance that an image also trains as one whole-frame object (all its key-points, the
     # strongest whole_frame_max_keypoints, positions normalised by the full frame; the warped
     # view may be cropped, below), the region relocalization queries send. The frame holds the
@@ -479,6 +484,17 @@ def _box_region(bbox: list[float], height: int, width: int):
     return prepare_regions([{"bbox": list(bbox)}], height, width)[0]
 
 
+def _jittered(box: list[float], offsets: np.ndarray, height: int, width: int) -> list[float]:
+    """``box`` with its edges x0, y0, x1, y1 moved by ``offsets`` (fractions of its width and height),
+    kept inside the image and at least a pixel wide and high."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    w, h = x1 - x0, y1 - y0
+    x0, x1 = x0 + offsets[0] * w, x1 + offsets[2] * w
+    y0, y1 = y0 + offsets[1] * h, y1 + offsets[3] * h
+    x0, y0 = min(max(x0, 0.0), width - 1.0), min(max(y0, 0.0), height - 1.0)
+    return [x0, y0, min(max(x1, x0 + 1.0), float(width)), min(max(y1, y0 + 1.0), float(height))]
+
+
 def _strongest(indices: np.ndarray, scores: np.ndarray, limit: int) -> np.ndarray:
     if indices.size <= limit:
         return indices
@@ -665,10 +681,18 @@ def object_pairs(
     bend = view.deformation
     maps = deformation_maps(bend, record.height, record.width) if bend is not None else None  # once per view
     owning = bool(conf["box_keypoint_ownership"])
+    jitter = float(conf["box_jitter"])
+    if jitter > 0:
+        key = zlib.crc32(np.ascontiguousarray(view.homography, np.float64).tobytes())
+        # Keyed by the object (instance index; random and neighbour boxes by their negative index), so
+        # another key-point conf, which may find other objects usable, moves each box the same way.
+        offsets = [np.random.default_rng([key, image_index, c[0] % 2**32]).uniform(-jitter, jitter, 4) for c in candidates]
     if owning:
         boxes_a = [list(c[4]) for c in candidates]
         boxes_b = [_mask_region(deform_mask(warp_mask(c[1], view.homography), bend, maps)) for c in candidates]
         boxes_b = [None if b.skip_reason is not None else list(b.bbox) for b in boxes_b]
+        if jitter > 0:
+            boxes_b = [None if b is None else _jittered(b, offsets[j], record.height, record.width) for j, b in enumerate(boxes_b)]
     for position, (object_index, mask, mask_keypoints, box_keypoints, box_a) in enumerate(candidates):
         warped = deform_mask(warp_mask(mask, view.homography), bend, maps)
         if conf["mask_augment"]:
@@ -678,7 +702,8 @@ def object_pairs(
             continue
         use_box = conf["box_probability"] > 0 and rng.random() < conf["box_probability"]
         if use_box:
-            spec = _box_region(spec.bbox, *warped.shape)
+            box_b = spec.bbox if jitter <= 0 else _jittered(spec.bbox, offsets[position], *warped.shape)
+            spec = _box_region(box_b, *warped.shape)
             if spec.skip_reason is not None:
                 continue
         inside_b = keypoints_in_region(features_b["keypoints"], spec)
