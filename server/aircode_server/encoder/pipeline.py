@@ -30,10 +30,9 @@ from .regions import (
     check_frame_scales,
     frame_encoding,
     frame_pooling_parts,
-    keypoints_in_region,
+    kept_keypoints,
     normalize_positions,
     object_encoding,
-    owned_keypoints,
     pool_descriptors,
     pool_with_extras,
     prepare_regions,
@@ -352,17 +351,9 @@ class EncoderPipeline:
     def _kept_keypoints(
         self, features: dict[str, np.ndarray], spec: Any, cap: int, others: list[list[float]] | None = None,
     ) -> np.ndarray:
-        """Indices of the key-points inside ``spec`` that a set keeps: all of them (less those it
-        shares out to ``others``, regions.owned_keypoints), or the strongest ``cap`` (in index order)
-        when there are more."""
-        inside = keypoints_in_region(features["keypoints"], spec)
-        if others:
-            inside = owned_keypoints(features["keypoints"], inside, spec.bbox, others, self.min_keypoints)
-        if inside.size > cap:
-            # Extractor rows are sorted by descending score, so the first ones are the strongest.
-            strongest = np.argsort(-features["scores"][inside], kind="stable")[:cap]
-            inside = np.sort(inside[strongest])
-        return inside
+        """Indices of the key-points inside ``spec`` that a set keeps (regions.kept_keypoints): all of
+        them, less those it shares out to ``others``, or the strongest ``cap`` when there are more."""
+        return kept_keypoints(features, spec, cap, others, self.min_keypoints)
 
     def encode(self, image: np.ndarray, regions: list[Any] | None = None) -> EncodedFrame:
         """Encode the objects of one frame.

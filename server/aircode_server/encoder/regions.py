@@ -228,6 +228,22 @@ def owned_keypoints(
     return inside[keep] if int(keep.sum()) >= min_keypoints else inside
 
 
+def kept_keypoints(
+    features: dict[str, np.ndarray], spec: RegionSpec, cap: int, others: list[list[float]] | None = None,
+    min_keypoints: int = 1,
+) -> np.ndarray:
+    """Indices of an extractor's key-points (``features``, rows by descending score) that a region's
+    set keeps: those inside ``spec``, less those it shares out to ``others`` (owned_keypoints, with
+    ``min_keypoints``), then the strongest ``cap`` (in index order) when there are more."""
+    inside = keypoints_in_region(features["keypoints"], spec)
+    if others:
+        inside = owned_keypoints(features["keypoints"], inside, spec.bbox, others, min_keypoints)
+    if inside.size > cap:
+        strongest = np.argsort(-features["scores"][inside], kind="stable")[:cap]
+        inside = np.sort(inside[strongest])
+    return inside
+
+
 def box_neighbours(specs: list[RegionSpec], boxed: list[bool] | None = None) -> list[list[list[float]]]:
     """For each of ``specs`` (the regions of one frame) the boxes of the other box regions posted with
     it, owned_keypoints' ``others``; [] for a mask or polygon region, which keeps every key-point

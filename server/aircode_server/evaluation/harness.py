@@ -17,9 +17,8 @@ from typing import Any, Callable
 import numpy as np
 from PIL import Image
 
-from aircode_server.encoder import keypoints_in_region, normalize_positions, prepare_regions
-from aircode_server.encoder.regions import owned_keypoints
-from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT, pool_with_extras
+from aircode_server.encoder import normalize_positions, prepare_regions
+from aircode_server.encoder.regions import MAX_KEYPOINTS_PER_OBJECT, kept_keypoints, pool_with_extras
 from aircode_server.encoder.keypoints import extract_at_scale
 from aircode_server.encoder.pipeline import to_gray
 
@@ -153,14 +152,10 @@ def object_set(
     spec = prepare_regions(None if region is None else [region], features["height"], features["width"])[0]
     if spec.skip_reason is not None:
         return spec.skip_reason
-    inside = keypoints_in_region(features["keypoints"], spec)
-    if others and region is not None and spec.mask is None:
-        inside = owned_keypoints(features["keypoints"], inside, spec.bbox, others, min_keypoints)
+    boxed = region is not None and spec.mask is None  # only box regions share out their overlaps
+    inside = kept_keypoints(features, spec, max_keypoints, others if boxed else None, min_keypoints)
     if inside.size < min_keypoints:
         return f"only {inside.size} key-points inside the region (minimum {min_keypoints})"
-    if inside.size > max_keypoints:
-        strongest = np.argsort(-features["scores"][inside], kind="stable")[:max_keypoints]
-        inside = np.sort(inside[strongest])
     positions = normalize_positions(features["keypoints"][inside], spec.bbox)
     return ObjectSet(positions, np.asarray(features["descriptors"][inside], np.float32), list(spec.bbox), region is None)
 
