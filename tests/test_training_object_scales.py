@@ -98,10 +98,13 @@ def test_object_scales_cli_records_each_candidates_threshold_on_the_card(tmp_pat
     assert set(entry["thresholds"]) == {"1", "1,0.5", served} and entry["thresholds"] == printed["thresholds"]
     assert info.model_card["threshold"] == 0.9 and info.model_card["view"] == card["view"]  # the rest of the card stays
     records = load_datasets([f"{COCO128}::val2017"], split="val")[:3]
+    # Boxes are cut as the service cuts boxes sent together (their overlaps shared out).
+    assert entry["box_ownership"] is True
+    view = {**card["view"], "box_keypoint_ownership": True}
     expected = object_scale_rows(source, records, build_keypoint_extractor("sift"), [(1.0,), (1.0, 0.5)],
-                                 cache_dir=tmp_path / "cache", view_conf=card["view"])
+                                 cache_dir=tmp_path / "cache", view_conf=view)
     expected += object_scale_rows(source, records, build_keypoint_extractor("sift", **OBJECT_KEYPOINT_CONF["sift"]),
-                                  [(1.0, 0.5)], cache_dir=tmp_path / "cache", view_conf=card["view"])
+                                  [(1.0, 0.5)], cache_dir=tmp_path / "cache", view_conf=view)
     assert entry["thresholds"]["1,0.5"] == pytest.approx(expected[1]["threshold"]["mask"])
     assert entry["thresholds"][served] == pytest.approx(expected[2]["threshold"]["mask"])
     assert [c["mean"] for c in entry["candidates"]] == pytest.approx([r["mean"] for r in expected])

@@ -540,11 +540,13 @@ def object_scales_card(
     scales) and ``best_key`` name the candidate with the highest mean AP, ties to fewer scales.
     Written by ``aircode-db object-scales`` and by every tool that writes new object tensors
     (train, average-weights, whiten, scale-positions), so that the file serves the service's
-    objects with a threshold validated for them. Raises ValueError when a set has fewer than 2
-    objects."""
+    objects with a threshold validated for them. The boxes of each view are cut as the service cuts
+    boxes sent together (regions.BOX_KEYPOINT_OWNERSHIP, ``box_ownership``). Raises ValueError when a
+    set has fewer than 2 objects."""
     from ..encoder.keypoints import build_keypoint_extractor
-    from ..encoder.regions import keypoint_conf_key, object_encoding_key
+    from ..encoder.regions import BOX_KEYPOINT_OWNERSHIP, keypoint_conf_key, object_encoding_key
 
+    view_conf = {**(view_conf or {}), "box_keypoint_ownership": BOX_KEYPOINT_OWNERSHIP}
     scales_in = [tuple(float(v) for v in c) for c in candidates]
     requested = {keypoint_conf_key(c): dict(c) for c in keypoint_confs}
     rows: list[dict[str, Any]] = []
@@ -567,7 +569,9 @@ def object_scales_card(
         "protocol": f"aircode-db train's validation objects (seed {validation_conf['seed']}) by mask, by box, and both "
         "against the warped view bent as well; each object's key-points detected again (under the candidate's "
         "key-point conf) on both views resized by each scale, its descriptor the normalised sum over the scales where "
-        "it has a pair; thresholds are best-F1 (match = score > threshold), keyed scales[;key-point conf]",
+        "it has a pair; thresholds are best-F1 (match = score > threshold), keyed scales[;key-point conf]"
+        + ("; the boxes of a view share out their overlaps, as the service's boxes sent together" if BOX_KEYPOINT_OWNERSHIP else ""),
+        "box_ownership": BOX_KEYPOINT_OWNERSHIP,
         "val_data": list(val_data),
         "num_val_images": len(records),
     }
