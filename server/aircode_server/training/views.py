@@ -26,7 +26,14 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..encoder.regions import RegionSpec, keypoints_in_region, normalize_positions, owned_keypoints, prepare_regions
+from ..encoder.regions import (
+    RegionSpec,
+    keypoints_in_region,
+    kept_keypoints,
+    normalize_positions,
+    owned_keypoints,
+    prepare_regions,
+)
 from .augment import (
     apply_homography,
     augment_mask,
@@ -729,10 +736,9 @@ def object_pairs(
                 points_b, descriptors_b = hidden
         inside_a = box_keypoints if use_box else mask_keypoints
         if owning and boxed:
-            in_box = keypoints_in_region(features_a["keypoints"], _box_region(box_a, record.height, record.width))
             others_a = [b for j, b in enumerate(boxes_a) if j != position]
-            owned = owned_keypoints(features_a["keypoints"], in_box, box_a, others_a, conf["min_keypoints"])
-            inside_a = _strongest(owned, features_a["scores"], limit)
+            inside_a = kept_keypoints(features_a, _box_region(box_a, record.height, record.width), limit, others_a,
+                                      conf["min_keypoints"])
         points_a, descriptors_a = features_a["keypoints"][inside_a], features_a["descriptors"][inside_a]
         if conf["subsample_probability"] > 0 and rng.random() < conf["subsample_probability"]:
             points_a, descriptors_a = subsample_keypoints(points_a, descriptors_a, rng, conf)
