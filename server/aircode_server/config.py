@@ -64,6 +64,16 @@ class Settings(BaseSettings):
         "than min_keypoints (docs/TRAINING.md 'After stage 35, fourth round': chosen on validation objects). "
         "False = each box describes every key-point inside it, as before",
     )
+    object_colour: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="weight w of an object's colour in its descriptor (encoder/colour.py): the region's rg-chromaticity "
+        "histogram takes the descriptor's last 64 entries, so two objects score (1 - w) x their AirCode similarity + "
+        "w x their colour's, and the default min_score mixes the two thresholds alike. AirCode sees gray key-points "
+        "only; colour separates people in different clothes under one camera (README 'Colour'), and moves with a "
+        "camera's white balance. 0 = AirCode alone (the default; frames posted without regions are never coloured)",
+    )
     min_keypoints: int = Field(5, ge=1)
     frame_pooling: bool = Field(
         True,

@@ -78,6 +78,7 @@ class AirCodeService:
             object_keypoint_conf=settings.object_keypoint_conf,
             object_max_keypoints=settings.object_max_keypoints,
             box_ownership=settings.box_keypoint_ownership,
+            object_colour=settings.object_colour,
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         store = Store(settings.data_dir, dim=2048, **settings.store_options())
@@ -114,6 +115,14 @@ class AirCodeService:
     def default_min_score(self) -> float:
         if self.settings.min_score is not None:
             return self.settings.min_score
+        from aircode_server.encoder.colour import colour_threshold
+
+        return colour_threshold(self.aircode_min_score, self.pipeline.object_colour)
+
+    @property
+    def aircode_min_score(self) -> float:
+        """The default match threshold of AirCode alone: the card's validated one for these objects,
+        else its scale-1 one, else FALLBACK_MIN_SCORE."""
         validated = self.object_scales_threshold
         if validated is not None:
             return validated

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .aircode import PRECISIONS, AirCode, AirCodeInference
+from .colour import check_colour_weight, colour_descriptor, fuse_colour, region_pixels
 from .errors import WeightsError
 from .keypoints import KEYPOINT_DIMS, build_keypoint_extractor, extract_at_scale
 from .regions import (
@@ -129,6 +130,10 @@ class EncoderPipeline:
             partly overlap, each to the box it lies deeper in (regions.owned_keypoints; nested boxes,
             masks and polygons keep all theirs), at every object scale, before the cap
             (regions.BOX_KEYPOINT_OWNERSHIP); False = each box keeps every key-point inside it.
+        object_colour: weight w in [0, 1) of an object's colour in its descriptor (colour.py: the
+            region's rg-chromaticity histogram takes the descriptor's last 64 entries, and two objects
+            score (1 - w) x their AirCode similarity + w x their colour's); 0 = AirCode alone, the
+            default. Region-less frames are never coloured.
     """
 
     def __init__(
@@ -151,6 +156,7 @@ class EncoderPipeline:
         object_keypoint_conf: dict[str, Any] | None = None,
         object_max_keypoints: int | None = None,
         box_ownership: bool = BOX_KEYPOINT_OWNERSHIP,
+        object_colour: float = 0.0,
     ):
         if keypoints not in KEYPOINT_DIMS:
             raise ValueError(f"unknown key-points backend {keypoints!r}; known: {sorted(KEYPOINT_DIMS)}")
@@ -174,6 +180,7 @@ class EncoderPipeline:
         self.max_keypoints_per_object = int(max_keypoints_per_object)
         self.object_max_keypoints = object_max_keypoints
         self.box_ownership = bool(box_ownership)
+        self.object_colour = check_colour_weight(object_colour)
         self.min_keypoints = int(min_keypoints)
         self.device = torch.device(device)
 
@@ -238,7 +245,8 @@ class EncoderPipeline:
         """The encoder of an object's (a sent region's) descriptor: the weights id, plus its
         ``object_encoding`` (image scales, key-point conf) when it is described otherwise than
         alone on the extractor's conf."""
-        extra = object_encoding(self.object_scales, self.object_keypoint_conf, self.object_max_keypoints, self.box_ownership)
+        extra = object_encoding(self.object_scales, self.object_keypoint_conf, self.object_max_keypoints, self.box_ownership,
+                                self.object_colour)
         return self.weights_id if extra is None else f"{self.weights_id}+{extra}"
 
     @property
@@ -398,6 +406,10 @@ class EncoderPipeline:
         elif regions is not None and sets and len(self.object_scales) > 1:
             scale_sets = self.object_scale_sets(gray, [spec for spec, _, _ in pending], [others for _, _, others in pending])
         descriptors = self.encode_objects(sets, [regions is None] * len(sets), scale_sets)
+        if regions is not None and self.object_colour and len(descriptors):
+            colours = np.stack([colour_descriptor(image, region_pixels(spec.bbox, spec.mask, height, width))
+                                for spec, _, _ in pending])
+            descriptors = fuse_colour(descriptors, colours, self.object_colour)
         for (spec, count, _), descriptor in zip(pending, descriptors):
             frame.objects.append(
                 EncodedObject(

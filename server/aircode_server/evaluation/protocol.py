@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..encoder.colour import check_colour_weight, colour_descriptor, fuse_colour, region_pixels
 from ..encoder.regions import box_neighbours, prepare_regions
 from ..query.relocalize import relocalize_dense
 from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
@@ -105,6 +106,21 @@ def cut_annotation(
     return object_set(features, region_of(obj), min_keypoints=min_keypoints, max_keypoints=max_keypoints, others=others)
 
 
+def _object_colour(obj: ObjectAnnotation, bbox: list[float], images: dict[str, np.ndarray]) -> np.ndarray:
+    """An annotation's colour descriptor (encoder/colour.py) from its frame's RGB image, which
+    ``images`` keeps for the frame's next objects (one frame at a time)."""
+    key = str(obj.image_path)
+    if key not in images:
+        from PIL import Image
+
+        images.clear()
+        with Image.open(obj.image_path) as im:
+            images[key] = np.asarray(im.convert("RGB"))
+    rgb = images[key]
+    mask = region_of(obj).get("mask") if obj.mask_path is not None else None
+    return colour_descriptor(rgb, region_pixels(bbox, mask, *rgb.shape[:2]))
+
+
 def frame_box_neighbours(objs: list[ObjectAnnotation], height: int, width: int) -> list[list[list[float]]]:
     """For each annotation of one frame the boxes of the frame's other box annotations, as the
     service shares out the overlaps of the boxes posted together (regions.box_neighbours); [] for
@@ -166,8 +182,13 @@ def evaluate_matching(
     bootstrap: int = 1000,
     object_scales: tuple[float, ...] = (1.0,),
     box_ownership: bool = False,
+    object_colour: float = 0.0,
 ) -> dict:
     """Object matching over frame pairs (t, t+d); see the module docstring.
+
+    ``object_colour`` w > 0: every method's rows are fused with each object's colour at weight w, as
+    the service's AIRCODE_OBJECT_COLOUR fuses an object's (encoder/colour.py: its region's pixels in
+    the frame's RGB image).
 
     ``box_ownership``: the boxes of one frame share out their overlaps as the service's
     (EncoderPipeline.box_ownership; ``cut`` gets ``others``), every method alike.
@@ -193,6 +214,9 @@ def evaluate_matching(
     index: dict[tuple[int, int], list[int]] = {}  # (sequence, frame) -> rows of entries
     anchors_per_seq: list[dict[int, list[int]]] = []
     skip_reasons: dict[str, int] = {}
+    colours: list[np.ndarray] = []  # per encoded object, with object_colour
+    images: dict[str, np.ndarray] = {}  # the frame's RGB image, for its objects' colour
+    check_colour_weight(object_colour)
     frames_used = 0
     skipped = 0
     sampling = []
@@ -228,6 +252,8 @@ def evaluate_matching(
                 if len(object_scales) > 1:
                     add_scales(got, region_of(obj), lambda s, p=obj.image_path: features(p, s), object_scales,
                                min_keypoints=min_keypoints, max_keypoints=max_keypoints, **extra)
+                if object_colour:
+                    colours.append(_object_colour(obj, got.bbox, images))
                 rows.append(len(sets))
                 entries.append((si, t, obj.identity))
                 folders.append(str(Path(obj.image_path).parent))
@@ -239,6 +265,8 @@ def evaluate_matching(
         if progress:
             print(f"  {dataset.name}: encoding {len(sets)} objects with {method.name}", flush=True)
         descriptors[method.name] = encode_all(method, sets)
+        if object_colour:
+            descriptors[method.name] = fuse_colour(descriptors[method.name], np.stack(colours), object_colour)
 
     identities = np.array([e[2] for e in entries], dtype=object)
     folder_of = np.array(folders, dtype=object)
@@ -303,6 +331,7 @@ def evaluate_matching(
     return {
         "kind": "matching",
         **({"object_scales": [float(v) for v in object_scales]} if len(object_scales) > 1 else {}),
+        **({"object_colour": float(object_colour)} if object_colour else {}),
         "gaps": result_gaps,
         "objects_encoded": len(sets),
         "objects_skipped": skipped,

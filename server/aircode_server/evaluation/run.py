@@ -108,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="each annotated box (and grid box) keeps every key-point inside it, instead of sharing out the "
                    "overlaps of a frame's boxes as the service's AIRCODE_BOX_KEYPOINT_OWNERSHIP does (the protocol "
                    "before it); every method gets the same key-points")
+    p.add_argument("--object-colour", type=float, default=0.0, metavar="W",
+                   help="weight of an object's colour in every method's descriptors of the matching sets, as the "
+                   "service's AIRCODE_OBJECT_COLOUR fuses it (encoder/colour.py), and in their thresholds (each mixed "
+                   "with the colour threshold alike); 0 = none, the default. Whole frames and grid boxes stay uncoloured")
     p.add_argument("--no-frame-pooling", action="store_true",
                    help="encode a region-less frame as one AirCode set, not pooled over its grids of boxes as the "
                    "service pools it (the protocol before frame pooling)")
@@ -295,6 +299,12 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     gaps = _parse_gaps(args.gaps)
     if args.bootstrap < 0:
         raise EvalError(f"--bootstrap must be >= 0, got {args.bootstrap}")
+    from aircode_server.encoder.colour import check_colour_weight
+
+    try:
+        check_colour_weight(args.object_colour)
+    except ValueError as exc:
+        raise EvalError(f"--object-colour: {exc}") from exc
     from aircode_server.encoder.regions import (
         FRAME_SCALES,
         OBJECT_SCALES,
@@ -463,6 +473,13 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             m.threshold = c["threshold"]
             m.threshold_source = f"F1-max on validation {calibrate_path} ({val.num_images} images, {len(val.view_a)} objects, warped views)"
         timing["calibration"] = time.perf_counter() - t0
+    if args.object_colour:
+        from aircode_server.encoder.colour import colour_threshold
+
+        for m in methods:
+            if m.threshold is not None and m.threshold_source != "--threshold":
+                m.threshold = colour_threshold(m.threshold, args.object_colour)
+                m.threshold_source += f", mixed with the colour threshold at weight {args.object_colour:g}"
 
     results: dict = {
         "config": {
@@ -486,6 +503,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             "max_keypoints_per_object": args.max_keypoints_per_object,  # whole frames
             "object_max_keypoints": object_cap,  # objects and grid boxes
             "box_ownership": pipeline_conf["box_ownership"],  # the boxes of a frame share out their overlaps
+            "object_colour": args.object_colour,  # weight of an object's colour in the matching sets' descriptors
             "aircode_frame_pooling": describe_frame_pooling(pipeline_conf["frame_pooling"]),
             "frame_scales": list(frame_scales),
             "object_scales": list(object_scales),
@@ -512,6 +530,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
                 ds, methods, object_features, gaps, max_frames=max_frames, max_pairs=max_pairs, seed=args.seed,
                 min_keypoints=args.min_keypoints, max_keypoints=object_cap, progress=progress,
                 bootstrap=args.bootstrap, object_scales=object_scales, box_ownership=pipeline_conf["box_ownership"],
+                object_colour=args.object_colour,
             )
             results["matching"][ds.name] = res
             cut = [s for s in res["sampling"] if s["frames_used"] < s["annotated_frames"]]
