@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -30,6 +31,13 @@ from aircode_server.encoder.colour import colour_descriptor, fuse_colour, region
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import machine_line
+
+
+def frame_number(path: Path) -> int:
+    digits = re.findall(r"\d+", path.stem)
+    if not digits:
+        raise SystemExit(f"--white-balance needs numbered frames, got {path.name}")
+    return int(digits[-1])
 
 
 class ColourCut:
@@ -50,7 +58,7 @@ class ColourCut:
 
             with Image.open(path) as im:
                 self._rgb = np.asarray(im.convert("RGB"))
-            if self.white_balance is not None and int(path.stem) % 2 == 1:
+            if self.white_balance is not None and frame_number(path) % 2 == 1:
                 gains = np.array([self.white_balance[0], 1.0, self.white_balance[1]], np.float32)
                 self._rgb = np.clip(self._rgb * gains, 0, 255).astype(np.uint8)
             self._image_path = path

@@ -197,3 +197,9 @@ def test_eval_object_colour_option(tmp_path):
     assert set(ap) == {"colour", "aircode", "aircode+C0.5", "meanpool", "meanpool+C0.5"}
     assert ap["meanpool+C0.5"][0] == pytest.approx(b["methods"]["meanpool"]["ap"])
     assert ap["meanpool"][0] == pytest.approx(a["methods"]["meanpool"]["ap"])
+    # --white-balance shifts the colour of odd frames only: the colour row moves, AirCode's does not.
+    assert bench.main(["--datasets", "mot", "--data-root", str(SHARED), "--gaps", "1", "--max-frames", "3",
+                       "--weights-list", "0.5", "--white-balance", "1.25", "0.8", "--cache-dir", str(tmp_path / "cache"),
+                       "--out", str(out)]) == 0
+    shifted = json.loads(out.read_text())["datasets"]["mot"]["ap"]
+    assert shifted["aircode"] == ap["aircode"] and shifted["colour"][0] < ap["colour"][0]

@@ -71,8 +71,9 @@ class Settings(BaseSettings):
         description="weight w of an object's colour in its descriptor (encoder/colour.py): the region's rg-chromaticity "
         "histogram takes the descriptor's last 64 entries, so two objects score (1 - w) x their AirCode similarity + "
         "w x their colour's, and the default min_score mixes the two thresholds alike. AirCode sees gray key-points "
-        "only; colour separates people in different clothes under one camera (README 'Colour'), and moves with a "
-        "camera's white balance. 0 = AirCode alone (the default; frames posted without regions are never coloured)",
+        "only; colour separates people in different clothes under one camera, and moves with a camera's white balance "
+        "(README 'Colour': 0.2 gained on real tracks also under simulated white-balance shifts, 0.5 lost there). 0 = "
+        "AirCode alone (the default; frames posted without regions are never coloured)",
     )
     min_keypoints: int = Field(5, ge=1)
     frame_pooling: bool = Field(
