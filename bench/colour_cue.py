@@ -27,7 +27,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from aircode_server.encoder.colour import colour_descriptor, fuse_colour, region_pixels
+from aircode_server.encoder.colour import (
+    colour_descriptor,
+    fuse_colour,
+    grey_world_gains,
+    region_pixels,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import machine_line
@@ -48,9 +53,9 @@ class ColourCut:
     white balance would; pairs at odd gaps then always join a shifted frame to an unshifted one.
     AirCode's gray key-points are never shifted: this isolates what such a shift does to C."""
 
-    def __init__(self, white_balance: tuple[float, float] | None = None):
-        self._image_path, self._rgb = None, None
-        self.white_balance = white_balance
+    def __init__(self, white_balance: tuple[float, float] | None = None, grey_world: bool = False):
+        self._image_path, self._rgb, self._gains = None, None, None
+        self.white_balance, self.grey_world = white_balance, grey_world
 
     def _image(self, path: Path) -> np.ndarray:
         if path != self._image_path:
@@ -61,6 +66,7 @@ class ColourCut:
             if self.white_balance is not None and frame_number(path) % 2 == 1:
                 gains = np.array([self.white_balance[0], 1.0, self.white_balance[1]], np.float32)
                 self._rgb = np.clip(self._rgb * gains, 0, 255).astype(np.uint8)
+            self._gains = grey_world_gains(self._rgb) if self.grey_world else None
             self._image_path = path
         return self._rgb
 
@@ -72,7 +78,7 @@ class ColourCut:
             return got
         rgb = self._image(Path(obj.image_path))
         region = region_of(obj)
-        got.colour = colour_descriptor(rgb, region_pixels(got.bbox, region.get("mask"), *rgb.shape[:2]))
+        got.colour = colour_descriptor(rgb, region_pixels(got.bbox, region.get("mask"), *rgb.shape[:2]), self._gains)
         return got
 
 
@@ -114,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--white-balance", type=float, nargs=2, default=None, metavar=("RED", "BLUE"),
                         help="scale the red and blue channels of every odd-numbered frame by these gains before its "
                         "colour is taken (a stress test of another camera's white balance; use odd --gaps)")
+    parser.add_argument("--grey-world", action="store_true",
+                        help="scale each frame's channels to a gray mean before its colour is taken (colour.grey_world_gains)")
     parser.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default: the eval's)")
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     args = parser.parse_args(argv)
@@ -143,13 +151,14 @@ def main(argv: list[str] | None = None) -> int:
 
     print(machine_line(), flush=True)
     print(f"weights {pipeline.weights_id}; object encoder {pipeline.object_encoder_version}", flush=True)
-    report = {"weights_id": pipeline.weights_id, "white_balance": args.white_balance, "datasets": {}}
+    report = {"weights_id": pipeline.weights_id, "white_balance": args.white_balance, "grey_world": args.grey_world,
+              "datasets": {}}
     for spec in args.datasets.split(","):
         ds = resolve_dataset(spec, args.data_root)
         t0 = time.perf_counter()
         res = evaluate_matching(
             ds, methods, features, gaps, max_frames=args.max_frames or None, seed=0,
-            max_keypoints=OBJECT_MAX_KEYPOINTS, cut=ColourCut(args.white_balance), bootstrap=args.bootstrap,
+            max_keypoints=OBJECT_MAX_KEYPOINTS, cut=ColourCut(args.white_balance, args.grey_world), bootstrap=args.bootstrap,
             object_scales=tuple(OBJECT_SCALES), box_ownership=pipeline.box_ownership,
         )
         memo.clear()

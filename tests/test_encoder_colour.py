@@ -21,6 +21,7 @@ from aircode_server.encoder.colour import (
     colour_threshold,
     flat_colour,
     fuse_colour,
+    grey_world_gains,
     region_pixels,
 )
 from conftest import ops_server_env
@@ -62,6 +63,24 @@ def test_histogram_of_hand_made_regions():
     mask[2:4, 12:15] = True
     np.testing.assert_array_equal(region_pixels([0, 0, 20, 10], mask, 10, 20), mask)
     np.testing.assert_allclose(colour_descriptor(rgb, mask), np.eye(COLOUR_DIM)[bin_of(0.0, 0.5)], atol=1e-6)
+
+
+def test_grey_world_undoes_a_white_balance():
+    """Grey-world gains make the frame's mean gray; a camera's channel gains then cancel, so an
+    object's balanced colour is the same under another white balance (up to rounding to uint8)."""
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(40, 200, size=(60, 80, 3)).astype(np.uint8)
+    rgb[..., 2] //= 2  # a bluish-poor frame
+    gains = grey_world_gains(rgb)
+    means = rgb.reshape(-1, 3).mean(axis=0)
+    np.testing.assert_allclose(means * gains, means.mean(), rtol=1e-5)
+    assert grey_world_gains(np.zeros((60, 80), np.uint8)) is None
+    inside = region_pixels([10, 10, 50, 40], None, 60, 80)
+    shifted = np.clip(rgb * np.array([1.2, 1.0, 0.8]), 0, 255).astype(np.uint8)
+    plain, moved = colour_descriptor(rgb, inside), colour_descriptor(shifted, inside)
+    balanced = colour_descriptor(rgb, inside, gains)
+    rebalanced = colour_descriptor(shifted, inside, grey_world_gains(shifted))
+    assert float(plain @ moved) < 0.96 and float(balanced @ rebalanced) > 0.9995
 
 
 @settings(max_examples=60, deadline=None)
@@ -127,6 +146,15 @@ def test_pipeline_fuses_each_regions_colour_and_names_it(rgb):
         np.testing.assert_array_equal(whole.objects[0].descriptor, whole_plain.objects[0].descriptor)
         with pytest.raises(ValueError, match="colour weight"):
             EncoderPipeline(object_colour=1.0)
+        # Grey-world balancing: named in the encoder, each region's colour balanced by its frame's gains.
+        grey = EncoderPipeline(object_colour=0.3, object_colour_grey_world=True)
+        assert grey.object_encoder_version == plain.object_encoder_version + ";colour=0.3,grey-world"
+        assert EncoderPipeline(object_colour_grey_world=True).object_encoder_version == plain.object_encoder_version
+        gains = grey_world_gains(rgb)
+        balanced = np.stack([colour_descriptor(rgb, region_pixels(o.bbox, mask if o.region_index == 2 else None, 480, 640),
+                                               gains) for o in base.objects])
+        np.testing.assert_allclose(np.stack([o.descriptor for o in grey.encode(rgb, regions).objects]),
+                                   fuse_colour(np.stack([o.descriptor for o in base.objects]), balanced, 0.3), atol=1e-6)
     finally:
         torch.set_num_threads(before)
 
@@ -186,6 +214,10 @@ def test_eval_object_colour_option(tmp_path):
     assert a["num_pairs"] == b["num_pairs"] and a["num_positives"] == b["num_positives"]
     assert a["methods"]["meanpool"]["ap"] != b["methods"]["meanpool"]["ap"]
     assert eval_main([*common, "--out", str(tmp_path / "bad"), "--object-colour", "1"]) == 2
+    assert eval_main([*common, "--out", str(tmp_path / "grey"), "--object-colour", "0.5", "--object-colour-grey-world"]) == 0
+    grey = json.loads((tmp_path / "grey" / "results.json").read_text())
+    assert grey["config"]["object_colour_grey_world"] is True and grey["matching"]["mot"]["object_colour_grey_world"]
+    assert grey["matching"]["mot"]["gaps"]["1"]["methods"]["meanpool"]["ap"] != b["methods"]["meanpool"]["ap"]
     # bench/colour_cue.py scores the same fusion on the same pairs (one run, a row per weight).
     spec = importlib.util.spec_from_file_location("colour_cue", ROOT / "bench" / "colour_cue.py")
     bench = importlib.util.module_from_spec(spec)

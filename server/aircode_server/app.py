@@ -45,7 +45,7 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
                 "this server's queries mean nothing; re-ingest their frames, or serve the weights and "
                 "frame and object settings that made them (AIRCODE_WEIGHTS_PATH, AIRCODE_FRAME_SCALES, AIRCODE_FRAME_POOLING, "
                 "AIRCODE_OBJECT_SCALES, AIRCODE_OBJECT_KEYPOINT_CONF, AIRCODE_OBJECT_MAX_KEYPOINTS, AIRCODE_BOX_KEYPOINT_OWNERSHIP, "
-                "AIRCODE_OBJECT_COLOUR)",
+                "AIRCODE_OBJECT_COLOUR, AIRCODE_OBJECT_COLOUR_GREY_WORLD)",
                 sum(other.values()), ", ".join(f"{v}: {n}" for v, n in sorted(other.items())),
                 " or ".join(svc.encoder_versions),
             )

@@ -75,6 +75,12 @@ class Settings(BaseSettings):
         "(README 'Colour': 0.2 gained on real tracks also under simulated white-balance shifts, 0.5 lost there). 0 = "
         "AirCode alone (the default; frames posted without regions are never coloured)",
     )
+    object_colour_grey_world: bool = Field(
+        False,
+        description="with object_colour: take each frame's colour after scaling its channels to a gray mean (grey-world "
+        "colour constancy), which undoes a camera's white balance (README 'Colour': on real tracks it made colour "
+        "immune to simulated shifts; it moves with what the frame shows, and cost DAVIS's large objects a little)",
+    )
     min_keypoints: int = Field(5, ge=1)
     frame_pooling: bool = Field(
         True,

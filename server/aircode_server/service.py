@@ -79,6 +79,7 @@ class AirCodeService:
             object_max_keypoints=settings.object_max_keypoints,
             box_ownership=settings.box_keypoint_ownership,
             object_colour=settings.object_colour,
+            object_colour_grey_world=settings.object_colour_grey_world,
         )
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         store = Store(settings.data_dir, dim=2048, **settings.store_options())

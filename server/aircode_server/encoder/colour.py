@@ -30,8 +30,8 @@ MIN_INTENSITY_SUM = 60  # R + G + B below this: too dark for a stable chromatici
 
 # The match threshold of the colour descriptors alone: the best-F1 threshold of C on the real tracks of
 # OpenCV's vtest.avi (bench/pseudo_tracks.py, validation, not an eval set; its mean over d = 1, 3, 5, 10;
-# bench/colour_cue.py, README "Colour"). The default min_score with colour weight w is
-# (1 - w) x AirCode's + w x this (colour_threshold).
+# bench/colour_cue.py, README "Colour"; 0.9785 with grey-world balancing, so one constant serves both).
+# The default min_score with colour weight w is (1 - w) x AirCode's + w x this (colour_threshold).
 COLOUR_THRESHOLD = 0.9778
 
 
@@ -56,12 +56,25 @@ def flat_colour() -> np.ndarray:
     return np.full(COLOUR_DIM, 1.0 / math.sqrt(COLOUR_DIM), np.float32)
 
 
-def colour_descriptor(rgb: np.ndarray, inside: np.ndarray) -> np.ndarray:
-    """C of the pixels of ``rgb`` ((H, W, 3) uint8, RGB order) where ``inside`` ((H, W) bool) holds;
-    a gray image ((H, W)) or a region with no pixel bright enough gets the flat histogram."""
+def grey_world_gains(rgb: np.ndarray) -> np.ndarray | None:
+    """Per-channel gains that make the frame's mean colour gray (grey-world colour constancy): the
+    mean of the three channel means over each channel's mean. A camera's white balance scales the
+    channels, and these gains undo it; None for a gray image."""
+    if rgb.ndim != 3 or rgb.shape[2] < 3:
+        return None
+    means = np.maximum(rgb[..., :3].reshape(-1, 3).astype(np.float64).mean(axis=0), 1.0)
+    return (means.mean() / means).astype(np.float32)
+
+
+def colour_descriptor(rgb: np.ndarray, inside: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
+    """C of the pixels of ``rgb`` ((H, W, 3) uint8, RGB order) where ``inside`` ((H, W) bool) holds,
+    each channel first scaled by ``gains`` (grey_world_gains of the frame) when given; a gray image
+    ((H, W)) or a region with no pixel bright enough gets the flat histogram."""
     if rgb.ndim != 3 or rgb.shape[2] < 3:
         return flat_colour()
     pixels = rgb[..., :3][inside].astype(np.float32)
+    if gains is not None:
+        pixels *= np.asarray(gains, np.float32)
     total = pixels.sum(axis=1)
     bright = total >= MIN_INTENSITY_SUM
     if not bright.any():

@@ -15,7 +15,13 @@ import numpy as np
 import torch
 
 from .aircode import PRECISIONS, AirCode, AirCodeInference
-from .colour import check_colour_weight, colour_descriptor, fuse_colour, region_pixels
+from .colour import (
+    check_colour_weight,
+    colour_descriptor,
+    fuse_colour,
+    grey_world_gains,
+    region_pixels,
+)
 from .errors import WeightsError
 from .keypoints import KEYPOINT_DIMS, build_keypoint_extractor, extract_at_scale
 from .regions import (
@@ -134,6 +140,9 @@ class EncoderPipeline:
             region's rg-chromaticity histogram takes the descriptor's last 64 entries, and two objects
             score (1 - w) x their AirCode similarity + w x their colour's); 0 = AirCode alone, the
             default. Region-less frames are never coloured.
+        object_colour_grey_world: the colour is taken after scaling the frame's channels to a gray
+            mean (colour.grey_world_gains), which undoes a camera's white balance and moves with what
+            the frame shows; only with ``object_colour``.
     """
 
     def __init__(
@@ -157,6 +166,7 @@ class EncoderPipeline:
         object_max_keypoints: int | None = None,
         box_ownership: bool = BOX_KEYPOINT_OWNERSHIP,
         object_colour: float = 0.0,
+        object_colour_grey_world: bool = False,
     ):
         if keypoints not in KEYPOINT_DIMS:
             raise ValueError(f"unknown key-points backend {keypoints!r}; known: {sorted(KEYPOINT_DIMS)}")
@@ -181,6 +191,7 @@ class EncoderPipeline:
         self.object_max_keypoints = object_max_keypoints
         self.box_ownership = bool(box_ownership)
         self.object_colour = check_colour_weight(object_colour)
+        self.object_colour_grey_world = bool(object_colour_grey_world) and self.object_colour > 0.0
         self.min_keypoints = int(min_keypoints)
         self.device = torch.device(device)
 
@@ -246,7 +257,7 @@ class EncoderPipeline:
         ``object_encoding`` (image scales, key-point conf) when it is described otherwise than
         alone on the extractor's conf."""
         extra = object_encoding(self.object_scales, self.object_keypoint_conf, self.object_max_keypoints, self.box_ownership,
-                                self.object_colour)
+                                self.object_colour, self.object_colour_grey_world)
         return self.weights_id if extra is None else f"{self.weights_id}+{extra}"
 
     @property
@@ -407,7 +418,8 @@ class EncoderPipeline:
             scale_sets = self.object_scale_sets(gray, [spec for spec, _, _ in pending], [others for _, _, others in pending])
         descriptors = self.encode_objects(sets, [regions is None] * len(sets), scale_sets)
         if regions is not None and self.object_colour and len(descriptors):
-            colours = np.stack([colour_descriptor(image, region_pixels(spec.bbox, spec.mask, height, width))
+            gains = grey_world_gains(image) if self.object_colour_grey_world else None
+            colours = np.stack([colour_descriptor(image, region_pixels(spec.bbox, spec.mask, height, width), gains)
                                 for spec, _, _ in pending])
             descriptors = fuse_colour(descriptors, colours, self.object_colour)
         for (spec, count, _), descriptor in zip(pending, descriptors):

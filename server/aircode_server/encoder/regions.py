@@ -328,13 +328,14 @@ def object_encoding_key(scales: Any, keypoint_conf: dict[str, Any] | None = None
 
 def object_encoding(
     scales: tuple[float, ...], keypoint_conf: dict[str, Any] | None = None, max_keypoints: int = MAX_KEYPOINTS_PER_OBJECT,
-    box_ownership: bool = False, colour: float = 0.0,
+    box_ownership: bool = False, colour: float = 0.0, colour_grey_world: bool = False,
 ) -> str | None:
     """How an object (a sent region) is described beyond the weights:
     ``objects:scales=1,0.71;keypoints=contrast_threshold:0.02,max_keypoints:-1;cap=128;boxes=owned;colour=0.3``
     (each part only when it differs from the region alone at scale 1 on the extractor's conf, cut at
-    MAX_KEYPOINTS_PER_OBJECT key-points, boxes not sharing out their overlaps, no colour), or None for
-    that plain encoding, which the bare weights id has always named."""
+    MAX_KEYPOINTS_PER_OBJECT key-points, boxes not sharing out their overlaps, no colour; a colour taken
+    after grey-world balancing reads ``colour=0.3,grey-world``), or None for that plain encoding, which
+    the bare weights id has always named."""
     parts = [] if tuple(scales) == (1.0,) else [f"scales={object_scales_key(scales)}"]
     if keypoint_conf:
         parts.append(f"keypoints={keypoint_conf_key(keypoint_conf)}")
@@ -343,7 +344,7 @@ def object_encoding(
     if box_ownership:
         parts.append("boxes=owned")
     if colour:
-        parts.append(f"colour={float(colour):g}")
+        parts.append(f"colour={float(colour):g}" + (",grey-world" if colour_grey_world else ""))
     return f"objects:{';'.join(parts)}" if parts else None
 
 

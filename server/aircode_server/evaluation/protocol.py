@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..encoder.colour import check_colour_weight, colour_descriptor, fuse_colour, region_pixels
+from ..encoder.colour import check_colour_weight, colour_descriptor, fuse_colour, grey_world_gains, region_pixels
 from ..encoder.regions import box_neighbours, prepare_regions
 from ..query.relocalize import relocalize_dense
 from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
@@ -106,19 +106,23 @@ def cut_annotation(
     return object_set(features, region_of(obj), min_keypoints=min_keypoints, max_keypoints=max_keypoints, others=others)
 
 
-def _object_colour(obj: ObjectAnnotation, bbox: list[float], images: dict[str, np.ndarray]) -> np.ndarray:
-    """An annotation's colour descriptor (encoder/colour.py) from its frame's RGB image, which
-    ``images`` keeps for the frame's next objects (one frame at a time)."""
+def _object_colour(
+    obj: ObjectAnnotation, bbox: list[float], images: dict[str, tuple], grey_world: bool = False,
+) -> np.ndarray:
+    """An annotation's colour descriptor (encoder/colour.py) from its frame's RGB image (balanced
+    to a gray mean with ``grey_world``), which ``images`` keeps for the frame's next objects (one
+    frame at a time)."""
     key = str(obj.image_path)
     if key not in images:
         from PIL import Image
 
         images.clear()
         with Image.open(obj.image_path) as im:
-            images[key] = np.asarray(im.convert("RGB"))
-    rgb = images[key]
+            rgb = np.asarray(im.convert("RGB"))
+        images[key] = (rgb, grey_world_gains(rgb) if grey_world else None)
+    rgb, gains = images[key]
     mask = region_of(obj).get("mask") if obj.mask_path is not None else None
-    return colour_descriptor(rgb, region_pixels(bbox, mask, *rgb.shape[:2]))
+    return colour_descriptor(rgb, region_pixels(bbox, mask, *rgb.shape[:2]), gains)
 
 
 def frame_box_neighbours(objs: list[ObjectAnnotation], height: int, width: int) -> list[list[list[float]]]:
@@ -183,12 +187,14 @@ def evaluate_matching(
     object_scales: tuple[float, ...] = (1.0,),
     box_ownership: bool = False,
     object_colour: float = 0.0,
+    object_colour_grey_world: bool = False,
 ) -> dict:
     """Object matching over frame pairs (t, t+d); see the module docstring.
 
     ``object_colour`` w > 0: every method's rows are fused with each object's colour at weight w, as
     the service's AIRCODE_OBJECT_COLOUR fuses an object's (encoder/colour.py: its region's pixels in
-    the frame's RGB image).
+    the frame's RGB image; ``object_colour_grey_world``: after grey-world balancing, as
+    AIRCODE_OBJECT_COLOUR_GREY_WORLD).
 
     ``box_ownership``: the boxes of one frame share out their overlaps as the service's
     (EncoderPipeline.box_ownership; ``cut`` gets ``others``), every method alike.
@@ -215,7 +221,7 @@ def evaluate_matching(
     anchors_per_seq: list[dict[int, list[int]]] = []
     skip_reasons: dict[str, int] = {}
     colours: list[np.ndarray] = []  # per encoded object, with object_colour
-    images: dict[str, np.ndarray] = {}  # the frame's RGB image, for its objects' colour
+    images: dict[str, tuple] = {}  # the frame's RGB image and its grey-world gains, for its objects' colour
     check_colour_weight(object_colour)
     frames_used = 0
     skipped = 0
@@ -253,7 +259,7 @@ def evaluate_matching(
                     add_scales(got, region_of(obj), lambda s, p=obj.image_path: features(p, s), object_scales,
                                min_keypoints=min_keypoints, max_keypoints=max_keypoints, **extra)
                 if object_colour:
-                    colours.append(_object_colour(obj, got.bbox, images))
+                    colours.append(_object_colour(obj, got.bbox, images, object_colour_grey_world))
                 rows.append(len(sets))
                 entries.append((si, t, obj.identity))
                 folders.append(str(Path(obj.image_path).parent))
@@ -331,7 +337,8 @@ def evaluate_matching(
     return {
         "kind": "matching",
         **({"object_scales": [float(v) for v in object_scales]} if len(object_scales) > 1 else {}),
-        **({"object_colour": float(object_colour)} if object_colour else {}),
+        **({"object_colour": float(object_colour), "object_colour_grey_world": bool(object_colour_grey_world)}
+           if object_colour else {}),
         "gaps": result_gaps,
         "objects_encoded": len(sets),
         "objects_skipped": skipped,

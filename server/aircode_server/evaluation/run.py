@@ -112,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of an object's colour in every method's descriptors of the matching sets, as the "
                    "service's AIRCODE_OBJECT_COLOUR fuses it (encoder/colour.py), and in their thresholds (each mixed "
                    "with the colour threshold alike); 0 = none, the default. Whole frames and grid boxes stay uncoloured")
+    p.add_argument("--object-colour-grey-world", action="store_true",
+                   help="with --object-colour: take each frame's colour after grey-world balancing, as the service's "
+                   "AIRCODE_OBJECT_COLOUR_GREY_WORLD")
     p.add_argument("--no-frame-pooling", action="store_true",
                    help="encode a region-less frame as one AirCode set, not pooled over its grids of boxes as the "
                    "service pools it (the protocol before frame pooling)")
@@ -504,6 +507,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
             "object_max_keypoints": object_cap,  # objects and grid boxes
             "box_ownership": pipeline_conf["box_ownership"],  # the boxes of a frame share out their overlaps
             "object_colour": args.object_colour,  # weight of an object's colour in the matching sets' descriptors
+            "object_colour_grey_world": bool(args.object_colour_grey_world and args.object_colour),
             "aircode_frame_pooling": describe_frame_pooling(pipeline_conf["frame_pooling"]),
             "frame_scales": list(frame_scales),
             "object_scales": list(object_scales),
@@ -530,7 +534,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
                 ds, methods, object_features, gaps, max_frames=max_frames, max_pairs=max_pairs, seed=args.seed,
                 min_keypoints=args.min_keypoints, max_keypoints=object_cap, progress=progress,
                 bootstrap=args.bootstrap, object_scales=object_scales, box_ownership=pipeline_conf["box_ownership"],
-                object_colour=args.object_colour,
+                object_colour=args.object_colour, object_colour_grey_world=args.object_colour_grey_world,
             )
             results["matching"][ds.name] = res
             cut = [s for s in res["sampling"] if s["frames_used"] < s["annotated_frames"]]
