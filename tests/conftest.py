@@ -16,6 +16,17 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "datasets"
 
 
+@pytest.fixture(scope="session")
+def rgb():
+    """A real COCO frame (640 x 480 RGB uint8) for the encoder tests; skipped without the datasets."""
+    import cv2
+
+    path = SHARED / "coco128" / "images" / "train2017" / "000000000009.jpg"
+    if not path.is_file():
+        pytest.skip(f"dataset image {path} not available")
+    return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -30,7 +30,6 @@ from hypothesis import strategies as st
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "datasets"
-COCO = SHARED / "coco128" / "images" / "train2017"
 
 
 def bin_of(r: float, g: float) -> int:
@@ -50,7 +49,10 @@ def test_histogram_of_hand_made_regions():
     assert np.linalg.norm(c) == pytest.approx(1.0)
     # A region holds only its own pixels; chromaticity ignores intensity (a shadow changes nothing).
     left = region_pixels([-0.5, -0.5, 9.5, 9.5], None, 10, 20)
-    assert left.sum() == 100 and left[:, :10].all()
+    picked = np.zeros((10, 20), bool)
+    picked[left] = True
+    assert picked.sum() == 100 and picked[:, :10].all()
+    assert region_pixels([2.4, 1.6, 7.5, 30], None, 10, 20) == (slice(2, 10), slice(2, 8))  # centres inside, clipped
     shaded = rgb.copy()
     shaded[:, :5] = (100, 0, 0)
     np.testing.assert_allclose(colour_descriptor(shaded, left), np.eye(COLOUR_DIM)[bin_of(1.0, 0.0)], atol=1e-6)
@@ -109,14 +111,6 @@ def test_bad_colour_weights_are_refused():
         fuse_colour(np.ones((2, 2048), np.float32), np.ones((1, COLOUR_DIM), np.float32), 0.3)
     assert colour_threshold(0.2, 0.0) == pytest.approx(0.2)
     assert colour_threshold(0.2, 0.25) == pytest.approx(0.75 * 0.2 + 0.25 * COLOUR_THRESHOLD)
-
-
-@pytest.fixture(scope="module")
-def rgb() -> np.ndarray:
-    path = COCO / "000000000009.jpg"
-    if not path.is_file():
-        pytest.skip(f"dataset image {path} not available")
-    return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
 
 
 def test_pipeline_fuses_each_regions_colour_and_names_it(rgb):
@@ -235,3 +229,23 @@ def test_eval_object_colour_option(tmp_path):
                        "--out", str(out)]) == 0
     shifted = json.loads(out.read_text())["datasets"]["mot"]["ap"]
     assert shifted["aircode"] == ap["aircode"] and shifted["colour"][0] < ap["colour"][0]
+
+
+def test_grey_world_without_colour_is_named_at_start(tmp_path, caplog):
+    """Grey-world balancing alone colours nothing; the server says so at start."""
+    import torch
+    from aircode_server.app import create_app
+    from aircode_server.config import Settings
+    from fastapi.testclient import TestClient
+
+    said = "AIRCODE_OBJECT_COLOUR_GREY_WORLD is set but AIRCODE_OBJECT_COLOUR is 0"
+    try:
+        for name, extra, warned in (("alone", {}, True), ("with", {"object_colour": 0.2}, False)):
+            caplog.clear()
+            app = create_app(Settings(data_dir=tmp_path / name, object_colour_grey_world=True, **extra))
+            with caplog.at_level("WARNING", logger="aircode_server"), TestClient(app) as client:
+                encoder = client.get("/healthz").json()["object_encoder"]
+            assert (said in caplog.text) == warned
+            assert ("colour" not in encoder) if warned else encoder.endswith(";colour=0.2,grey-world")
+    finally:
+        torch.set_flush_denormal(False)

@@ -18,8 +18,6 @@ from aircode_server.encoder.regions import (
 )
 from aircode_server.encoder.weights import default_weights_path, save_weights
 
-COCO = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "coco128" / "images" / "train2017"
-
 
 @pytest.fixture(autouse=True)
 def _one_thread():
@@ -27,14 +25,6 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def rgb() -> np.ndarray:
-    path = COCO / "000000000009.jpg"
-    if not path.is_file():
-        pytest.skip(f"dataset image {path} not available")
-    return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -124,14 +123,6 @@ def test_validation_whitens_whole_frames_only():
     np.testing.assert_allclose(after[1], before[1], atol=1e-6)  # an object: as it was
     np.testing.assert_allclose(after[[0, 2]], plain_whitened := whitened.whiten_frames(before[[0, 2]]), atol=1e-5)
     assert not np.allclose(plain_whitened, before[[0, 2]], atol=1e-3)
-
-
-@pytest.fixture(scope="module")
-def rgb() -> np.ndarray:
-    path = COCO128 / "images" / "train2017" / "000000000009.jpg"
-    if not path.is_file():
-        pytest.skip(f"dataset image {path} not available")
-    return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
 
 
 def test_the_service_whitens_a_region_less_frame_and_leaves_objects_as_they_were(tmp_path, rgb):

@@ -49,6 +49,8 @@ def create_app(settings: Settings | None = None, *, service=None) -> FastAPI:
                 sum(other.values()), ", ".join(f"{v}: {n}" for v, n in sorted(other.items())),
                 " or ".join(svc.encoder_versions),
             )
+        if settings.object_colour_grey_world and not settings.object_colour:
+            log.warning("AIRCODE_OBJECT_COLOUR_GREY_WORLD is set but AIRCODE_OBJECT_COLOUR is 0: objects carry no colour")
         plain = tuple(svc.pipeline.object_scales) == (1.0,) and not svc.pipeline.object_keypoint_conf
         if settings.min_score is None and not svc.object_cap_validated:
             log.warning(

@@ -20,6 +20,7 @@ of A (the whitened output weighs every entry alike, and 64 of 2,048 is 3 % of it
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -62,17 +63,18 @@ def grey_world_gains(rgb: np.ndarray) -> np.ndarray | None:
     channels, and these gains undo it; None for a gray image."""
     if rgb.ndim != 3 or rgb.shape[2] < 3:
         return None
-    means = np.maximum(rgb[..., :3].reshape(-1, 3).astype(np.float64).mean(axis=0), 1.0)
+    means = np.maximum(rgb[..., :3].mean(axis=(0, 1), dtype=np.float64), 1.0)  # no float copy of the frame
     return (means.mean() / means).astype(np.float32)
 
 
-def colour_descriptor(rgb: np.ndarray, inside: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
-    """C of the pixels of ``rgb`` ((H, W, 3) uint8, RGB order) where ``inside`` ((H, W) bool) holds,
-    each channel first scaled by ``gains`` (grey_world_gains of the frame) when given; a gray image
-    ((H, W)) or a region with no pixel bright enough gets the flat histogram."""
+def colour_descriptor(rgb: np.ndarray, inside: Any, gains: np.ndarray | None = None) -> np.ndarray:
+    """C of the pixels of ``rgb`` ((H, W, 3) uint8, RGB order) that ``inside`` selects (region_pixels:
+    an (H, W) bool mask or a box's (rows, cols) slices), each channel first scaled by ``gains``
+    (grey_world_gains of the frame) when given; a gray image ((H, W)) or a region with no pixel
+    bright enough gets the flat histogram."""
     if rgb.ndim != 3 or rgb.shape[2] < 3:
         return flat_colour()
-    pixels = rgb[..., :3][inside].astype(np.float32)
+    pixels = rgb[..., :3][inside].reshape(-1, 3).astype(np.float32)
     if gains is not None:
         pixels *= np.asarray(gains, np.float32)
     total = pixels.sum(axis=1)
@@ -86,17 +88,16 @@ def colour_descriptor(rgb: np.ndarray, inside: np.ndarray, gains: np.ndarray | N
     return np.sqrt(counts / counts.sum()).astype(np.float32)
 
 
-def region_pixels(bbox: list[float], mask: np.ndarray | None, height: int, width: int) -> np.ndarray:
-    """The (H, W) bool pixels of a region: its mask, else the pixels whose centres lie in its box."""
+def region_pixels(bbox: list[float], mask: np.ndarray | None, height: int, width: int) -> np.ndarray | tuple[slice, slice]:
+    """A region's pixels, as an index into an (H, W) image: its (H, W) bool mask, else the (rows, cols)
+    slices of the pixels whose centres lie in its box (no frame-sized mask per box)."""
     if mask is not None:
         return np.asarray(mask, bool)
     x0, y0, x1, y1 = bbox
     # Pixel (r, c) has its centre at (c, r) and covers [c - 0.5, c + 0.5].
     cols = slice(max(0, math.ceil(x0 - 0.5)), min(width, math.floor(x1 - 0.5) + 1))
     rows = slice(max(0, math.ceil(y0 - 0.5)), min(height, math.floor(y1 - 0.5) + 1))
-    inside = np.zeros((height, width), bool)
-    inside[rows, cols] = True
-    return inside
+    return rows, cols
 
 
 def fuse_colour(descriptors: np.ndarray, colours: np.ndarray, weight: float) -> np.ndarray:
