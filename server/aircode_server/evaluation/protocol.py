@@ -107,11 +107,11 @@ def cut_annotation(
 
 
 def _object_colour(
-    obj: ObjectAnnotation, bbox: list[float], images: dict[str, tuple], grey_world: bool = False,
+    obj: ObjectAnnotation, region: dict, bbox: list[float], images: dict[str, tuple], grey_world: bool = False,
 ) -> np.ndarray:
-    """An annotation's colour descriptor (encoder/colour.py) from its frame's RGB image (balanced
-    to a gray mean with ``grey_world``), which ``images`` keeps for the frame's next objects (one
-    frame at a time)."""
+    """An annotation's colour descriptor (encoder/colour.py): its ``region`` (region_of) at ``bbox`` in
+    its frame's RGB image (balanced to a gray mean with ``grey_world``), which ``images`` keeps for
+    the frame's next objects (one frame at a time)."""
     key = str(obj.image_path)
     if key not in images:
         from PIL import Image
@@ -121,8 +121,7 @@ def _object_colour(
             rgb = np.asarray(im.convert("RGB"))
         images[key] = (rgb, grey_world_gains(rgb) if grey_world else None)
     rgb, gains = images[key]
-    mask = region_of(obj).get("mask") if obj.mask_path is not None else None
-    return colour_descriptor(rgb, region_pixels(bbox, mask, *rgb.shape[:2]), gains)
+    return colour_descriptor(rgb, region_pixels(bbox, region.get("mask"), *rgb.shape[:2]), gains)
 
 
 def frame_box_neighbours(objs: list[ObjectAnnotation], height: int, width: int) -> list[list[list[float]]]:
@@ -255,11 +254,12 @@ def evaluate_matching(
                     reason = f"fewer than {min_keypoints} key-points" if got.startswith("only") else got
                     skip_reasons[reason] = skip_reasons.get(reason, 0) + 1
                     continue
+                region = region_of(obj) if len(object_scales) > 1 or object_colour else None  # a mask is read once
                 if len(object_scales) > 1:
-                    add_scales(got, region_of(obj), lambda s, p=obj.image_path: features(p, s), object_scales,
+                    add_scales(got, region, lambda s, p=obj.image_path: features(p, s), object_scales,
                                min_keypoints=min_keypoints, max_keypoints=max_keypoints, **extra)
                 if object_colour:
-                    colours.append(_object_colour(obj, got.bbox, images, object_colour_grey_world))
+                    colours.append(_object_colour(obj, region, got.bbox, images, object_colour_grey_world))
                 rows.append(len(sets))
                 entries.append((si, t, obj.identity))
                 folders.append(str(Path(obj.image_path).parent))
