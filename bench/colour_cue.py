@@ -27,12 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from aircode_server.encoder.colour import (
-    colour_descriptor,
-    fuse_colour,
-    grey_world_gains,
-    region_pixels,
-)
+from aircode_server.encoder.colour import fuse_colour
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import machine_line
@@ -46,7 +41,8 @@ def frame_number(path: Path) -> int:
 
 
 class ColourCut:
-    """``evaluate_matching``'s ``cut`` with each object's C attached to its set (``colour``).
+    """``evaluate_matching``'s ``cut`` with each object's C attached to its set (``colour``), as the
+    eval's ``--object-colour`` takes it (protocol.ObjectColours).
 
     ``white_balance`` (red gain, blue gain): the colour of every odd-numbered frame (its file name's
     number) is taken from the frame with its red and blue channels scaled so, as another camera's
@@ -54,31 +50,29 @@ class ColourCut:
     AirCode's gray key-points are never shifted: this isolates what such a shift does to C."""
 
     def __init__(self, white_balance: tuple[float, float] | None = None, grey_world: bool = False):
-        self._image_path, self._rgb, self._gains = None, None, None
-        self.white_balance, self.grey_world = white_balance, grey_world
+        from aircode_server.evaluation.protocol import ObjectColours
 
-    def _image(self, path: Path) -> np.ndarray:
-        if path != self._image_path:
-            from PIL import Image
+        self.white_balance = white_balance
+        self.colours = ObjectColours(grey_world, self._load)
 
-            with Image.open(path) as im:
-                self._rgb = np.asarray(im.convert("RGB"))
-            if self.white_balance is not None and frame_number(path) % 2 == 1:
-                gains = np.array([self.white_balance[0], 1.0, self.white_balance[1]], np.float32)
-                self._rgb = np.clip(self._rgb * gains, 0, 255).astype(np.uint8)
-            self._gains = grey_world_gains(self._rgb) if self.grey_world else None
-            self._image_path = path
-        return self._rgb
+    def _load(self, path: Path) -> np.ndarray:
+        from aircode_server.evaluation.protocol import read_rgb
+
+        rgb = read_rgb(path)
+        if self.white_balance is not None and frame_number(path) % 2 == 1:
+            gains = np.array([self.white_balance[0], 1.0, self.white_balance[1]], np.float32)
+            rgb = np.clip(rgb * gains, 0, 255).astype(np.uint8)
+        return rgb
 
     def __call__(self, obj, features, **kwargs):
-        from aircode_server.evaluation.protocol import cut_annotation, region_of
+        from aircode_server.evaluation.harness import object_set
+        from aircode_server.evaluation.protocol import region_of
 
-        got = cut_annotation(obj, features, **kwargs)
+        region = region_of(obj)  # what cut_annotation cuts, read once for the colour too
+        got = object_set(features, region, **kwargs)
         if isinstance(got, str):
             return got
-        rgb = self._image(Path(obj.image_path))
-        region = region_of(obj)
-        got.colour = colour_descriptor(rgb, region_pixels(got.bbox, region.get("mask"), *rgb.shape[:2]), self._gains)
+        got.colour = self.colours(obj, region, got.bbox)
         return got
 
 

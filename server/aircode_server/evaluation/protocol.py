@@ -106,22 +106,31 @@ def cut_annotation(
     return object_set(features, region_of(obj), min_keypoints=min_keypoints, max_keypoints=max_keypoints, others=others)
 
 
-def _object_colour(
-    obj: ObjectAnnotation, region: dict, bbox: list[float], images: dict[str, tuple], grey_world: bool = False,
-) -> np.ndarray:
-    """An annotation's colour descriptor (encoder/colour.py): its ``region`` (region_of) at ``bbox`` in
-    its frame's RGB image (balanced to a gray mean with ``grey_world``), which ``images`` keeps for
-    the frame's next objects (one frame at a time)."""
-    key = str(obj.image_path)
-    if key not in images:
-        from PIL import Image
+def read_rgb(path: Path) -> np.ndarray:
+    from PIL import Image
 
-        images.clear()
-        with Image.open(obj.image_path) as im:
-            rgb = np.asarray(im.convert("RGB"))
-        images[key] = (rgb, grey_world_gains(rgb) if grey_world else None)
-    rgb, gains = images[key]
-    return colour_descriptor(rgb, region_pixels(bbox, region.get("mask"), *rgb.shape[:2]), gains)
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+class ObjectColours:
+    """Annotations' colour descriptors (encoder/colour.py), each its region at its box in its frame's
+    RGB image (``load``: path -> (H, W, 3) uint8, default read_rgb), balanced to a gray mean with
+    ``grey_world``; the last frame and its gains are kept for its next objects."""
+
+    def __init__(self, grey_world: bool = False, load: Callable[[Path], np.ndarray] = read_rgb):
+        self.grey_world, self.load = grey_world, load
+        self._path: Path | None = None
+        self._rgb: np.ndarray | None = None
+        self._gains: np.ndarray | None = None
+
+    def __call__(self, obj: ObjectAnnotation, region: dict, bbox: list[float]) -> np.ndarray:
+        path = Path(obj.image_path)
+        if path != self._path:
+            self._rgb = self.load(path)
+            self._gains = grey_world_gains(self._rgb) if self.grey_world else None
+            self._path = path
+        return colour_descriptor(self._rgb, region_pixels(bbox, region.get("mask"), *self._rgb.shape[:2]), self._gains)
 
 
 def frame_box_neighbours(objs: list[ObjectAnnotation], height: int, width: int) -> list[list[list[float]]]:
@@ -220,7 +229,7 @@ def evaluate_matching(
     anchors_per_seq: list[dict[int, list[int]]] = []
     skip_reasons: dict[str, int] = {}
     colours: list[np.ndarray] = []  # per encoded object, with object_colour
-    images: dict[str, tuple] = {}  # the frame's RGB image and its grey-world gains, for its objects' colour
+    colour_of = ObjectColours(object_colour_grey_world)
     check_colour_weight(object_colour)
     frames_used = 0
     skipped = 0
@@ -259,7 +268,7 @@ def evaluate_matching(
                     add_scales(got, region, lambda s, p=obj.image_path: features(p, s), object_scales,
                                min_keypoints=min_keypoints, max_keypoints=max_keypoints, **extra)
                 if object_colour:
-                    colours.append(_object_colour(obj, region, got.bbox, images, object_colour_grey_world))
+                    colours.append(colour_of(obj, region, got.bbox))
                 rows.append(len(sets))
                 entries.append((si, t, obj.identity))
                 folders.append(str(Path(obj.image_path).parent))
