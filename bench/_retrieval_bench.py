@@ -43,6 +43,9 @@ def add_common_args(parser: argparse.ArgumentParser, *, quick_help: str, bootstr
     """The options both validation benches take: weights, scales, methods, cache, threads, quick, bootstrap, json."""
     parser.add_argument("--weights", type=Path, nargs="+", default=None,
                         help="AirCode weights, each its own rows (default: the shipped file)")
+    parser.add_argument("--sums", type=parse_sum, nargs="+", default=[], metavar="A+B",
+                        help="also score, per entry, the normalised sum of the descriptors of two or more weights files "
+                        "(paths joined by '+'), each encoding the frame as served; rows 'aircode:sum(ID+ID)'")
     parser.add_argument("--frame-scales", type=parse_scales, nargs="+", default=[tuple(FRAME_SCALES)], metavar="S+S+...",
                         help="image scales of each frame, each set its own rows (default: the service's)")
     parser.add_argument("--methods", default="aircode,meanpool,vlad", help="comma list of aircode, meanpool, vlad")
@@ -72,6 +75,24 @@ class Variant:
     methods: list[Method]
 
 
+def parse_sum(text: str) -> tuple[Path, ...]:
+    """'A+B[+...]' -> the weights paths whose descriptors a --sums row adds."""
+    paths = tuple(Path(part) for part in text.split("+") if part)
+    if len(paths) < 2:
+        raise argparse.ArgumentTypeError(f"a sum needs two or more weights paths joined by '+', got {text!r}")
+    return paths
+
+
+def summed_encoder(encoders: list[Callable[[list], np.ndarray]]) -> Callable[[list], np.ndarray]:
+    """The normalised sum of several encoders' unit descriptors of the same sets."""
+
+    def encode(sets: list) -> np.ndarray:
+        total = np.sum([np.asarray(e(sets), np.float64) for e in encoders], axis=0)
+        return (total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+    return encode
+
+
 def parse_methods(text: str) -> list[str]:
     wanted = [m.strip() for m in text.split(",") if m.strip()]
     unknown = set(wanted) - set(METHODS)
@@ -82,10 +103,12 @@ def parse_methods(text: str) -> list[str]:
 
 def build_methods(weights: list | None, wanted: list[str], *, threads: int, max_keypoints: int, cache_dir=None,
                   quick: bool = False, progress: bool = True,
-                  keypoint_confs: list[dict] | None = None) -> tuple[list[EncoderPipeline], list[Variant]]:
+                  keypoint_confs: list[dict] | None = None,
+                  sums: list[tuple[Path, ...]] | None = None) -> tuple[list[EncoderPipeline], list[Variant]]:
     """The AirCode pipelines (one per weights file; None: the shipped one) and, per key-point conf
-    (default: the extractor's own), its key-point cache and methods: AirCode per file, mean-pooling and
-    VLAD (the eval's codebook on that conf's key-points; 8 images with ``quick``)."""
+    (default: the extractor's own), its key-point cache and methods: AirCode per file, then per entry of
+    ``sums`` the normalised sum of its files' descriptors, mean-pooling and VLAD (the eval's codebook on
+    that conf's key-points; 8 images with ``quick``)."""
     cache_dir = cache_dir or default_cache_dir()
     first: list[EncoderPipeline] = []  # the weights ids are the same for every conf
     variants: list[Variant] = []
@@ -97,6 +120,12 @@ def build_methods(weights: list | None, wanted: list[str], *, threads: int, max_
         if "aircode" in wanted:
             methods += [Method("aircode" if len(pipelines) == 1 else f"aircode:{p.weights_id}", aircode_encoder(p),
                                info={"weights_id": p.weights_id}) for p in pipelines]
+            for paths in sums or []:
+                summed = [EncoderPipeline(weights_path=w, keypoints="sift", num_threads=threads,
+                                          max_keypoints_per_object=max_keypoints, keypoint_conf=conf) for w in paths]
+                ids = [p.weights_id for p in summed]
+                methods.append(Method(f"aircode:sum({'+'.join(ids)})", summed_encoder([aircode_encoder(p) for p in summed]),
+                                      info={"weights_ids": ids}))
         if "meanpool" in wanted:
             methods.append(Method("meanpool", meanpool_encoder))
         if "vlad" in wanted:

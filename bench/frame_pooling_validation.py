@@ -127,6 +127,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--keypoint-confs", type=parse_keypoint_conf, nargs="+", default=[{}], metavar="JSON",
                         help="SIFT settings of both views' key-points (overrides of the extractor's conf), each its own "
                         "rows; default {} (the extractor's own); every row scores the frames all of them describe")
+    parser.add_argument("--sum-with", default=None, metavar="WEIGHTS",
+                        help="a second weights file: every row's frame descriptor is then the normalised sum of the two "
+                        "files' (each whitened by its own frame whitening), as the real-view benches' --sums")
     parser.add_argument("--quick", action="store_true", help="3 images, one seed, two configurations")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
@@ -143,7 +146,9 @@ def main(argv: list[str] | None = None) -> dict:
     sigmas = args.centre_sigma or [model.centre_sigma]
     if not all(valid_centre_sigma(s) for s in sigmas):
         raise SystemExit(f"--centre-sigma: each value must be 0 or >= {MIN_CENTRE_SIGMA}, got {sigmas}")
-    encoders = {s: with_centre_sigma(model, s).optimize_for_inference("fp32") for s in sigmas}
+    partner = load_weights(args.sum_with, keypoints="sift") if args.sum_with else None
+    models = [model] + ([partner[0]] if partner else [])
+    encoders = {s: [with_centre_sigma(m, s).optimize_for_inference("fp32") for m in models] for s in sigmas}
     records = load_datasets([args.val_data], split="val")[: args.max_images]
     extractors = {keypoint_conf_key(c) or "own": build_keypoint_extractor("sift", **c) for c in args.keypoint_confs}
     caps = args.frame_max_keypoints or [MAX_KEYPOINTS_PER_OBJECT]
@@ -163,30 +168,35 @@ def main(argv: list[str] | None = None) -> dict:
             # Frames with too few key-points at a scale (or conf) drop out of its pairs: keep those all of them have.
             common = set.intersection(*({p.image_index for p in ps} for ps in every.values()))
             frames_scored.append(len(common))
-            for kp, (sigma, encoder) in product(extractors, encoders.items()):
+            for kp, (sigma, encoder_list) in product(extractors, encoders.items()):
                 pairs = {(v, cam): [p for p in ps if p.image_index in common] for (k, v, cam), ps in every.items() if k == kp}
                 for name, grids in configs.items():
                     # Every pair is a whole frame, so each side is pooled over ``grids`` (at scales
                     # below 1 over each --scale-configs entry, ``grids`` for 'same').
-                    sides = {}  # (scale, camera, its grids) -> the side of each pair, each encoded once
+                    sides = {}  # (file, side, scale, camera, its grids) -> the side of each pair, each encoded once
                     for (v, cam), ps in pairs.items():
                         for other_grids in scale_configs.values():
                             g = grids_at(v, grids, other_grids)
                             for side in "ab" if cam == 1.0 else "b":
-                                if (side, v, cam, g) not in sides:
-                                    sides[side, v, cam, g] = encode_pair_side(encoder, ps, side, grids=g, whiten=False)
+                                for i, encoder in enumerate(encoder_list):
+                                    if (i, side, v, cam, g) not in sides:
+                                        sides[i, side, v, cam, g] = encode_pair_side(encoder, ps, side, grids=g, whiten=False)
                     for text, ss in scale_sets.items():
                         for other, other_grids in scale_configs.items():
                             for cam in cameras:
                                 of = [(v, grids_at(v, grids, other_grids)) for v in ss]
-                                ab = [pool_over_scales([sides[side, v, c, g] for v, g in of])
-                                      for side, c in (("a", 1.0), ("b", cam))]
-                                if encoder.frame_whitening_rank:
-                                    ab = [encoder.whiten_frames(x) for x in ab]  # once, after the sum, as the service
+                                each = []
+                                for i, encoder in enumerate(encoder_list):
+                                    ab = [pool_over_scales([sides[i, side, v, c, g] for v, g in of])
+                                          for side, c in (("a", 1.0), ("b", cam))]
+                                    if encoder.frame_whitening_rank:
+                                        ab = [encoder.whiten_frames(x) for x in ab]  # once, after the sum, as the service
+                                    each.append(ab)
+                                ab = each[0] if len(each) == 1 else [pool_over_scales([e[k] for e in each]) for k in range(2)]
                                 r = revisit_metrics(*ab)
                                 scores[kp, name, cap, sigma, text, other, cam].append((r["ap"], r["recall_at_1"]))
     crop = conf.get("frame_crop", validation_conf["frame_crop"])
-    result = {"weights_id": info.id, "frames": len(records), "frames_scored": frames_scored, "seeds": args.seeds,
+    result = {"weights_id": info.id, **({"sum_with": partner[1].id} if partner else {}), "frames": len(records), "frames_scored": frames_scored, "seeds": args.seeds,
               "frame_crop": crop,
               "rows": [{"keypoint_conf": kp, "config": c, "frame_max_keypoints": k, "centre_sigma": sigma, "frame_scales": list(scale_sets[f]),
                         "scale_config": o, "second_view_scale": cam,

@@ -101,7 +101,8 @@ def main(argv: list[str] | None = None) -> dict:
     frames = next(iter(datasets.values())).queries
     pipelines, variants = build_methods(args.weights, methods_wanted, threads=args.threads,
                                         max_keypoints=eval_defaults.max_keypoints_per_object, cache_dir=args.cache_dir,
-                                        quick=args.quick, progress=not args.json, keypoint_confs=args.keypoint_confs)
+                                        quick=args.quick, progress=not args.json, keypoint_confs=args.keypoint_confs,
+                                        sums=args.sums)
     # The counted queries are frames in path order: a bootstrap block is a stretch of --block of them.
     bands = [Band(ds, {"gaps": [low, high]}, lambda counted: counted // args.block, {"block": args.block})
              for (low, high), ds in datasets.items()]

@@ -93,7 +93,8 @@ def main(argv: list[str] | None = None) -> dict:
     group_of = np.array([g for g, paths in enumerate(groups.values()) for _ in paths])
     pipelines, variants = build_methods(args.weights, methods_wanted, threads=args.threads,
                                         max_keypoints=eval_defaults.max_keypoints_per_object, cache_dir=args.cache_dir,
-                                        quick=args.quick, progress=not args.json, keypoint_confs=args.keypoint_confs)
+                                        quick=args.quick, progress=not args.json, keypoint_confs=args.keypoint_confs,
+                                        sums=args.sums)
     # A bootstrap block is a group: its views see the same thing, so they are drawn together.
     band = Band(dataset, {}, lambda counted: group_of[counted], {"block": "group"})
     rows = score_bands([band], variants, frame_scales=args.frame_scales,

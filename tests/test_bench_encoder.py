@@ -133,6 +133,21 @@ def test_bench_sequence_validation_scores_key_point_confs_side_by_side():
     assert default["method"] == "aircode" and default["mAP"] == own["mAP"] and default["recall@1"] == own["recall@1"]
 
 
+def test_bench_sequence_validation_scores_the_sum_of_two_weights_files(tmp_path):
+    """--sums A+B: a row for the normalised sum of two files' frame descriptors; the shipped file
+    summed with itself ranks as the shipped file alone."""
+    from aircode_server.encoder.weights import default_weights_path
+
+    shipped = str(default_weights_path("sift"))
+    result = run_quick("sequence_validation.py", "--methods", "aircode", "--sums", f"{shipped}+{shipped}")
+    alone, doubled = result["rows"]
+    assert alone["method"] == "aircode" and doubled["method"].startswith("aircode:sum(aircode-sift128-")
+    assert doubled["mAP"] == pytest.approx(alone["mAP"]) and doubled["recall@1"] == alone["recall@1"]
+    bad = subprocess.run([sys.executable, str(ROOT / "bench" / "sequence_validation.py"), "--sums", shipped],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
+    assert bad.returncode == 2 and "a sum needs two or more weights paths" in bad.stderr
+
+
 def test_bench_sequence_validation_names_a_bad_key_point_conf():
     proc = subprocess.run([sys.executable, str(ROOT / "bench" / "sequence_validation.py"), "--keypoint-confs", "[0.02]"],
                           capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
@@ -205,6 +220,23 @@ def test_bench_frame_pooling_validation_takes_frame_centre_weights():
     assert [r["centre_sigma"] for r in default] == [1.0, 1.0]
     assert rows[:2] == default
     assert all(0.0 <= r["frame_ap"] <= 1.0 for r in rows)
+
+
+def test_bench_frame_pooling_validation_sums_two_weights_files(tmp_path):
+    """--sum-with: every row's frames are the normalised sum of two files' descriptors; a file
+    summed with itself scores as the file alone, and the second file is named in the result."""
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "attention_radius.py"), "--radii", "0.5", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    from aircode_server.encoder.weights import default_weights_path
+
+    alone = run_quick("frame_pooling_validation.py")
+    doubled = run_quick("frame_pooling_validation.py", "--sum-with", str(default_weights_path("sift")))
+    local = run_quick("frame_pooling_validation.py", "--sum-with", str(tmp_path / "r0.5" / "aircode_sift.pt"))
+    assert doubled["sum_with"] == alone["weights_id"] and local["sum_with"] != alone["weights_id"]
+    for a, b, c in zip(alone["rows"], doubled["rows"], local["rows"], strict=True):
+        assert b["frame_ap"] == pytest.approx(a["frame_ap"], abs=1e-6)
+        assert 0.0 <= c["frame_ap"] <= 1.0 and c["config"] == a["config"]
 
 
 def test_bench_frame_pooling_validation_takes_image_scales():
@@ -323,3 +355,24 @@ def test_balanced_cut_takes_every_cell_before_a_second_round():
     assert balanced_cut(indices, keypoints, scores, 5, 2).tolist() == [0, 1, 6, 7, 8]  # 1 per cell, then the next strongest
     assert balanced_cut(indices, keypoints, scores, 5, 0).tolist() == [0, 1, 2, 3, 4]  # strongest first
     assert balanced_cut(indices, keypoints, scores, 20, 2).tolist() == indices.tolist()  # under the cap: all
+
+
+def test_bench_attention_radius_writes_local_attention_copies_of_the_weights(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "attention_radius.py"), "--radii", "0.5", "1",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [row["radius"] for row in rows] == [0.5, 1.0]
+
+    import torch
+    from aircode_server.encoder.weights import default_weights_path, load_weights
+
+    shipped, info = load_weights(default_weights_path("sift"))
+    for row in rows:
+        model, copy = load_weights(row["path"])
+        assert copy.id == row["weights_id"] != info.id and row["from"] == info.id  # its own id: benches score both
+        assert model.attention_radius == row["radius"] and copy.model_card["attention_radius"]["radius"] == row["radius"]
+        assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), shipped.state_dict().values()))
+    bad = subprocess.run([sys.executable, str(ROOT / "bench" / "attention_radius.py"), "--radii", "0",
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
+    assert bad.returncode == 2 and "--radii must be finite and > 0" in bad.stderr

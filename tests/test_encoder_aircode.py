@@ -362,6 +362,47 @@ def test_centre_sigma_weights_the_pooled_sum_in_training_and_served_maths_alike(
             AirCode(SMALL, centre_sigma=bad)
 
 
+def test_attention_radius_keeps_each_key_points_messages_to_its_neighbours():
+    from aircode_server.encoder.aircode import attention_neighbours
+
+    points = torch.tensor([[0.0, 0.0], [0.3, 0.0], [1.0, 1.0]])
+    torch.testing.assert_close(attention_neighbours(points, 0.5),
+                               torch.tensor([[True, True, False], [True, True, False], [False, False, True]]))
+    # The shipped file: a random model's attention is near uniform and its descriptors nearly parallel.
+    shipped = load_weights(default_weights_path("sift"))[0]
+    plain, local, wide = (AirCode({**dict(shipped.conf), "attention_radius": r}).eval() for r in (0.0, 0.5, 3.0))
+    for model in (plain, local, wide):
+        model.load_state_dict(shipped.state_dict())
+    assert "attention_radius" not in plain.conf and local.conf["attention_radius"] == 0.5  # 0 stays out of conf
+    sets = _sets([6, 40, 17], 128, seed=5)
+    batch = AirCode.pad(sets)
+    with torch.inference_mode():
+        reference = plain(batch)["descriptor"]
+        out = {}
+        for ragged in (True, False):
+            local.ragged_attention = ragged
+            out[ragged] = local(batch)["descriptor"]
+        one_by_one = torch.cat([local(AirCode.pad([s]))["descriptor"] for s in sets])
+        fused = local.optimize_for_inference("fp32")(batch)["descriptor"]
+        # Every key-point within 3 of every other ([-1, 1]^2 is 2.83 across): the paper's attention.
+        torch.testing.assert_close(wide(batch)["descriptor"], reference)
+        # Four key-points at the corners, none within 0.5 of another: each hears only itself.
+        far = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [-1.0, 1.0], [1.0, -1.0]])
+        alone = [(far, sets[0][1][:4])]
+        isolated = local(AirCode.pad(alone))["descriptor"]
+    assert (out[True] - reference).abs().max() > 1e-4  # it changes the descriptors
+    torch.testing.assert_close(out[True], out[False])  # ragged and padded attention agree
+    torch.testing.assert_close(one_by_one, out[True])  # padding never leaks into a set
+    torch.testing.assert_close(fused, out[True], atol=1e-5, rtol=1e-4)  # the served copy as training
+    assert (isolated - plain(AirCode.pad(alone))["descriptor"]).abs().max() > 1e-4
+    train = AirCode({**SMALL, "attention_radius": 0.5})
+    train(AirCode.pad(_sets([3, 9], 32)))["descriptor"].sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in train.parameters() if p.grad is not None)
+    for bad in (-0.5, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="attention_radius must be 0"):
+            AirCode(SMALL, attention_radius=bad)
+
+
 def test_fused_copy_folds_batchnorm_not_ignores_it():
     """Changing BN statistics after the snapshot changes the model but not the copy."""
     model = _model_with_bn_statistics()

@@ -93,13 +93,24 @@ def signed_power(output: torch.Tensor, power: float) -> torch.Tensor:
 # Conf keys that change the maths without a tensor of their own, with their neutral values: at
 # the neutral value a key is left out of ``conf`` (files made before it keep their bytes and
 # ids); set, it joins the weights id's hash (weights._tensor_hash), in this order.
-TENSORLESS_CONF = {"pool_power": 1.0, "output_power": 1.0, "centre_sigma": 0.0}
+TENSORLESS_CONF = {"pool_power": 1.0, "output_power": 1.0, "centre_sigma": 0.0, "attention_radius": 0.0}
 MIN_CENTRE_SIGMA = 0.25  # below it a corner key-point's weight, exp(-4), would be near nothing
 
 
 def valid_centre_sigma(sigma: float) -> bool:
     """Whether ``sigma`` is an allowed AirCode ``centre_sigma``: 0 (none) or finite and >= MIN_CENTRE_SIGMA."""
     return sigma == 0.0 or MIN_CENTRE_SIGMA <= sigma < float("inf")
+
+
+def valid_attention_radius(radius: float) -> bool:
+    """Whether ``radius`` is an allowed AirCode ``attention_radius``: 0 (global attention) or finite and > 0."""
+    return radius == 0.0 or 0.0 < radius < float("inf")
+
+
+def attention_neighbours(points: torch.Tensor, radius: float) -> torch.Tensor:
+    """(..., n, 2) key-point positions of one object (or B equal-size objects) -> (..., n, n) bool:
+    True where key-point j lies within ``radius`` of key-point i (i itself always)."""
+    return torch.cdist(points.float(), points.float()) <= radius
 
 
 def whiten_frame_descriptors(
@@ -160,8 +171,13 @@ class GraphAttentionLayer(nn.Module):
         self.merge = nn.Linear(num_heads * head_dim, head_dim)
         self.update = _mlp([node_dim + head_dim, node_dim + head_dim, node_dim], last_activation=True)
 
-    def forward(self, nodes: torch.Tensor, mask: torch.Tensor, counts: list[int] | None = None) -> torch.Tensor:
+    def forward(
+        self, nodes: torch.Tensor, mask: torch.Tensor, counts: list[int] | None = None, neighbours: list[torch.Tensor] | None = None
+    ) -> torch.Tensor:
         """nodes: (M, N_n) real key-points of all objects, object by object; mask: (B, N) bool -> (M, N_n).
+
+        neighbours (AirCode conf ``attention_radius``): per object an (n_i, n_i) bool matrix of the
+        key-points each one may attend to; None = all of its object's key-points.
 
         counts (key-points per object) switches to ragged attention: one small attention per
         object instead of one padded (B, H, N, N) product. Same maths; on a CPU it skips the
@@ -170,9 +186,12 @@ class GraphAttentionLayer(nn.Module):
         qkv_flat = F.relu(self.qkv(nodes))  # (M, 3*H*Dh); per-node, so padding is never computed
         if counts is not None:
             messages = []
-            for chunk in torch.split(qkv_flat, counts):
+            for i, chunk in enumerate(torch.split(qkv_flat, counts)):
                 q, k, v = chunk.view(-1, 3, self.num_heads, self.head_dim).permute(1, 2, 0, 3)  # (H, n, Dh)
-                attention = torch.softmax(F.leaky_relu(q @ k.transpose(-1, -2), negative_slope=0.2), dim=-1)
+                scores = F.leaky_relu(q @ k.transpose(-1, -2), negative_slope=0.2)
+                if neighbours is not None:
+                    scores = scores.masked_fill(~neighbours[i], float("-inf"))
+                attention = torch.softmax(scores, dim=-1)
                 messages.append((attention @ v).transpose(0, 1).reshape(-1, self.num_heads * self.head_dim))
             message = torch.cat(messages, dim=0)
         else:
@@ -182,7 +201,13 @@ class GraphAttentionLayer(nn.Module):
             qkv = qkv.view(batch, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
             q, k, v = qkv[0], qkv[1], qkv[2]  # (B, H, N, Dh)
             scores = F.leaky_relu(q @ k.transpose(-1, -2), negative_slope=0.2)  # (B, H, N, N)
-            scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
+            allowed = mask[:, None, None, :]
+            if neighbours is not None:
+                local = torch.ones(batch, length, length, dtype=torch.bool, device=mask.device)  # padded rows stay finite
+                for i, near in enumerate(neighbours):
+                    local[i, : near.shape[0], : near.shape[0]] = near
+                allowed = allowed & local[:, None]
+            scores = scores.masked_fill(~allowed, float("-inf"))
             attention = torch.softmax(scores, dim=-1)
             message = (attention @ v).permute(0, 2, 1, 3).reshape(batch, length, self.num_heads * self.head_dim)
             message = message[mask]  # (M, H*Dh)
@@ -225,6 +250,10 @@ class AirCode(nn.Module):
         # box holds background and its neighbours' parts at its edges. 0 = none (the paper's
         # plain sum), and then the key is left out of ``conf``; else >= MIN_CENTRE_SIGMA.
         "centre_sigma": 0.0,
+        # Local graph attention: each key-point attends only to the key-points within this radius
+        # of it in the object's normalised [-1, 1] positions (itself always). 0 = every key-point of
+        # its object (the paper's attention), and then the key is left out of ``conf``.
+        "attention_radius": 0.0,
         # Whole frames' own learned whitening (training/frame_whiten.py), applied to a region-less
         # frame's pooled descriptor only, objects untouched: D -> normalize(y - B (c * B^T y)),
         # y = D - mu, with the buffers frame_mean mu, frame_basis B (output_dim x rank, orthonormal)
@@ -250,6 +279,9 @@ class AirCode(nn.Module):
         self.pool_power = powers["pool_power"]
         self.output_power = powers["output_power"]
         self.centre_sigma = sigma
+        if not valid_attention_radius(powers["attention_radius"]):
+            raise ValueError(f"attention_radius must be 0 (global attention) or finite and > 0, got {powers['attention_radius']}")
+        self.attention_radius = powers["attention_radius"]
         rank = merged.pop("frame_whitening_rank")
         if isinstance(rank, bool) or not isinstance(rank, int) or not 0 <= rank <= int(merged["output_dim"]):
             raise ValueError(f"frame_whitening_rank must be an integer in [0, output_dim={merged['output_dim']}], got {rank!r}")
@@ -302,8 +334,11 @@ class AirCode(nn.Module):
         if ragged is None:
             # Padded attention wins on accelerators (one big kernel); ragged wins on CPUs.
             ragged = descriptors.device.type == "cpu"
+        neighbours = None
+        if self.attention_radius:
+            neighbours = [attention_neighbours(p, self.attention_radius) for p in torch.split(points, counts_list)]
         for layer in self.layers:
-            nodes = layer(nodes, mask, counts_list if ragged else None)
+            nodes = layer(nodes, mask, counts_list if ragged else None, neighbours)
         nodes = F.relu(self.graph_out(nodes))
 
         location = F.relu(self.location_2(F.relu(self.location_1(nodes))))  # (M, N_o)
@@ -462,13 +497,17 @@ class _InferenceAttention(nn.Module):
         self.fused_relu = False  # set by AirCodeInference once it knows the compute dtype
 
     @staticmethod
-    def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """q, k, v: (B, n, Dh) of B objects with n key-points each -> messages (B, n, Dh)."""
-        scores = torch.bmm(q, k.transpose(1, 2))  # (B, n, n)
-        return torch.bmm(torch.softmax(F.leaky_relu_(scores, negative_slope=0.2), dim=-1), v)
+    def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
+        """q, k, v: (B, n, Dh) of B objects with n key-points each -> messages (B, n, Dh);
+        ``allowed`` (B, n, n) bool: the keys each query may attend to (None = all)."""
+        scores = F.leaky_relu_(torch.bmm(q, k.transpose(1, 2)), negative_slope=0.2)  # (B, n, n)
+        if allowed is not None:
+            scores.masked_fill_(~allowed, float("-inf"))
+        return torch.bmm(torch.softmax(scores, dim=-1), v)
 
-    def forward(self, nodes: torch.Tensor, counts: list[int]) -> torch.Tensor:
-        """nodes: (M, N_n) key-points of all objects, object by object; counts: key-points per object."""
+    def forward(self, nodes: torch.Tensor, counts: list[int], neighbours: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """nodes: (M, N_n) key-points of all objects, object by object; counts: key-points per object;
+        neighbours: as GraphAttentionLayer.forward's."""
         total, heads = nodes.shape[0], self.num_heads
         projections = [_relu_linear(nodes, head, self.fused_relu) for head in self.heads]  # 3H x (M, Dh)
         messages = []
@@ -478,11 +517,13 @@ class _InferenceAttention(nn.Module):
                 # Equal-size objects (always the case for one object): no padding, no mask,
                 # one batched product for the whole frame.
                 shape = (len(counts), counts[0], self.head_dim)
-                messages.append(self._attend(q.view(shape), k.view(shape), v.view(shape)).view(total, -1))
+                allowed = None if neighbours is None else torch.stack(neighbours)
+                messages.append(self._attend(q.view(shape), k.view(shape), v.view(shape), allowed).view(total, -1))
             else:
+                near = neighbours if neighbours is not None else [None] * len(counts)
                 parts = [
-                    self._attend(qo[None], ko[None], vo[None])[0]
-                    for qo, ko, vo in zip(torch.split(q, counts), torch.split(k, counts), torch.split(v, counts))
+                    self._attend(qo[None], ko[None], vo[None], None if n is None else n[None])[0]
+                    for qo, ko, vo, n in zip(torch.split(q, counts), torch.split(k, counts), torch.split(v, counts), near)
                 ]
                 messages.append(torch.cat(parts))
         if isinstance(self.merge, nn.Linear):
@@ -529,6 +570,7 @@ class AirCodeInference(nn.Module):
         self.pool_power = model.pool_power
         self.output_power = model.output_power
         self.centre_sigma = model.centre_sigma
+        self.attention_radius = model.attention_radius
         self.frame_whitening_rank = model.frame_whitening_rank
         self._frame_whitening = model.frame_whitening()
         position = _fold_mlp(model.position_encoder)
@@ -605,8 +647,11 @@ class AirCodeInference(nn.Module):
                 pos = torch.relu_(pos)
         pos = F.normalize(pos, p=2, dim=-1)
         nodes = torch.cat([descriptors.float(), pos], dim=-1).to(self.compute_dtype)  # (M, N_n)
+        neighbours = None
+        if self.attention_radius:
+            neighbours = [attention_neighbours(p, self.attention_radius) for p in torch.split(positions, counts)]
         for layer in self.layers:
-            nodes = layer(nodes, counts)
+            nodes = layer(nodes, counts, neighbours)
         nodes = _relu_linear(nodes, self.graph_out, self.fused_relu)
         hidden = _relu_linear(nodes, self.branch_1, self.fused_relu)
         location = _relu_linear(hidden[:, : self.node_dim].contiguous(), self.location_2, self.fused_relu)  # x^L (M, N_o)

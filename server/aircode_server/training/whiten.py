@@ -180,6 +180,12 @@ def with_centre_sigma(model: AirCode, sigma: float) -> AirCode:
     return _copy(model, centre_sigma=float(sigma)).eval()
 
 
+def with_attention_radius(model: AirCode, radius: float) -> AirCode:
+    """A copy of ``model`` (same tensors) whose graph attention is local: each key-point attends
+    to those within ``radius`` of it (AirCode conf ``attention_radius``; 0 = all of its object's)."""
+    return _copy(model, attention_radius=float(radius)).eval()
+
+
 def with_position_scale(model: AirCode, scale: float) -> AirCode:
     """A copy of ``model`` whose position encoder reads its key-point positions times ``scale``
     (its first layer's weight times ``scale``): the same positions give codes that differ more
