@@ -358,14 +358,15 @@ def test_balanced_cut_takes_every_cell_before_a_second_round():
 
 
 def test_bench_attention_radius_writes_local_attention_copies_of_the_weights(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "attention_radius.py"), "--radii", "0.5", "1",
-                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    rows = [json.loads(line) for line in proc.stdout.splitlines()]
-    assert [row["radius"] for row in rows] == [0.5, 1.0]
-
     import torch
     from aircode_server.encoder.weights import default_weights_path, load_weights
+
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "attention_radius.py"), "--radii", "0.5", "1", "--ks", "8",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    *rows, nearest = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [row["radius"] for row in rows] == [0.5, 1.0] and nearest["k"] == 8
+    assert load_weights(nearest["path"])[0].attention_k == 8  # each key-point's 8 nearest
 
     shipped, info = load_weights(default_weights_path("sift"))
     for row in rows:

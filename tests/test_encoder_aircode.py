@@ -403,6 +403,36 @@ def test_attention_radius_keeps_each_key_points_messages_to_its_neighbours():
             AirCode(SMALL, attention_radius=bad)
 
 
+def test_attention_k_keeps_each_key_points_messages_to_its_nearest():
+    from aircode_server.encoder.aircode import attention_neighbours
+
+    points = torch.tensor([[0.0, 0.0], [0.3, 0.0], [1.0, 1.0], [0.35, 0.1]])
+    near = attention_neighbours(points, 0.0, 2)
+    assert near.sum(dim=1).tolist() == [2, 2, 2, 2] and near.diagonal().all()
+    assert near[0].tolist() == [True, True, False, False] and near[2].tolist() == [False, False, True, True]
+    assert attention_neighbours(points, 0.5, 3)[2].tolist() == [False, False, True, False]  # both limits hold
+    shipped = load_weights(default_weights_path("sift"))[0]
+    plain, nearest, every = (AirCode({**dict(shipped.conf), "attention_k": k}).eval() for k in (0, 8, 40))
+    for model in (plain, nearest, every):
+        model.load_state_dict(shipped.state_dict())
+    assert "attention_k" not in plain.conf and nearest.attention_k == 8
+    batch = AirCode.pad(_sets([6, 40, 17], 128, seed=6))
+    with torch.inference_mode():
+        reference = plain(batch)["descriptor"]
+        out = {}
+        for ragged in (True, False):
+            nearest.ragged_attention = ragged
+            out[ragged] = nearest(batch)["descriptor"]
+        fused = nearest.optimize_for_inference("fp32")(batch)["descriptor"]
+        torch.testing.assert_close(every(batch)["descriptor"], reference)  # k >= every set's size: all of them
+    assert (out[True] - reference).abs().max() > 1e-4
+    torch.testing.assert_close(out[True], out[False])
+    torch.testing.assert_close(fused, out[True], atol=1e-5, rtol=1e-4)
+    for bad in (-1.0, 1.5, float("inf")):
+        with pytest.raises(ValueError, match="attention_k must be 0"):
+            AirCode(SMALL, attention_k=bad)
+
+
 def test_fused_copy_folds_batchnorm_not_ignores_it():
     """Changing BN statistics after the snapshot changes the model but not the copy."""
     model = _model_with_bn_statistics()

@@ -93,7 +93,7 @@ def signed_power(output: torch.Tensor, power: float) -> torch.Tensor:
 # Conf keys that change the maths without a tensor of their own, with their neutral values: at
 # the neutral value a key is left out of ``conf`` (files made before it keep their bytes and
 # ids); set, it joins the weights id's hash (weights._tensor_hash), in this order.
-TENSORLESS_CONF = {"pool_power": 1.0, "output_power": 1.0, "centre_sigma": 0.0, "attention_radius": 0.0}
+TENSORLESS_CONF = {"pool_power": 1.0, "output_power": 1.0, "centre_sigma": 0.0, "attention_radius": 0.0, "attention_k": 0.0}
 MIN_CENTRE_SIGMA = 0.25  # below it a corner key-point's weight, exp(-4), would be near nothing
 
 
@@ -107,10 +107,23 @@ def valid_attention_radius(radius: float) -> bool:
     return radius == 0.0 or 0.0 < radius < float("inf")
 
 
-def attention_neighbours(points: torch.Tensor, radius: float) -> torch.Tensor:
+def valid_attention_k(k: float) -> bool:
+    """Whether ``k`` is an allowed AirCode ``attention_k``: 0 (every key-point) or a whole number >= 1."""
+    return k == 0.0 or (1.0 <= k < float("inf") and float(k).is_integer())
+
+
+def attention_neighbours(points: torch.Tensor, radius: float = 0.0, k: int = 0) -> torch.Tensor:
     """(..., n, 2) key-point positions of one object (or B equal-size objects) -> (..., n, n) bool:
-    True where key-point j lies within ``radius`` of key-point i (i itself always)."""
-    return torch.cdist(points.float(), points.float()) <= radius
+    True where key-point j lies within ``radius`` of key-point i (0 = any distance) and among its
+    ``k`` nearest (0 = all); i itself always."""
+    distances = torch.cdist(points.float(), points.float())
+    near = distances <= radius if radius else torch.ones_like(distances, dtype=torch.bool)
+    n = distances.shape[-1]
+    if k and k < n:
+        nearest = torch.zeros_like(near).scatter_(-1, distances.topk(int(k), dim=-1, largest=False).indices, True)
+        near &= nearest
+    near |= torch.eye(n, dtype=torch.bool, device=near.device)
+    return near
 
 
 def whiten_frame_descriptors(
@@ -254,6 +267,8 @@ class AirCode(nn.Module):
         # of it in the object's normalised [-1, 1] positions (itself always). 0 = every key-point of
         # its object (the paper's attention), and then the key is left out of ``conf``.
         "attention_radius": 0.0,
+        # ... and only to its this many nearest key-points (itself included); 0 = all of them.
+        "attention_k": 0.0,
         # Whole frames' own learned whitening (training/frame_whiten.py), applied to a region-less
         # frame's pooled descriptor only, objects untouched: D -> normalize(y - B (c * B^T y)),
         # y = D - mu, with the buffers frame_mean mu, frame_basis B (output_dim x rank, orthonormal)
@@ -282,6 +297,9 @@ class AirCode(nn.Module):
         if not valid_attention_radius(powers["attention_radius"]):
             raise ValueError(f"attention_radius must be 0 (global attention) or finite and > 0, got {powers['attention_radius']}")
         self.attention_radius = powers["attention_radius"]
+        if not valid_attention_k(powers["attention_k"]):
+            raise ValueError(f"attention_k must be 0 (every key-point) or a whole number >= 1, got {powers['attention_k']}")
+        self.attention_k = int(powers["attention_k"])
         rank = merged.pop("frame_whitening_rank")
         if isinstance(rank, bool) or not isinstance(rank, int) or not 0 <= rank <= int(merged["output_dim"]):
             raise ValueError(f"frame_whitening_rank must be an integer in [0, output_dim={merged['output_dim']}], got {rank!r}")
@@ -335,8 +353,8 @@ class AirCode(nn.Module):
             # Padded attention wins on accelerators (one big kernel); ragged wins on CPUs.
             ragged = descriptors.device.type == "cpu"
         neighbours = None
-        if self.attention_radius:
-            neighbours = [attention_neighbours(p, self.attention_radius) for p in torch.split(points, counts_list)]
+        if self.attention_radius or self.attention_k:
+            neighbours = [attention_neighbours(p, self.attention_radius, self.attention_k) for p in torch.split(points, counts_list)]
         for layer in self.layers:
             nodes = layer(nodes, mask, counts_list if ragged else None, neighbours)
         nodes = F.relu(self.graph_out(nodes))
@@ -571,6 +589,7 @@ class AirCodeInference(nn.Module):
         self.output_power = model.output_power
         self.centre_sigma = model.centre_sigma
         self.attention_radius = model.attention_radius
+        self.attention_k = model.attention_k
         self.frame_whitening_rank = model.frame_whitening_rank
         self._frame_whitening = model.frame_whitening()
         position = _fold_mlp(model.position_encoder)
@@ -648,8 +667,8 @@ class AirCodeInference(nn.Module):
         pos = F.normalize(pos, p=2, dim=-1)
         nodes = torch.cat([descriptors.float(), pos], dim=-1).to(self.compute_dtype)  # (M, N_n)
         neighbours = None
-        if self.attention_radius:
-            neighbours = [attention_neighbours(p, self.attention_radius) for p in torch.split(positions, counts)]
+        if self.attention_radius or self.attention_k:
+            neighbours = [attention_neighbours(p, self.attention_radius, self.attention_k) for p in torch.split(positions, counts)]
         for layer in self.layers:
             nodes = layer(nodes, counts, neighbours)
         nodes = _relu_linear(nodes, self.graph_out, self.fused_relu)

@@ -180,10 +180,11 @@ def with_centre_sigma(model: AirCode, sigma: float) -> AirCode:
     return _copy(model, centre_sigma=float(sigma)).eval()
 
 
-def with_attention_radius(model: AirCode, radius: float) -> AirCode:
+def with_attention_radius(model: AirCode, radius: float, k: int = 0) -> AirCode:
     """A copy of ``model`` (same tensors) whose graph attention is local: each key-point attends
-    to those within ``radius`` of it (AirCode conf ``attention_radius``; 0 = all of its object's)."""
-    return _copy(model, attention_radius=float(radius)).eval()
+    to those within ``radius`` of it (AirCode conf ``attention_radius``; 0 = any distance) and
+    among its ``k`` nearest (``attention_k``; 0 = all of its object's)."""
+    return _copy(model, attention_radius=float(radius), attention_k=float(k)).eval()
 
 
 def with_position_scale(model: AirCode, scale: float) -> AirCode:
