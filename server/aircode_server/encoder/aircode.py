@@ -189,8 +189,9 @@ class GraphAttentionLayer(nn.Module):
     ) -> torch.Tensor:
         """nodes: (M, N_n) real key-points of all objects, object by object; mask: (B, N) bool -> (M, N_n).
 
-        neighbours (AirCode conf ``attention_radius``): per object an (n_i, n_i) bool matrix of the
-        key-points each one may attend to; None = all of its object's key-points.
+        neighbours (AirCode conf ``attention_radius`` / ``attention_k``, ``attention_neighbours``): per
+        object an (n_i, n_i) bool matrix of the key-points each one may attend to; None = all of its
+        object's key-points.
 
         counts (key-points per object) switches to ragged attention: one small attention per
         object instead of one padded (B, H, N, N) product. Same maths; on a CPU it skips the
@@ -515,12 +516,12 @@ class _InferenceAttention(nn.Module):
         self.fused_relu = False  # set by AirCodeInference once it knows the compute dtype
 
     @staticmethod
-    def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
+    def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, blocked: torch.Tensor | None = None) -> torch.Tensor:
         """q, k, v: (B, n, Dh) of B objects with n key-points each -> messages (B, n, Dh);
-        ``allowed`` (B, n, n) bool: the keys each query may attend to (None = all)."""
+        ``blocked`` (B, n, n) bool: the keys each query may not attend to (None = none)."""
         scores = F.leaky_relu_(torch.bmm(q, k.transpose(1, 2)), negative_slope=0.2)  # (B, n, n)
-        if allowed is not None:
-            scores.masked_fill_(~allowed, float("-inf"))
+        if blocked is not None:
+            scores.masked_fill_(blocked, float("-inf"))
         return torch.bmm(torch.softmax(scores, dim=-1), v)
 
     def forward(self, nodes: torch.Tensor, counts: list[int], neighbours: list[torch.Tensor] | None = None) -> torch.Tensor:
@@ -528,20 +529,25 @@ class _InferenceAttention(nn.Module):
         neighbours: as GraphAttentionLayer.forward's."""
         total, heads = nodes.shape[0], self.num_heads
         projections = [_relu_linear(nodes, head, self.fused_relu) for head in self.heads]  # 3H x (M, Dh)
+        equal = len(set(counts)) == 1
+        # The keys each query may not attend to, once for every head: (B, n, n), or one (1, n_i, n_i) per object.
+        blocked: Any = [None] * len(counts)
+        if neighbours is not None:
+            blocked = ~torch.stack(neighbours) if equal else [~near[None] for near in neighbours]
+        elif equal:
+            blocked = None
         messages = []
         for h in range(heads):
             q, k, v = projections[h], projections[heads + h], projections[2 * heads + h]
-            if len(set(counts)) == 1:
+            if equal:
                 # Equal-size objects (always the case for one object): no padding, no mask,
                 # one batched product for the whole frame.
                 shape = (len(counts), counts[0], self.head_dim)
-                allowed = None if neighbours is None else torch.stack(neighbours)
-                messages.append(self._attend(q.view(shape), k.view(shape), v.view(shape), allowed).view(total, -1))
+                messages.append(self._attend(q.view(shape), k.view(shape), v.view(shape), blocked).view(total, -1))
             else:
-                near = neighbours if neighbours is not None else [None] * len(counts)
                 parts = [
-                    self._attend(qo[None], ko[None], vo[None], None if n is None else n[None])[0]
-                    for qo, ko, vo, n in zip(torch.split(q, counts), torch.split(k, counts), torch.split(v, counts), near)
+                    self._attend(qo[None], ko[None], vo[None], b)[0]
+                    for qo, ko, vo, b in zip(torch.split(q, counts), torch.split(k, counts), torch.split(v, counts), blocked)
                 ]
                 messages.append(torch.cat(parts))
         if isinstance(self.merge, nn.Linear):
