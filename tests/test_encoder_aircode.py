@@ -362,39 +362,53 @@ def test_centre_sigma_weights_the_pooled_sum_in_training_and_served_maths_alike(
             AirCode(SMALL, centre_sigma=bad)
 
 
+def _shipped_with(key: str, values: tuple) -> list[AirCode]:
+    """The shipped file's tensors under each value of one conf key. The shipped file, not a random
+    model: a random model's attention is near uniform and its descriptors nearly parallel."""
+    shipped = load_weights(default_weights_path("sift"))[0]
+    models = [AirCode({**dict(shipped.conf), key: value}).eval() for value in values]
+    for model in models:
+        model.load_state_dict(shipped.state_dict())
+    return models
+
+
+def _local_attention_descriptors(model: AirCode, batch: dict, reference: torch.Tensor) -> torch.Tensor:
+    """``model``'s descriptors of ``batch``, checked: ragged and padded attention agree, the served
+    copy computes what training does, and they differ from the paper's attention (``reference``)."""
+    with torch.inference_mode():
+        out = {}
+        for ragged in (True, False):
+            model.ragged_attention = ragged
+            out[ragged] = model(batch)["descriptor"]
+        fused = model.optimize_for_inference("fp32")(batch)["descriptor"]
+    assert (out[True] - reference).abs().max() > 1e-4  # it changes the descriptors
+    torch.testing.assert_close(out[True], out[False])
+    torch.testing.assert_close(fused, out[True], atol=1e-5, rtol=1e-4)
+    return out[True]
+
+
 def test_attention_radius_keeps_each_key_points_messages_to_its_neighbours():
     from aircode_server.encoder.aircode import attention_neighbours
 
     points = torch.tensor([[0.0, 0.0], [0.3, 0.0], [1.0, 1.0]])
     torch.testing.assert_close(attention_neighbours(points, 0.5),
                                torch.tensor([[True, True, False], [True, True, False], [False, False, True]]))
-    # The shipped file: a random model's attention is near uniform and its descriptors nearly parallel.
-    shipped = load_weights(default_weights_path("sift"))[0]
-    plain, local, wide = (AirCode({**dict(shipped.conf), "attention_radius": r}).eval() for r in (0.0, 0.5, 3.0))
-    for model in (plain, local, wide):
-        model.load_state_dict(shipped.state_dict())
+    plain, local, wide = _shipped_with("attention_radius", (0.0, 0.5, 3.0))
     assert "attention_radius" not in plain.conf and local.conf["attention_radius"] == 0.5  # 0 stays out of conf
     sets = _sets([6, 40, 17], 128, seed=5)
     batch = AirCode.pad(sets)
     with torch.inference_mode():
         reference = plain(batch)["descriptor"]
-        out = {}
-        for ragged in (True, False):
-            local.ragged_attention = ragged
-            out[ragged] = local(batch)["descriptor"]
-        one_by_one = torch.cat([local(AirCode.pad([s]))["descriptor"] for s in sets])
-        fused = local.optimize_for_inference("fp32")(batch)["descriptor"]
         # Every key-point within 3 of every other ([-1, 1]^2 is 2.83 across): the paper's attention.
         torch.testing.assert_close(wide(batch)["descriptor"], reference)
+    out = _local_attention_descriptors(local, batch, reference)
+    with torch.inference_mode():
+        one_by_one = torch.cat([local(AirCode.pad([s]))["descriptor"] for s in sets])
         # Four key-points at the corners, none within 0.5 of another: each hears only itself.
         far = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [-1.0, 1.0], [1.0, -1.0]])
-        alone = [(far, sets[0][1][:4])]
-        isolated = local(AirCode.pad(alone))["descriptor"]
-    assert (out[True] - reference).abs().max() > 1e-4  # it changes the descriptors
-    torch.testing.assert_close(out[True], out[False])  # ragged and padded attention agree
-    torch.testing.assert_close(one_by_one, out[True])  # padding never leaks into a set
-    torch.testing.assert_close(fused, out[True], atol=1e-5, rtol=1e-4)  # the served copy as training
-    assert (isolated - plain(AirCode.pad(alone))["descriptor"]).abs().max() > 1e-4
+        alone = AirCode.pad([(far, sets[0][1][:4])])
+        assert (local(alone)["descriptor"] - plain(alone)["descriptor"]).abs().max() > 1e-4
+    torch.testing.assert_close(one_by_one, out)  # padding never leaks into a set
     train = AirCode({**SMALL, "attention_radius": 0.5})
     train(AirCode.pad(_sets([3, 9], 32)))["descriptor"].sum().backward()
     assert all(torch.isfinite(p.grad).all() for p in train.parameters() if p.grad is not None)
@@ -411,23 +425,13 @@ def test_attention_k_keeps_each_key_points_messages_to_its_nearest():
     assert near.sum(dim=1).tolist() == [2, 2, 2, 2] and near.diagonal().all()
     assert near[0].tolist() == [True, True, False, False] and near[2].tolist() == [False, False, True, True]
     assert attention_neighbours(points, 0.5, 3)[2].tolist() == [False, False, True, False]  # both limits hold
-    shipped = load_weights(default_weights_path("sift"))[0]
-    plain, nearest, every = (AirCode({**dict(shipped.conf), "attention_k": k}).eval() for k in (0, 8, 40))
-    for model in (plain, nearest, every):
-        model.load_state_dict(shipped.state_dict())
+    plain, nearest, every = _shipped_with("attention_k", (0, 8, 40))
     assert "attention_k" not in plain.conf and nearest.attention_k == 8
     batch = AirCode.pad(_sets([6, 40, 17], 128, seed=6))
     with torch.inference_mode():
         reference = plain(batch)["descriptor"]
-        out = {}
-        for ragged in (True, False):
-            nearest.ragged_attention = ragged
-            out[ragged] = nearest(batch)["descriptor"]
-        fused = nearest.optimize_for_inference("fp32")(batch)["descriptor"]
         torch.testing.assert_close(every(batch)["descriptor"], reference)  # k >= every set's size: all of them
-    assert (out[True] - reference).abs().max() > 1e-4
-    torch.testing.assert_close(out[True], out[False])
-    torch.testing.assert_close(fused, out[True], atol=1e-5, rtol=1e-4)
+    _local_attention_descriptors(nearest, batch, reference)
     for bad in (-1.0, 1.5, float("inf")):
         with pytest.raises(ValueError, match="attention_k must be 0"):
             AirCode(SMALL, attention_k=bad)
