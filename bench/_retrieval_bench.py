@@ -20,6 +20,7 @@ from aircode_server.encoder.regions import (
     FRAME_SCALES,
     keypoint_conf_key,
     parse_keypoint_conf,
+    pool_over_scales,
 )
 from aircode_server.evaluation.datasets import RetrievalDataset
 from aircode_server.evaluation.harness import (
@@ -84,11 +85,11 @@ def parse_sum(text: str) -> tuple[Path, ...]:
 
 
 def summed_encoder(encoders: list[Callable[[list], np.ndarray]]) -> Callable[[list], np.ndarray]:
-    """The normalised sum of several encoders' unit descriptors of the same sets."""
+    """The normalised sum of several encoders' unit descriptors of the same sets (regions.pool_over_scales,
+    the sum a frame's image scales get)."""
 
     def encode(sets: list) -> np.ndarray:
-        total = np.sum([np.asarray(e(sets), np.float64) for e in encoders], axis=0)
-        return (total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+        return pool_over_scales([e(sets) for e in encoders])
 
     return encode
 

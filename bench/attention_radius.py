@@ -12,7 +12,8 @@ normalised [-1, 1] positions (itself always), where the paper's layer attends to
 its k nearest key-points (itself included). The copy gets its own weights id, so the validation benches
 (``--weights``) score it beside the shipped file; it applies to every set the file encodes,
 whole frames and objects alike. docs/TRAINING.md, "After stage 35, seventh round", has the
-rule and the figures. Writes OUT/r{R}/aircode_sift.pt and prints one JSON line per radius.
+rule and the figures. Writes OUT/r{R}/aircode_sift.pt (OUT/k{K}/aircode_sift.pt for --ks) and prints
+one JSON line per candidate.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--weights", type=Path, default=default_weights_path("sift"), help="input weights (default: the shipped file)")
     parser.add_argument("--radii", type=float, nargs="+", default=[], metavar="R")
     parser.add_argument("--ks", type=int, nargs="+", default=[], metavar="K")
-    parser.add_argument("--out", type=Path, required=True, help="folder; each candidate is OUT/r{R}/aircode_sift.pt")
+    parser.add_argument("--out", type=Path, required=True, help="folder; each candidate is OUT/r{R}/ or OUT/k{K}/aircode_sift.pt")
     args = parser.parse_args(argv)
     if not args.radii and not args.ks:
         parser.error("give --radii or --ks")

@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> dict:
                                     if encoder.frame_whitening_rank:
                                         ab = [encoder.whiten_frames(x) for x in ab]  # once, after the sum, as the service
                                     each.append(ab)
-                                ab = each[0] if len(each) == 1 else [pool_over_scales([e[k] for e in each]) for k in range(2)]
+                                ab = [pool_over_scales([e[k] for e in each]) for k in range(2)]  # one file: its own
                                 r = revisit_metrics(*ab)
                                 scores[kp, name, cap, sigma, text, other, cam].append((r["ap"], r["recall_at_1"]))
     crop = conf.get("frame_crop", validation_conf["frame_crop"])
