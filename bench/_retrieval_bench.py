@@ -58,6 +58,8 @@ def add_common_args(parser: argparse.ArgumentParser, *, quick_help: str, bootstr
     parser.add_argument("--quick", action="store_true", help=quick_help)
     parser.add_argument("--bootstrap", type=int, default=1000, metavar="N", help=bootstrap_help)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--per-query", action="store_true",
+                        help="also print each query's AP per method, for the queries some method does not rank perfectly")
 
 
 def check_common_args(args: argparse.Namespace) -> list[str]:
@@ -172,7 +174,9 @@ def score_bands(bands: list[Band], variants: list[Variant], *, frame_scales: lis
                 m = mean_average_precision(scores, positives, exclude)
                 aps[name], counted = m["aps"], np.asarray(m["query_indices"])  # the same queries for every method
                 band_rows.append({"method": name, "keypoint_conf": confs[name], "frame_scales": list(scales), **band.fields, "mAP": m["mAP"],
-                                  "recall@1": r["recall@1"], "recall@5": r["recall@5"], "queries": r["num_queries"]})
+                                  "recall@1": r["recall@1"], "recall@5": r["recall@5"], "queries": r["num_queries"],
+                                  "query_aps": {Path(band.dataset.queries[q]).name: float(ap)
+                                                for q, ap in zip(m["query_indices"], m["aps"])}})
             if bootstrap and len(aps) > 1:
                 # The same queries for every method (the positives are the band's), so the draws are paired.
                 first = band_rows[0]["method"]
@@ -183,6 +187,23 @@ def score_bands(bands: list[Band], variants: list[Variant], *, frame_scales: lis
                                        "share_ahead": 1.0 - vs["share_ahead"], "resamples": bootstrap, **band.info}
             rows += band_rows
     return rows
+
+
+def print_query_aps(rows: list[dict], *, band_cell: Callable[[dict], str]) -> None:
+    """Each query's AP per method (``--per-query``), a table per band and scale set, the queries that
+    some method does not rank perfectly only: which views a change wins or loses."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((band_cell(r), tuple(r["frame_scales"])), []).append(r)
+    for (band, scales), group in groups.items():
+        queries = [q for q in group[0]["query_aps"] if any(r["query_aps"].get(q, 1.0) < 1.0 for r in group)]
+        print(f"\nper-query AP, {band}, image scales {'+'.join(f'{v:g}' for v in scales)}: "
+              f"{len(queries)} of {len(group[0]['query_aps'])} queries below 1 for some method")
+        if queries:
+            print(f"| query | {' | '.join(r['method'] for r in group)} |\n|---|{'---:|' * len(group)}")
+            for q in queries:
+                cells = " | ".join(f"{r['query_aps'][q]:.4f}" for r in group)
+                print(f"| {q} | {cells} |")
 
 
 def print_rows(rows: list[dict], *, band_title: str, band_cell: Callable[[dict], str], interval_note: str) -> None:

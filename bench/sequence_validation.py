@@ -47,6 +47,7 @@ from _retrieval_bench import (
     add_common_args,
     build_methods,
     check_common_args,
+    print_query_aps,
     print_rows,
     score_bands,
 )
@@ -75,6 +76,9 @@ def main(argv: list[str] | None = None) -> dict:
                         help="images of other places, the negatives (a dataset spec as --val-data; default the "
                         "trainer's validation split, of which --max-distractors are used)")
     parser.add_argument("--max-distractors", type=int, default=40)
+    parser.add_argument("--stride", type=int, default=1, metavar="N",
+                        help="every N-th frame of the folder only (a 30 Hz video moves little between frames); the gaps "
+                        "count the frames kept")
     parser.add_argument("--gaps", type=parse_gaps, nargs="+", default=[(1, 3)], metavar="G|LOW-HIGH",
                         help="positives: frames 1..G (or LOW..HIGH) apart, other frames ignored; each its own rows")
     parser.add_argument("--block", type=int, default=3, metavar="L",
@@ -95,7 +99,7 @@ def main(argv: list[str] | None = None) -> dict:
         max_frames, distractors, args.frame_scales, args.gaps = 6, distractors[:4], [(1.0,)], [(1, 2)]
     try:  # a missing folder, too few frames, bad gaps: named before the model loads
         datasets = {gaps: load_sequence(args.sequence, distractors, min_gap=gaps[0], max_gap=gaps[1],
-                                        max_frames=max_frames, name=args.sequence.name) for gaps in args.gaps}
+                                        max_frames=max_frames, stride=args.stride, name=args.sequence.name) for gaps in args.gaps}
     except DatasetError as exc:
         raise SystemExit(f"--sequence: {exc}") from None
     frames = next(iter(datasets.values())).queries
@@ -111,16 +115,19 @@ def main(argv: list[str] | None = None) -> dict:
                        seed=eval_defaults.seed, progress=not args.json)
     order = list(datasets)
     rows.sort(key=lambda r: order.index(tuple(r["gaps"])))  # by band, as asked; stable within it
-    result = {"machine": machine_line(), "sequence": str(args.sequence), "frames": len(frames),
+    result = {"machine": machine_line(), "sequence": str(args.sequence), "stride": args.stride, "frames": len(frames),
               "distractors": len(distractors), "weights": [p.weights_id for p in pipelines], "rows": rows}
     if args.json:
         print(json.dumps(result, indent=1))
     else:
-        print(f"{result['machine']}\n{len(frames)} frames of {args.sequence.name} against each other and "
+        kept = f" (every {args.stride}-th frame)" if args.stride > 1 else ""
+        print(f"{result['machine']}\n{len(frames)} frames{kept} of {args.sequence.name} against each other and "
               f"{len(distractors)} distractors; weights {', '.join(result['weights'])}")
         print_rows(rows, band_title="positives (gap)", band_cell=lambda r: f"{r['gaps'][0]}-{r['gaps'][1]}",
                    interval_note=f"Intervals: {args.bootstrap} paired bootstrap resamples of the band's queries in "
                    f"stretches of {args.block} consecutive frames.")
+        if args.per_query:
+            print_query_aps(rows, band_cell=lambda r: f"{r['gaps'][0]}-{r['gaps'][1]}")
     return result
 
 

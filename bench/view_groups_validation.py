@@ -43,6 +43,7 @@ from _retrieval_bench import (
     add_common_args,
     build_methods,
     check_common_args,
+    print_query_aps,
     print_rows,
     score_bands,
 )
@@ -111,6 +112,8 @@ def main(argv: list[str] | None = None) -> dict:
               f"{', '.join(result['weights'])}")
         print_rows(rows, band_title="positives", band_cell=lambda r: "same group",
                    interval_note=f"Intervals: {args.bootstrap} paired bootstrap resamples of the groups.")
+        if args.per_query:
+            print_query_aps(rows, band_cell=lambda r: "same group")
     return result
 
 

@@ -111,6 +111,7 @@ def test_bench_sequence_validation_quick_json():
     for r in result["rows"]:
         assert r["gaps"] == [1, 2] and r["frame_scales"] == [1.0] and r["queries"] == 6
         assert 0.0 < r["mAP"] <= 1.0 and 0.0 <= r["recall@1"] <= r["recall@5"] <= 1.0
+        assert len(r["query_aps"]) == 6 and np.mean(list(r["query_aps"].values())) == pytest.approx(r["mAP"])
     # Paired intervals against the band's first row (aircode), for every other method.
     first, *others = result["rows"]
     assert "vs_first" not in first and first["method"] == "aircode"
@@ -118,6 +119,27 @@ def test_bench_sequence_validation_quick_json():
         vs = r["vs_first"]
         assert vs["method"] == "aircode" and vs["gain"] == pytest.approx(r["mAP"] - first["mAP"]) and vs["block"] == 3
         assert vs["ci"][0] <= vs["gain"] <= vs["ci"][1] and 0.0 <= vs["share_ahead"] <= 1.0
+
+
+def test_bench_sequence_validation_strides_and_prints_each_querys_ap():
+    """--stride keeps every N-th frame (the JSON says which); --per-query prints each query's AP per
+    method for the queries some method misses, under the summary table."""
+    result = run_quick("sequence_validation.py", "--methods", "aircode,meanpool", "--stride", "2")
+    assert result["stride"] == 2 and result["frames"] == 6
+    names = list(result["rows"][0]["query_aps"])
+    plain = run_quick("sequence_validation.py", "--methods", "aircode,meanpool")
+    every = list(plain["rows"][0]["query_aps"])
+    assert names[:3] == [n for n in every if n in names][:3] and names[1] not in every[:2]  # frames 0, 2, 4, ...
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "sequence_validation.py"), "--quick", "--threads", "1",
+                           "--methods", "aircode,meanpool", "--per-query", "--bootstrap", "0"],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "per-query AP, 1-2" in proc.stdout
+    missed = {q for r in plain["rows"] for q, ap in r["query_aps"].items() if ap < 1.0}
+    assert all(q in proc.stdout for q in missed)
+    bad = subprocess.run([sys.executable, str(ROOT / "bench" / "sequence_validation.py"), "--stride", "0"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
+    assert bad.returncode != 0 and "stride" in bad.stderr
 
 
 def test_bench_sequence_validation_scores_key_point_confs_side_by_side():

@@ -202,6 +202,17 @@ def test_real_named_datasets():
     assert all(i not in pos and pos for i, pos in enumerate(photo.positives))
 
 
+def test_load_sequence_reads_pgm_frames(tmp_path):
+    """Grey PGM frames (robotics and camera sequences, e.g. ViSP's) are frames like any JPEG."""
+    (tmp_path / "seq").mkdir()
+    for i in range(3):
+        Image.new("L", (64, 48), 40 * i).save(tmp_path / "seq" / f"image.{i:04d}.pgm")
+    (tmp_path / "seq" / "depth.bin").write_bytes(b"\0")  # not an image: skipped
+    _write_images(tmp_path / "other", ["a.jpg"])
+    ds = load_sequence(tmp_path / "seq", [tmp_path / "other" / "a.jpg"], max_gap=1)
+    assert [p.name for p in ds.queries] == ["image.0000.pgm", "image.0001.pgm", "image.0002.pgm"]
+
+
 def test_load_sequence_gap_bands_and_distractors(tmp_path):
     names = [f"{t}.png" for t in ("10.5", "11.5", "12.5", "13.5", "14.5")]
     _write_images(tmp_path / "seq", names)
@@ -216,6 +227,11 @@ def test_load_sequence_gap_bands_and_distractors(tmp_path):
     assert band.positives[0] == {2, 3} and band.ignore[0] == {1, 4}  # nearer frames ignored too
     assert all(i not in band.ignore[i] | band.positives[i] for i in range(5))
     assert len(load_sequence(tmp_path / "seq", others, max_frames=3).queries) == 3
+    strided = load_sequence(tmp_path / "seq", others, stride=2, max_gap=1)  # frames 0, 2, 4; gaps count those kept
+    assert strided.queries == frames[::2] and strided.positives[0] == {1} and strided.ignore[0] == {2}
+    assert load_sequence(tmp_path / "seq", others, stride=2, max_frames=2).queries == [frames[0], frames[2]]
+    with pytest.raises(DatasetError, match="stride"):
+        load_sequence(tmp_path / "seq", others, stride=0)
     with pytest.raises(DatasetError, match="min_gap <= max_gap"):
         load_sequence(tmp_path / "seq", others, min_gap=3, max_gap=2)
     with pytest.raises(DatasetError, match="distractors"):

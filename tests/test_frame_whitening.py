@@ -287,3 +287,61 @@ def test_whiten_frames_cli_fits_on_bent_frame_pairs_too(tmp_path, capsys):
     assert "bent seeds [5]" in json.loads((tmp_path / "bent.json").read_text())["training_stages"][-1]["note"]
     assert "bent_seeds" not in json.loads((tmp_path / "plain.json").read_text())["frame_whitening"]
     assert printed["weights_id"] != json.loads((tmp_path / "plain.json").read_text())["weights_id"]
+
+
+def _camera_path(folder: Path, frames: int = 5) -> list[Path]:
+    """A camera panning across a real photo: crops of one COCO image, 12 px apart, as PGM frames."""
+    from PIL import Image
+
+    photo = Image.open(sorted((COCO128 / "images" / "train2017").glob("*.jpg"))[1]).convert("L")
+    folder.mkdir(parents=True)
+    paths = []
+    for i in range(frames):
+        paths.append(folder / f"image.{i:04d}.pgm")
+        photo.crop((12 * i, 0, 12 * i + 320, 240)).save(paths[-1])
+    return paths
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_sequence_pairs_are_frames_of_a_camera_path_described_as_the_service_does(tmp_path):
+    from aircode_server.evaluation.harness import load_gray
+    from aircode_server.training.frame_whiten import (
+        parse_sequence_pairs,
+        sequence_pair_sides,
+    )
+
+    torch.manual_seed(5)
+    save_weights(tmp_path / "in.pt", AirCode(TINY_MODEL).eval(), keypoints="sift", trained=True)
+    paths = _camera_path(tmp_path / "path", frames=7)
+    pipeline = EncoderPipeline(keypoints="sift", weights_path=tmp_path / "in.pt", frame_scales=(1.0,))
+    a, b = sequence_pair_sides(pipeline, tmp_path / "path", stride=2, gaps=(1, 2))
+    # stride 2 keeps frames 0, 2, 4, 6; gaps 1-2 of those: (0,2) (0,4) (2,4) (2,6) (4,6)
+    assert a.shape == b.shape == (5, 64)
+    served = [pipeline.encode(load_gray(p)).objects[0].descriptor for p in paths[::2]]
+    for row, (i, j) in enumerate([(0, 1), (0, 2), (1, 2), (1, 3), (2, 3)]):
+        np.testing.assert_allclose(a[row], served[i], atol=1e-5)
+        np.testing.assert_allclose(b[row], served[j], atol=1e-5)
+    with pytest.raises(ValueError, match="at least 2"):
+        sequence_pair_sides(pipeline, tmp_path / "path", stride=7, gaps=(1, 2))
+    assert parse_sequence_pairs("/x/y:3") == (Path("/x/y"), 3) and parse_sequence_pairs("/x/y") == (Path("/x/y"), 1)
+
+
+@pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
+def test_whiten_frames_cli_fits_on_real_camera_pairs_too(tmp_path, capsys):
+    torch.manual_seed(3)
+    save_weights(tmp_path / "in.pt", AirCode(TINY_MODEL).eval(), keypoints="sift", trained=True)
+    _camera_path(tmp_path / "path", frames=4)
+    args = ["whiten-frames", str(tmp_path / "in.pt"), "--min-gain", "-1", "--max-loss", "1", *_common(tmp_path),
+            "--shrinkage", "1"]
+    assert main([*args, "--out", str(tmp_path / "real.pt"), "--sequence-pairs", str(tmp_path / "path"),
+                 "--sequence-gaps", "1", "2"]) == 0
+    fw = json.loads((tmp_path / "real.json").read_text())["frame_whitening"]
+    assert fw["num_real_pairs"] == 5 and fw["num_pairs"] == 4 + 5  # (0,1) (0,2) (1,2) (1,3) (2,3)
+    assert fw["sequence_pairs"] == [{"path": str(tmp_path / "path"), "stride": 1, "pairs": 5}]
+    assert "5 real pairs of 1 camera paths" in json.loads((tmp_path / "real.json").read_text())["training_stages"][-1]["note"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main([*args, "--out", str(tmp_path / "x.pt"), "--sequence-pairs", str(tmp_path / "nowhere")])
+    assert exc.value.code == 2 and "no such folder" in capsys.readouterr().err
+    assert main([*args, "--out", str(tmp_path / "x.pt"), "--sequence-pairs", f"{tmp_path / 'path'}:9"]) == 2
+    assert not (tmp_path / "x.pt").exists()

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".pgm", ".ppm")  # PGM / PPM: camera and robotics sequences (e.g. ViSP's)
 
 # A clipped box thinner than this (pixels) cannot hold the 5 key-points an object needs.
 MIN_BOX_SIDE = 2.0
@@ -436,6 +436,7 @@ def load_sequence(
     max_gap: int = 3,
     min_gap: int = 1,
     max_frames: int | None = None,
+    stride: int = 1,
     name: str = "sequence",
 ) -> RetrievalDataset:
     """Same-place retrieval along a camera's path (e.g. a TUM RGB-D sequence), among distractors.
@@ -446,14 +447,18 @@ def load_sequence(
     part of the same place, so they are ignored (never ranked), as are nearer ones (``min_gap`` >
     1 asks for views from farther apart only), and the distractors are the negatives. The
     database is the frames, then the distractors; queries are database rows ``0 .. len(frames)
-    - 1`` (leave-one-out). ``max_frames``: the first that many frames only.
+    - 1`` (leave-one-out). ``stride``: every ``stride``-th frame only (a video at 30 Hz moves
+    little between frames; the gaps count the frames kept); ``max_frames``: the first that many
+    of those.
     """
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"sequence folder {root} does not exist")
     if not 1 <= min_gap <= max_gap:
         raise DatasetError(f"the gaps must satisfy 1 <= min_gap <= max_gap, got {min_gap} and {max_gap}")
-    frames = list_images(root)[:max_frames]
+    if stride < 1:
+        raise DatasetError(f"stride must be >= 1, got {stride}")
+    frames = list_images(root)[::stride][:max_frames]
     if len(frames) < 2:
         raise DatasetError(f"{root} needs at least two frames")
     distractors = [Path(p) for p in distractors]

@@ -11,6 +11,10 @@ scales ``--frame-scales`` (default encoder.regions.FRAME_SCALES, the service's d
 that some scale cannot describe left out. ``--bent-seeds`` adds pairs whose warped view is also
 bent by a smooth random displacement field (the trainer's bent validation objects' field): two
 photos of a place differ by parallax as well, which moves its points locally as no homography does.
+``--sequence-pairs DIR[:STRIDE]`` adds real pairs, as Radenovic et al. fit theirs on real matching
+pairs: every STRIDE-th frame of a camera path (a folder of frames in name order, e.g.
+bench/fetch_visp_sequences.sh's), frames kept ``--sequence-gaps LOW HIGH`` apart paired, each frame
+described as the service describes a region-less frame (EncoderPipeline at ``--frame-scales``).
 
     C_S = sum over frame pairs (D_a - D_b)(D_a - D_b)^T / (2 n) = V diag(lambda) V^T
     D'  = normalize(P (D - mu)),  P = (C_S + s * mean(lambda) * I)^(-1/2)
@@ -44,6 +48,7 @@ from tqdm import tqdm
 
 from ..encoder.aircode import AirCode
 from ..encoder.keypoints import ScaledExtractor, build_keypoint_extractor
+from ..encoder.pipeline import EncoderPipeline
 from ..encoder.regions import (
     FRAME_SCALES,
     MAX_KEYPOINTS_PER_OBJECT,
@@ -137,6 +142,41 @@ def frame_pair_sides(encoder, records, extractor, *, scales, crop, seed: int, ca
     return a, b
 
 
+def parse_sequence_pairs(text: str) -> tuple[Path, int]:
+    """``DIR`` or ``DIR:STRIDE`` -> (folder, stride)."""
+    folder, sep, stride = text.rpartition(":")
+    if not sep or not stride.isdigit():
+        return Path(text), 1
+    if int(stride) < 1:
+        raise argparse.ArgumentTypeError(f"stride must be >= 1 in {text!r}")
+    return Path(folder), int(stride)
+
+
+def sequence_pair_sides(pipeline: EncoderPipeline, folder: Path, *, stride: int,
+                        gaps: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Both sides of the real pairs of one camera path: every ``stride``-th frame of ``folder`` (name
+    order) described by ``pipeline`` as the service describes a region-less frame (unwhitened when its
+    weights have no frame whitening, as whiten-frames' input), and every two frames kept ``gaps[0]`` to
+    ``gaps[1]`` apart paired (a frame without a descriptor drops out of its pairs)."""
+    from ..evaluation.datasets import list_images  # the eval's image suffixes
+    from ..evaluation.harness import load_gray
+
+    frames = list_images(folder)[::stride]
+    if len(frames) < 2:
+        raise ValueError(f"{folder} has {len(frames)} frame(s) at stride {stride}; a camera path needs at least 2")
+    described: dict[int, np.ndarray] = {}
+    for i, path in enumerate(frames):
+        objects = pipeline.encode(load_gray(path)).objects
+        if objects:
+            described[i] = objects[0].descriptor
+    low, high = gaps
+    pairs = [(i, j) for i in described for j in described if low <= j - i <= high]
+    if not pairs:
+        raise ValueError(f"{folder}: no two described frames lie {low}-{high} frames apart at stride {stride}")
+    return (np.stack([described[i] for i, _ in pairs]).astype(np.float32),
+            np.stack([described[j] for _, j in pairs]).astype(np.float32))
+
+
 def same_tensors(model: AirCode, other: AirCode) -> bool:
     """Whether two models differ at most in their frame whitening."""
     mine = {k: v for k, v in model.state_dict().items() if not k.startswith("frame_")}
@@ -174,6 +214,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="warp seeds of more training frame pairs whose warped view is also bent (a smooth random "
                    "displacement field, as parallax moves a place's points between two photos; the trainer's bent "
                    "validation objects' field), one pair per image and seed (default: none)")
+    p.add_argument("--sequence-pairs", type=parse_sequence_pairs, action="append", default=[], metavar="DIR[:STRIDE]",
+                   help="real pairs too: frames of this camera path (every STRIDE-th, name order) --sequence-gaps apart; "
+                   "repeat for more paths (never a validation or evaluation sequence)")
+    p.add_argument("--sequence-gaps", type=int, nargs=2, default=[1, 16], metavar=("LOW", "HIGH"),
+                   help="frames kept LOW to HIGH apart are a real pair")
     p.add_argument("--fit-crop", type=float, nargs=2, default=[0.3, 1.0], metavar=("LOW", "HIGH"),
                    help="the training pairs' warped crop, LOW-HIGH of the width and height (both validation ranges inside)")
     p.add_argument("--val-seeds", type=int, nargs="+", default=[1234, 1, 2], help="warp seeds of the validation frames")
@@ -210,6 +255,11 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
         parser.error(f"--shrinkage values must be > 0, got {args.shrinkage}")
     if not 0.0 <= args.fit_crop[0] <= args.fit_crop[1] <= 1.0 or args.fit_crop[0] == 0.0:
         parser.error(f"--fit-crop must satisfy 0 < LOW <= HIGH <= 1, got {args.fit_crop}")
+    if not 1 <= args.sequence_gaps[0] <= args.sequence_gaps[1]:
+        parser.error(f"--sequence-gaps must satisfy 1 <= LOW <= HIGH, got {args.sequence_gaps}")
+    for folder, _ in args.sequence_pairs:
+        if not folder.is_dir():
+            parser.error(f"--sequence-pairs {folder}: no such folder")
     for flag in ("val_max_images", "max_images"):
         if getattr(args, flag) is not None and getattr(args, flag) < 2:
             parser.error(f"--{flag.replace('_', '-')} must be >= 2, got {getattr(args, flag)}")
@@ -246,6 +296,20 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
     progress = not args.no_progress
     steps = 3 * len(scales)  # per seed: each scale's key-points, then its two sides' encoding
     fit_a, fit_b = [], []
+    # The real pairs first: a camera path that cannot give pairs is named before the long part.
+    real: list[dict] = []
+    pipeline = (EncoderPipeline(keypoints=info.keypoints, weights_path=args.weights, num_threads=args.threads,
+                                frame_scales=tuple(scales)) if args.sequence_pairs else None)
+    for folder, stride in tqdm(args.sequence_pairs, desc="camera paths", disable=not progress):
+        try:
+            side_a, side_b = sequence_pair_sides(pipeline, folder, stride=stride, gaps=tuple(args.sequence_gaps))
+        except ValueError as exc:
+            logger.error("--sequence-pairs: %s", exc)
+            return 2
+        fit_a.append(side_a)
+        fit_b.append(side_b)
+        real.append({"path": str(folder), "stride": stride, "pairs": len(side_a)})
+    num_real = sum(r["pairs"] for r in real)
     fits = [(seed, False) for seed in args.seeds] + [(seed, True) for seed in args.bent_seeds]
     num_bent = 0
     with tqdm(total=steps * len(fits), desc="training frame pairs", disable=not progress) as bar:
@@ -257,8 +321,8 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
             fit_b.append(side_b)
             num_bent += len(side_a) if bent else 0
     a, b = np.concatenate(fit_a), np.concatenate(fit_b)
-    logger.info("fitting on %d whole-frame pairs (%d of them bent) of %d training images at image scales %s", len(a),
-                num_bent, len(records), list(scales))
+    logger.info("fitting on %d whole-frame pairs (%d of them bent, %d real from %d camera paths) of %d training images "
+                "at image scales %s", len(a), num_bent, num_real, len(real), len(records), list(scales))
     val_sides: dict[tuple[float, float], list[tuple[np.ndarray, np.ndarray]]] = {}
     with tqdm(total=steps * len(args.val_seeds) * len(VALIDATION_CROPS), desc="validation frames", disable=not progress) as bar:
         sides_of = {"scales": scales, "cache_dir": args.cache_dir, "progress": bar}
@@ -302,7 +366,8 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
         "note": f"aircode-db whiten-frames: P = (C_S + {shrinkage:g} * mean eigenvalue * I)^(-1/2) of the pooled frame "
         f"descriptors (image scales {'+'.join(f'{v:g}' for v in scales)}) of {len(a)} whole-frame pairs of "
         f"{len(records)} training images (crops {args.fit_crop[0]:g}-"
-        f"{args.fit_crop[1]:g}, seeds {args.seeds}{f', bent seeds {args.bent_seeds}' if args.bent_seeds else ''}), "
+        f"{args.fit_crop[1]:g}, seeds {args.seeds}{f', bent seeds {args.bent_seeds}' if args.bent_seeds else ''})"
+        f"{f' and {num_real} real pairs of {len(real)} camera paths' if real else ''}, "
         f"rank {args.rank}; shrinkage chosen on validation frames among "
         f"{list(candidates)}",
     }
@@ -325,6 +390,8 @@ def whiten_frames_main(argv: list[str] | None = None) -> int:
             "seeds": list(args.seeds),
             **({"bent_seeds": list(args.bent_seeds), "num_bent_pairs": num_bent,
                 "bent_deformation": dict(validation_conf["bent_deformation"])} if args.bent_seeds else {}),
+            **({"sequence_pairs": real, "sequence_gaps": list(args.sequence_gaps), "num_real_pairs": num_real}
+               if real else {}),
             "fit_crop": [float(v) for v in args.fit_crop],
             "rank": int(args.rank),
             "shrinkage": shrinkage,
