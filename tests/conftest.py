@@ -126,3 +126,18 @@ def run_cli(*args: str, timeout: float = 120.0, env: dict | None = None) -> subp
     full_env.update(env or {})
     return subprocess.run([sys.executable, "-m", "aircode_server.cli", *args], env=full_env,
                           capture_output=True, text=True, timeout=timeout)
+
+
+def camera_path(folder: Path, frames: int, *, step: int = 12, size: tuple[int, int] = (320, 240),
+                image: str = "000000000025.jpg") -> list[Path]:
+    """A camera panning across a real photo (a coco128 image): crops ``step`` px apart, ``size``
+    (width, height), saved as grey PGM frames in name order, as a robot's logged camera path."""
+    from PIL import Image
+
+    photo = Image.open(SHARED / "coco128" / "images" / "train2017" / image).convert("L")
+    folder.mkdir(parents=True)
+    paths = []
+    for i in range(frames):
+        paths.append(folder / f"image.{i:04d}.pgm")
+        photo.crop((step * i, 0, step * i + size[0], size[1])).save(paths[-1])
+    return paths

@@ -24,6 +24,7 @@ from aircode_server.training.frame_whiten import (
 from aircode_server.training.validate import encode_pair_side
 from aircode_server.training.views import WHOLE_FRAME_INDEX, ObjectPair
 from aircode_server.training.whiten import fit_whitening
+from conftest import camera_path
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 COCO128 = DATASETS / "coco128"
@@ -289,19 +290,6 @@ def test_whiten_frames_cli_fits_on_bent_frame_pairs_too(tmp_path, capsys):
     assert printed["weights_id"] != json.loads((tmp_path / "plain.json").read_text())["weights_id"]
 
 
-def _camera_path(folder: Path, frames: int = 5) -> list[Path]:
-    """A camera panning across a real photo: crops of one COCO image, 12 px apart, as PGM frames."""
-    from PIL import Image
-
-    photo = Image.open(sorted((COCO128 / "images" / "train2017").glob("*.jpg"))[1]).convert("L")
-    folder.mkdir(parents=True)
-    paths = []
-    for i in range(frames):
-        paths.append(folder / f"image.{i:04d}.pgm")
-        photo.crop((12 * i, 0, 12 * i + 320, 240)).save(paths[-1])
-    return paths
-
-
 @pytest.mark.skipif(not COCO128.is_dir(), reason="shared datasets not present")
 def test_sequence_pairs_are_frames_of_a_camera_path_described_as_the_service_does(tmp_path):
     from aircode_server.evaluation.harness import load_gray
@@ -312,7 +300,7 @@ def test_sequence_pairs_are_frames_of_a_camera_path_described_as_the_service_doe
 
     torch.manual_seed(5)
     save_weights(tmp_path / "in.pt", AirCode(TINY_MODEL).eval(), keypoints="sift", trained=True)
-    paths = _camera_path(tmp_path / "path", frames=7)
+    paths = camera_path(tmp_path / "path", frames=7)
     pipeline = EncoderPipeline(keypoints="sift", weights_path=tmp_path / "in.pt", frame_scales=(1.0,))
     a, b = sequence_pair_sides(pipeline, tmp_path / "path", stride=2, gaps=(1, 2))
     # stride 2 keeps frames 0, 2, 4, 6; gaps 1-2 of those: (0,2) (0,4) (2,4) (2,6) (4,6)
@@ -330,7 +318,7 @@ def test_sequence_pairs_are_frames_of_a_camera_path_described_as_the_service_doe
 def test_whiten_frames_cli_fits_on_real_camera_pairs_too(tmp_path, capsys):
     torch.manual_seed(3)
     save_weights(tmp_path / "in.pt", AirCode(TINY_MODEL).eval(), keypoints="sift", trained=True)
-    _camera_path(tmp_path / "path", frames=4)
+    camera_path(tmp_path / "path", frames=4)
     args = ["whiten-frames", str(tmp_path / "in.pt"), "--min-gain", "-1", "--max-loss", "1", *_common(tmp_path),
             "--shrinkage", "1"]
     assert main([*args, "--out", str(tmp_path / "real.pt"), "--sequence-pairs", str(tmp_path / "path"),

@@ -25,6 +25,7 @@ from aircode_server.training.validate import (
     object_scales_card,
     revisit_metrics,
 )
+from conftest import camera_path
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 COCO128 = DATASETS / "coco128"
@@ -846,6 +847,10 @@ def test_freeze_batchnorm_keeps_every_running_statistic_while_the_weights_train(
         (["--deform-probability", "2"], "deformation probability"),
         (["--deform-grid", "5", "2"], "deformation grid"),
         (["--deform-amplitude", "-0.1"], "deformation amplitude"),
+        (["--sequence-pairs", "{tmp}/nowhere"], "nowhere: no such folder"),
+        (["--sequence-pairs", "{tmp}:0"], "stride must be >= 1"),
+        (["--sequence-gaps", "3", "2"], "--sequence-gaps must satisfy"),
+        (["--sequence-probability", "1.5"], "--sequence-probability"),
     ],
 )
 def test_cli_refuses_options_it_cannot_use(options, message, tmp_path, capsys):
@@ -998,3 +1003,63 @@ def test_negative_temperature_trains_and_the_card_records_it(records, extractor,
         train_main(["--data", "x", "--negative-temperature", "-0.1"])
     assert exc.value.code == 2
     assert "--negative-temperature" in capsys.readouterr().err
+
+
+def test_camera_path_frames_train_as_whole_frame_pairs_of_their_own_place(records, extractor, tmp_path):
+    """--sequence-pairs: each step, each camera path gives at most one pair of its real frames, cut as
+    a whole frame is, under a negative index of its own (never a training image's, so the memory and
+    the frame bookkeeping never take two frames of one place for negatives); the warped batches are
+    those of the run without paths, the run resumes exactly, and the card names the paths."""
+    from aircode_server.training.views import sequence_pair
+
+    torch.set_num_threads(1)
+    frames = camera_path(tmp_path / "path", 6, step=16, size=(400, 300))
+    camera_path(tmp_path / "other", 3, step=16, size=(400, 300))
+    conf = _conf(steps=3, sequence_pairs=[[str(tmp_path / "path"), 2], [str(tmp_path / "other"), 1]],
+                 sequence_gaps=[1, 2], sequence_probability=1.0)
+    trainer = Trainer(records, extractor=extractor, conf=conf, cache_dir=tmp_path / "cache")
+    path, other = trainer.sequences
+    assert [len(path.frames), path.pairs] == [3, [(0, 1), (0, 2), (1, 2)]]  # frames 0, 2, 4 of 6
+    assert other.pairs == [(0, 1), (0, 2), (1, 2)]
+    plain = Trainer(records, extractor=extractor, conf=_conf(steps=3), cache_dir=tmp_path / "cache")
+    for _ in range(2):
+        pairs, warped = trainer.sample_batch(), plain.sample_batch()
+        real = [p for p in pairs if p.image_index < 0]
+        assert sorted(p.image_index for p in real) == [-2, -1] and all(p.whole_frame for p in real)
+        assert len(pairs) - 2 == len(warped)
+        for p, q in zip(pairs, warped):  # the warped pairs are the plain run's
+            assert (p.image_index, p.object_index) == (q.image_index, q.object_index)
+            np.testing.assert_array_equal(p.descriptors_b, q.descriptors_b)
+    # A pair is the two frames as the service cuts a region-less frame: every key-point up to the cap.
+    features = trainer.sequences[0].frames
+    pair = sequence_pair(-1, (features[0], features[2]), trainer.conf["view"])
+    assert len(pair.positions_a) == min(32, len(features[0][0]["keypoints"]))
+    assert np.abs(pair.positions_a).max() <= 1.0 + 1e-6
+    run = tmp_path / "run"
+    straight = Trainer(records, extractor=extractor, conf={**conf, "steps": 4}, cache_dir=tmp_path / "cache")
+    straight.fit(progress=False)
+    first = Trainer(records, extractor=extractor, conf={**conf, "steps": 2}, cache_dir=tmp_path / "cache", out_dir=run)
+    first.fit(progress=False)
+    resumed = Trainer(records, extractor=extractor, conf={**conf, "steps": 4}, cache_dir=tmp_path / "cache", out_dir=run)
+    resumed.load_checkpoint(run / "checkpoint_last.pt")
+    resumed.fit(progress=False)
+    assert [h["objects"] for h in resumed.history] == [h["objects"] for h in straight.history]
+    assert [h["total"] for h in resumed.history] == pytest.approx([h["total"] for h in straight.history], rel=1e-4)
+    card = resumed.model_card(resumed.summary(), exported="last")
+    assert card["sequence_pairs"] == [{"path": str(tmp_path / "path"), "stride": 2, "frames": 3, "pairs": 3},
+                                      {"path": str(tmp_path / "other"), "stride": 1, "frames": 3, "pairs": 3}]
+    assert "sequence_pairs" not in plain.model_card(plain.summary(), exported="last")
+    assert frames  # the frames are files the trainer read (PGM)
+
+
+def test_cli_trains_on_camera_paths_and_names_a_path_that_gives_no_pair(tmp_path, caplog):
+    camera_path(tmp_path / "path", 3, step=16, size=(400, 300))
+    args = [*_one_step_fine_tune_args(tmp_path), "--model-conf", json.dumps(TINY_MODEL), "--cache-dir", str(tmp_path / "cache"),
+            "--object-scales", "1", "--object-keypoint-conf", "{}"]
+    assert train_main([*args, "--sequence-pairs", str(tmp_path / "path"), "--sequence-gaps", "1", "1",
+                       "--export", str(tmp_path / "w.pt")]) == 0
+    card = json.loads((tmp_path / "w.json").read_text())
+    assert card["sequence_pairs"] == [{"path": str(tmp_path / "path"), "stride": 1, "frames": 3, "pairs": 2}]
+    assert card["sequence_gaps"] == [1, 1] and card["sequence_probability"] == 0.5
+    assert train_main([*args, "--sequence-pairs", f"{tmp_path / 'path'}:3"]) == 2  # one frame kept: no pair
+    assert "camera path" in caplog.text and "gives no pair" in caplog.text

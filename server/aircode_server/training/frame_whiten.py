@@ -61,7 +61,7 @@ from ..encoder.weights import (
     card_training_option,
     load_weights,
 )
-from .train import add_mirror_arg
+from .train import add_mirror_arg, parse_sequence_pairs
 from .validate import (
     average_precision,
     build_validation_pairs,
@@ -140,16 +140,6 @@ def frame_pair_sides(encoder, records, extractor, *, scales, crop, seed: int, ca
     by_scale = [[p for p in ps if p.image_index in common] for ps in by_scale.values()]
     a, b = (pool_over_scales([step(encode_pair_side(encoder, ps, side, whiten=False)) for ps in by_scale]) for side in "ab")
     return a, b
-
-
-def parse_sequence_pairs(text: str) -> tuple[Path, int]:
-    """``DIR`` or ``DIR:STRIDE`` -> (folder, stride)."""
-    folder, sep, stride = text.rpartition(":")
-    if not sep or not stride.isdigit():
-        return Path(text), 1
-    if int(stride) < 1:
-        raise argparse.ArgumentTypeError(f"stride must be >= 1 in {text!r}")
-    return Path(folder), int(stride)
 
 
 def sequence_pair_sides(pipeline: EncoderPipeline, folder: Path, *, stride: int,

@@ -27,6 +27,7 @@ import logging
 import math
 import platform
 import time
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
@@ -34,6 +35,7 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 import torch
+from PIL import Image
 
 from ..encoder.aircode import TENSORLESS_CONF, AirCode, resolve_precision
 from ..encoder.keypoints import build_keypoint_extractor
@@ -59,7 +61,16 @@ from .validate import (
     validation_conf,
     validation_protocol,
 )
-from .views import FeatureCache, ImageObjects, ObjectPair, WarpPool, object_pairs, usable_objects
+from .views import (
+    FeatureCache,
+    ImageObjects,
+    ObjectPair,
+    WarpPool,
+    object_pairs,
+    sequence_pair,
+    usable_objects,
+    view_conf,
+)
 
 logger = logging.getLogger("aircode_server.training")
 MODEL_DESCRIPTION = "AirCode (Xu et al., RA-L 2022), graph + sparsity modules"  # model cards' "model"
@@ -123,6 +134,14 @@ train_conf: dict[str, Any] = {
     # [1] = scale 1 alone: nothing recorded.
     "object_scales": list(OBJECT_SCALES),
     "object_keypoint_conf": None,  # and under these key-point conf overrides (None = encoder.regions.OBJECT_KEYPOINT_CONF)
+    # Real camera paths (folders of frames in name order) whose frames train as whole-frame pairs
+    # beside the warped ones: [[folder, stride], ...], every stride-th frame kept; frames kept
+    # sequence_gaps[0]..[1] apart are a pair; each step, each path gives one pair with probability
+    # sequence_probability (drawn from an RNG of its own, so the warped batches are those of the
+    # same run without paths). [] = off.
+    "sequence_pairs": [],
+    "sequence_gaps": [1, 16],
+    "sequence_probability": 0.5,
     "homography": None,  # augment.homography_conf overrides
     "photometric": None,  # augment.photometric_conf overrides
     "deformation": None,  # augment.deformation_conf overrides (a bend after the homography; off by default)
@@ -215,6 +234,9 @@ class Trainer:
             photometric_conf=conf["photometric"],
             deformation_conf=conf["deformation"],
         )
+        self.sequences = load_camera_paths(conf["sequence_pairs"], features, conf["view"], conf["sequence_gaps"])
+        # Its own stream: the warped batches stay those of the same run without camera paths.
+        self.sequence_rng = np.random.default_rng([int(conf["seed"]), 7])
         self.setup_seconds = time.perf_counter() - started
 
         self.val_pairs: list[ObjectPair] = []
@@ -288,6 +310,12 @@ class Trainer:
             used.add(index)
             view = self.pool.get(index, self.rng)
             pairs.extend(object_pairs(index, self.images[index], view, self.rng, self.conf["view"]))
+        for number, path in enumerate(self.sequences):  # at most one pair per path: its frames show one place
+            if self.sequence_rng.random() < float(self.conf["sequence_probability"]):
+                i, j = path.pairs[int(self.sequence_rng.integers(len(path.pairs)))]
+                pair = sequence_pair(-1 - number, (path.frames[i], path.frames[j]), self.conf["view"])
+                if pair is not None:  # load_camera_paths kept frames with enough key-points: always
+                    pairs.append(pair)
         return pairs
 
     # ------------------------------------------------------------------ one step
@@ -486,6 +514,7 @@ class Trainer:
             "order": list(self._order),
             "cursor": self._cursor,
             "rng": self.rng.bit_generator.state,
+            "sequence_rng": self.sequence_rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
             "pool_generations": self.pool.generations(),
             "history": self.history,
@@ -595,6 +624,8 @@ class Trainer:
             self._order = list(state["order"])
             self._cursor = int(state["cursor"])
             self.rng.bit_generator.state = state["rng"]
+            if "sequence_rng" in state:
+                self.sequence_rng.bit_generator.state = state["sequence_rng"]
             self.pool.restore(state["pool_generations"])
         best_path = Path(path).with_name("checkpoint_best.pt")
         if self.best is not None and best_path.is_file():
@@ -771,6 +802,11 @@ class Trainer:
                 "num_train_images": self.num_train_images,
                 "num_train_images_mirrored": self.num_train_images_mirrored,  # of num_train_images (--mirror-images)
                 "num_train_images_with_objects": len(self.images),
+                # absent = warped views only, so earlier cards keep their bytes
+                **({"sequence_pairs": [{"path": p.folder, "stride": p.stride, "frames": len(p.frames), "pairs": len(p.pairs)}
+                                       for p in self.sequences],
+                    "sequence_gaps": list(self.conf["sequence_gaps"]),
+                    "sequence_probability": self.conf["sequence_probability"]} if self.sequences else {}),
                 "num_val_images": self.num_val_images,
                 "num_val_objects": len(self.val_pairs),
                 "num_val_frames": len(self.val_frame_pairs),
@@ -810,6 +846,50 @@ class Trainer:
         )
 
 
+class CameraPathError(ValueError):
+    """A camera path of ``sequence_pairs`` that gives no training pair."""
+
+
+@dataclass
+class CameraPath:
+    """One real camera path of ``sequence_pairs``: its kept frames' (features, height, width) and
+    the index pairs of frames that train together."""
+
+    folder: str
+    stride: int
+    frames: list[tuple[dict[str, np.ndarray], int, int]]
+    pairs: list[tuple[int, int]]
+
+
+def load_camera_paths(specs: list, features: FeatureCache, view: dict[str, Any],
+                      gaps: list[int]) -> list[CameraPath]:
+    """Key-points of every kept frame of each ``[folder, stride]`` (cached as training images' are),
+    and its pairs: frames ``gaps[0]`` to ``gaps[1]`` kept frames apart, both with at least
+    ``min_keypoints`` (a frame with fewer drops out of its pairs). Raises CameraPathError naming
+    a path that gives no pair."""
+    # The eval's image suffixes (PGM included), so a path reads here as its sequence bench reads it.
+    from ..evaluation.datasets import list_images
+
+    min_keypoints = int({**view_conf, **view}["min_keypoints"])
+    low, high = (int(v) for v in gaps)
+    paths = []
+    for folder, stride in specs:
+        frames = []
+        for image in list_images(Path(folder))[:: int(stride)]:
+            with Image.open(image) as im:
+                width, height = im.size
+            frames.append((features(ImageRecord(path=Path(image), width=width, height=height)), height, width))
+        usable = [i for i, (f, _, _) in enumerate(frames) if len(f["keypoints"]) >= min_keypoints]
+        pairs = [(i, j) for i in usable for j in usable if low <= j - i <= high]
+        if not pairs:
+            raise CameraPathError(f"camera path {folder} gives no pair: {len(frames)} frames at stride {stride}, "
+                             f"{len(usable)} with {min_keypoints}+ key-points, gaps {low}-{high}")
+        paths.append(CameraPath(str(folder), int(stride), frames, pairs))
+        logger.info("camera path %s: %d frames at stride %d, %d pairs %d-%d frames apart", folder, len(frames),
+                    stride, len(pairs), low, high)
+    return paths
+
+
 # ---------------------------------------------------------------------- CLI
 
 
@@ -837,6 +917,16 @@ def not_negatives(pairs: list[ObjectPair]) -> torch.Tensor | None:
     image = torch.tensor([p.image_index for p in pairs])
     same_image = image[:, None] == image[None, :]
     return same_image & (frames[:, None] | frames[None, :])
+
+
+def parse_sequence_pairs(text: str) -> tuple[Path, int]:
+    """``DIR`` or ``DIR:STRIDE`` (a camera path, every STRIDE-th frame) -> (folder, stride)."""
+    folder, sep, stride = text.rpartition(":")
+    if not sep or not stride.isdigit():
+        return Path(text), 1
+    if int(stride) < 1:
+        raise argparse.ArgumentTypeError(f"stride must be >= 1 in {text!r}")
+    return Path(folder), int(stride)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -947,6 +1037,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--negative-temperature", type=float, default=None, metavar="TAU",
                         help="the negative term over all negatives, each one's hinge weighted by softmax(S / TAU), so the "
                         "near-hardest ones train too (default 0: the paper's single hardest negative)")
+    parser.add_argument("--sequence-pairs", type=parse_sequence_pairs, action="append", default=[], metavar="DIR[:STRIDE]",
+                        help="real whole-frame pairs too: frames of this camera path (a folder of frames in name order, "
+                        "every STRIDE-th) --sequence-gaps apart; repeatable (never a validation or evaluation sequence)")
+    parser.add_argument("--sequence-gaps", type=int, nargs=2, default=train_conf["sequence_gaps"], metavar=("LOW", "HIGH"),
+                        help="kept frames LOW to HIGH apart are a real pair")
+    parser.add_argument("--sequence-probability", type=float, default=train_conf["sequence_probability"], metavar="P",
+                        help="each step, each camera path gives one pair with probability P")
     parser.add_argument("--model-conf", default=None, help="JSON AirCode conf overrides, e.g. '{\"head_dim\": 64}'")
     parser.add_argument("--no-progress", action="store_true")
     return parser
@@ -1006,6 +1103,9 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "object_scales": list(args.object_scales),
         "object_keypoint_conf": args.object_keypoint_conf,
         "deformation": deformation_from_args(args),
+        "sequence_pairs": [[str(folder), stride] for folder, stride in args.sequence_pairs],
+        "sequence_gaps": list(args.sequence_gaps),
+        "sequence_probability": args.sequence_probability,
     }
 
 
@@ -1144,6 +1244,13 @@ def train_main(argv: list[str] | None = None) -> int:
         parser.error(f"--average-from must be a step >= 1, got {args.average_from}")
     if args.average_from is not None and not args.val_data:
         parser.error("--average-from averages the weights of each validation; it needs --val-data")
+    if not 1 <= args.sequence_gaps[0] <= args.sequence_gaps[1]:
+        parser.error(f"--sequence-gaps must satisfy 1 <= LOW <= HIGH, got {args.sequence_gaps}")
+    if not 0.0 <= args.sequence_probability <= 1.0:
+        parser.error(f"--sequence-probability must lie in [0, 1], got {args.sequence_probability}")
+    for folder, _ in args.sequence_pairs:
+        if not folder.is_dir():
+            parser.error(f"--sequence-pairs {folder}: no such folder")
     if args.negative_memory < 0:
         parser.error(f"--negative-memory must be >= 0, got {args.negative_memory}")
     known_modules = list(AirCode().named_children()) if args.freeze else []
@@ -1219,16 +1326,20 @@ def train_main(argv: list[str] | None = None) -> int:
     except (TypeError, ValueError) as exc:
         logger.error("--keypoint-conf %s: %s", json.dumps(args.keypoint_conf), exc)
         return 2
-    trainer = Trainer(
-        records,
-        extractor=extractor,
-        keypoints=args.keypoints,
-        val_records=val_records,
-        conf=conf,
-        out_dir=out_dir,
-        cache_dir=cache_dir,
-        data_specs={"train": args.data, "val": args.val_data},
-    )
+    try:
+        trainer = Trainer(
+            records,
+            extractor=extractor,
+            keypoints=args.keypoints,
+            val_records=val_records,
+            conf=conf,
+            out_dir=out_dir,
+            cache_dir=cache_dir,
+            data_specs={"train": args.data, "val": args.val_data},
+        )
+    except CameraPathError as exc:
+        logger.error("--sequence-pairs: %s", exc)
+        return 2
     logger.info(
         "%d training images with objects, %d validation object pairs, setup %.1f s",
         len(trainer.images), len(trainer.val_pairs), trainer.setup_seconds,

@@ -911,12 +911,40 @@ def whole_frame_pair(
         specs[1] = _box_region([x0, y0, x0 + crop_w, y0 + crop_h], height, width)
         if specs[1].skip_reason is not None:
             return None
-    cut = []
-    for features, spec in zip((image.features, view.features), specs):
-        inside = keypoints_in_region(features["keypoints"], spec)
-        if inside.size < int(conf["min_keypoints"]):
-            return None
-        inside = _strongest(inside, features["scores"], limit)
-        cut.append((normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]))
+    cut = [_cut_frame(features, spec, limit, int(conf["min_keypoints"]))
+           for features, spec in zip((image.features, view.features), specs)]
+    if cut[0] is None or cut[1] is None:
+        return None
     (positions_a, descriptors_a), (positions_b, descriptors_b) = cut
     return ObjectPair(image_index, WHOLE_FRAME_INDEX, positions_a, descriptors_a, positions_b, descriptors_b)
+
+
+def _cut_frame(features: Features, spec, limit: int, min_keypoints: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The key-points of ``features`` inside ``spec``, the strongest ``limit``, positions normalised
+    by its box (as EncoderPipeline cuts a region); None when fewer than ``min_keypoints``."""
+    inside = keypoints_in_region(features["keypoints"], spec)
+    if inside.size < min_keypoints:
+        return None
+    inside = _strongest(inside, features["scores"], limit)
+    return normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]
+
+
+def sequence_pair(
+    index: int,
+    frames: tuple[tuple[Features, int, int], tuple[Features, int, int]],
+    conf: dict[str, Any] | None,
+) -> ObjectPair | None:
+    """Two real frames of one camera path (``frames``: each its features, height and width) as one
+    whole-frame pair, each cut as whole_frame_pair cuts an uncropped frame: the real counterpart of
+    a warped whole frame (real parallax, lighting and exposure, no homography). ``index`` stands for
+    the path in the loss's image bookkeeping (a negative number, never a training image's), so two
+    frames of one path are never each other's negatives. None when either frame has fewer than
+    ``min_keypoints``."""
+    conf = _merge(view_conf, conf)
+    limit = int(conf["whole_frame_max_keypoints"] or conf["max_keypoints_per_object"])
+    cut = [_cut_frame(features, prepare_regions(None, height, width)[0], limit, int(conf["min_keypoints"]))
+           for features, height, width in frames]
+    if cut[0] is None or cut[1] is None:
+        return None
+    (positions_a, descriptors_a), (positions_b, descriptors_b) = cut
+    return ObjectPair(index, WHOLE_FRAME_INDEX, positions_a, descriptors_a, positions_b, descriptors_b)
