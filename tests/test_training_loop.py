@@ -1013,7 +1013,7 @@ def test_camera_path_frames_train_as_whole_frame_pairs_of_their_own_place(record
     from aircode_server.training.views import sequence_pair
 
     torch.set_num_threads(1)
-    frames = camera_path(tmp_path / "path", 6, step=16, size=(400, 300))
+    camera_path(tmp_path / "path", 6, step=16, size=(400, 300))
     camera_path(tmp_path / "other", 3, step=16, size=(400, 300))
     conf = _conf(steps=3, sequence_pairs=[[str(tmp_path / "path"), 2], [str(tmp_path / "other"), 1]],
                  sequence_gaps=[1, 2], sequence_probability=1.0)
@@ -1049,7 +1049,6 @@ def test_camera_path_frames_train_as_whole_frame_pairs_of_their_own_place(record
     assert card["sequence_pairs"] == [{"path": str(tmp_path / "path"), "stride": 2, "frames": 3, "pairs": 3},
                                       {"path": str(tmp_path / "other"), "stride": 1, "frames": 3, "pairs": 3}]
     assert "sequence_pairs" not in plain.model_card(plain.summary(), exported="last")
-    assert frames  # the frames are files the trainer read (PGM)
 
 
 def test_cli_trains_on_camera_paths_and_names_a_path_that_gives_no_pair(tmp_path, caplog):

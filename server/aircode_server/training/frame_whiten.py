@@ -61,7 +61,7 @@ from ..encoder.weights import (
     card_training_option,
     load_weights,
 )
-from .train import add_mirror_arg, parse_sequence_pairs
+from .train import add_mirror_arg, gap_pairs, parse_sequence_pairs
 from .validate import (
     average_precision,
     build_validation_pairs,
@@ -159,10 +159,9 @@ def sequence_pair_sides(pipeline: EncoderPipeline, folder: Path, *, stride: int,
         objects = pipeline.encode(load_gray(path)).objects
         if objects:
             described[i] = objects[0].descriptor
-    low, high = gaps
-    pairs = [(i, j) for i in described for j in described if low <= j - i <= high]
+    pairs = gap_pairs(list(described), gaps)
     if not pairs:
-        raise ValueError(f"{folder}: no two described frames lie {low}-{high} frames apart at stride {stride}")
+        raise ValueError(f"{folder}: no two described frames lie {gaps[0]}-{gaps[1]} frames apart at stride {stride}")
     return (np.stack([described[i] for i, _ in pairs]).astype(np.float32),
             np.stack([described[j] for _, j in pairs]).astype(np.float32))
 

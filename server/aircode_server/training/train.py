@@ -880,7 +880,7 @@ def load_camera_paths(specs: list, features: FeatureCache, view: dict[str, Any],
                 width, height = im.size
             frames.append((features(ImageRecord(path=Path(image), width=width, height=height)), height, width))
         usable = [i for i, (f, _, _) in enumerate(frames) if len(f["keypoints"]) >= min_keypoints]
-        pairs = [(i, j) for i in usable for j in usable if low <= j - i <= high]
+        pairs = gap_pairs(usable, (low, high))
         if not pairs:
             raise CameraPathError(f"camera path {folder} gives no pair: {len(frames)} frames at stride {stride}, "
                              f"{len(usable)} with {min_keypoints}+ key-points, gaps {low}-{high}")
@@ -927,6 +927,13 @@ def parse_sequence_pairs(text: str) -> tuple[Path, int]:
     if int(stride) < 1:
         raise argparse.ArgumentTypeError(f"stride must be >= 1 in {text!r}")
     return Path(folder), int(stride)
+
+
+def gap_pairs(indices: list[int], gaps: tuple[int, int]) -> list[tuple[int, int]]:
+    """The pairs (i, j) of a camera path's frame ``indices`` whose index gap j - i lies in ``gaps``
+    (LOW, HIGH), in order: the real pairs of train's and whiten-frames' --sequence-pairs."""
+    low, high = gaps
+    return [(i, j) for i in indices for j in indices if low <= j - i <= high]
 
 
 def build_parser() -> argparse.ArgumentParser:
