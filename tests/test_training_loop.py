@@ -1010,10 +1010,10 @@ def test_camera_path_frames_train_as_whole_frame_pairs_of_their_own_place(record
     a whole frame is, under a negative index of its own (never a training image's, so the memory and
     the frame bookkeeping never take two frames of one place for negatives); the warped batches are
     those of the run without paths, the run resumes exactly, and the card names the paths."""
-    from aircode_server.training.views import sequence_pair
+    from aircode_server.training.data import read_record_gray
 
     torch.set_num_threads(1)
-    camera_path(tmp_path / "path", 6, step=16, size=(400, 300))
+    frames = camera_path(tmp_path / "path", 6, step=16, size=(400, 300))
     camera_path(tmp_path / "other", 3, step=16, size=(400, 300))
     conf = _conf(steps=3, sequence_pairs=[[str(tmp_path / "path"), 2], [str(tmp_path / "other"), 1]],
                  sequence_gaps=[1, 2], sequence_probability=1.0)
@@ -1030,11 +1030,13 @@ def test_camera_path_frames_train_as_whole_frame_pairs_of_their_own_place(record
         for p, q in zip(pairs, warped):  # the warped pairs are the plain run's
             assert (p.image_index, p.object_index) == (q.image_index, q.object_index)
             np.testing.assert_array_equal(p.descriptors_b, q.descriptors_b)
-    # A pair is the two frames as the service cuts a region-less frame: every key-point up to the cap.
-    features = trainer.sequences[0].frames
-    pair = sequence_pair(-1, (features[0], features[2]), trainer.conf["view"])
-    assert len(pair.positions_a) == min(32, len(features[0][0]["keypoints"]))
-    assert np.abs(pair.positions_a).max() <= 1.0 + 1e-6
+    # A pair is two frames as the service cuts a region-less frame: every key-point up to the cap.
+    detected = extractor(read_record_gray(ImageRecord(path=frames[0], width=400, height=300)))
+    positions, descriptors = trainer.sequences[0].frames[0]
+    assert len(positions) == len(descriptors) == min(32, len(detected["keypoints"]))
+    assert np.abs(positions).max() <= 1.0 + 1e-6
+    cuts = [d.tobytes() for path in trainer.sequences for _, d in path.frames]
+    assert all(p.descriptors_a.tobytes() in cuts and p.descriptors_b.tobytes() in cuts for p in real)
     run = tmp_path / "run"
     straight = Trainer(records, extractor=extractor, conf={**conf, "steps": 4}, cache_dir=tmp_path / "cache")
     straight.fit(progress=False)

@@ -62,14 +62,15 @@ from .validate import (
     validation_protocol,
 )
 from .views import (
+    WHOLE_FRAME_INDEX,
     FeatureCache,
     ImageObjects,
     ObjectPair,
     WarpPool,
     object_pairs,
-    sequence_pair,
     usable_objects,
     view_conf,
+    whole_frame_cut,
 )
 
 logger = logging.getLogger("aircode_server.training")
@@ -310,12 +311,12 @@ class Trainer:
             used.add(index)
             view = self.pool.get(index, self.rng)
             pairs.extend(object_pairs(index, self.images[index], view, self.rng, self.conf["view"]))
-        for number, path in enumerate(self.sequences):  # at most one pair per path: its frames show one place
+        # At most one pair per path (its frames show one place), under an index of its own: negative,
+        # never a training image's, so two frames of one path are never each other's negatives.
+        for number, path in enumerate(self.sequences):
             if self.sequence_rng.random() < float(self.conf["sequence_probability"]):
                 i, j = path.pairs[int(self.sequence_rng.integers(len(path.pairs)))]
-                pair = sequence_pair(-1 - number, (path.frames[i], path.frames[j]), self.conf["view"])
-                if pair is not None:  # load_camera_paths kept frames with enough key-points: always
-                    pairs.append(pair)
+                pairs.append(ObjectPair(-1 - number, WHOLE_FRAME_INDEX, *path.frames[i], *path.frames[j]))
         return pairs
 
     # ------------------------------------------------------------------ one step
@@ -852,25 +853,26 @@ class CameraPathError(ValueError):
 
 @dataclass
 class CameraPath:
-    """One real camera path of ``sequence_pairs``: its kept frames' (features, height, width) and
-    the index pairs of frames that train together."""
+    """One real camera path of ``sequence_pairs``: each kept frame cut once as a whole frame
+    (positions, descriptors; None for a frame with too few key-points) and the index pairs of
+    frames that train together."""
 
     folder: str
     stride: int
-    frames: list[tuple[dict[str, np.ndarray], int, int]]
+    frames: list[tuple[np.ndarray, np.ndarray] | None]
     pairs: list[tuple[int, int]]
 
 
 def load_camera_paths(specs: list, features: FeatureCache, view: dict[str, Any],
                       gaps: list[int]) -> list[CameraPath]:
-    """Key-points of every kept frame of each ``[folder, stride]`` (cached as training images' are),
-    and its pairs: frames ``gaps[0]`` to ``gaps[1]`` kept frames apart, both with at least
-    ``min_keypoints`` (a frame with fewer drops out of its pairs). Raises CameraPathError naming
-    a path that gives no pair."""
+    """Every kept frame of each ``[folder, stride]`` cut as a whole frame (views.whole_frame_cut, its
+    key-points cached as training images' are), and its pairs: frames ``gaps[0]`` to ``gaps[1]``
+    kept frames apart, both with at least ``min_keypoints`` (a frame with fewer drops out of its
+    pairs). Raises CameraPathError naming a path that gives no pair."""
     # The eval's image suffixes (PGM included), so a path reads here as its sequence bench reads it.
     from ..evaluation.datasets import list_images
 
-    min_keypoints = int({**view_conf, **view}["min_keypoints"])
+    min_keypoints = int({**view_conf, **view}["min_keypoints"])  # whole_frame_cut's, for the message
     low, high = (int(v) for v in gaps)
     paths = []
     for folder, stride in specs:
@@ -878,12 +880,13 @@ def load_camera_paths(specs: list, features: FeatureCache, view: dict[str, Any],
         for image in list_images(Path(folder))[:: int(stride)]:
             with Image.open(image) as im:
                 width, height = im.size
-            frames.append((features(ImageRecord(path=Path(image), width=width, height=height)), height, width))
-        usable = [i for i, (f, _, _) in enumerate(frames) if len(f["keypoints"]) >= min_keypoints]
+            frames.append(whole_frame_cut(features(ImageRecord(path=Path(image), width=width, height=height)), height,
+                                          width, view))
+        usable = [i for i, cut in enumerate(frames) if cut is not None]
         pairs = gap_pairs(usable, (low, high))
         if not pairs:
             raise CameraPathError(f"camera path {folder} gives no pair: {len(frames)} frames at stride {stride}, "
-                             f"{len(usable)} with {min_keypoints}+ key-points, gaps {low}-{high}")
+                                  f"{len(usable)} with {min_keypoints}+ key-points, gaps {low}-{high}")
         paths.append(CameraPath(str(folder), int(stride), frames, pairs))
         logger.info("camera path %s: %d frames at stride %d, %d pairs %d-%d frames apart", folder, len(frames),
                     stride, len(pairs), low, high)

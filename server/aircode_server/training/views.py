@@ -929,22 +929,11 @@ def _cut_frame(features: Features, spec, limit: int, min_keypoints: int) -> tupl
     return normalize_positions(features["keypoints"][inside], spec.bbox), features["descriptors"][inside]
 
 
-def sequence_pair(
-    index: int,
-    frames: tuple[tuple[Features, int, int], tuple[Features, int, int]],
-    conf: dict[str, Any] | None,
-) -> ObjectPair | None:
-    """Two real frames of one camera path (``frames``: each its features, height and width) as one
-    whole-frame pair, each cut as whole_frame_pair cuts an uncropped frame: the real counterpart of
-    a warped whole frame (real parallax, lighting and exposure, no homography). ``index`` stands for
-    the path in the loss's image bookkeeping (a negative number, never a training image's), so two
-    frames of one path are never each other's negatives. None when either frame has fewer than
-    ``min_keypoints``."""
+def whole_frame_cut(features: Features, height: int, width: int,
+                    conf: dict[str, Any] | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """A real frame (e.g. of a camera path) cut as whole_frame_pair cuts an uncropped frame: every
+    key-point, the strongest ``whole_frame_max_keypoints`` (else ``max_keypoints_per_object``),
+    positions normalised by the full frame; None when it has fewer than ``min_keypoints``."""
     conf = _merge(view_conf, conf)
     limit = int(conf["whole_frame_max_keypoints"] or conf["max_keypoints_per_object"])
-    cut = [_cut_frame(features, prepare_regions(None, height, width)[0], limit, int(conf["min_keypoints"]))
-           for features, height, width in frames]
-    if cut[0] is None or cut[1] is None:
-        return None
-    (positions_a, descriptors_a), (positions_b, descriptors_b) = cut
-    return ObjectPair(index, WHOLE_FRAME_INDEX, positions_a, descriptors_a, positions_b, descriptors_b)
+    return _cut_frame(features, prepare_regions(None, height, width)[0], limit, int(conf["min_keypoints"]))
