@@ -21,6 +21,7 @@ from aircode_server.encoder.regions import (
     keypoint_conf_key,
     parse_keypoint_conf,
     pool_over_scales,
+    scale_key,
 )
 from aircode_server.evaluation.datasets import RetrievalDataset
 from aircode_server.evaluation.harness import (
@@ -197,7 +198,7 @@ def print_query_aps(rows: list[dict], *, band_cell: Callable[[dict], str]) -> No
         groups.setdefault((band_cell(r), tuple(r["frame_scales"])), []).append(r)
     for (band, scales), group in groups.items():
         queries = [q for q in group[0]["query_aps"] if any(r["query_aps"].get(q, 1.0) < 1.0 for r in group)]
-        print(f"\nper-query AP, {band}, image scales {'+'.join(f'{v:g}' for v in scales)}: "
+        print(f"\nper-query AP, {band}, image scales {'+'.join(scale_key(v) for v in scales)}: "
               f"{len(queries)} of {len(group[0]['query_aps'])} queries below 1 for some method")
         if queries:
             print(f"| query | {' | '.join(r['method'] for r in group)} |\n|---|{'---:|' * len(group)}")
@@ -217,7 +218,7 @@ def print_rows(rows: list[dict], *, band_title: str, band_cell: Callable[[dict],
             vs = r.get("vs_first")
             cells = (f" | {vs['gain']:+.4f} [{vs['ci'][0]:+.4f}, {vs['ci'][1]:+.4f}] | {100 * vs['share_ahead']:.0f} %"
                      if vs else " | | ")
-        print(f"| {r['method']} | {'+'.join(f'{v:g}' for v in r['frame_scales'])} | {band_cell(r)} | "
+        print(f"| {r['method']} | {'+'.join(scale_key(v) for v in r['frame_scales'])} | {band_cell(r)} | "
               f"{r['mAP']:.4f} | {r['recall@1']:.4f} | {r['recall@5']:.4f}{cells} |")
     if paired:
         print(interval_note)

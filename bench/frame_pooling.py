@@ -3,6 +3,7 @@
     python bench/frame_pooling.py              # table: ms per frame, single vs pooled, fp32 and bf16
     python bench/frame_pooling.py --json       # the same as JSON
     python bench/frame_pooling.py --quick      # tiny smoke run (CI)
+    python bench/frame_pooling.py --frame-scales 1+0.71+0.5+0.35 1+0.71+0.5+0.35+0.5x1+1x0.5   # a frame post, end to end
 
 Frames are real: COCO val2017 images resized to VGA (640 x 480), RootSIFT key-points detected
 once (their time is printed beside, as the part of a frame post that does not change), and
@@ -34,10 +35,18 @@ for sub in ("server", "schemas", "bench"):
 import numpy as np
 import torch
 from aircode_server.encoder.pipeline import EncoderPipeline
-from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, FRAME_SCALES, describe_frame_pooling, frame_pooling_sets
+from aircode_server.encoder.regions import (
+    FRAME_POOLING_GRIDS,
+    FRAME_SCALES,
+    describe_frame_pooling,
+    frame_pooling_sets,
+    scale_key,
+    scales_json,
+)
 from aircode_server.evaluation.harness import object_set
 from _datasets import VALIDATION_IMAGES
 from encoder import machine_info, vga_frames
+from frame_pooling_validation import parse_scales
 from tqdm import tqdm
 
 
@@ -50,6 +59,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="2 frames, 1 rep, fp32 (smoke run)")
+    parser.add_argument("--frame-scales", type=parse_scales, nargs="+", default=None, metavar="S+S+...",
+                        help="instead of the tables above: a region-less frame's whole encoding (SIFT on the frame and at "
+                        "every other scale, pooling, AirCode, whitening: EncoderPipeline.encode, as a frame post) per scale "
+                        "set (tilts SXxSY too), in random order per frame and repetition; ratios on the first set")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     if args.quick:
@@ -57,6 +70,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     frames = vga_frames(args.images, args.frames)
     rng = np.random.default_rng(0)
+    if args.frame_scales:
+        return frame_posts(args, frames, rng)
     result: dict[str, Any] = {
         "machine": machine_info(args.threads),
         "config": {"frames": len(frames), "reps": args.reps, "grids": [list(g) for g in FRAME_POOLING_GRIDS],
@@ -122,6 +137,45 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"| {r['precision']} | {r['keypoints_per_frame_set']} | {r['sets_per_pooled_frame']:.0f} | {r['single_ms_per_frame']:.1f} | "
               f"{r['pooled_ms_per_frame']:.1f} | {r['pooled_vs_single']:.2f}x | {r['scaled_ms_per_frame']:.1f} | "
               f"{r['scaled_vs_pooled']:.2f}x | {r['keypoints_ms_per_frame']:.1f} | {r['scale_keypoints_ms_per_frame']:.1f} |")
+    return result
+
+
+def frame_posts(args: argparse.Namespace, frames: list[np.ndarray], rng: np.random.Generator) -> dict[str, Any]:
+    """ms per region-less frame, end to end, per --frame-scales set (fp32 or the first --precisions)."""
+    names = ["+".join(scale_key(v) for v in ss) for ss in args.frame_scales]
+    pipes = {n: EncoderPipeline(weights_path=args.weights, precision=args.precisions[0], allow_untrained=args.weights is None,
+                                frame_scales=ss) for n, ss in zip(names, args.frame_scales)}
+    images = [np.repeat(f[:, :, None], 3, axis=2) for f in frames]
+    for pipe in pipes.values():
+        pipe.encode(images[0])  # warm-up
+    times: dict[str, list[float]] = {n: [] for n in names}
+    ratios: dict[str, list[float]] = {n: [] for n in names[1:]}
+    for _ in tqdm(range(args.reps), desc="reps", disable=args.json or args.quick, leave=False):
+        for image in images:
+            took = {}
+            for name in rng.permutation(names).tolist():
+                t0 = time.perf_counter()
+                pipes[name].encode(image)
+                took[name] = 1000 * (time.perf_counter() - t0)
+                times[name].append(took[name])
+            for name in names[1:]:
+                ratios[name].append(took[name] / took[names[0]])
+    result = {"machine": machine_info(args.threads), "weights": pipes[names[0]].weights_id, "precision": args.precisions[0],
+              "frames": len(frames), "reps": args.reps,
+              "rows": [{"frame_scales": scales_json(ss), "ms_per_frame": statistics.median(times[n]),
+                        "vs_first": statistics.median(ratios[n]) if n in ratios else 1.0}
+                       for n, ss in zip(names, args.frame_scales)]}
+    if args.json:
+        print(json.dumps(result, indent=1))
+        return result
+    m = result["machine"]
+    print(f"machine: {m['cpu']}, {m['cores']} cores ({', '.join(m['isa'])}), torch {m['torch']}, {m['threads']} threads, "
+          f"load average at start {m['load_average']}")
+    print(f"weights: {result['weights']}, {result['precision']}; {len(frames)} VGA frames of {args.images}, {args.reps} reps; "
+          "a frame posted without regions, end to end (EncoderPipeline.encode)")
+    print("\n| image scales | ms/frame | on the first (median of paired ratios) |\n|---|---:|---:|")
+    for n, r in zip(names, result["rows"]):
+        print(f"| {n} | {r['ms_per_frame']:.1f} | {r['vs_first']:.2f}x |")
     return result
 
 

@@ -59,6 +59,7 @@ from aircode_server.encoder.regions import (
     keypoint_conf_key,
     parse_keypoint_conf,
     pool_over_scales,
+    scale_key,
 )
 from aircode_server.encoder.weights import default_weights_path, load_weights
 from aircode_server.training.data import load_datasets
@@ -87,11 +88,17 @@ def parse_config(text: str) -> tuple[tuple[int, float], ...]:
     return check_frame_pooling(grids)
 
 
-def parse_scales(text: str) -> tuple[float, ...]:
+def parse_scales(text: str) -> tuple:
+    """'1+0.71+0.5' -> its scales; a token 'SXxSY' (e.g. 0.71x1) is a tilt (regions.check_frame_scales)."""
     try:
-        return check_frame_scales([float(v) for v in text.split("+")])
+        return check_frame_scales([tuple(float(f) for f in v.split("x")) if "x" in v else float(v) for v in text.split("+")])
     except ValueError as exc:
         raise SystemExit(f"bad --frame-scales {text!r}: {exc}") from None
+
+
+def scaled(scale, factor: float):
+    """An image scale (a number or a tilt pair) times the second view's camera factor."""
+    return tuple(f * factor for f in scale) if isinstance(scale, tuple) else scale * factor
 
 
 def grids_at(scale: float, grids: tuple, other_grids: tuple | None) -> tuple:
@@ -141,7 +148,7 @@ def main(argv: list[str] | None = None) -> dict:
     configs = {c: parse_config(c) for c in args.configs}
     scale_configs = {c: None if c == "same" else parse_config(c) for c in args.scale_configs}
     scale_sets = {text: parse_scales(text) for text in args.frame_scales}
-    scales = sorted({v for ss in scale_sets.values() for v in ss}, reverse=True)
+    scales = list(dict.fromkeys(v for ss in scale_sets.values() for v in ss))  # numbers and tilts, in first-seen order
     model, info = load_weights(args.weights or default_weights_path("sift"), keypoints="sift")
     sigmas = args.centre_sigma or [model.centre_sigma]
     if not all(valid_centre_sigma(s) for s in sigmas):
@@ -162,7 +169,7 @@ def main(argv: list[str] | None = None) -> dict:
         for cap in caps:
             # (scale, camera): side a at the scale; side b (the warped view) at the scale times the camera's
             # resolution. The same seed draws the same warps and crops whatever the extractor.
-            every = {(kp, v, cam): build_validation_pairs(records, ScaledExtractor(extractor, v * cam), cache_dir=args.cache_dir,
+            every = {(kp, v, cam): build_validation_pairs(records, ScaledExtractor(extractor, scaled(v, cam)), cache_dir=args.cache_dir,
                                                           frames=True, conf={**conf, "seed": seed, "frame_max_keypoints": cap})
                      for kp, extractor in extractors.items() for v in scales for cam in {1.0, *cameras}}
             # Frames with too few key-points at a scale (or conf) drop out of its pairs: keep those all of them have.
@@ -211,7 +218,7 @@ def main(argv: list[str] | None = None) -> dict:
               "resolution | frame AP | frame R@1 |\n|---|---|---:|---:|---|---|---:|---:|---:|")
         for r in result["rows"]:
             print(f"| {r['keypoint_conf']} | {r['config']} | {r['frame_max_keypoints']} | {r['centre_sigma']:g} | "
-                  f"{'+'.join(f'{v:g}' for v in r['frame_scales'])} | {r['scale_config']} | {r['second_view_scale']:g} | "
+                  f"{'+'.join(scale_key(v) for v in r['frame_scales'])} | {r['scale_config']} | {r['second_view_scale']:g} | "
                   f"{r['frame_ap']:.4f} | "
                   f"{r['frame_recall_at_1']:.4f} |")
     return result

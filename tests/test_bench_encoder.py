@@ -63,6 +63,14 @@ def test_bench_frame_pooling_quick_json():
     assert row["scaled_ms_per_frame"] > 0 and row["scaled_vs_pooled"] > 1 and row["scale_keypoints_ms_per_frame"] > 0
 
 
+def test_bench_frame_pooling_times_whole_frame_posts_per_scale_set_with_tilts():
+    result = run_quick("frame_pooling.py", "--frame-scales", "1", "1+0.5x1+1x0.5")
+    assert [r["frame_scales"] for r in result["rows"]] == [[1.0], [1.0, [0.5, 1.0], [1.0, 0.5]]]
+    first, tilted = result["rows"]
+    assert first["vs_first"] == 1.0 and first["ms_per_frame"] > 0
+    assert tilted["ms_per_frame"] > 0 and tilted["vs_first"] > 1  # two more SIFT passes and sets to encode
+
+
 def test_bench_object_scales_quick_json():
     result = run_quick("object_scales.py")
     assert result["object_scales"] == [1.0, 0.71, 0.5, 0.35] and result["frames"] == 2 and result["regions_per_frame"] >= 1
@@ -218,6 +226,12 @@ def test_bench_frame_pooling_validation_takes_harder_crops_and_key_point_caps():
         ("none", 64), ("2x2@0.6+3x3@0.4", 64), ("none", 512), ("2x2@0.6+3x3@0.4", 512)]
     # 64 key-points per frame is a different (smaller) set than 512, so its scores are its own.
     assert all(0.0 <= r["frame_ap"] <= 1.0 for r in result["rows"])
+
+
+def test_bench_frame_pooling_validation_takes_tilted_frame_scales():
+    rows = run_quick("frame_pooling_validation.py", "--frame-scales", "1", "1+0.5x1")["rows"]
+    assert sorted({str(r["frame_scales"]) for r in rows}) == ["[1.0, [0.5, 1.0]]", "[1.0]"]
+    assert all(0.0 <= r["frame_ap"] <= 1.0 for r in rows)
 
 
 def test_bench_frame_pooling_validation_takes_key_point_confs():

@@ -56,6 +56,38 @@ def test_sift_cap_keeps_strongest():
     np.testing.assert_allclose(capped["scores"], np.sort(full["scores"])[::-1][:50])
 
 
+def test_upright_sift_ignores_the_orientation_and_keeps_each_point_once():
+    gray = _real_gray()
+    oriented = build_keypoint_extractor("sift", max_keypoints=-1)
+    upright = build_keypoint_extractor("sift", max_keypoints=-1, upright=True)
+    # Only a setting away from its default enters conf: the default's caches and names are unchanged.
+    assert "upright" not in oriented.conf and "upright" not in build_keypoint_extractor("sift", upright=False).conf
+    assert upright.conf["upright"] is True
+    a, b = oriented(gray), upright(gray)
+    # OpenCV copies a point once per extra orientation; upright keeps one per place and scale.
+    places = {tuple(p) for p in a["keypoints"].tolist()}
+    assert b["keypoints"].shape[0] < a["keypoints"].shape[0]
+    assert {tuple(p) for p in b["keypoints"].tolist()} == places
+    assert np.all(np.diff(b["scores"]) <= 0)
+    np.testing.assert_allclose(np.linalg.norm(b["descriptors"], axis=1), 1.0, atol=1e-5)
+    # Turning the image by 90 degrees turns oriented SIFT's descriptors with it, not upright ones:
+    # matched against the unturned image's, far fewer upright descriptors find their own point.
+    turned = np.ascontiguousarray(np.rot90(gray))
+
+    def own_matches(extractor) -> float:
+        x, y = extractor(gray), extractor(turned)
+        h = gray.shape[1] - 1  # np.rot90 (counter-clockwise): (x, y) -> (y, W - 1 - x)
+        moved = np.stack([x["keypoints"][:, 1], h - x["keypoints"][:, 0]], axis=1)
+        near = np.linalg.norm(moved[:, None] - y["keypoints"][None], axis=2) < 1.0
+        best = (x["descriptors"] @ y["descriptors"].T).argmax(axis=1)
+        has = near.any(axis=1)
+        return float(near[np.arange(len(best)), best][has].mean())
+
+    assert own_matches(oriented) > 0.5 > own_matches(upright)
+    with pytest.raises(ValueError, match="upright must be a bool"):
+        build_keypoint_extractor("sift", upright="yes")
+
+
 def test_sift_on_blank_image_returns_empty_arrays():
     out = build_keypoint_extractor("sift")(np.full((64, 64), 127, np.uint8))
     assert out["keypoints"].shape == (0, 2) and out["descriptors"].shape == (0, 128)
@@ -77,7 +109,7 @@ def test_bad_gray_images(image, message):
 def test_unknown_backend_and_conf_key():
     with pytest.raises(ValueError, match="unknown key-points backend 'orb'"):
         build_keypoint_extractor("orb")
-    with pytest.raises(ValueError, match="unknown sift conf keys"):
+    with pytest.raises(ValueError, match=r"unknown sift conf keys \['nms'\].*'upright'"):
         build_keypoint_extractor("sift", nms=3)
     with pytest.raises(WeightsError, match="weights_path"):
         build_keypoint_extractor("superpoint")
@@ -161,3 +193,26 @@ def test_extract_at_scale_maps_keypoints_back_to_the_image():
     wrapped = ScaledExtractor(sift, 0.5)
     assert wrapped.conf == {**sift.conf, "image_scale": 0.5} and ScaledExtractor(sift, 1.0).conf == sift.conf
     np.testing.assert_array_equal(wrapped(big)["keypoints"], scaled["keypoints"])
+
+
+def test_a_tilted_scale_resizes_one_axis_and_maps_keypoints_back():
+    """A frame twice as wide as a real image (each pixel a 1x2 block) tilted by (0.5, 1) is that image
+    again: its key-points are the image's, x mapped back to the wide frame's pixel centres, y unchanged."""
+    small = _real_gray()
+    wide = np.repeat(small, 2, axis=1)
+    sift = build_keypoint_extractor("sift", max_keypoints=300)
+    direct = sift(small)
+    tilted = extract_at_scale(sift, wide, (0.5, 1.0))
+    np.testing.assert_allclose(tilted["keypoints"][:, 0], (direct["keypoints"][:, 0] + 0.5) * 2 - 0.5, atol=1e-4)
+    np.testing.assert_allclose(tilted["keypoints"][:, 1], direct["keypoints"][:, 1], atol=1e-4)
+    np.testing.assert_array_equal(tilted["descriptors"], direct["descriptors"])
+    # (s, s) is the number s; (1, 1) the image itself.
+    np.testing.assert_array_equal(extract_at_scale(sift, wide, (0.5, 0.5))["keypoints"], extract_at_scale(sift, wide, 0.5)["keypoints"])
+    np.testing.assert_array_equal(extract_at_scale(sift, small, (1.0, 1.0))["keypoints"], direct["keypoints"])
+    with pytest.raises(ValueError, match="scale must lie"):
+        extract_at_scale(sift, small, (0.5, 1.5))
+    with pytest.raises(ValueError, match="a pair"):
+        extract_at_scale(sift, small, (0.5, 0.5, 0.5))
+    wrapped = ScaledExtractor(sift, (0.5, 1.0))
+    assert wrapped.conf == {**sift.conf, "image_scale": (0.5, 1.0)} and ScaledExtractor(sift, (0.5, 0.5)).scale == 0.5
+    np.testing.assert_array_equal(wrapped(wide)["keypoints"], tilted["keypoints"])

@@ -196,6 +196,18 @@ def test_frame_encoding_names_scales_and_pooling():
     assert object_encoding((1.0,), box_ownership=True) == "objects:boxes=owned"
     assert object_encoding((1.0, 0.5), None, 128, True) == "objects:scales=1,0.5;cap=128;boxes=owned"
     assert object_scales_key([1, 0.5]) == "1,0.5"
+    # Tilts (sx, sy): the image resized by sx across and sy down; named SXxSY, written [sx, sy] in JSON.
+    from aircode_server.encoder.regions import check_frame_scales, scales_json
+
+    tilted = check_frame_scales([1, 0.5, (0.71, 1), [1, 0.71]])
+    assert tilted == (1.0, 0.5, (0.71, 1.0), (1.0, 0.71))
+    assert object_scales_key(tilted) == "1,0.5,0.71x1,1x0.71" and scales_json(tilted) == [1.0, 0.5, [0.71, 1.0], [1.0, 0.71]]
+    assert frame_encoding(tilted, FRAME_POOLING_GRIDS) == "frames:scales=1,0.5,0.71x1,1x0.71;pool=2x2@0.7,3x3@0.4"
+    assert check_frame_scales([1, (0.5, 0.5)]) == (1.0, 0.5)  # equal factors are the number
+    for bad, message in [([1, 0.5, (0.5, 0.5)], "distinct"), ([1, (1, 1)], "distinct"), ([1, (0.5, 1.2)], "tilts"),
+                         ([1, (0.5,)], "a pair"), ([(0.5, 1)], "the first must be 1")]:
+        with pytest.raises(ValueError, match=message):
+            check_frame_scales(bad)
     from aircode_server.encoder.regions import keypoint_conf_key, object_encoding_key
 
     conf = {"max_keypoints": -1, "contrast_threshold": 0.02}

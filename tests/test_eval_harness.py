@@ -122,6 +122,25 @@ def test_whole_frames_at_their_image_scales_match_the_pipeline(tmp_path):
     np.testing.assert_allclose(meanpool_encoder([plain])[0], rows[0], atol=1e-6)
 
 
+def test_whole_frames_at_tilted_scales_match_the_pipeline(tmp_path):
+    """A tilt (sx, sy) among a frame's scales: the key-point cache holds it as its own entry, and the
+    harness's whole frame gets the server's descriptor at those scales."""
+    from PIL import Image
+
+    pipeline = EncoderPipeline(allow_untrained=True, frame_scales=[1, (0.5, 1.0), [1.0, 0.6]])
+    assert pipeline.frame_scales == (1.0, (0.5, 1.0), (1.0, 0.6))
+    rgb = np.asarray(Image.open(TUD_FRAME).convert("RGB"))
+    features = FeatureCache(pipeline.extractor, tmp_path / "cache")
+    frame = object_set(features(TUD_FRAME), None)
+    for scale in pipeline.frame_scales[1:]:
+        other = object_set(features(TUD_FRAME, scale), None)
+        frame.scales.append((other.positions, other.descriptors))
+    assert not np.array_equal(frame.scales[0][0], frame.scales[1][0])  # each tilt its own key-points
+    np.testing.assert_allclose(aircode_encoder(pipeline)([frame])[0], pipeline.encode(rgb).objects[0].descriptor, atol=1e-5)
+    assert len(list((tmp_path / "cache").rglob("*.npz"))) == 3
+    assert pipeline.frame_encoder_version.endswith("+frames:scales=1,0.5x1,1x0.6;pool=2x2@0.7,3x3@0.4")
+
+
 def test_object_set_skips_like_the_server():
     feats = {"keypoints": np.array([[5.0, 5.0], [6.0, 6.0]], np.float32),
              "descriptors": np.ones((2, 128), np.float32) / np.sqrt(128),
@@ -420,6 +439,13 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
     assert "--reloc-grid" in capsys.readouterr().err
     assert eval_main(["--frame-scales", "0.5", "1", "--out", str(tmp_path)]) == 2
     assert "--frame-scales: frame scales [0.5, 1.0]: the first must be 1" in capsys.readouterr().err
+    assert eval_main(["--frame-scales", "1", "0.5x1.5", "--out", str(tmp_path)]) == 2
+    assert "tilts [sx, sy] in (0, 1]" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        eval_main(["--frame-scales", "1", "0.5xhalf", "--out", str(tmp_path)])
+    assert "not a scale or a tilt SXxSY: '0.5xhalf'" in capsys.readouterr().err
+    assert eval_main(["--keypoint-conf", '{"nms": 3}', "--out", str(tmp_path)]) == 2
+    assert "--keypoint-conf: unknown sift conf keys ['nms']" in capsys.readouterr().err
     assert eval_main(["--bootstrap", "-1", "--out", str(tmp_path)]) == 2
     assert "--bootstrap must be >= 0" in capsys.readouterr().err
     assert eval_main(["--gaps", "0,1", "--out", str(tmp_path)]) == 2

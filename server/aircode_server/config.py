@@ -90,12 +90,13 @@ class Settings(BaseSettings):
         "about 4x the frame's AirCode time, bench/frame_pooling.py); False = one set per frame, as before. Regions a "
         "client sends are never pooled",
     )
-    frame_scales: list[float] = Field(
+    frame_scales: list[float | tuple[float, float]] = Field(
         [1.0, 0.71, 0.5, 0.35],  # = encoder.regions.FRAME_SCALES (a test checks)
         description="image scales of a frame posted without regions: key-points are detected again on the frame "
         "resized by each scale after the first (which must be 1), and the frame's descriptor is the normalised sum of "
         "the scales' pooled descriptors (docs/TRAINING.md stage 32: chosen on validation frames; about 3.3x the frame's CPU "
-        "time, bench/frame_pooling.py); [1] = the frame alone. Regions a client sends follow object_scales",
+        "time, bench/frame_pooling.py); [1] = the frame alone; a pair [sx, sy] is a tilt, the frame resized by sx across "
+        "and sy down (e.g. [0.5, 1]). Regions a client sends follow object_scales",
     )
     object_scales: list[float] = Field(
         [1.0, 0.71, 0.5, 0.35],  # = encoder.regions.OBJECT_SCALES (a test checks)
@@ -136,13 +137,19 @@ class Settings(BaseSettings):
 
     @field_validator("frame_scales", "object_scales")
     @classmethod
-    def _image_scales(cls, value: list[float], info: ValidationInfo) -> list[float]:
+    def _image_scales(cls, value: list, info: ValidationInfo) -> list:
         # As encoder.regions.check_frame_scales, repeated so that loading settings imports no torch.
         what = info.field_name.split("_")[0]
+        value = [v if not isinstance(v, tuple) or v[0] != v[1] else v[0] for v in value]  # [s, s] is s
         if not value or value[0] != 1.0:
             raise ValueError(f"the first {what} scale must be 1 (the {'frame' if what == 'frame' else 'region'} itself)")
-        if any(not 0.0 < v < 1.0 for v in value[1:]) or len(set(value)) != len(value):
-            raise ValueError(f"after the first, {what} scales must be distinct values in (0, 1)")
+
+        def valid(v) -> bool:
+            return all(0.0 < f <= 1.0 for f in v) if isinstance(v, tuple) else 0.0 < v < 1.0
+
+        if any(not valid(v) for v in value[1:]) or len(set(value)) != len(value):
+            tilts = " or tilts [sx, sy] in (0, 1]" if what == "frame" else ""
+            raise ValueError(f"after the first, {what} scales must be distinct values in (0, 1){tilts}")
         return value
 
     def store_options(self) -> dict:

@@ -42,10 +42,10 @@ def check_gray(gray: Any) -> np.ndarray:
     return np.ascontiguousarray(gray)
 
 
-def _merge_conf(default: dict[str, Any], conf: dict[str, Any], who: str) -> dict[str, Any]:
+def _merge_conf(default: dict[str, Any], conf: dict[str, Any], who: str, optional: dict[str, Any] | None = None) -> dict[str, Any]:
     unknown = set(conf) - set(default)
     if unknown:
-        raise ValueError(f"unknown {who} conf keys {sorted(unknown)}; known: {sorted(default)}")
+        raise ValueError(f"unknown {who} conf keys {sorted(unknown)}; known: {sorted({**default, **(optional or {})})}")
     return {**default, **conf}
 
 
@@ -74,9 +74,23 @@ class SiftExtractor:
         "n_octave_layers": 3,  # OpenCV default
         "root_sift": True,  # False = plain L2-normalised SIFT (not what the weights are trained on)
     }
+    # Settings taken besides default_conf, in ``conf`` only when set away from their default (so the
+    # key-point caches and encoder names of the default conf stay what they were).
+    optional_conf: dict[str, Any] = {
+        # True = upright SIFT: every key-point's orientation 0 (the image's up is the world's up, a
+        # gravity-aligned camera), the copies OpenCV makes of a point for its other orientations kept
+        # once; descriptors are then not rotation invariant.
+        "upright": False,
+    }
 
     def __init__(self, **conf: Any):
-        self.conf = _merge_conf(self.default_conf, conf, "sift")
+        optional = {k: conf.pop(k) for k in list(conf) if k in self.optional_conf}
+        self.conf = _merge_conf(self.default_conf, conf, "sift", self.optional_conf)
+        for key, value in optional.items():
+            if not isinstance(value, type(self.optional_conf[key])):
+                raise ValueError(f"sift conf {key} must be a {type(self.optional_conf[key]).__name__}, got {value!r}")
+            if value != self.optional_conf[key]:
+                self.conf[key] = value
         # nfeatures=0: OpenCV's own cap can keep extra duplicate-orientation points; we cap below.
         self._sift = cv2.SIFT_create(
             nfeatures=0,
@@ -88,7 +102,10 @@ class SiftExtractor:
 
     def __call__(self, gray: np.ndarray) -> dict[str, np.ndarray]:
         gray = check_gray(gray)
-        cv_keypoints, descriptors = self._sift.detectAndCompute(gray, None)
+        if self.conf.get("upright"):
+            cv_keypoints, descriptors = self._upright(gray)
+        else:
+            cv_keypoints, descriptors = self._sift.detectAndCompute(gray, None)
         if descriptors is None or len(cv_keypoints) == 0:
             return _empty(self.descriptor_dim)
         keypoints = np.array([k.pt for k in cv_keypoints], dtype=np.float32).reshape(-1, 2)
@@ -106,6 +123,19 @@ class SiftExtractor:
         else:
             descriptors /= np.maximum(np.linalg.norm(descriptors, axis=1, keepdims=True), 1e-12)
         return {"keypoints": keypoints, "descriptors": descriptors.astype(np.float32), "scores": scores}
+
+    def _upright(self, gray: np.ndarray) -> tuple[list, np.ndarray | None]:
+        """Upright SIFT: the detector's key-points at orientation 0, one per place and scale."""
+        seen: set[tuple] = set()
+        upright = []
+        for k in self._sift.detect(gray, None):
+            place = (k.pt, k.size, k.octave)
+            if place not in seen:  # the other orientations of a point are copies of it
+                seen.add(place)
+                upright.append(cv2.KeyPoint(k.pt[0], k.pt[1], k.size, 0.0, k.response, k.octave, k.class_id))
+        if not upright:
+            return [], None
+        return self._sift.compute(gray, upright)
 
 
 class SuperPointExtractor:
@@ -162,17 +192,30 @@ class SuperPointExtractor:
         return {"keypoints": keypoints[order], "descriptors": descriptors[order], "scores": scores[order]}
 
 
-def extract_at_scale(extractor: KeypointExtractor, gray: np.ndarray, scale: float) -> dict[str, np.ndarray]:
+def scale_factors(scale: Any) -> tuple[float, float]:
+    """An image scale -> its (x, y) factors: a number s scales both sides (s, s); a pair (sx, sy)
+    is a tilt, the image foreshortened along one axis as a view from the side foreshortens a place
+    (affine simulation, as ASIFT)."""
+    if isinstance(scale, (tuple, list)):
+        if len(scale) != 2:
+            raise ValueError(f"a tilted scale is a pair (sx, sy), got {scale!r}")
+        return float(scale[0]), float(scale[1])
+    return float(scale), float(scale)
+
+
+def extract_at_scale(extractor: KeypointExtractor, gray: np.ndarray, scale: Any) -> dict[str, np.ndarray]:
     """The extractor's key-points of ``gray`` resized by ``scale`` (area interpolation), their
-    positions mapped back to ``gray``'s pixels; scale 1 = ``extractor(gray)``. Descriptors and
-    scores are the resized image's. An image that would shrink below 8 pixels a side has none."""
-    if scale == 1.0:
+    positions mapped back to ``gray``'s pixels; scale 1 = ``extractor(gray)``; a pair (sx, sy)
+    resizes the width by sx and the height by sy (scale_factors). Descriptors and scores are the
+    resized image's. An image that would shrink below 8 pixels a side has none."""
+    sx, sy = scale_factors(scale)
+    if sx == sy == 1.0:
         return extractor(gray)
-    if not 0.0 < scale < 1.0:
+    if not (0.0 < sx <= 1.0 and 0.0 < sy <= 1.0):
         raise ValueError(f"scale must lie in (0, 1], got {scale}")
     gray = check_gray(gray)
     height, width = gray.shape
-    size = (max(1, round(width * scale)), max(1, round(height * scale)))
+    size = (max(1, round(width * sx)), max(1, round(height * sy)))
     if min(size) < 8:
         return _empty(int(extractor.descriptor_dim))
     out = extractor(cv2.resize(gray, size, interpolation=cv2.INTER_AREA))
@@ -187,10 +230,12 @@ class ScaledExtractor:
     """An extractor that detects on the image resized by ``scale`` (extract_at_scale), with the
     scale in its ``conf`` so that key-point caches keyed by name and conf keep scales apart."""
 
-    def __init__(self, base: KeypointExtractor, scale: float):
-        if not 0.0 < float(scale) <= 1.0:
+    def __init__(self, base: KeypointExtractor, scale: Any):
+        sx, sy = scale_factors(scale)
+        if not (0.0 < sx <= 1.0 and 0.0 < sy <= 1.0):
             raise ValueError(f"scale must lie in (0, 1], got {scale}")
-        self.base, self.scale = base, float(scale)
+        # A number, or a tilt (sx, sy) with unequal factors (scale_factors).
+        self.base, self.scale = base, (sx if sx == sy else (sx, sy))
         self.name, self.descriptor_dim = base.name, base.descriptor_dim
         self.default_conf = base.default_conf
         self.conf = dict(base.conf) if self.scale == 1.0 else {**base.conf, "image_scale": self.scale}

@@ -278,20 +278,49 @@ def check_frame_pooling(grids: Any) -> tuple[tuple[int, float], ...]:
     return tuple(out)
 
 
-def check_frame_scales(scales: Any, what: str = "frame") -> tuple[float, ...]:
+def _scale_value(v: Any) -> Any:
+    """One image scale -> a float, or a tilt (sx, sy) as a tuple of floats (keypoints.scale_factors);
+    a pair of equal factors is their float."""
+    if isinstance(v, (tuple, list)):
+        if len(v) != 2:
+            raise ValueError(f"a tilted scale is a pair (sx, sy), got {v!r}")
+        sx, sy = float(v[0]), float(v[1])
+        return sx if sx == sy else (sx, sy)
+    return float(v)
+
+
+def check_frame_scales(scales: Any, what: str = "frame") -> tuple[Any, ...]:
     """Validate image scales of a region-less frame (or, ``what`` "object", of a region) -> a
-    tuple: 1 first (the image itself), then distinct values in (0, 1); () or (1,) = the image alone."""
-    out = tuple(float(v) for v in (scales or (1.0,)))
+    tuple: 1 first (the image itself), then distinct values in (0, 1) or tilts (sx, sy) with both in
+    (0, 1] and not both 1 (the image resized by sx across and sy down); () or (1,) = the image alone."""
+    out = tuple(_scale_value(v) for v in (scales or (1.0,)))
+    shown = [list(v) if isinstance(v, tuple) else v for v in out]
     if out[0] != 1.0:
-        raise ValueError(f"{what} scales {list(out)}: the first must be 1 (the image itself)")
-    if any(not 0.0 < v < 1.0 for v in out[1:]) or len(set(out)) != len(out):
-        raise ValueError(f"{what} scales {list(out)}: after the first, need distinct values in (0, 1)")
+        raise ValueError(f"{what} scales {shown}: the first must be 1 (the image itself)")
+
+    def valid(v: Any) -> bool:
+        if isinstance(v, tuple):
+            return all(0.0 < f <= 1.0 for f in v)
+        return 0.0 < v < 1.0
+
+    if any(not valid(v) for v in out[1:]) or len(set(out)) != len(out):
+        raise ValueError(f"{what} scales {shown}: after the first, need distinct values in (0, 1) or tilts [sx, sy] in (0, 1]")
     return out
 
 
+def scale_key(v: Any) -> str:
+    """One image scale as written in keys and on the command line: ``0.71``, a tilt ``0.71x1``."""
+    return "x".join(f"{float(f):g}" for f in v) if isinstance(v, tuple) else f"{float(v):g}"
+
+
+def scales_json(scales: Any) -> list:
+    """Image scales as JSON writes them: numbers, a tilt as [sx, sy]."""
+    return [list(v) if isinstance(v, tuple) else v for v in (_scale_value(v) for v in scales)]
+
+
 def object_scales_key(scales: Any) -> str:
-    """Image scales in a few characters, ``1,0.71,0.5``: how stored encodings and model cards name them."""
-    return ",".join(f"{float(v):g}" for v in scales)
+    """Image scales in a few characters, ``1,0.71,0.5`` (a tilt ``0.71x1``): how stored encodings and model cards name them."""
+    return ",".join(scale_key(_scale_value(v)) for v in scales)
 
 
 def keypoint_conf_key(conf: dict[str, Any] | None) -> str:
@@ -354,7 +383,7 @@ def frame_encoding(scales: tuple[float, ...], grids: tuple[tuple[int, float], ..
     (the same file serves other AIRCODE_FRAME_SCALES / AIRCODE_FRAME_POOLING), so the store keeps
     it beside the id of a frame's descriptor."""
     pool = ",".join(f"{n}x{n}@{size:g}" for n, size in grids) or "none"
-    return f"frames:scales={','.join(f'{v:g}' for v in scales)};pool={pool}"
+    return f"frames:scales={object_scales_key(scales)};pool={pool}"
 
 
 def describe_frame_pooling(grids: tuple[tuple[int, float], ...]) -> str:

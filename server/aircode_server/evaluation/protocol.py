@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..encoder.colour import check_colour_weight, colour_descriptor, fuse_colour, grey_world_gains, region_pixels
-from ..encoder.regions import box_neighbours, prepare_regions
+from ..encoder.regions import box_neighbours, prepare_regions, scales_json
 from ..query.relocalize import relocalize_dense
 from .datasets import MatchingDataset, MatchingSequence, ObjectAnnotation, RetrievalDataset
 from .harness import FeatureCache, Method, ObjectSet, add_scales, encode_all, object_set
@@ -345,7 +345,7 @@ def evaluate_matching(
             }
     return {
         "kind": "matching",
-        **({"object_scales": [float(v) for v in object_scales]} if len(object_scales) > 1 else {}),
+        **({"object_scales": scales_json(object_scales)} if len(object_scales) > 1 else {}),
         **({"object_colour": float(object_colour), "object_colour_grey_world": bool(object_colour_grey_world)}
            if object_colour else {}),
         "gaps": result_gaps,
@@ -427,9 +427,9 @@ def evaluate_retrieval(
     out = {"kind": "retrieval", "num_database": len(db_rows), "num_queries": len(q_rows),
            "images_without_descriptor": len(paths) - len(set(valid)), "notes": list(dataset.notes), "methods": {}}
     if len(frame_scales) > 1:
-        out["frame_scales"] = [float(v) for v in frame_scales]
+        out["frame_scales"] = scales_json(frame_scales)
     if grid > 0 and len(object_scales) > 1:
-        out["object_scales"] = [float(v) for v in object_scales]
+        out["object_scales"] = scales_json(object_scales)
     if grid > 0:
         out["grid"] = {"boxes_per_side": int(grid), "box_size": float(grid_box), "regions_encoded": len(sets)}
     for m in methods:

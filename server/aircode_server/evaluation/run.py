@@ -56,6 +56,14 @@ class EvalError(RuntimeError):
     """The evaluation cannot run as asked (bad arguments, missing data, leaked eval data)."""
 
 
+def _image_scale(text: str):
+    """'0.71' -> 0.71; 'SXxSY' -> a tilt (sx, sy) (encoder.regions.check_frame_scales)."""
+    try:
+        return tuple(float(f) for f in text.split("x")) if "x" in text else float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a scale or a tilt SXxSY: {text!r}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="aircode-db eval",
@@ -118,15 +126,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-frame-pooling", action="store_true",
                    help="encode a region-less frame as one AirCode set, not pooled over its grids of boxes as the "
                    "service pools it (the protocol before frame pooling)")
-    p.add_argument("--frame-scales", type=float, nargs="+", default=None, metavar="S",
+    p.add_argument("--frame-scales", type=_image_scale, nargs="+", default=None, metavar="S",
                    help="image scales of a region-less frame, the first 1 (default: the service's, "
-                   "encoder.regions.FRAME_SCALES; '1' = the frame alone). Every method, baselines included, describes "
+                   "encoder.regions.FRAME_SCALES; '1' = the frame alone; SXxSY, e.g. 0.5x1, a tilt: the frame resized "
+                   "by SX across and SY down). Every method, baselines included, describes "
                    "a whole frame by the normalised sum of its descriptors over these scales, from the same key-points")
     p.add_argument("--object-scales", type=float, nargs="+", default=None, metavar="S",
                    help="image scales of an object (an annotated region), the first 1 (default: the service's, "
                    "encoder.regions.OBJECT_SCALES; '1' = the region alone, the protocol before stage 33). Every method, "
                    "baselines included, describes an object by the normalised sum of its descriptors over these scales, "
                    "from the same key-points")
+    p.add_argument("--keypoint-conf", type=parse_keypoint_conf, default=None, metavar="JSON",
+                   help="key-point conf overrides of a frame's key-points, as the service's AIRCODE_KEYPOINT_CONF "
+                   "(default: none, the extractor's own); whole frames use it, objects --object-keypoint-conf on top of "
+                   "it; every method gets the same key-points")
     p.add_argument("--object-keypoint-conf", type=parse_keypoint_conf, default=None, metavar="JSON",
                    help="key-point conf overrides of an object's key-points, as the service's AIRCODE_OBJECT_KEYPOINT_CONF "
                    "(default: the service's, encoder.regions.OBJECT_KEYPOINT_CONF; '{}' = the frames' conf, the protocol "
@@ -358,6 +371,7 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     pipeline_conf = dict(
         keypoints=args.keypoints,
         superpoint_weights=args.superpoint_weights,
+        keypoint_conf=args.keypoint_conf,
         max_keypoints_per_object=args.max_keypoints_per_object,
         min_keypoints=args.min_keypoints,
         num_threads=args.threads,
@@ -372,8 +386,13 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     try:
         from aircode_server.encoder.keypoints import build_keypoint_extractor
 
-        if args.object_keypoint_conf:  # a typo in a key fails here, in a second
-            build_keypoint_extractor(args.keypoints, **args.object_keypoint_conf)
+        if args.keypoint_conf:  # a typo in a key fails here, in a second
+            build_keypoint_extractor(args.keypoints, **args.keypoint_conf)
+    except ValueError as exc:
+        raise EvalError(f"--keypoint-conf: {exc}") from exc
+    try:
+        if args.object_keypoint_conf:
+            build_keypoint_extractor(args.keypoints, **{**(args.keypoint_conf or {}), **args.object_keypoint_conf})
     except ValueError as exc:
         raise EvalError(f"--object-keypoint-conf: {exc}") from exc
     try:
