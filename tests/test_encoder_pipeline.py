@@ -304,6 +304,28 @@ def test_bad_image_scales_are_refused(weights_file, scales, message, monkeypatch
         Settings(data_dir=tmp_path)
 
 
+def test_frame_scales_setting_takes_tilts(tmp_path, monkeypatch):
+    """AIRCODE_FRAME_SCALES: a pair [sx, sy] is a tilt (the frame resized by sx across, sy down); [s, s] is s;
+    a tilt outside (0, 1] is refused by name. Regions' scales take numbers only."""
+    from aircode_server.config import Settings
+    from pydantic import ValidationError
+
+    monkeypatch.setenv("AIRCODE_FRAME_SCALES", "[1, 0.71, [0.5, 1], [1, 0.5], [0.35, 0.35]]")
+    settings = Settings(data_dir=tmp_path)
+    assert settings.frame_scales == [1.0, 0.71, (0.5, 1.0), (1.0, 0.5), 0.35]
+    pipeline = EncoderPipeline(allow_untrained=True, frame_scales=settings.frame_scales)
+    assert pipeline.frame_scales == (1.0, 0.71, (0.5, 1.0), (1.0, 0.5), 0.35)
+    assert "frames:scales=1,0.71,0.5x1,1x0.5,0.35;" in pipeline.frame_encoder_version
+    for bad in ("[1, [0.5, 1.5]]", "[1, [0.5, 1], [0.5, 1]]", "[1, [1, 1]]"):
+        monkeypatch.setenv("AIRCODE_FRAME_SCALES", bad)
+        with pytest.raises(ValidationError, match="tilts"):
+            Settings(data_dir=tmp_path)
+    monkeypatch.setenv("AIRCODE_FRAME_SCALES", "[1]")
+    monkeypatch.setenv("AIRCODE_OBJECT_SCALES", "[1, [0.5, 1]]")
+    with pytest.raises(ValidationError, match="object_scales"):
+        Settings(data_dir=tmp_path)
+
+
 @pytest.mark.parametrize("setting, grids", [(None, "default"), ("false", ())])
 def test_service_setting_turns_frame_pooling_off(tmp_path, weights_file, monkeypatch, setting, grids):
     from aircode_server.config import Settings
