@@ -124,9 +124,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.json:
         print(json.dumps(result, indent=1))
         return result
-    m = result["machine"]
-    print(f"machine: {m['cpu']}, {m['cores']} cores ({', '.join(m['isa'])}), torch {m['torch']}, {m['threads']} threads, "
-          f"load average at start {m['load_average']}")
+    print_machine(result["machine"])
     print(f"weights: {result['weights']}; {len(frames)} VGA frames of {args.images}, {args.reps} reps; pooling: {result['config']['pooling']}")
     print()
     scales = "+".join(f"{v:g}" for v in FRAME_SCALES)
@@ -138,6 +136,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{r['pooled_ms_per_frame']:.1f} | {r['pooled_vs_single']:.2f}x | {r['scaled_ms_per_frame']:.1f} | "
               f"{r['scaled_vs_pooled']:.2f}x | {r['keypoints_ms_per_frame']:.1f} | {r['scale_keypoints_ms_per_frame']:.1f} |")
     return result
+
+
+def print_machine(m: dict[str, Any]) -> None:
+    print(f"machine: {m['cpu']}, {m['cores']} cores ({', '.join(m['isa'])}), torch {m['torch']}, {m['threads']} threads, "
+          f"load average at start {m['load_average']}")
 
 
 def frame_posts(args: argparse.Namespace, frames: list[np.ndarray], rng: np.random.Generator) -> dict[str, Any]:
@@ -168,9 +171,7 @@ def frame_posts(args: argparse.Namespace, frames: list[np.ndarray], rng: np.rand
     if args.json:
         print(json.dumps(result, indent=1))
         return result
-    m = result["machine"]
-    print(f"machine: {m['cpu']}, {m['cores']} cores ({', '.join(m['isa'])}), torch {m['torch']}, {m['threads']} threads, "
-          f"load average at start {m['load_average']}")
+    print_machine(result["machine"])
     print(f"weights: {result['weights']}, {result['precision']}; {len(frames)} VGA frames of {args.images}, {args.reps} reps; "
           "a frame posted without regions, end to end (EncoderPipeline.encode)")
     print("\n| image scales | ms/frame | on the first (median of paired ratios) |\n|---|---:|---:|")

@@ -58,6 +58,7 @@ from aircode_server.encoder.regions import (
     check_frame_scales,
     keypoint_conf_key,
     parse_keypoint_conf,
+    parse_scale,
     pool_over_scales,
     scale_key,
 )
@@ -91,7 +92,7 @@ def parse_config(text: str) -> tuple[tuple[int, float], ...]:
 def parse_scales(text: str) -> tuple:
     """'1+0.71+0.5' -> its scales; a token 'SXxSY' (e.g. 0.71x1) is a tilt (regions.check_frame_scales)."""
     try:
-        return check_frame_scales([tuple(float(f) for f in v.split("x")) if "x" in v else float(v) for v in text.split("+")])
+        return check_frame_scales([parse_scale(v) for v in text.split("+")])
     except ValueError as exc:
         raise SystemExit(f"bad --frame-scales {text!r}: {exc}") from None
 

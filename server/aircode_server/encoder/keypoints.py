@@ -203,6 +203,12 @@ def scale_factors(scale: Any) -> tuple[float, float]:
     return float(scale), float(scale)
 
 
+def canonical_scale(scale: Any) -> Any:
+    """An image scale as one value: a float, or a tilt (sx, sy) as a tuple of floats when its factors differ."""
+    sx, sy = scale_factors(scale)
+    return sx if sx == sy else (sx, sy)
+
+
 def extract_at_scale(extractor: KeypointExtractor, gray: np.ndarray, scale: Any) -> dict[str, np.ndarray]:
     """The extractor's key-points of ``gray`` resized by ``scale`` (area interpolation), their
     positions mapped back to ``gray``'s pixels; scale 1 = ``extractor(gray)``; a pair (sx, sy)
@@ -234,8 +240,7 @@ class ScaledExtractor:
         sx, sy = scale_factors(scale)
         if not (0.0 < sx <= 1.0 and 0.0 < sy <= 1.0):
             raise ValueError(f"scale must lie in (0, 1], got {scale}")
-        # A number, or a tilt (sx, sy) with unequal factors (scale_factors).
-        self.base, self.scale = base, (sx if sx == sy else (sx, sy))
+        self.base, self.scale = base, canonical_scale(scale)
         self.name, self.descriptor_dim = base.name, base.descriptor_dim
         self.default_conf = base.default_conf
         self.conf = dict(base.conf) if self.scale == 1.0 else {**base.conf, "image_scale": self.scale}

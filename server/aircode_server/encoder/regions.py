@@ -16,6 +16,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from .keypoints import canonical_scale
+
 # Strongest key-points the service encodes per region, a region-less frame included (attention
 # is O(n^2)); config.Settings repeats it as a literal so that loading settings imports no torch.
 MAX_KEYPOINTS_PER_OBJECT = 512
@@ -278,23 +280,12 @@ def check_frame_pooling(grids: Any) -> tuple[tuple[int, float], ...]:
     return tuple(out)
 
 
-def _scale_value(v: Any) -> Any:
-    """One image scale -> a float, or a tilt (sx, sy) as a tuple of floats (keypoints.scale_factors);
-    a pair of equal factors is their float."""
-    if isinstance(v, (tuple, list)):
-        if len(v) != 2:
-            raise ValueError(f"a tilted scale is a pair (sx, sy), got {v!r}")
-        sx, sy = float(v[0]), float(v[1])
-        return sx if sx == sy else (sx, sy)
-    return float(v)
-
-
 def check_frame_scales(scales: Any, what: str = "frame") -> tuple[Any, ...]:
     """Validate image scales of a region-less frame (or, ``what`` "object", of a region) -> a
     tuple: 1 first (the image itself), then distinct values in (0, 1) or tilts (sx, sy) with both in
     (0, 1] and not both 1 (the image resized by sx across and sy down); () or (1,) = the image alone."""
-    out = tuple(_scale_value(v) for v in (scales or (1.0,)))
-    shown = [list(v) if isinstance(v, tuple) else v for v in out]
+    out = tuple(canonical_scale(v) for v in (scales or (1.0,)))
+    shown = scales_json(out)
     if out[0] != 1.0:
         raise ValueError(f"{what} scales {shown}: the first must be 1 (the image itself)")
 
@@ -313,14 +304,22 @@ def scale_key(v: Any) -> str:
     return "x".join(f"{float(f):g}" for f in v) if isinstance(v, tuple) else f"{float(v):g}"
 
 
+def parse_scale(text: str) -> Any:
+    """A command line's image scale: ``0.71`` -> 0.71, a tilt ``SXxSY`` (``0.5x1``) -> (0.5, 1.0); else ValueError."""
+    try:
+        return canonical_scale(tuple(float(f) for f in text.split("x")) if "x" in text else float(text))
+    except ValueError:
+        raise ValueError(f"not a scale or a tilt SXxSY: {text!r}") from None
+
+
 def scales_json(scales: Any) -> list:
     """Image scales as JSON writes them: numbers, a tilt as [sx, sy]."""
-    return [list(v) if isinstance(v, tuple) else v for v in (_scale_value(v) for v in scales)]
+    return [list(v) if isinstance(v, tuple) else v for v in (canonical_scale(v) for v in scales)]
 
 
 def object_scales_key(scales: Any) -> str:
     """Image scales in a few characters, ``1,0.71,0.5`` (a tilt ``0.71x1``): how stored encodings and model cards name them."""
-    return ",".join(scale_key(_scale_value(v)) for v in scales)
+    return ",".join(scale_key(canonical_scale(v)) for v in scales)
 
 
 def keypoint_conf_key(conf: dict[str, Any] | None) -> str:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aircode_server.encoder.regions import parse_keypoint_conf
+from aircode_server.encoder.regions import parse_keypoint_conf, parse_scale
 
 from .baselines import VladCodebook
 from .calibration import build_validation_set, calibrate_threshold
@@ -57,11 +57,11 @@ class EvalError(RuntimeError):
 
 
 def _image_scale(text: str):
-    """'0.71' -> 0.71; 'SXxSY' -> a tilt (sx, sy) (encoder.regions.check_frame_scales)."""
+    """'0.71' -> 0.71; 'SXxSY' -> a tilt (sx, sy) (encoder.regions.parse_scale)."""
     try:
-        return tuple(float(f) for f in text.split("x")) if "x" in text else float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a scale or a tilt SXxSY: {text!r}") from None
+        return parse_scale(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -137,8 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "baselines included, describes an object by the normalised sum of its descriptors over these scales, "
                    "from the same key-points")
     p.add_argument("--keypoint-conf", type=parse_keypoint_conf, default=None, metavar="JSON",
-                   help="key-point conf overrides of a frame's key-points, as the service's AIRCODE_KEYPOINT_CONF "
-                   "(default: none, the extractor's own); whole frames use it, objects --object-keypoint-conf on top of "
+                   help="key-point conf overrides of a frame's key-points, e.g. '{\"upright\": true}' (default: none, the "
+                   "extractor's own, as the service's); whole frames use it, objects --object-keypoint-conf on top of "
                    "it; every method gets the same key-points")
     p.add_argument("--object-keypoint-conf", type=parse_keypoint_conf, default=None, metavar="JSON",
                    help="key-point conf overrides of an object's key-points, as the service's AIRCODE_OBJECT_KEYPOINT_CONF "
