@@ -203,6 +203,14 @@ def scale_factors(scale: Any) -> tuple[float, float]:
     return float(scale), float(scale)
 
 
+def _factors_in_range(scale: Any) -> tuple[float, float]:
+    """``scale``'s factors (scale_factors), each in (0, 1]; else ValueError."""
+    sx, sy = scale_factors(scale)
+    if not (0.0 < sx <= 1.0 and 0.0 < sy <= 1.0):
+        raise ValueError(f"scale must lie in (0, 1], got {scale}")
+    return sx, sy
+
+
 def canonical_scale(scale: Any) -> Any:
     """An image scale as one value: a float, or a tilt (sx, sy) as a tuple of floats when its factors differ."""
     sx, sy = scale_factors(scale)
@@ -214,11 +222,9 @@ def extract_at_scale(extractor: KeypointExtractor, gray: np.ndarray, scale: Any)
     positions mapped back to ``gray``'s pixels; scale 1 = ``extractor(gray)``; a pair (sx, sy)
     resizes the width by sx and the height by sy (scale_factors). Descriptors and scores are the
     resized image's. An image that would shrink below 8 pixels a side has none."""
-    sx, sy = scale_factors(scale)
+    sx, sy = _factors_in_range(scale)
     if sx == sy == 1.0:
         return extractor(gray)
-    if not (0.0 < sx <= 1.0 and 0.0 < sy <= 1.0):
-        raise ValueError(f"scale must lie in (0, 1], got {scale}")
     gray = check_gray(gray)
     height, width = gray.shape
     size = (max(1, round(width * sx)), max(1, round(height * sy)))
@@ -237,9 +243,7 @@ class ScaledExtractor:
     scale in its ``conf`` so that key-point caches keyed by name and conf keep scales apart."""
 
     def __init__(self, base: KeypointExtractor, scale: Any):
-        sx, sy = scale_factors(scale)
-        if not (0.0 < sx <= 1.0 and 0.0 < sy <= 1.0):
-            raise ValueError(f"scale must lie in (0, 1], got {scale}")
+        _factors_in_range(scale)
         self.base, self.scale = base, canonical_scale(scale)
         self.name, self.descriptor_dim = base.name, base.descriptor_dim
         self.default_conf = base.default_conf

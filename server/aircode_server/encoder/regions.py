@@ -285,9 +285,8 @@ def check_frame_scales(scales: Any, what: str = "frame") -> tuple[Any, ...]:
     tuple: 1 first (the image itself), then distinct values in (0, 1) or tilts (sx, sy) with both in
     (0, 1] and not both 1 (the image resized by sx across and sy down); () or (1,) = the image alone."""
     out = tuple(canonical_scale(v) for v in (scales or (1.0,)))
-    shown = scales_json(out)
     if out[0] != 1.0:
-        raise ValueError(f"{what} scales {shown}: the first must be 1 (the image itself)")
+        raise ValueError(f"{what} scales {scales_json(out)}: the first must be 1 (the image itself)")
 
     def valid(v: Any) -> bool:
         if isinstance(v, tuple):
@@ -295,7 +294,7 @@ def check_frame_scales(scales: Any, what: str = "frame") -> tuple[Any, ...]:
         return 0.0 < v < 1.0
 
     if any(not valid(v) for v in out[1:]) or len(set(out)) != len(out):
-        raise ValueError(f"{what} scales {shown}: after the first, need distinct values in (0, 1) or tilts [sx, sy] in (0, 1]")
+        raise ValueError(f"{what} scales {scales_json(out)}: after the first, need distinct values in (0, 1) or tilts [sx, sy] in (0, 1]")
     return out
 
 
