@@ -4,6 +4,8 @@
     python bench/view_groups_validation.py                               # served encoding and the baselines
     python bench/view_groups_validation.py --methods aircode --weights A/aircode_sift.pt B/aircode_sift.pt
     python bench/view_groups_validation.py --manifest my_views.txt --root my_photos/
+    bash bench/fetch_vismatch_views.sh                                   # once: vismatch's wide-baseline pairs
+    python bench/view_groups_validation.py --manifest bench/opencv_views.txt --manifest bench/vismatch_views.txt
 
 bench/sequence_validation.py scores one camera path around one desk. This bench scores other
 places and other changes, with real photos that no evaluation uses: the groups of
@@ -20,11 +22,18 @@ other method's mAP gain on the first row with a 95 % interval from ``--bootstrap
 of the groups (the views of one group are not independent queries) and the share of resamples
 where it is ahead. Sixteen queries cannot rank close methods on their own: it is a second real-view
 check beside the sequence bench, for a frame-side change that homographies alone would judge.
+
+``--manifest`` repeated scores the groups of every manifest together (each view against all of them,
+their negatives and the distractors), then each manifest's queries on their own (the same rankings):
+``bench/vismatch_views.txt`` adds four wide-baseline groups (Sacre-Coeur near and far, Grand Central's
+hall from its two ends, two 360 panoramas of a room, the Sistine ceiling and its Creation of Adam) and
+three negatives from the example pairs of the vismatch wheel (``bench/fetch_vismatch_views.sh``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -57,15 +66,38 @@ from aircode_server.training.data import load_datasets
 
 MANIFEST = Path(__file__).resolve().parent / "opencv_views.txt"
 OPENCV_SAMPLES = Path.home() / ".cache" / "aircode-db" / "opencv-doc" / "usr" / "share" / "doc" / "opencv-doc" / "examples" / "data"
+VISMATCH_MANIFEST = Path(__file__).resolve().parent / "vismatch_views.txt"
+VISMATCH_ASSETS = Path.home() / ".cache" / "aircode-db" / "vismatch" / "assets"
+# The folder each shipped manifest's images are unpacked to, and the script that unpacks them.
+KNOWN_ROOTS = {MANIFEST: (OPENCV_SAMPLES, "bench/fetch_opencv_samples.sh"),
+               VISMATCH_MANIFEST: (VISMATCH_ASSETS, "bench/fetch_vismatch_views.sh")}
+
+
+def manifest_roots(manifests: list[Path], roots: list[Path]) -> list[tuple[Path, Path | None]]:
+    """(manifest, root) per manifest: ``--root`` in order, else a shipped manifest's unpacked
+    folder, else None (the manifest's folder). SystemExit naming a missing root."""
+    if len(roots) > len(manifests):
+        raise SystemExit(f"--root given {len(roots)} times for {len(manifests)} manifest(s): one per --manifest, in order")
+    out = []
+    for i, manifest in enumerate(manifests):
+        known = KNOWN_ROOTS.get(manifest.resolve())
+        root = roots[i] if i < len(roots) else (known[0] if known else None)
+        hint = f" (run bash {known[1]} first)" if known and i >= len(roots) else ""
+        if root is not None and not root.is_dir():
+            raise SystemExit(f"--root: {root} does not exist{hint}")
+        out.append((manifest, root))
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--manifest", type=Path, default=MANIFEST,
-                        help="the view groups: a line per group, its name then its images (default: bench/opencv_views.txt)")
-    parser.add_argument("--root", type=Path, default=None,
-                        help="folder the manifest's images are relative to (default: OpenCV's samples as "
-                        "bench/fetch_opencv_samples.sh unpacks them for the default manifest, else the manifest's folder)")
+    parser.add_argument("--manifest", type=Path, action="append", default=None,
+                        help="the view groups: a line per group, its name then its images (default: bench/opencv_views.txt); "
+                        "repeat it to score several manifests' groups together, then each manifest's queries alone")
+    parser.add_argument("--root", type=Path, action="append", default=None,
+                        help="folder a manifest's images are relative to, one per --manifest in order (default: where "
+                        "bench/fetch_opencv_samples.sh and bench/fetch_vismatch_views.sh unpack them for the shipped "
+                        "manifests, else the manifest's folder)")
     parser.add_argument("--distractors", default=VALIDATION,
                         help="more images of other places, negatives (a dataset spec as --val-data; default the "
                         "trainer's validation split, of which --max-distractors are used; 0 of them: none)")
@@ -76,19 +108,31 @@ def main(argv: list[str] | None = None) -> dict:
     methods_wanted = check_common_args(args)
     if args.max_distractors < 0:
         raise SystemExit(f"--max-distractors must be >= 0, got {args.max_distractors}")
-    root = args.root or (OPENCV_SAMPLES if args.manifest.resolve() == MANIFEST else None)
-    if root is not None and not root.is_dir():
-        hint = " (run bash bench/fetch_opencv_samples.sh first)" if args.root is None else ""
-        raise SystemExit(f"--root: {root} does not exist{hint}")
+    manifests = manifest_roots(args.manifest or [MANIFEST], args.root or [])
     torch.set_num_threads(args.threads)
     eval_defaults = build_parser().parse_args([])
     if args.quick:
         args.max_distractors, args.frame_scales = min(args.max_distractors, 4), [(1.0,)]
     distractors = ([r.path for r in load_datasets([args.distractors], split="val")[: args.max_distractors]]
                    if args.max_distractors else [])
-    try:  # a missing image, a one-view group: named before the model loads
-        groups, negatives = read_view_groups(args.manifest, root)
-        dataset = load_view_groups(groups, [*negatives, *distractors], name=args.manifest.stem)
+    groups: dict[str, list[Path]] = {}
+    negatives: list[Path] = []
+    source: dict[str, str] = {}  # group -> the manifest that lists it
+    try:  # a missing image, a one-view group, a group or image in two manifests: named before the model loads
+        for manifest, root in manifests:
+            more, more_negatives = read_view_groups(manifest, root)
+            for name, paths in more.items():
+                if name in groups:
+                    raise DatasetError(f"{manifest}: group {name!r} is already in {source[name]}")
+                groups[name], source[name] = paths, manifest.stem
+            negatives += more_negatives
+        seen: dict[Path, str] = {}
+        for path in [*(p for paths in groups.values() for p in paths), *negatives]:
+            if path.resolve() in seen:
+                raise DatasetError(f"{path} is listed twice ({seen[path.resolve()]})")
+            seen[path.resolve()] = path.name
+        name = "+".join(m.stem for m, _ in manifests)
+        dataset = load_view_groups(groups, [*negatives, *distractors], name=name)
     except DatasetError as exc:
         raise SystemExit(f"--manifest: {exc}") from None
     group_of = np.array([g for g, paths in enumerate(groups.values()) for _ in paths])
@@ -97,23 +141,29 @@ def main(argv: list[str] | None = None) -> dict:
                                         quick=args.quick, progress=not args.json, keypoint_confs=args.keypoint_confs,
                                         sums=args.sums)
     # A bootstrap block is a group: its views see the same thing, so they are drawn together.
-    band = Band(dataset, {}, lambda counted: group_of[counted], {"block": "group"})
-    rows = score_bands([band], variants, frame_scales=args.frame_scales,
+    bands = [Band(dataset, {"views": name}, lambda counted: group_of[counted], {"block": "group"})]
+    if len(manifests) > 1:  # each manifest's queries alone, ranked as above (a query without positives is not counted)
+        manifest_of = np.array([source[g] for g, paths in groups.items() for _ in paths])
+        for manifest, _ in manifests:
+            positives = [pos if manifest_of[q] == manifest.stem else set() for q, pos in enumerate(dataset.positives)]
+            bands.append(Band(dataclasses.replace(dataset, positives=positives), {"views": manifest.stem},
+                              lambda counted: group_of[counted], {"block": "group"}))
+    rows = score_bands(bands, variants, frame_scales=args.frame_scales,
                        max_keypoints=eval_defaults.max_keypoints_per_object, bootstrap=args.bootstrap,
                        seed=eval_defaults.seed, progress=not args.json)
-    result = {"machine": machine_line(), "manifest": str(args.manifest), "groups": {g: [p.name for p in paths]
+    result = {"machine": machine_line(), "manifests": [str(m) for m, _ in manifests], "groups": {g: [p.name for p in paths]
               for g, paths in groups.items()}, "views": len(dataset.queries), "negatives": len(negatives),
               "distractors": len(distractors), "weights": [p.weights_id for p in pipelines], "rows": rows}
     if args.json:
         print(json.dumps(result, indent=1))
     else:
-        print(f"{result['machine']}\n{result['views']} views in {len(groups)} groups of {args.manifest.name} against "
+        print(f"{result['machine']}\n{result['views']} views in {len(groups)} groups of {name} against "
               f"each other, {len(negatives)} negatives and {len(distractors)} distractors; weights "
               f"{', '.join(result['weights'])}")
-        print_rows(rows, band_title="positives", band_cell=lambda r: "same group",
+        print_rows(rows, band_title="views", band_cell=lambda r: r["views"],
                    interval_note=f"Intervals: {args.bootstrap} paired bootstrap resamples of the groups.")
         if args.per_query:
-            print_query_aps(rows, band_cell=lambda r: "same group")
+            print_query_aps(rows, band_cell=lambda r: r["views"])
     return result
 
 

@@ -205,6 +205,42 @@ def test_bench_view_groups_validation_quick_json(tmp_path):
     assert vs["ci"][0] <= vs["gain"] <= vs["ci"][1]
 
 
+def test_bench_view_groups_validation_scores_two_manifests_together_then_each(tmp_path):
+    """Two manifests (other folders): their groups ranked together, then each manifest's queries alone from the
+    same rankings; a group or an image in both is refused by name before any model loads."""
+    photos = sorted(IMAGES.glob("*.jpg"))[-7:]
+    if len(photos) < 7:
+        pytest.skip(f"no dataset images in {IMAGES}")
+    other = tmp_path / "other"
+    other.mkdir()
+    for p in photos[4:]:
+        (other / p.name).write_bytes(p.read_bytes())
+    first_manifest, second_manifest = tmp_path / "a_views.txt", tmp_path / "b_views.txt"
+    first_manifest.write_text(f"one {photos[0].name} {photos[1].name}\ntwo {photos[2].name} {photos[3].name}\n")
+    second_manifest.write_text(f"three {photos[4].name} {photos[5].name}\nnegatives {photos[6].name}\n")
+    result = run_quick("view_groups_validation.py", "--manifest", str(first_manifest), "--root", str(IMAGES),
+                       "--manifest", str(second_manifest), "--root", str(other), "--methods", "aircode")
+    assert result["views"] == 6 and result["negatives"] == 1 and set(result["groups"]) == {"one", "two", "three"}
+    both, alone_a, alone_b = result["rows"]
+    assert (both["views"], alone_a["views"], alone_b["views"]) == ("a_views+b_views", "a_views", "b_views")
+    assert (both["queries"], alone_a["queries"], alone_b["queries"]) == (6, 4, 2)
+    assert set(alone_b["query_aps"]) == {photos[4].name, photos[5].name}
+    # The same rankings: the whole set's AP of each query is its manifest's.
+    for q, ap in {**alone_a["query_aps"], **alone_b["query_aps"]}.items():
+        assert both["query_aps"][q] == pytest.approx(ap)
+    assert both["mAP"] == pytest.approx((4 * alone_a["mAP"] + 2 * alone_b["mAP"]) / 6)
+    second_manifest.write_text(f"one {photos[4].name} {photos[5].name}\n")
+    third_manifest = tmp_path / "c_views.txt"
+    third_manifest.write_text(f"four {photos[1].name} {photos[0].name}\n")
+    for extra, message in ((["--manifest", str(second_manifest), "--root", str(other)], "'one' is already in a_views"),
+                           (["--manifest", str(third_manifest), "--root", str(IMAGES)], "listed twice"),
+                           (["--root", str(other)], "--root given 2 times for 1 manifest")):
+        proc = subprocess.run([sys.executable, str(ROOT / "bench" / "view_groups_validation.py"), "--quick",
+                               "--manifest", str(first_manifest), "--root", str(IMAGES), *extra],
+                              capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
+        assert proc.returncode != 0 and message in proc.stderr, proc.stderr
+
+
 def test_bench_sparsity_quick_json():
     (row,) = run_quick("sparsity.py")["rows"]
     assert row["of"] == 2048 and 0 < row["nonzero_per_keypoint"] <= 2048 and 0 < row["fraction_used_per_object"] <= 1

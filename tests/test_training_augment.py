@@ -9,6 +9,7 @@ from aircode_server.training.augment import (
     apply_homography,
     augment_mask,
     check_deformation_conf,
+    check_homography_conf,
     deform_image,
     deform_mask,
     deform_points,
@@ -17,6 +18,7 @@ from aircode_server.training.augment import (
     photometric,
     sample_deformation,
     sample_homography,
+    tilt_homography,
     warp_image,
     warp_mask,
 )
@@ -84,6 +86,49 @@ def test_homography_fallback_is_identity_when_nothing_fits():
     assert np.allclose(homography, np.eye(3))
     with pytest.raises(ValueError, match="unknown augmentation conf"):
         sample_homography(100, 100, rng, {"bogus": 1})
+
+
+def _axis_ratio(homography: np.ndarray) -> float:
+    singular = np.linalg.svd(homography[:2, :2] / homography[2, 2], compute_uv=False)
+    return float(singular[0] / singular[1])
+
+
+def test_tilt_compresses_one_direction_about_the_centre():
+    height, width = 240, 320
+    tilt = tilt_homography(height, width, 2.0, np.pi / 2)  # along y: heights halve, widths stay
+    centre = np.array([[(width - 1) / 2, (height - 1) / 2]])
+    assert np.allclose(apply_homography(tilt, centre)[0], centre)
+    (x0, y0), (x1, y1) = apply_homography(tilt, np.array([[10.0, 20.0], [110.0, 120.0]]))[0]
+    assert np.isclose(x1 - x0, 100.0) and np.isclose(y1 - y0, 50.0)
+    assert np.allclose(tilt_homography(height, width, 1.0, 0.7), np.eye(3))
+
+
+def test_tilted_warps_foreshorten_more_and_keep_the_other_draws():
+    height, width = 240, 320
+    plain = [sample_homography(height, width, np.random.default_rng(s)) for s in range(40)]
+    tilted = [sample_homography(height, width, np.random.default_rng(s), {"max_tilt": 2.0},
+                                np.random.default_rng([s, 1])) for s in range(40)]
+    assert np.median([_axis_ratio(h) for h in tilted]) > np.median([_axis_ratio(h) for h in plain]) + 0.1
+    # With a stream of its own, a tilted draw is the untilted one times the tilt, and the caller's
+    # generator is left where an untilted draw leaves it (the bends and noise after it are the same).
+    rng_plain, rng_tilted, tilt_rng = np.random.default_rng(3), np.random.default_rng(3), np.random.default_rng(9)
+    base = sample_homography(height, width, rng_plain)
+    tilted_one = sample_homography(height, width, rng_tilted, {"max_tilt": 2.0}, tilt_rng)
+    assert rng_plain.random() == rng_tilted.random()
+    again = np.random.default_rng(9)
+    log_tilt, angle = again.uniform(0.0, np.log(2.0)), again.uniform(0.0, np.pi)
+    expected = tilt_homography(height, width, float(np.exp(log_tilt)), float(angle)) @ base
+    assert np.allclose(tilted_one, expected / expected[2, 2])
+    # max_tilt 1 draws nothing: the same warp as the built-in conf.
+    assert np.allclose(sample_homography(height, width, np.random.default_rng(3), {"max_tilt": 1.0}), base)
+
+
+@pytest.mark.parametrize("bad", [0.5, float("nan"), "2", True])
+def test_homography_conf_refuses_a_bad_tilt_by_name(bad):
+    with pytest.raises(ValueError, match="max_tilt"):
+        check_homography_conf({"max_tilt": bad})
+    with pytest.raises(ValueError, match="max_tilt"):
+        sample_homography(100, 100, np.random.default_rng(0), {"max_tilt": bad})
 
 
 def test_photometric_changes_pixels_but_keeps_shape_and_dtype():

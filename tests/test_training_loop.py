@@ -764,6 +764,20 @@ def test_bent_views_train_and_the_card_says_how_they_were_bent(records, extracto
     assert plain.pool.deformation_conf is None and "deformation" not in plain.model_card(summary, exported="t")
 
 
+def test_tilted_views_train_and_the_card_names_the_tilt(records, extractor, tmp_path):
+    torch.set_num_threads(1)
+    conf = conf_from_args(build_parser().parse_args(["--data", "x", "--max-tilt", "2"]))
+    assert conf["homography"] == {"max_tilt": 2.0}
+    assert conf_from_args(build_parser().parse_args(["--data", "x"]))["homography"] is None
+    trainer = Trainer(records[:2], extractor=extractor, conf=_conf(steps=2, homography=conf["homography"]),
+                      cache_dir=tmp_path / "c")
+    summary = trainer.fit(progress=False)
+    assert summary["steps"] == 2 and all(np.isfinite(h["total"]) for h in trainer.history)
+    assert trainer.model_card(summary, exported="t")["homography"] == {"max_tilt": 2.0}
+    plain = Trainer(records[:2], extractor=extractor, conf=_conf(steps=1), cache_dir=tmp_path / "c")
+    assert "homography" not in plain.model_card(summary, exported="t")
+
+
 def test_deform_options_reach_the_pool_and_are_off_by_default():
     conf = conf_from_args(build_parser().parse_args(["--data", "x", "--deform-probability", "0.5",
                                                      "--deform-grid", "2", "4", "--deform-amplitude", "0.1"]))
@@ -851,6 +865,8 @@ def test_freeze_batchnorm_keeps_every_running_statistic_while_the_weights_train(
         (["--sequence-pairs", "{tmp}:0"], "stride must be >= 1"),
         (["--sequence-gaps", "3", "2"], "--sequence-gaps must satisfy"),
         (["--sequence-probability", "1.5"], "--sequence-probability"),
+        (["--max-tilt", "0.5"], "--max-tilt must be a number >= 1"),
+        (["--max-tilt", "nan"], "--max-tilt must be a number >= 1"),
     ],
 )
 def test_cli_refuses_options_it_cannot_use(options, message, tmp_path, capsys):

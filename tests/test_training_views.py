@@ -102,6 +102,22 @@ def test_warped_views_are_redetected_and_seeded(record, extractor, tmp_path):
     assert pool.get(0, np.random.default_rng(0)).generation in (0, 1)
 
 
+def test_a_tilted_pool_keeps_its_other_draws_and_its_own_cache(record, extractor, tmp_path):
+    plain = WarpPool([record], extractor, seed=3, cache_dir=tmp_path).refresh(0, 0)
+    pool = WarpPool([record], extractor, seed=3, cache_dir=tmp_path, homography_conf={"max_tilt": 2.0})
+    tilted = pool.refresh(0, 0)
+    assert pool.computed == 1 and pool.loaded == 0  # another conf: never the untilted view's cache entry
+    assert not np.allclose(tilted.homography, plain.homography)
+    # The tilt is drawn from a stream of its own: the view is the untilted warp, then compressed.
+    tilt = tilted.homography @ np.linalg.inv(plain.homography)
+    tilt = tilt / tilt[2, 2]
+    assert np.allclose(tilt[2], [0.0, 0.0, 1.0], atol=1e-9)  # an affine map after the untilted warp
+    singular = np.linalg.svd(tilt[:2, :2], compute_uv=False)
+    assert np.isclose(singular[0], 1.0, atol=1e-6) and 1.0 <= 1.0 / singular[1] <= 2.0 + 1e-6
+    again = WarpPool([record], extractor, seed=3, cache_dir=tmp_path, homography_conf={"max_tilt": 2.0})
+    assert np.allclose(again.refresh(0, 0).homography, tilted.homography) and again.loaded == 1
+
+
 def test_object_pairs_follow_the_warped_masks(record, extractor):
     features = FeatureCache(extractor)(record)
     image = usable_objects(record, features, {"max_keypoints_per_object": 64})

@@ -21,6 +21,10 @@ homography_conf: dict[str, Any] = {
     "max_rotation_deg": 25.0,  # in-plane camera roll
     "perspective": 0.15,  # max corner displacement for the perspective part, fraction of min(H, W)
     "max_translation": 0.12,  # max shift per axis, fraction of the image size
+    # Foreshortening (ASIFT's tilt; 1 = off, no random draw): the view is also compressed by a tilt t
+    # drawn log-uniformly from [1, max_tilt] along a uniformly drawn direction, about the image centre,
+    # as a plane seen obliquely is shortened along one axis (t = 1 / cos of the viewing angle).
+    "max_tilt": 1.0,
     "min_visible": 0.6,  # fraction of the original image that must stay inside the warped view
     "max_tries": 50,  # rejection-sampling tries, shrinking the magnitudes after each failure
 }
@@ -98,19 +102,54 @@ def _compose(height: int, width: int, rng: np.random.Generator, conf: dict[str, 
     return homography / homography[2, 2]
 
 
+def tilt_homography(height: int, width: int, tilt: float, angle: float) -> np.ndarray:
+    """(3, 3) affine map compressing the image by ``tilt`` (>= 1) along the direction ``angle``
+    (radians from the x axis) about its centre: R(angle) diag(1 / tilt, 1) R(-angle)."""
+    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+    cos, sin = math.cos(angle), math.sin(angle)
+    rotation = np.array([[cos, -sin], [sin, cos]])
+    linear = rotation @ np.diag([1.0 / float(tilt), 1.0]) @ rotation.T
+    centre = np.array([cx, cy])
+    out = np.eye(3)
+    out[:2, :2] = linear
+    out[:2, 2] = centre - linear @ centre
+    return out
+
+
+def check_homography_conf(conf: dict[str, Any] | None) -> dict[str, Any]:
+    """The merged homography conf; ValueError naming a bad ``max_tilt``."""
+    merged = _merge(homography_conf, conf)
+    tilt = merged["max_tilt"]
+    if isinstance(tilt, bool) or not isinstance(tilt, (int, float)) or not math.isfinite(tilt) or tilt < 1.0:
+        raise ValueError(f"homography max_tilt must be a number >= 1 (1 = no tilt), got {tilt!r}")
+    return merged
+
+
 def sample_homography(
-    height: int, width: int, rng: np.random.Generator, conf: dict[str, Any] | None = None
+    height: int, width: int, rng: np.random.Generator, conf: dict[str, Any] | None = None,
+    tilt_rng: np.random.Generator | None = None,
 ) -> np.ndarray:
     """Random (3, 3) float64 homography original -> warped that keeps most of the image in view.
 
     Draws perspective + rotation + scale + translation; rejects draws that fold the image
     (a corner behind the camera) or keep less than ``min_visible`` of it, shrinking the
-    magnitudes by 10% per failure; falls back to the identity.
+    magnitudes by 10% per failure; falls back to the identity. With ``max_tilt`` > 1 the view is
+    then foreshortened (``tilt_homography``); its tilt and direction are drawn once, from
+    ``tilt_rng`` when given (so the other draws are those of an untilted conf), and the tilt
+    shrinks with the other magnitudes.
     """
-    conf = _merge(homography_conf, conf)
+    conf = check_homography_conf(conf)
+    log_tilt = angle = 0.0
+    if conf["max_tilt"] > 1.0:
+        source = rng if tilt_rng is None else tilt_rng
+        log_tilt = float(source.uniform(0.0, math.log(conf["max_tilt"])))
+        angle = float(source.uniform(0.0, math.pi))
     magnitude = 1.0
     for _ in range(int(conf["max_tries"])):
         homography = _compose(height, width, rng, conf, magnitude)
+        if log_tilt > 0.0:
+            homography = tilt_homography(height, width, math.exp(log_tilt * magnitude), angle) @ homography
+            homography = homography / homography[2, 2]
         corners = np.array([[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]], dtype=np.float64)
         _, valid = apply_homography(homography, corners)
         if valid.all() and _visible_fraction(homography, height, width) >= conf["min_visible"]:

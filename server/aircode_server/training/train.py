@@ -835,6 +835,8 @@ class Trainer:
                 "view": self.conf["view"],
                 # absent = no bends (homography views only), so earlier cards keep their bytes
                 **({"deformation": self.pool.deformation_conf} if self.pool.deformation_conf else {}),
+                # absent = augment.homography_conf as built in, so earlier cards keep their bytes
+                **({"homography": self.conf["homography"]} if self.conf["homography"] else {}),
                 "views_per_image": self.conf["views_per_image"],
                 # Operating point for revisit matching, read by evaluation/ and the server docs.
                 "threshold": (self.best or {}).get("threshold"),
@@ -1054,6 +1056,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="kept frames LOW to HIGH apart are a real pair")
     parser.add_argument("--sequence-probability", type=float, default=train_conf["sequence_probability"], metavar="P",
                         help="each step, each camera path gives one pair with probability P")
+    parser.add_argument("--max-tilt", type=float, default=None, metavar="T",
+                        help="foreshorten each warped view too: compressed by a tilt drawn log-uniformly from [1, T] "
+                        "along a random direction, as a plane seen obliquely (ASIFT's tilt; default: none)")
     parser.add_argument("--model-conf", default=None, help="JSON AirCode conf overrides, e.g. '{\"head_dim\": 64}'")
     parser.add_argument("--no-progress", action="store_true")
     return parser
@@ -1113,6 +1118,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "object_scales": list(args.object_scales),
         "object_keypoint_conf": args.object_keypoint_conf,
         "deformation": deformation_from_args(args),
+        "homography": {"max_tilt": args.max_tilt} if args.max_tilt is not None else None,
         "sequence_pairs": [[str(folder), stride] for folder, stride in args.sequence_pairs],
         "sequence_gaps": list(args.sequence_gaps),
         "sequence_probability": args.sequence_probability,
@@ -1256,6 +1262,8 @@ def train_main(argv: list[str] | None = None) -> int:
         parser.error("--average-from averages the weights of each validation; it needs --val-data")
     if not 1 <= args.sequence_gaps[0] <= args.sequence_gaps[1]:
         parser.error(f"--sequence-gaps must satisfy 1 <= LOW <= HIGH, got {args.sequence_gaps}")
+    if args.max_tilt is not None and not (math.isfinite(args.max_tilt) and args.max_tilt >= 1.0):
+        parser.error(f"--max-tilt must be a number >= 1 (1 = no tilt), got {args.max_tilt}")
     if not 0.0 <= args.sequence_probability <= 1.0:
         parser.error(f"--sequence-probability must lie in [0, 1], got {args.sequence_probability}")
     for folder, _ in args.sequence_pairs:

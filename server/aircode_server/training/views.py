@@ -38,6 +38,7 @@ from .augment import (
     apply_homography,
     augment_mask,
     check_deformation_conf,
+    check_homography_conf,
     deform_image,
     deform_mask,
     deformation_maps,
@@ -251,11 +252,13 @@ def make_warped_view(
     homography_conf: dict[str, Any] | None = None,
     photometric_conf: dict[str, Any] | None = None,
     deformation_conf: dict[str, Any] | None = None,
+    tilt_rng: np.random.Generator | None = None,
 ) -> tuple[np.ndarray, Features, np.ndarray, np.ndarray | None]:
     """Warp (+ a bend, with ``deformation_conf``) + photometric noise, then detect key-points on
-    the new pixels -> (H, features, image, the bend's offsets or None)."""
+    the new pixels -> (H, features, image, the bend's offsets or None). ``tilt_rng``: where a
+    tilted conf (``max_tilt`` > 1) draws its tilt (augment.sample_homography)."""
     height, width = gray.shape
-    homography = sample_homography(height, width, rng, homography_conf)
+    homography = sample_homography(height, width, rng, homography_conf, tilt_rng)
     deformation = sample_deformation(height, width, rng, deformation_conf)
     warped = photometric(deform_image(warp_image(gray, homography), deformation), rng, photometric_conf)
     return homography, extractor(warped), warped, deformation
@@ -284,6 +287,8 @@ class WarpPool:
         self.seed = int(seed)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.homography_conf = homography_conf
+        # A tilted conf draws its tilts from a stream of their own, so its other draws stay an untilted pool's.
+        self._tilted = check_homography_conf(homography_conf)["max_tilt"] > 1.0
         self.photometric_conf = photometric_conf
         # None when off, so an unbent pool keeps the cache names (and views) it had before bends.
         bend = check_deformation_conf(deformation_conf)
@@ -327,10 +332,12 @@ class WarpPool:
                     features = {k: cached[k] for k in ("keypoints", "descriptors", "scores")}
                     bend = cached["deformation"].astype(np.float32) if cached.get("deformation") is not None else None
                     return WarpedView(cached["homography"].astype(np.float64), features, generation, slot, bend)
-        rng = np.random.default_rng(self._view_seed(index, slot, generation))
+        seed = self._view_seed(index, slot, generation)
+        rng = np.random.default_rng(seed)
+        tilt_rng = np.random.default_rng(np.random.SeedSequence(seed.entropy, spawn_key=(1,))) if self._tilted else None
         homography, features, _, bend = make_warped_view(
             read_record_gray(record), self.extractor, rng, self.homography_conf, self.photometric_conf,
-            self.deformation_conf,
+            self.deformation_conf, tilt_rng,
         )
         if path is not None:
             _save_features(path, features, homography=homography, **({"deformation": bend} if bend is not None else {}))
