@@ -59,7 +59,7 @@ from _retrieval_bench import (
 from aircode_server.evaluation.datasets import (
     DatasetError,
     load_view_groups,
-    read_view_groups,
+    read_view_group_manifests,
 )
 from aircode_server.evaluation.run import build_parser
 from aircode_server.training.data import load_datasets
@@ -115,22 +115,8 @@ def main(argv: list[str] | None = None) -> dict:
         args.max_distractors, args.frame_scales = min(args.max_distractors, 4), [(1.0,)]
     distractors = ([r.path for r in load_datasets([args.distractors], split="val")[: args.max_distractors]]
                    if args.max_distractors else [])
-    groups: dict[str, list[Path]] = {}
-    negatives: list[Path] = []
-    source: dict[str, str] = {}  # group -> the manifest that lists it
-    try:  # a missing image, a one-view group, a group or image in two manifests: named before the model loads
-        for manifest, root in manifests:
-            more, more_negatives = read_view_groups(manifest, root)
-            for name, paths in more.items():
-                if name in groups:
-                    raise DatasetError(f"{manifest}: group {name!r} is already in {source[name]}")
-                groups[name], source[name] = paths, manifest.stem
-            negatives += more_negatives
-        seen: dict[Path, str] = {}
-        for path in [*(p for paths in groups.values() for p in paths), *negatives]:
-            if path.resolve() in seen:
-                raise DatasetError(f"{path} is listed twice ({seen[path.resolve()]})")
-            seen[path.resolve()] = path.name
+    try:  # a missing image, a one-view group, a group or image listed twice: named before the model loads
+        groups, negatives, source = read_view_group_manifests(manifests)
         name = "+".join(m.stem for m, _ in manifests)
         dataset = load_view_groups(groups, [*negatives, *distractors], name=name)
     except DatasetError as exc:
@@ -143,9 +129,9 @@ def main(argv: list[str] | None = None) -> dict:
     # A bootstrap block is a group: its views see the same thing, so they are drawn together.
     bands = [Band(dataset, {"views": name}, lambda counted: group_of[counted], {"block": "group"})]
     if len(manifests) > 1:  # each manifest's queries alone, ranked as above (a query without positives is not counted)
-        manifest_of = np.array([source[g] for g, paths in groups.items() for _ in paths])
+        manifest_of = [source[g] for g, paths in groups.items() for _ in paths]
         for manifest, _ in manifests:
-            positives = [pos if manifest_of[q] == manifest.stem else set() for q, pos in enumerate(dataset.positives)]
+            positives = [pos if manifest_of[q] == manifest else set() for q, pos in enumerate(dataset.positives)]
             bands.append(Band(dataclasses.replace(dataset, positives=positives), {"views": manifest.stem},
                               lambda counted: group_of[counted], {"block": "group"}))
     rows = score_bands(bands, variants, frame_scales=args.frame_scales,

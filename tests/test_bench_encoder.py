@@ -232,8 +232,8 @@ def test_bench_view_groups_validation_scores_two_manifests_together_then_each(tm
     second_manifest.write_text(f"one {photos[4].name} {photos[5].name}\n")
     third_manifest = tmp_path / "c_views.txt"
     third_manifest.write_text(f"four {photos[1].name} {photos[0].name}\n")
-    for extra, message in ((["--manifest", str(second_manifest), "--root", str(other)], "'one' is already in a_views"),
-                           (["--manifest", str(third_manifest), "--root", str(IMAGES)], "listed twice"),
+    for extra, message in ((["--manifest", str(second_manifest), "--root", str(other)], "'one' is listed twice (in "),
+                           (["--manifest", str(third_manifest), "--root", str(IMAGES)], "is already in 'one'"),
                            (["--root", str(other)], "--root given 2 times for 1 manifest")):
         proc = subprocess.run([sys.executable, str(ROOT / "bench" / "view_groups_validation.py"), "--quick",
                                "--manifest", str(first_manifest), "--root", str(IMAGES), *extra],

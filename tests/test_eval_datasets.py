@@ -20,6 +20,7 @@ from aircode_server.evaluation.datasets import (
     read_kitti_tracking_labels,
     read_mot_gt,
     read_otb_rect,
+    read_view_group_manifests,
     read_view_groups,
     resolve_dataset,
 )
@@ -302,3 +303,41 @@ def test_bench_opencv_manifest_is_well_formed(tmp_path):
 def test_unknown_layout_is_a_clear_error(tmp_path):
     with pytest.raises(DatasetError, match="kind:path"):
         resolve_dataset(str(tmp_path), tmp_path)
+
+
+def test_bench_vismatch_manifest_is_well_formed(tmp_path):
+    """bench/vismatch_views.txt parses into its 4 wide-baseline pairs and 3 negatives, read against stand-in
+    files of its paths, and beside bench/opencv_views.txt without a name or image in both."""
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    roots = {}
+    for manifest in (bench / "opencv_views.txt", bench / "vismatch_views.txt"):
+        roots[manifest] = tmp_path / manifest.stem
+        for line in manifest.read_text().splitlines():
+            for name in line.split("#", 1)[0].split()[1:]:
+                (roots[manifest] / name).parent.mkdir(parents=True, exist_ok=True)
+                (roots[manifest] / name).touch()
+    groups, negatives = read_view_groups(bench / "vismatch_views.txt", roots[bench / "vismatch_views.txt"])
+    assert set(groups) == {"montmartre", "grandcentral", "barbershop", "creation"} and len(negatives) == 3
+    both, both_negatives, source = read_view_group_manifests(list(roots.items()))
+    assert len(both) == 12 and len(both_negatives) == 18
+    assert source["aero"] == bench / "opencv_views.txt" and source["creation"] == bench / "vismatch_views.txt"
+
+
+def test_view_group_manifests_read_as_one(tmp_path):
+    _write_images(tmp_path / "a", ["a1.png", "a2.png", "n1.jpg"])
+    _write_images(tmp_path / "b", ["b1.png", "b2.png", "n2.jpg"])
+    first, second = tmp_path / "a.txt", tmp_path / "b.txt"
+    first.write_text("wall a1.png a2.png\nnegatives n1.jpg\n")
+    second.write_text("desk b1.png b2.png\nnegatives n2.jpg\n")
+    groups, negatives, source = read_view_group_manifests([(first, tmp_path / "a"), (second, tmp_path / "b")])
+    assert list(groups) == ["wall", "desk"] and [p.name for p in negatives] == ["n1.jpg", "n2.jpg"]
+    assert source == {"wall": first, "desk": second}
+    second.write_text("wall b1.png b2.png\n")
+    with pytest.raises(DatasetError, match=r"'wall' is listed twice \(in .*a.txt\)"):
+        read_view_group_manifests([(first, tmp_path / "a"), (second, tmp_path / "b")])
+    second.write_text("desk a1.png b2.png\n")
+    with pytest.raises(DatasetError, match="a1.png is already in 'wall'"):
+        read_view_group_manifests([(first, tmp_path / "a"), (second, tmp_path / "a")])
+    second.write_text("negatives n2.jpg\n")
+    with pytest.raises(DatasetError, match="b.txt lists no view group"):
+        read_view_group_manifests([(first, tmp_path / "a"), (second, tmp_path / "b")])

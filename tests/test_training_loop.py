@@ -865,8 +865,8 @@ def test_freeze_batchnorm_keeps_every_running_statistic_while_the_weights_train(
         (["--sequence-pairs", "{tmp}:0"], "stride must be >= 1"),
         (["--sequence-gaps", "3", "2"], "--sequence-gaps must satisfy"),
         (["--sequence-probability", "1.5"], "--sequence-probability"),
-        (["--max-tilt", "0.5"], "--max-tilt must be a number >= 1"),
-        (["--max-tilt", "nan"], "--max-tilt must be a number >= 1"),
+        (["--max-tilt", "0.5"], "--max-tilt: homography max_tilt must be a number >= 1"),
+        (["--max-tilt", "nan"], "--max-tilt: homography max_tilt must be a number >= 1"),
     ],
 )
 def test_cli_refuses_options_it_cannot_use(options, message, tmp_path, capsys):

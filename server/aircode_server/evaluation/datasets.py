@@ -495,40 +495,56 @@ def read_view_groups(manifest: Path, root: Path | None = None) -> tuple[dict[str
     light; the name ``negatives`` lists images that are nobody's positive. Blank lines and ``#``
     comments are skipped. Every image must exist and appear once; a group needs two images.
     """
-    manifest = Path(manifest)
-    if not manifest.is_file():
-        raise DatasetError(f"view-group manifest {manifest} does not exist")
-    root = Path(root) if root is not None else manifest.parent
+    groups, negatives, _ = read_view_group_manifests([(manifest, root)])
+    return groups, negatives
+
+
+def read_view_group_manifests(
+    manifests: list[tuple[Path, Path | None]],
+) -> tuple[dict[str, list[Path]], list[Path], dict[str, Path]]:
+    """Several view-group manifests (each with its ``root``, as ``read_view_groups``) read as one ->
+    (groups, negatives of them all, the manifest of each group). A group name and an image appear
+    once across them all; each manifest lists at least one group."""
     groups: dict[str, list[Path]] = {}
     negatives: list[Path] = []
+    source: dict[str, Path] = {}
     seen: dict[Path, str] = {}
-    for number, line in enumerate(manifest.read_text().splitlines(), 1):
-        words = line.split("#", 1)[0].split()
-        if not words:
-            continue
-        name, files = words[0], words[1:]
-        where = f"{manifest}:{number}"
-        if name in groups or (name == NEGATIVES and negatives):
-            raise DatasetError(f"{where}: {name!r} is listed twice")
-        if name != NEGATIVES and len(files) < 2:
-            raise DatasetError(f"{where}: group {name!r} needs at least two images, got {len(files)}")
-        paths = []
-        for file in files:
-            path = root / file
-            if not path.is_file():
-                raise DatasetError(f"{where}: image {path} does not exist")
-            key = path.resolve()
-            if key in seen:
-                raise DatasetError(f"{where}: {file} is already in {seen[key]!r}")
-            seen[key] = name
-            paths.append(path)
-        if name == NEGATIVES:
-            negatives = paths
-        else:
-            groups[name] = paths
-    if not groups:
-        raise DatasetError(f"{manifest} lists no view group")
-    return groups, negatives
+    for manifest, root in manifests:
+        manifest = Path(manifest)
+        if not manifest.is_file():
+            raise DatasetError(f"view-group manifest {manifest} does not exist")
+        root = Path(root) if root is not None else manifest.parent
+        own_groups, own_negatives = 0, False
+        for number, line in enumerate(manifest.read_text().splitlines(), 1):
+            words = line.split("#", 1)[0].split()
+            if not words:
+                continue
+            name, files = words[0], words[1:]
+            where = f"{manifest}:{number}"
+            if name in groups or (name == NEGATIVES and own_negatives):
+                also = f" (in {source[name]})" if name in source and source[name] != manifest else ""
+                raise DatasetError(f"{where}: {name!r} is listed twice{also}")
+            if name != NEGATIVES and len(files) < 2:
+                raise DatasetError(f"{where}: group {name!r} needs at least two images, got {len(files)}")
+            paths = []
+            for file in files:
+                path = root / file
+                if not path.is_file():
+                    raise DatasetError(f"{where}: image {path} does not exist")
+                key = path.resolve()
+                if key in seen:
+                    raise DatasetError(f"{where}: {file} is already in {seen[key]!r}")
+                seen[key] = name
+                paths.append(path)
+            if name == NEGATIVES:
+                negatives += paths
+                own_negatives = True
+            else:
+                groups[name], source[name] = paths, manifest
+                own_groups += 1
+        if not own_groups:
+            raise DatasetError(f"{manifest} lists no view group")
+    return groups, negatives, source
 
 
 def load_view_groups(groups: dict[str, list[Path]], distractors: list[Path], name: str = "views") -> RetrievalDataset:

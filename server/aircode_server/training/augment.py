@@ -148,8 +148,7 @@ def sample_homography(
     for _ in range(int(conf["max_tries"])):
         homography = _compose(height, width, rng, conf, magnitude)
         if log_tilt > 0.0:
-            homography = tilt_homography(height, width, math.exp(log_tilt * magnitude), angle) @ homography
-            homography = homography / homography[2, 2]
+            homography = tilt_homography(height, width, math.exp(log_tilt * magnitude), angle) @ homography  # affine: H[2] kept
         corners = np.array([[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]], dtype=np.float64)
         _, valid = apply_homography(homography, corners)
         if valid.all() and _visible_fraction(homography, height, width) >= conf["min_visible"]:

@@ -48,7 +48,7 @@ from ..encoder.regions import (
 )
 from ..encoder.weights import WeightsError, WeightsInfo, load_weights, save_weights
 from ..process_lock import FolderInUseError, lock_folder
-from .augment import check_deformation_conf
+from .augment import check_deformation_conf, check_homography_conf
 from .data import DatasetError, ImageRecord, load_datasets, mirror_records
 from .losses import aircode_loss
 from .losses import default_conf as loss_defaults
@@ -1262,8 +1262,11 @@ def train_main(argv: list[str] | None = None) -> int:
         parser.error("--average-from averages the weights of each validation; it needs --val-data")
     if not 1 <= args.sequence_gaps[0] <= args.sequence_gaps[1]:
         parser.error(f"--sequence-gaps must satisfy 1 <= LOW <= HIGH, got {args.sequence_gaps}")
-    if args.max_tilt is not None and not (math.isfinite(args.max_tilt) and args.max_tilt >= 1.0):
-        parser.error(f"--max-tilt must be a number >= 1 (1 = no tilt), got {args.max_tilt}")
+    if args.max_tilt is not None:
+        try:
+            check_homography_conf({"max_tilt": args.max_tilt})
+        except ValueError as exc:
+            parser.error(f"--max-tilt: {exc}")
     if not 0.0 <= args.sequence_probability <= 1.0:
         parser.error(f"--sequence-probability must lie in [0, 1], got {args.sequence_probability}")
     for folder, _ in args.sequence_pairs:
