@@ -36,7 +36,13 @@ from aircode_server.evaluation.metrics import mean_average_precision, recall_at_
 from aircode_server.evaluation.protocol import evaluate_retrieval, retrieval_masks
 from aircode_server.evaluation.run import eval_vlad_codebook
 from aircode_server.evaluation.stats import paired_bootstrap_mean
+from aircode_server.evaluation.verification import (
+    VerifyConf,
+    count_inliers,
+    verified_scores,
+)
 from frame_pooling_validation import parse_scales  # bench/ is on sys.path
+from tqdm import tqdm
 
 METHODS = ("aircode", "meanpool", "vlad")
 
@@ -55,6 +61,10 @@ def add_common_args(parser: argparse.ArgumentParser, *, quick_help: str, bootstr
                         help="SIFT settings of every method's key-points (overrides of the extractor's conf, "
                         "as AIRCODE_KEYPOINT_CONF), each its own rows, named after it; default {} (the extractor's own)")
     parser.add_argument("--cache-dir", type=Path, default=None, help="key-point cache (default: the eval's)")
+    parser.add_argument("--verify", type=int, default=0, metavar="K",
+                        help="also score every method with its top K database images per query re-ranked by the "
+                        "RANSAC inliers of their key-point matches with the query (evaluation.verification); "
+                        "rows 'METHOD+gvK' (default 0: none)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help=quick_help)
     parser.add_argument("--bootstrap", type=int, default=1000, metavar="N", help=bootstrap_help)
@@ -67,6 +77,8 @@ def check_common_args(args: argparse.Namespace) -> list[str]:
     """The methods asked for; exits naming a bad --methods or --bootstrap."""
     if args.bootstrap < 0:
         raise SystemExit(f"--bootstrap must be >= 0, got {args.bootstrap}")
+    if args.verify < 0:
+        raise SystemExit(f"--verify must be >= 0, got {args.verify}")
     return parse_methods(args.methods)
 
 
@@ -150,15 +162,20 @@ class Band:
 
 
 def score_bands(bands: list[Band], variants: list[Variant], *, frame_scales: list[tuple[float, ...]],
-                max_keypoints: int, bootstrap: int, seed: int, progress: bool) -> list[dict]:
+                max_keypoints: int, bootstrap: int, seed: int, progress: bool, verify: int = 0) -> list[dict]:
     """One row per scale set, band, key-point conf and method: mAP, recall@1, recall@5; with more than
     one row per band and ``bootstrap`` > 0, every row after its band's first carries ``vs_first``: its
     mAP gain on the first row's with a 95 % interval from paired resamples of the band's blocks of
-    queries (every conf ranks the same queries: one without a descriptor never matches)."""
+    queries (every conf ranks the same queries: one without a descriptor never matches).
+    ``verify`` K > 0: every method also gets a row ``METHOD+gvK``, its top K per query re-ranked by
+    geometric verification (evaluation.verification) on the scale-1 key-points of its conf; each band
+    re-ranks its own shortlists (they leave out what the band ignores)."""
     rows = []
+    verifier = Verifier(verify, progress) if verify else None
     for scales in frame_scales:
         matrices: dict[str, np.ndarray] = {}
         confs: dict[str, dict] = {}
+        caches: dict[str, FeatureCache] = {}
         for variant in variants:
             found: dict[str, np.ndarray] = {}
             evaluate_retrieval(bands[0].dataset, variant.methods, variant.features, progress=progress,
@@ -166,11 +183,16 @@ def score_bands(bands: list[Band], variants: list[Variant], *, frame_scales: lis
             label = keypoint_conf_key(variant.conf)
             for name, scores in found.items():
                 key = f"{name} kp={label or 'own'}" if len(variants) > 1 else name
-                matrices[key], confs[key] = scores, variant.conf
+                matrices[key], confs[key], caches[key] = scores, variant.conf, variant.features
         for band in bands:
             positives, exclude = retrieval_masks(band.dataset)
             band_rows, aps, counted = [], {}, None
-            for name, scores in matrices.items():
+            ranked = dict(matrices)
+            if verifier is not None:
+                for name, scores in matrices.items():
+                    ranked[f"{name}+gv{verify}"] = verifier.rerank(band.dataset, scores, caches[name], exclude)
+                    confs[f"{name}+gv{verify}"] = confs[name]
+            for name, scores in ranked.items():
                 r = recall_at_k(scores, positives, (1, 5), exclude)
                 m = mean_average_precision(scores, positives, exclude)
                 aps[name], counted = m["aps"], np.asarray(m["query_indices"])  # the same queries for every method
@@ -188,6 +210,27 @@ def score_bands(bands: list[Band], variants: list[Variant], *, frame_scales: lis
                                        "share_ahead": 1.0 - vs["share_ahead"], "resamples": bootstrap, **band.info}
             rows += band_rows
     return rows
+
+
+class Verifier:
+    """Re-ranks score matrices' shortlists by geometric verification (``--verify``); an image pair is
+    matched once per key-point cache, whichever method or band shortlists it."""
+
+    def __init__(self, top_k: int, progress: bool):
+        self.top_k, self.progress, self.conf = top_k, progress, VerifyConf()
+        self.counted: dict[tuple, int] = {}
+
+    def rerank(self, dataset: RetrievalDataset, scores: np.ndarray, features: FeatureCache,
+               exclude: np.ndarray | None) -> np.ndarray:
+        def inliers(q: int, j: int) -> int:
+            key = (id(features), dataset.queries[q], dataset.database[j])
+            if key not in self.counted:
+                self.counted[key] = count_inliers(features(key[1]), features(key[2]), self.conf)
+                bar.update()
+            return self.counted[key]
+
+        with tqdm(desc=f"{dataset.name} verification", disable=not self.progress, leave=False) as bar:
+            return verified_scores(scores, inliers, self.top_k, exclude)
 
 
 def print_query_aps(rows: list[dict], *, band_cell: Callable[[dict], str]) -> None:

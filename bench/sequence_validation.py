@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> dict:
              for (low, high), ds in datasets.items()]
     rows = score_bands(bands, variants, frame_scales=args.frame_scales,
                        max_keypoints=eval_defaults.max_keypoints_per_object, bootstrap=args.bootstrap,
-                       seed=eval_defaults.seed, progress=not args.json)
+                       seed=eval_defaults.seed, progress=not args.json, verify=args.verify)
     order = list(datasets)
     rows.sort(key=lambda r: order.index(tuple(r["gaps"])))  # by band, as asked; stable within it
     result = {"machine": machine_line(), "sequence": str(args.sequence), "stride": args.stride, "frames": len(frames),

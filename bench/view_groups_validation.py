@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> dict:
                               lambda counted: group_of[counted], {"block": "group"}))
     rows = score_bands(bands, variants, frame_scales=args.frame_scales,
                        max_keypoints=eval_defaults.max_keypoints_per_object, bootstrap=args.bootstrap,
-                       seed=eval_defaults.seed, progress=not args.json)
+                       seed=eval_defaults.seed, progress=not args.json, verify=args.verify)
     result = {"machine": machine_line(), "manifests": [str(m) for m, _ in manifests], "groups": {g: [p.name for p in paths]
               for g, paths in groups.items()}, "views": len(dataset.queries), "negatives": len(negatives),
               "distractors": len(distractors), "weights": [p.weights_id for p in pipelines], "rows": rows}

@@ -178,6 +178,19 @@ def test_bench_sequence_validation_scores_the_sum_of_two_weights_files(tmp_path)
     assert bad.returncode == 2 and "a sum needs two or more weights paths" in bad.stderr
 
 
+def test_bench_sequence_validation_verifies_each_methods_shortlist():
+    """--verify K: a row METHOD+gvK per method whose top K are re-ranked among themselves by
+    geometric verification, so its recall@K and beyond are the method's own."""
+    result = run_quick("sequence_validation.py", "--methods", "meanpool", "--verify", "2")
+    plain, verified = result["rows"]
+    assert plain["method"] == "meanpool" and verified["method"] == "meanpool+gv2"
+    assert verified["queries"] == plain["queries"] and verified["recall@5"] == plain["recall@5"]
+    assert 0.0 < verified["mAP"] <= 1.0 and verified["vs_first"]["gain"] == pytest.approx(verified["mAP"] - plain["mAP"])
+    bad = subprocess.run([sys.executable, str(ROOT / "bench" / "sequence_validation.py"), "--verify", "-1"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
+    assert bad.returncode != 0 and "--verify must be >= 0" in bad.stderr
+
+
 def test_bench_sequence_validation_names_a_bad_key_point_conf():
     proc = subprocess.run([sys.executable, str(ROOT / "bench" / "sequence_validation.py"), "--keypoint-confs", "[0.02]"],
                           capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
