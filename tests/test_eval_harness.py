@@ -267,6 +267,22 @@ def test_end_to_end_tiny_run(tmp_path):
     assert vs["diff"] == pytest.approx(photo["methods"]["aircode"]["mAP"] - photo["methods"]["vlad"]["mAP"])
     assert "phototourism mAP" in md and "paired bootstrap resamples of the queries" in md
     assert any("subsampled" in n for n in results["notes"])
+    # The match picture's pair: at the largest gap, the frame pair with the most objects on both sides,
+    # every method's similarities between its two frames' objects as the gap's rows scored them.
+    ex = mot["example"]
+    first, second = ex["frames"]
+    assert ex["gap"] == 3 and second["frame"] == first["frame"] + 3 and Path(first["image"]).is_file()
+    for m in ("aircode", "meanpool", "vlad"):
+        sims = np.asarray(ex["scores"][m])
+        assert sims.shape == (len(first["objects"]), len(second["objects"])) and np.all(np.abs(sims) <= 1.0001)
+    assert (out / "matches_mot.png").read_bytes()[:4] == b"\x89PNG"
+    # The relocalization picture's first-ranked images: each method's top 1 per query, right iff it counts at R@1.
+    for m in ("aircode", "meanpool", "vlad"):
+        top = photo["methods"][m]["top1"]
+        assert len(top) == 13 and sum(t["correct"] for t in top) == photo["methods"][m]["hits@1"]
+    assert len(photo["images"]["queries"]) == 13 and "images" not in grid
+    assert (out / "relocalization_phototourism.png").read_bytes()[:4] == b"\x89PNG"
+    assert not (out / "relocalization_phototourism_grid_2x2.png").exists()  # no single first-ranked image there
 
 
 @needs_shared

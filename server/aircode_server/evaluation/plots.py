@@ -1,4 +1,4 @@
-"""Results -> markdown tables and PR-curve figure."""
+"""Results -> markdown tables, the PR-curve and AP figures, and pictures of what each method matched."""
 
 from __future__ import annotations
 
@@ -286,3 +286,198 @@ def plot_ap_by_gap(results: dict, path: Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower left")
     return _save_figure(fig, axes, bool(matching), path)
+
+
+# ---------------------------------------------------------------- pictures of what was matched
+
+GOOD, BAD = "#1a9850", "#d73027"  # a correct / a wrong match
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name).strip("_").lower() or "dataset"
+
+
+def _thumbnail(path: str, height: int, crop: list[float] | None = None):
+    """(RGB array ``height`` pixels high of the image or of its ``crop`` box, (factor, x0, y0)): a pixel
+    (x, y) of the image lies at ((x - x0) * factor, (y - y0) * factor) in the array."""
+    import numpy as np
+    from PIL import Image
+
+    with Image.open(path) as img:
+        img = img.convert("RGB")
+        x0, y0 = 0, 0
+        if crop is not None:
+            x0, y0 = max(0, int(crop[0])), max(0, int(crop[1]))
+            img = img.crop((x0, y0, min(img.width, int(np.ceil(crop[2]))), min(img.height, int(np.ceil(crop[3])))))
+        factor = height / img.height
+        img = img.resize((max(1, round(img.width * factor)), height))
+        return np.asarray(img), (factor, x0, y0)
+
+
+def _objects_box(objects: list[dict], margin: float = 0.25) -> list[float]:
+    """The union of the objects' boxes grown by ``margin`` of its size on every side (a match picture
+    shows where the objects are, not the whole frame)."""
+    x0, y0 = min(o["bbox"][0] for o in objects), min(o["bbox"][1] for o in objects)
+    x1, y1 = max(o["bbox"][2] for o in objects), max(o["bbox"][3] for o in objects)
+    dx, dy = margin * (x1 - x0), margin * (y1 - y0)
+    return [x0 - dx, y0 - dy, x1 + dx, y1 + dy]
+
+
+def _threshold(results: dict, dataset_result: dict, method: str, gap: int) -> float:
+    """The method's operating threshold in the run; the oracle's best-F1 one where it has none."""
+    thr = results.get("config", {}).get("thresholds", {}).get(method, {}).get("threshold")
+    if thr is None:
+        thr = dataset_result["gaps"][str(gap)]["methods"][method]["best_f1"]["threshold"]
+    return float(thr)
+
+
+def best_matches(scores: list[list[float]], threshold: float) -> list[tuple[int, int, float]]:
+    """(first frame's object, second frame's object, score) for each object of the first frame whose
+    most similar object of the second scores at least ``threshold``: the pairs a match picture draws."""
+    out = []
+    for i, row in enumerate(scores):
+        if row:
+            j = max(range(len(row)), key=lambda k: (row[k], -k))
+            if row[j] >= threshold:
+                out.append((i, j, float(row[j])))
+    return out
+
+
+def _pair_canvas(first: dict, second: dict, height: int):
+    """The picture of a frame pair -> (RGB canvas, object boxes to draw, (first's, second's) object
+    anchors in canvas pixels, where match lines start and end). Objects of one image each side (one
+    camera, MOT): the two frames side by side, cut to the box round all their objects, anchors at the
+    boxes' centres; objects of several images (a pooled set, DAVIS): each object's box cut from its own
+    image, the first frame's in a column on the left, the second's on the right, anchors at the edges
+    facing the other column."""
+    import numpy as np
+
+    single = all(o["image"] == side["image"] for side in (first, second) for o in side["objects"])
+    if single:
+        crop = _objects_box([*first["objects"], *second["objects"]])  # one camera: the same box in both
+        (left, tl), (right, tr) = (_thumbnail(side["image"], height, crop) for side in (first, second))
+        boxes, anchors = [], []
+        for side, (factor, x0, y0), dx in ((first, tl, 0), (second, tr, left.shape[1])):
+            mine = [[(b[0] - x0) * factor + dx, (b[1] - y0) * factor, (b[2] - x0) * factor + dx, (b[3] - y0) * factor]
+                    for b in (o["bbox"] for o in side["objects"])]
+            boxes += mine
+            anchors.append([((b[0] + b[2]) / 2, (b[1] + b[3]) / 2) for b in mine])
+        return np.concatenate([left, right], axis=1), boxes, anchors
+    cell_h, cell_w, gap = 72, 120, 240
+    rows = max(len(first["objects"]), len(second["objects"]))
+    canvas = np.full((rows * cell_h, 2 * cell_w + gap, 3), 255, np.uint8)
+    anchors = []
+    for col, side in enumerate((first, second)):
+        x_cell = col * (cell_w + gap)
+        mine = []
+        for r, obj in enumerate(side["objects"]):
+            thumb, _ = _thumbnail(obj["image"], cell_h - 6, obj["bbox"])
+            if thumb.shape[1] > cell_w - 6:  # a wide object: every k-th column, to fit the cell
+                thumb = thumb[:, :: int(np.ceil(thumb.shape[1] / (cell_w - 6)))]
+            h, w = thumb.shape[:2]
+            top, left = r * cell_h + (cell_h - h) // 2, x_cell + (cell_w - w) // 2
+            canvas[top : top + h, left : left + w] = thumb
+            mine.append((x_cell + (cell_w if col == 0 else 0), r * cell_h + cell_h / 2))
+        anchors.append(mine)
+    return canvas, [], anchors
+
+
+def plot_match_examples(results: dict, out_dir: Path, height: int = 300) -> list[Path]:
+    """``matches_<dataset>.png`` per matching dataset with an example pair (protocol.evaluate_matching's
+    ``example``: at the largest gap, the frame pair with the most objects on both sides): one row per
+    method, the two frames side by side with every object's box, and a line from each object of the
+    first frame to its most similar object of the second where that similarity reaches the method's
+    threshold, green where both are the same track and red where not, with its score."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for ds, res in results.get("matching", {}).items():
+        ex = res.get("example")
+        if not ex:
+            continue
+        first, second = ex["frames"]
+        canvas, boxes, anchors = _pair_canvas(first, second, height)
+        methods = list(ex["scores"])
+        width_in = 11.0 if canvas.shape[1] > canvas.shape[0] else 6.0
+        row_in = width_in * canvas.shape[0] / canvas.shape[1] + 0.45
+        fig, axes = plt.subplots(len(methods), 1, figsize=(width_in, row_in * len(methods)), squeeze=False)
+        for ax, m in zip(axes[:, 0], methods):
+            ax.imshow(canvas)
+            for x0, y0, x1, y1 in boxes:
+                ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor="white", linewidth=0.8))
+            thr = _threshold(results, res, m, ex["gap"])
+            drawn = best_matches(ex["scores"][m], thr)
+            right_ids = {o["identity"] for o in second["objects"]}
+            correct = 0
+            for i, j, score in drawn:
+                a, b = first["objects"][i], second["objects"][j]
+                same = a["identity"] == b["identity"]
+                correct += same
+                (xa, ya), (xb, yb) = anchors[0][i], anchors[1][j]
+                ax.plot([xa, xb], [ya, yb], color=GOOD if same else BAD, linewidth=1.3)
+                ax.text((xa + xb) / 2, (ya + yb) / 2, f"{score:.2f}", fontsize=6, color="white",
+                        bbox={"facecolor": GOOD if same else BAD, "edgecolor": "none", "pad": 1})
+            unmatched = sum(o["identity"] in right_ids for o in first["objects"]) - correct
+            ax.set_title(f"{_label(m)} (threshold {thr:.3f}): {correct} of {len(drawn)} drawn matches correct, "
+                         f"{unmatched} objects seen again not found", fontsize=8)
+            ax.axis("off")
+        fig.suptitle(f"{ds}, {ex['sequence']}: frame {first['frame']} against frame {second['frame']} (d = {ex['gap']})",
+                     fontsize=9)
+        fig.tight_layout()
+        path = Path(out_dir) / f"matches_{_slug(ds)}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def plot_relocalization_examples(results: dict, out_dir: Path, max_queries: int = 8, height: int = 160) -> list[Path]:
+    """``relocalization_<dataset>.png`` per whole-frame relocalization set: a row per query (its first
+    ``max_queries``), the query, then each method's first-ranked database image framed green where it
+    shows the query's place and red where not, with its score."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for ds, res in results.get("relocalization", {}).items():
+        images = res.get("images")
+        methods = [m for m, r in res.get("methods", {}).items() if "top1" in r]
+        if not images or not methods:
+            continue
+        queries = list(range(min(max_queries, len(images["queries"]))))
+        cols = 1 + len(methods)
+        fig, axes = plt.subplots(len(queries), cols, figsize=(2.3 * cols, 1.9 * len(queries) + 0.4), squeeze=False)
+        for row, q in zip(axes, queries):
+            cells = [(images["queries"][q], "query", None)]
+            for m in methods:
+                top = res["methods"][m]["top1"][q]
+                cells.append((images["database"][top["index"]], f"{_label(m)}: {top['score']:.2f}", top["correct"])
+                             if top else (None, f"{_label(m)}: nothing", False))
+            for ax, (path, caption, correct) in zip(row, cells):
+                if path is not None:
+                    ax.imshow(_thumbnail(path, height)[0])
+                ax.set_xticks([])
+                ax.set_yticks([])
+                ax.set_title(caption, fontsize=6)
+                if correct is not None:
+                    for spine in ax.spines.values():
+                        spine.set_edgecolor(GOOD if correct else BAD)
+                        spine.set_linewidth(3)
+        hits = {m: sum(bool(t and t["correct"]) for t in res["methods"][m]["top1"]) for m in methods}
+        fig.suptitle(f"{ds}: each query's first-ranked image (green: the query's place, red: another); top-1 correct "
+                     + ", ".join(f"{_label(m)} {hits[m]} of {len(images['queries'])}" for m in methods)
+                     + (f"; the first {len(queries)} queries shown" if len(queries) < len(images["queries"]) else ""),
+                     fontsize=8)
+        fig.tight_layout()
+        path = Path(out_dir) / f"relocalization_{_slug(ds)}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths

@@ -178,6 +178,24 @@ def _method_metrics(scores: np.ndarray, labels: np.ndarray, method: Method) -> d
     return out
 
 
+def _match_example(example: tuple, dataset: MatchingDataset, sets: list[ObjectSet], identities: np.ndarray,
+                   descriptors: dict[str, np.ndarray]) -> dict:
+    """The frame pair of a match picture (plots.plot_match_examples): its images, each object's box and
+    identity, and every method's (objects of the first frame, objects of the second) similarities."""
+    _, si, t, d, a, b = example
+    seq = dataset.sequences[si]
+
+    def side(frame: int, rows: list[int]) -> dict:
+        # A pooled sequence's frame holds objects of several videos (DAVIS): each object names its image.
+        image_of = {str(o.identity): str(o.image_path) for o in seq.frames[frame]}
+        objects = [{"bbox": [float(v) for v in sets[i].bbox], "identity": str(identities[i]),
+                    "image": image_of[str(identities[i])]} for i in rows]
+        return {"frame": int(frame), "image": objects[0]["image"], "objects": objects}
+
+    return {"sequence": seq.name, "gap": int(d), "frames": [side(t, a), side(t + d, b)],
+            "scores": {name: (desc[a] @ desc[b].T).round(4).tolist() for name, desc in descriptors.items()}}
+
+
 def evaluate_matching(
     dataset: MatchingDataset,
     methods: list[Method],
@@ -286,6 +304,7 @@ def evaluate_matching(
     identities = np.array([e[2] for e in entries], dtype=object)
     folder_of = np.array(folders, dtype=object)
     result_gaps = {}
+    example = None  # the frame pair drawn in the match picture: at the largest gap, the most objects on both sides
     for d in gaps:
         blocks = {m.name: [] for m in methods}
         labels = []
@@ -299,6 +318,8 @@ def evaluate_matching(
                 if not a or not b:
                     continue
                 frame_pairs += 1
+                if d == max(gaps) and (example is None or min(len(a), len(b)) > example[0]):
+                    example = (min(len(a), len(b)), si, t, d, a, b)
                 labels.append((identities[a][:, None] == identities[b][None, :]).reshape(-1))
                 same_video = folder_of[a][:, None] == folder_of[b][None, :]
                 iou = box_iou([sets[i].bbox for i in a], [sets[j].bbox for j in b])
@@ -345,6 +366,7 @@ def evaluate_matching(
             }
     return {
         "kind": "matching",
+        **({"example": _match_example(example, dataset, sets, identities, descriptors)} if example else {}),
         **({"object_scales": scales_json(object_scales)} if len(object_scales) > 1 else {}),
         **({"object_colour": float(object_colour), "object_colour_grey_world": bool(object_colour_grey_world)}
            if object_colour else {}),
@@ -449,13 +471,30 @@ def evaluate_retrieval(
         scores[missing[q_rows], :] = -2.0
         scores[:, missing[db_rows]] = -2.0
         out["methods"][m.name] = retrieval_metrics(scores, positives, ks, exclude)
+        out["methods"][m.name]["top1"] = top_retrieved(scores, positives, exclude)
         if scores_out is not None:
             scores_out[m.name] = scores
+    if grid <= 0:  # the images the relocalization picture (plots.plot_relocalization_examples) shows
+        out["images"] = {"queries": [str(p) for p in dataset.queries], "database": [str(p) for p in dataset.database]}
     # Hit counts, Wilson intervals and the paired sign tests against the reference.
     out["statistics"] = retrieval_statistics(out["methods"], ks, REFERENCE_METHOD)
     if bootstrap > 0 and REFERENCE_METHOD in out["methods"] and len(out["methods"]) > 1:
         out["statistics"]["mAP"] = paired_bootstrap_mean({name: r["aps"] for name, r in out["methods"].items()},
                                                          REFERENCE_METHOD, resamples=bootstrap, seed=seed)
+    return out
+
+
+def top_retrieved(scores: np.ndarray, positives: np.ndarray, exclude: np.ndarray | None) -> list[dict]:
+    """Per query its first-ranked database image: {"index", "score", "correct"} (ties by the lower
+    index; an excluded image is never first; None for a query with nothing to rank)."""
+    ranked = np.asarray(scores, np.float64).copy()
+    if exclude is not None:
+        ranked[exclude] = -np.inf
+    out = []
+    for q, row in enumerate(ranked):
+        j = int(np.argmax(row)) if row.size else -1
+        out.append(None if j < 0 or not np.isfinite(row[j]) else
+                   {"index": j, "score": round(float(row[j]), 4), "correct": bool(positives[q, j])})
     return out
 
 

@@ -4,7 +4,9 @@
     aircode-db eval --weights my.pt --datasets mot,otb:/data/OTB2013 --gaps 1,10
 
 Writes ``results.json`` (everything, including PR curves), ``results.md`` (tables),
-``pr_curves.png`` and ``ap_by_gap.png`` (AP against d with 95 % intervals) into ``--out``. Protocols: see protocol.py; thresholds: calibration.py.
+``pr_curves.png``, ``ap_by_gap.png`` (AP against d with 95 % intervals), ``matches_<set>.png`` (one frame pair
+per matching set, each method's matches drawn) and ``relocalization_<set>.png`` (queries and each method's
+first-ranked image) into ``--out``. Protocols: see protocol.py; thresholds: calibration.py.
 The VLAD codebook is learned on ``--vlad-train`` (COCO train images), thresholds on
 ``--calibrate`` (COCO val images); both are checked to share no image with the
 evaluation sets.
@@ -42,7 +44,13 @@ from .harness import (
     random_init_pipeline,
     vlad_encoder,
 )
-from .plots import markdown_report, plot_ap_by_gap, plot_pr_curves
+from .plots import (
+    markdown_report,
+    plot_ap_by_gap,
+    plot_match_examples,
+    plot_pr_curves,
+    plot_relocalization_examples,
+)
 from .protocol import evaluate_matching, evaluate_retrieval
 
 ALL_METHODS = ("aircode", "aircode_random", "meanpool", "vlad")
@@ -592,6 +600,8 @@ def run_evaluation(args: argparse.Namespace) -> dict:
     (out / "results.md").write_text(markdown_report(results))
     plot_pr_curves(results, out / "pr_curves.png")
     plot_ap_by_gap(results, out / "ap_by_gap.png")
+    plot_match_examples(results, out)
+    plot_relocalization_examples(results, out)
     return results
 
 
@@ -615,7 +625,8 @@ def eval_main(argv: list[str] | None = None) -> int:
         print(f"aircode-db eval: error: {exc}", file=sys.stderr)
         return 2
     print((Path(args.out) / "results.md").read_text())
-    print(f"wrote {Path(args.out) / 'results.json'}, results.md, pr_curves.png, ap_by_gap.png in {results['timing_s']['total']:.0f} s")
+    print(f"wrote {Path(args.out) / 'results.json'}, results.md, pr_curves.png, ap_by_gap.png, matches_*.png, "
+          f"relocalization_*.png in {results['timing_s']['total']:.0f} s")
     return 0
 
 
