@@ -275,14 +275,14 @@ def test_end_to_end_tiny_run(tmp_path):
     for m in ("aircode", "meanpool", "vlad"):
         sims = np.asarray(ex["scores"][m])
         assert sims.shape == (len(first["objects"]), len(second["objects"])) and np.all(np.abs(sims) <= 1.0001)
-    assert (out / "matches_mot.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "matches_mot.jpg").read_bytes()[:3] == b"\xff\xd8\xff"
     # The relocalization picture's first-ranked images: each method's top 1 per query, right iff it counts at R@1.
     for m in ("aircode", "meanpool", "vlad"):
         top = photo["methods"][m]["top1"]
         assert len(top) == 13 and sum(t["correct"] for t in top) == photo["methods"][m]["hits@1"]
     assert len(photo["images"]["queries"]) == 13 and "images" not in grid
-    assert (out / "relocalization_phototourism.png").read_bytes()[:4] == b"\x89PNG"
-    assert not (out / "relocalization_phototourism_grid_2x2.png").exists()  # no single first-ranked image there
+    assert (out / "relocalization_phototourism.jpg").read_bytes()[:3] == b"\xff\xd8\xff"
+    assert not (out / "relocalization_phototourism_grid_2x2.jpg").exists()  # no single first-ranked image there
 
 
 @needs_shared

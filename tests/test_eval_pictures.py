@@ -93,7 +93,7 @@ def test_pictures_are_written_per_dataset(tmp_path):
     }
     matches = plot_match_examples(results, tmp_path / "out")
     reloc = plot_relocalization_examples(results, tmp_path / "out", max_queries=1)
-    assert [p.name for p in matches] == ["matches_mot.png", "matches_davis.png"] and [p.name for p in reloc] == ["relocalization_scannet.png"]
+    assert [p.name for p in matches] == ["matches_mot.jpg", "matches_davis.jpg"] and [p.name for p in reloc] == ["relocalization_scannet.jpg"]
     for p in (*matches, *reloc):
         with Image.open(p) as img:
-            assert img.format == "PNG" and img.width > 200
+            assert img.format == "JPEG" and img.width > 200

@@ -293,6 +293,18 @@ def plot_ap_by_gap(results: dict, path: Path) -> Path:
 GOOD, BAD = "#1a9850", "#d73027"  # a correct / a wrong match
 
 
+def _save_picture(fig, path: Path, title_lines: int) -> Path:
+    """Write a picture of photos as JPEG (a PNG of them is ~10x larger), its title's lines kept clear of
+    the panels, and close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.2 * title_lines / fig.get_figheight()))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100, pil_kwargs={"quality": 85})
+    plt.close(fig)
+    return path
+
+
 def _slug(name: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in name).strip("_").lower() or "dataset"
 
@@ -383,7 +395,7 @@ def _pair_canvas(first: dict, second: dict, height: int):
 
 
 def plot_match_examples(results: dict, out_dir: Path, height: int = 300) -> list[Path]:
-    """``matches_<dataset>.png`` per matching dataset with an example pair (protocol.evaluate_matching's
+    """``matches_<dataset>.jpg`` per matching dataset with an example pair (protocol.evaluate_matching's
     ``example``: at the largest gap, the frame pair with the most objects on both sides): one row per
     method, the two frames side by side with every object's box, and a line from each object of the
     first frame to its most similar object of the second where that similarity reaches the method's
@@ -426,17 +438,12 @@ def plot_match_examples(results: dict, out_dir: Path, height: int = 300) -> list
             ax.axis("off")
         fig.suptitle(f"{ds}, {ex['sequence']}: frame {first['frame']} against frame {second['frame']} (d = {ex['gap']})",
                      fontsize=9)
-        fig.tight_layout()
-        path = Path(out_dir) / f"matches_{_slug(ds)}.png"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(_save_picture(fig, Path(out_dir) / f"matches_{_slug(ds)}.jpg", title_lines=1))
     return paths
 
 
-def plot_relocalization_examples(results: dict, out_dir: Path, max_queries: int = 8, height: int = 160) -> list[Path]:
-    """``relocalization_<dataset>.png`` per whole-frame relocalization set: a row per query (its first
+def plot_relocalization_examples(results: dict, out_dir: Path, max_queries: int = 16, height: int = 140) -> list[Path]:
+    """``relocalization_<dataset>.jpg`` per whole-frame relocalization set: a row per query (its first
     ``max_queries``), the query, then each method's first-ranked database image framed green where it
     shows the query's place and red where not, with its score."""
     import matplotlib
@@ -452,12 +459,12 @@ def plot_relocalization_examples(results: dict, out_dir: Path, max_queries: int 
             continue
         queries = list(range(min(max_queries, len(images["queries"]))))
         cols = 1 + len(methods)
-        fig, axes = plt.subplots(len(queries), cols, figsize=(2.3 * cols, 1.9 * len(queries) + 0.4), squeeze=False)
+        fig, axes = plt.subplots(len(queries), cols, figsize=(2.0 * cols, 1.6 * len(queries) + 0.5), squeeze=False)
         for row, q in zip(axes, queries):
             cells = [(images["queries"][q], "query", None)]
             for m in methods:
                 top = res["methods"][m]["top1"][q]
-                cells.append((images["database"][top["index"]], f"{_label(m)}: {top['score']:.2f}", top["correct"])
+                cells.append((images["database"][top["index"]], f"{_label(m)}: {top['score']:.3f}", top["correct"])
                              if top else (None, f"{_label(m)}: nothing", False))
             for ax, (path, caption, correct) in zip(row, cells):
                 if path is not None:
@@ -470,14 +477,9 @@ def plot_relocalization_examples(results: dict, out_dir: Path, max_queries: int 
                         spine.set_edgecolor(GOOD if correct else BAD)
                         spine.set_linewidth(3)
         hits = {m: sum(bool(t and t["correct"]) for t in res["methods"][m]["top1"]) for m in methods}
-        fig.suptitle(f"{ds}: each query's first-ranked image (green: the query's place, red: another); top-1 correct "
-                     + ", ".join(f"{_label(m)} {hits[m]} of {len(images['queries'])}" for m in methods)
-                     + (f"; the first {len(queries)} queries shown" if len(queries) < len(images["queries"]) else ""),
+        fig.suptitle(f"{ds}: each query's first-ranked image (green: the query's place, red: another)"
+                     + (f", the first {len(queries)} queries" if len(queries) < len(images["queries"]) else "")
+                     + "\nfirst-ranked right: " + ", ".join(f"{_label(m)} {hits[m]} of {len(images['queries'])}" for m in methods),
                      fontsize=8)
-        fig.tight_layout()
-        path = Path(out_dir) / f"relocalization_{_slug(ds)}.png"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(_save_picture(fig, Path(out_dir) / f"relocalization_{_slug(ds)}.jpg", title_lines=2))
     return paths

@@ -4,8 +4,8 @@
     aircode-db eval --weights my.pt --datasets mot,otb:/data/OTB2013 --gaps 1,10
 
 Writes ``results.json`` (everything, including PR curves), ``results.md`` (tables),
-``pr_curves.png``, ``ap_by_gap.png`` (AP against d with 95 % intervals), ``matches_<set>.png`` (one frame pair
-per matching set, each method's matches drawn) and ``relocalization_<set>.png`` (queries and each method's
+``pr_curves.png``, ``ap_by_gap.png`` (AP against d with 95 % intervals), ``matches_<set>.jpg`` (one frame pair
+per matching set, each method's matches drawn) and ``relocalization_<set>.jpg`` (queries and each method's
 first-ranked image) into ``--out``. Protocols: see protocol.py; thresholds: calibration.py.
 The VLAD codebook is learned on ``--vlad-train`` (COCO train images), thresholds on
 ``--calibrate`` (COCO val images); both are checked to share no image with the
@@ -625,8 +625,8 @@ def eval_main(argv: list[str] | None = None) -> int:
         print(f"aircode-db eval: error: {exc}", file=sys.stderr)
         return 2
     print((Path(args.out) / "results.md").read_text())
-    print(f"wrote {Path(args.out) / 'results.json'}, results.md, pr_curves.png, ap_by_gap.png, matches_*.png, "
-          f"relocalization_*.png in {results['timing_s']['total']:.0f} s")
+    print(f"wrote {Path(args.out) / 'results.json'}, results.md, pr_curves.png, ap_by_gap.png, matches_*.jpg, "
+          f"relocalization_*.jpg in {results['timing_s']['total']:.0f} s")
     return 0
 
 
