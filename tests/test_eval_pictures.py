@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from aircode_server.evaluation.plots import best_matches, plot_match_examples, plot_relocalization_examples
+from aircode_server.evaluation.plots import (
+    best_matches,
+    plot_match_examples,
+    plot_relocalization_examples,
+)
 from aircode_server.evaluation.protocol import top_retrieved
 from PIL import Image
 

@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from aircode_server.evaluation.verification import VerifyConf, count_inliers, ratio_matches, verified_scores
+from aircode_server.evaluation.verification import (
+    VerifyConf,
+    count_inliers,
+    ratio_matches,
+    verified_scores,
+)
 
 
 def _camera_views(n: int = 300, seed: int = 0, noise_px: float = 0.3):
