@@ -49,6 +49,9 @@ def test_pair_canvas_lays_out_one_camera_side_by_side_and_a_pooled_set_as_object
     canvas, boxes, anchors = _pair_canvas(pooled, two, 100)
     assert boxes == [] and canvas.shape[0] == 2 * 72 and [len(x) for x in anchors] == [2, 1]
     assert tuple(canvas[72 + 36, 60]) == (0, 0, 255)  # the second object cut from its own image
+    # ... and, twice as wide as high, fitted to its cell's width (114 px) with its shape kept: 57 px high.
+    column = np.flatnonzero((canvas[72:144, 60] == (0, 0, 255)).all(axis=1))
+    assert len(column) == 57
 
 
 def _image(path, colour, size=(64, 48)):

@@ -309,9 +309,10 @@ def _slug(name: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in name).strip("_").lower() or "dataset"
 
 
-def _thumbnail(path: str, height: int, crop: list[float] | None = None):
-    """(RGB array ``height`` pixels high of the image or of its ``crop`` box, (factor, x0, y0)): a pixel
-    (x, y) of the image lies at ((x - x0) * factor, (y - y0) * factor) in the array."""
+def _thumbnail(path: str, height: int, crop: list[float] | None = None, max_width: int | None = None):
+    """(RGB array ``height`` pixels high, or ``max_width`` wide where that is smaller, of the image or of
+    its ``crop`` box, (factor, x0, y0)): a pixel (x, y) of the image lies at ((x - x0) * factor,
+    (y - y0) * factor) in the array."""
     import numpy as np
     from PIL import Image
 
@@ -321,8 +322,8 @@ def _thumbnail(path: str, height: int, crop: list[float] | None = None):
         if crop is not None:
             x0, y0 = max(0, int(crop[0])), max(0, int(crop[1]))
             img = img.crop((x0, y0, min(img.width, int(np.ceil(crop[2]))), min(img.height, int(np.ceil(crop[3])))))
-        factor = height / img.height
-        img = img.resize((max(1, round(img.width * factor)), height))
+        factor = height / img.height if max_width is None else min(height / img.height, max_width / img.width)
+        img = img.resize((max(1, round(img.width * factor)), max(1, round(img.height * factor))))
         return np.asarray(img), (factor, x0, y0)
 
 
@@ -383,9 +384,7 @@ def _pair_canvas(first: dict, second: dict, height: int):
         x_cell = col * (cell_w + gap)
         mine = []
         for r, obj in enumerate(side["objects"]):
-            thumb, _ = _thumbnail(obj["image"], cell_h - 6, obj["bbox"])
-            if thumb.shape[1] > cell_w - 6:  # a wide object: every k-th column, to fit the cell
-                thumb = thumb[:, :: int(np.ceil(thumb.shape[1] / (cell_w - 6)))]
+            thumb, _ = _thumbnail(obj["image"], cell_h - 6, obj["bbox"], max_width=cell_w - 6)
             h, w = thumb.shape[:2]
             top, left = r * cell_h + (cell_h - h) // 2, x_cell + (cell_w - w) // 2
             canvas[top : top + h, left : left + w] = thumb
