@@ -8,15 +8,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from aircode_server.encoder.aircode import AirCode
 from aircode_server.encoder.keypoints import build_keypoint_extractor
 from aircode_server.encoder.regions import OBJECT_KEYPOINT_CONF, OBJECT_SCALES
 from aircode_server.encoder.weights import load_weights
 from aircode_server.training.data import ImageRecord, load_dataset, load_datasets
 from aircode_server.training.losses import aircode_loss
-from aircode_server.training.train import Trainer, build_parser, conf_from_args, hold_out_validation, train_main
-from aircode_server.training.views import WHOLE_FRAME_INDEX
+from aircode_server.training.train import (
+    Trainer,
+    build_parser,
+    conf_from_args,
+    hold_out_validation,
+    train_main,
+)
 from aircode_server.training.validate import (
     average_precision,
     build_validation_pairs,
@@ -25,7 +29,9 @@ from aircode_server.training.validate import (
     object_scales_card,
     revisit_metrics,
 )
+from aircode_server.training.views import WHOLE_FRAME_INDEX
 from conftest import camera_path
+from PIL import Image
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 COCO128 = DATASETS / "coco128"
@@ -182,6 +188,8 @@ def test_cli_trains_validates_and_exports(tmp_path):
     history = [json.loads(line) for line in (tmp_path / "runs" / "cli" / "history.jsonl").read_text().splitlines()]
     assert [h["step"] for h in history if h["type"] == "step"] == [1, 2, 3]
     assert [h["step"] for h in history if h["type"] == "validation"] == [0, 2, 3]
+    with Image.open(tmp_path / "runs" / "cli" / "training_curves.png") as curves:  # drawn from that history
+        assert curves.format == "PNG" and curves.width > 1000
     # The card records the exported objects' threshold at the service's object scales, as
     # aircode-db object-scales would for the same file and validation images.
     entry = card["object_scales"]
@@ -234,7 +242,11 @@ def test_average_precision_and_revisit_metrics():
 def test_validation_pools_whole_frames_as_the_service_does():
     """A whole-frame pair is scored with the pooled frame descriptor (frame_pooling_sets), an
     object pair with its one set; validation_conf['frame_pooling'] = () turns pooling off."""
-    from aircode_server.encoder.regions import FRAME_POOLING_GRIDS, frame_pooling_sets, pool_descriptors
+    from aircode_server.encoder.regions import (
+        FRAME_POOLING_GRIDS,
+        frame_pooling_sets,
+        pool_descriptors,
+    )
     from aircode_server.training import validate
     from aircode_server.training.validate import encode_pair_side, encode_sets
     from aircode_server.training.views import ObjectPair

@@ -9,7 +9,8 @@ padded forward pass.
 
 Outputs in ``--out``: ``checkpoint_last.pt`` (every ``--checkpoint-every`` steps, resumable
 with ``--resume``), ``checkpoint_best.pt`` (best validation AP), ``history.jsonl`` (one line
-per step and per validation). ``--export`` writes the best (or, without validation, the
+per step and per validation), ``training_curves.png`` (its losses, similarities and validation APs,
+redrawn at every validation; training/curves.py). ``--export`` writes the best (or, without validation, the
 last) weights with ``save_weights`` plus a JSON model card next to it.
 
 Example::
@@ -467,6 +468,7 @@ class Trainer:
             self.baseline = mean_descriptor_baseline(self.val_pairs)
         self.validations.append(metrics)
         self._append_log({"type": "validation", **metrics})
+        self.plot_curves()
         if self.best is None or metrics["selection"] > self.best.get("selection", float("-inf")):
             self.best = dict(metrics)
             self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
@@ -503,6 +505,18 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         with (self.out_dir / "history.jsonl").open("a") as handle:
             handle.write(json.dumps(_jsonable(record)) + "\n")
+
+    def plot_curves(self) -> None:
+        """``training_curves.png`` in the run folder from its history (curves.plot_training_curves). A
+        picture is never worth a run: a failure to draw it is logged, not raised."""
+        if self.out_dir is None or not (self.out_dir / "history.jsonl").is_file():
+            return
+        from .curves import plot_training_curves
+
+        try:
+            plot_training_curves(self.out_dir / "history.jsonl", self.out_dir / "training_curves.png")
+        except Exception as exc:  # noqa: BLE001 - matplotlib can fail in many ways; training goes on
+            logger.warning("could not draw %s: %s", self.out_dir / "training_curves.png", exc)
 
     def state(self) -> dict[str, Any]:
         return {
@@ -686,6 +700,7 @@ class Trainer:
                 self.validate()
             if self.out_dir is not None:
                 self.save_checkpoint(self.out_dir / "checkpoint_last.pt")
+            self.plot_curves()
         finally:
             self.pool.stop()
         return self.summary(stopped_by=stopped_by, seconds=time.perf_counter() - started)
