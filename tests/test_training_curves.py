@@ -53,3 +53,20 @@ def test_plot_training_curves_draws_a_history_and_nothing_for_an_empty_one(tmp_p
     assert only_validation is not None and only_validation.is_file()  # a run at step 0: its validation alone
     assert plot_training_curves(_history(tmp_path / "e.jsonl", []), tmp_path / "e.png") is None
     assert not (tmp_path / "e.png").exists()
+
+
+def test_plot_training_command_draws_a_run_folder_and_names_what_is_missing(tmp_path, capsys):
+    from aircode_server.cli import main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    _history(run / "history.jsonl", [{"type": "validation", "step": 0, "ap": 0.5}, _step(1, 1.0)])
+    assert main(["plot-training", str(run)]) == 0
+    assert (run / "training_curves.png").is_file() and "wrote" in capsys.readouterr().out
+    assert main(["plot-training", str(run / "history.jsonl"), "--out", str(tmp_path / "elsewhere.png")]) == 0
+    assert (tmp_path / "elsewhere.png").is_file()
+    assert main(["plot-training", str(tmp_path / "nothing")]) == 2
+    assert "no history at" in capsys.readouterr().err
+    _history(tmp_path / "empty.jsonl", [])
+    assert main(["plot-training", str(tmp_path / "empty.jsonl")]) == 2
+    assert "holds no step and no validation" in capsys.readouterr().err

@@ -41,6 +41,23 @@ def _demo(args: argparse.Namespace) -> int:
     return run_demo(out=Path(args.out), keep=args.keep, photos=args.photos)
 
 
+def _plot_training(args: argparse.Namespace) -> int:
+    from aircode_server.training.curves import plot_training_curves
+
+    run = Path(args.run)
+    history = run / "history.jsonl" if run.is_dir() else run
+    if not history.is_file():
+        print(f"aircode-db plot-training: no history at {history} (give a run folder of 'aircode-db train --out' "
+              "or its history.jsonl)", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else history.parent / "training_curves.png"
+    if plot_training_curves(history, out) is None:
+        print(f"aircode-db plot-training: {history} holds no step and no validation yet", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0
+
+
 def _train(argv: list[str]) -> int:
     from aircode_server.training.train import train_main
 
@@ -117,6 +134,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_demo)
 
     sub.add_parser("train", help="train AirCode weights (see 'aircode-db train --help')", add_help=False)
+    p = sub.add_parser("plot-training", help="draw a training run's curves (losses, similarities, validation APs) "
+                       "from its history.jsonl; the trainer redraws them at every validation")
+    p.add_argument("run", help="run folder of 'aircode-db train --out', or its history.jsonl")
+    p.add_argument("--out", default=None, help="PNG to write (default: training_curves.png beside the history)")
+    p.set_defaults(func=_plot_training)
     sub.add_parser("eval", help="evaluate matching and relocalization (see 'aircode-db eval --help')", add_help=False)
     sub.add_parser("average-weights", help="element-wise mean of weights files, scored on validation "
                    "(see 'aircode-db average-weights --help')", add_help=False)

@@ -2,7 +2,7 @@
 step, and the validation AP of every validation, so that a run is read at a glance.
 
 ``aircode-db train --out RUN`` writes ``RUN/training_curves.png`` at every validation and at the end;
-``plot_training_curves(RUN / "history.jsonl", path)`` draws it for any run folder.
+``aircode-db plot-training RUN`` (``plot_training_curves(RUN / "history.jsonl", path)``) draws it for any run.
 """
 
 from __future__ import annotations
