@@ -203,18 +203,24 @@ def markdown_report(results: dict) -> str:
     return "\n".join(lines)
 
 
-def _save_figure(fig, axes, has_matching: bool, path: Path) -> Path:
-    """Write a per-matching-dataset figure (a note in its place when there is none) and close it."""
+def write_figure(fig, path: Path, *, dpi: int, top: float = 1.0, **savefig) -> Path:
+    """Lay ``fig`` out (its panels below ``top`` of its height, room for a title above), write it to
+    ``path`` (folders made) and close it: every figure and picture of the eval and the trainer."""
     import matplotlib.pyplot as plt
 
-    if not has_matching:
-        axes[0][0].text(0.5, 0.5, "no matching datasets evaluated", ha="center", va="center")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, top))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi, **savefig)
     plt.close(fig)
     return path
+
+
+def _save_figure(fig, axes, has_matching: bool, path: Path) -> Path:
+    """Write a per-matching-dataset figure (a note in its place when there is none) and close it."""
+    if not has_matching:
+        axes[0][0].text(0.5, 0.5, "no matching datasets evaluated", ha="center", va="center")
+    return write_figure(fig, path, dpi=110)
 
 
 def plot_pr_curves(results: dict, path: Path, gaps_to_plot: tuple[int, ...] | None = None) -> Path:
@@ -296,13 +302,7 @@ GOOD, BAD = "#1a9850", "#d73027"  # a correct / a wrong match
 def _save_picture(fig, path: Path, title_lines: int) -> Path:
     """Write a picture of photos as JPEG (a PNG of them is ~10x larger), its title's lines kept clear of
     the panels, and close it."""
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout(rect=(0, 0, 1, 1 - 0.2 * title_lines / fig.get_figheight()))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100, pil_kwargs={"quality": 85})
-    plt.close(fig)
-    return path
+    return write_figure(fig, path, dpi=100, top=1 - 0.2 * title_lines / fig.get_figheight(), pil_kwargs={"quality": 85})
 
 
 def _slug(name: str) -> str:

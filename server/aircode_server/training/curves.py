@@ -10,6 +10,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+# The eval's figures are written the same way (plots loads matplotlib lazily).
+from ..evaluation.plots import write_figure
+
 LOSSES = ("total", "positive", "negative", "sparse", "dense")
 SIMILARITIES = ("positive_score", "hardest_negative_score", "negative_score")
 
@@ -92,9 +95,4 @@ def plot_training_curves(history: Path, path: Path, window: int = 10) -> Path | 
     axes[2].grid(alpha=0.3)
     if validations:
         axes[2].legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return write_figure(fig, path, dpi=100)
