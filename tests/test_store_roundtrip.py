@@ -290,16 +290,16 @@ def test_newer_schema_is_refused(tmp_path):
         Store(tmp_path / "d", dim=DIM)
 
 
-def test_store_and_query_do_not_import_torch():
+def test_store_and_query_do_not_import_torch(tmp_path):
     import subprocess
     import sys
 
     code = (
-        "import sys, numpy as np, tempfile\n"
+        "import sys, numpy as np\n"
         "import aircode_server.query\n"
         "assert 'faiss' not in sys.modules, 'query must stay pure'\n"
         "from aircode_server.store import Store, FrameRecord\n"
-        "with Store(tempfile.mkdtemp(), dim=8) as s: s.add_frame(FrameRecord('r'), [])\n"
+        "with Store(sys.argv[1], dim=8) as s: s.add_frame(FrameRecord('r'), [])\n"
         "bad = [m for m in ('torch', 'fastapi', 'pydantic') if m in sys.modules]\n"
         "assert not bad, bad\n"
     )
@@ -307,7 +307,8 @@ def test_store_and_query_do_not_import_torch():
 
     root = Path(__file__).resolve().parents[1]
     env = {"PYTHONPATH": f"{root / 'schemas'}:{root / 'server'}", "PATH": "/usr/bin:/bin"}
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "data")], env=env, capture_output=True, text=True,
+                       timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
 
 
