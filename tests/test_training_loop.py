@@ -641,6 +641,75 @@ def test_negative_memory_keeps_earlier_steps_as_negatives_but_never_the_same_ima
     assert len(trainer._memory) == 2
 
 
+# Two coco128 train images with a usable person (category 1) and nothing else in common, beside the
+# tiny images (no category shared with them or with each other).
+PERSON_IMAGES = ["000000000036.jpg", "000000000322.jpg"]
+
+
+def test_category_images_counts_an_image_and_its_mirror_once():
+    from aircode_server.training.data import ObjectAnnotation
+    from aircode_server.training.train import category_images
+    from aircode_server.training.views import ImageObjects
+
+    def image(name, categories, usable, mirrored=False):
+        objects = [ObjectAnnotation(polygons=[], category_id=c) for c in categories]
+        record = ImageRecord(path=Path("/data") / name, width=10, height=10, objects=objects, mirrored=mirrored)
+        return ImageObjects(record=record, features={}, object_indices=usable)
+
+    images = [
+        image("a.jpg", [1, 2], [0, 1]),
+        image("a.jpg", [1, 2], [0, 1], mirrored=True),  # a's mirror: the same source image
+        image("b.jpg", [1, 3], [0]),  # its category 3 object is not usable: no member of 3
+        image("c.jpg", [2, 2, 3], [0, 1, 2]),  # two objects of 2: the image counts once
+    ]
+    assert category_images(images, 2) == {1: [0, 1, 2], 2: [0, 1, 3]}
+    assert category_images(images, 3) == {}
+    assert category_images(images, 1) == {1: [0, 1, 2], 2: [0, 1, 3], 3: [3]}
+
+
+def test_class_batches_draw_one_category_and_resume_draws_as_an_uninterrupted_run(records, extractor, tmp_path):
+    torch.set_num_threads(1)
+    by_name = {r.path.name: r for r in load_dataset(COCO128, split="train")}
+    data = records + [by_name[name] for name in PERSON_IMAGES]
+    people = {len(records), len(records) + 1}
+    conf = _conf(steps=4, batch_images=2, class_batches=1.0, class_batch_min_images=2, checkpoint_every=2)
+    trainer = Trainer(data, extractor=extractor, conf=conf, cache_dir=tmp_path / "c")
+    assert trainer.class_images == {1: sorted(people)}  # the only category of two images
+    assert all(set(trainer._class_batch_images()) == people for _ in range(5))
+    for _ in range(3):  # (a warped view may lose an object's key-points: its pairs may be fewer)
+        assert {p.image_index for p in trainer.sample_batch()} <= people
+    assert trainer._cursor == 0  # the epoch order untouched
+    # At 0.5 some batches are the category's and some random ones (seeded, a stream of their own).
+    half = Trainer(data, extractor=extractor, conf={**conf, "class_batches": 0.5}, cache_dir=tmp_path / "c")
+    kinds = []
+    for _ in range(12):
+        kinds.append(bool(half._class_batch_images()))
+    assert 0 < sum(kinds) < 12
+    # Resume: the class stream continues where the checkpoint left it.
+    out = tmp_path / "run"
+    first = Trainer(data, extractor=extractor, conf={**conf, "class_batches": 0.5, "steps": 2}, out_dir=out,
+                    cache_dir=tmp_path / "c")
+    first.fit(progress=False)
+    whole = Trainer(data, extractor=extractor, conf={**conf, "class_batches": 0.5}, cache_dir=tmp_path / "c")
+    for _ in range(2):
+        whole.train_step()
+    resumed = Trainer(data, extractor=extractor, conf={**conf, "class_batches": 0.5}, cache_dir=tmp_path / "c")
+    resumed.load_checkpoint(out / "checkpoint_last.pt")
+    assert resumed.class_rng.bit_generator.state == whole.class_rng.bit_generator.state
+    summary = trainer.fit(progress=False)
+    assert summary["steps"] == 4 and all(np.isfinite(h["total"]) for h in trainer.history)
+    card = trainer.model_card(summary, exported="t")
+    assert card["class_batches"] == {"probability": 1.0, "min_images": 2, "categories": 1}
+    plain = Trainer(records, extractor=extractor, conf=_conf(steps=1), cache_dir=tmp_path / "c")
+    assert "class_batches" not in plain.model_card(summary, exported="t")
+    with pytest.raises(ValueError, match="needs a category with at least 2"):
+        Trainer(records, extractor=extractor, conf=_conf(class_batches=0.5, class_batch_min_images=2), cache_dir=tmp_path / "c")
+    with pytest.raises(ValueError, match=r"class_batches must lie in \[0, 1\]"):
+        Trainer(records, extractor=extractor, conf=_conf(class_batches=1.5), cache_dir=tmp_path / "c")
+    assert conf_from_args(build_parser().parse_args(["--data", "x", "--class-batches", "0.5"]))["class_batches"] == 0.5
+    assert conf_from_args(build_parser().parse_args(["--data", "x"]))["class_batches"] == 0.0
+
+
 def test_whole_frames_train_without_their_own_objects_as_negatives(records, extractor, tmp_path):
     from aircode_server.training.train import not_negatives
 
@@ -879,6 +948,7 @@ def test_freeze_batchnorm_keeps_every_running_statistic_while_the_weights_train(
         (["--sequence-probability", "1.5"], "--sequence-probability"),
         (["--max-tilt", "0.5"], "--max-tilt: homography max_tilt must be a number >= 1"),
         (["--max-tilt", "nan"], "--max-tilt: homography max_tilt must be a number >= 1"),
+        (["--class-batches", "1.5"], "--class-batches must lie in [0, 1]"),
     ],
 )
 def test_cli_refuses_options_it_cannot_use(options, message, tmp_path, capsys):
@@ -1092,3 +1162,11 @@ def test_cli_trains_on_camera_paths_and_names_a_path_that_gives_no_pair(tmp_path
     assert card["sequence_gaps"] == [1, 1] and card["sequence_probability"] == 0.5
     assert train_main([*args, "--sequence-pairs", f"{tmp_path / 'path'}:3"]) == 2  # one frame kept: no pair
     assert "camera path" in caplog.text and "gives no pair" in caplog.text
+
+
+def test_cli_class_batches_train_and_name_data_without_a_category_to_draw(tmp_path, caplog):
+    args = [*_one_step_fine_tune_args(tmp_path), "--model-conf", json.dumps(TINY_MODEL), "--cache-dir", str(tmp_path / "cache"),
+            "--object-scales", "1", "--object-keypoint-conf", "{}", "--class-batches", "0.5"]
+    # The tiny run's few images share no category with >= 4 images: named, exit 2, nothing trained.
+    assert train_main(args) == 2
+    assert "--class-batches: class_batches needs a category with at least 4" in caplog.text

@@ -110,6 +110,13 @@ train_conf: dict[str, Any] = {
     # extra negatives in the hardest-negative search (rows of the same image excluded: an earlier
     # view of the same object is no negative). 0 = off; the memory starts empty after --resume.
     "negative_memory": 0,
+    # Hard negatives by category: each step, with this probability (an RNG stream of its own), the
+    # batch's images are drawn from those holding a usable object of one category (uniform over the
+    # categories with at least class_batch_min_images such images; an image and its mirror never
+    # share such a batch), so a batch's hardest negatives are same-class objects and similar scenes,
+    # as MOT's people and DAVIS's videos are; otherwise the usual random batch. 0 = off.
+    "class_batches": 0.0,
+    "class_batch_min_images": 4,
     # Whole frames trained as served: a whole-frame pair's descriptor in the loss is the normalised
     # sum of its encoder.regions.frame_pooling_sets (FRAME_POOLING_GRIDS), as the service pools a
     # region-less frame; the BatchNorm calibration batches are pooled the same way. False = one
@@ -239,6 +246,15 @@ class Trainer:
         self.sequences = load_camera_paths(conf["sequence_pairs"], features, conf["view"], conf["sequence_gaps"])
         # Its own stream: the warped batches stay those of the same run without camera paths.
         self.sequence_rng = np.random.default_rng([int(conf["seed"]), 7])
+        if not 0.0 <= float(conf["class_batches"]) <= 1.0:
+            raise ValueError(f"class_batches must lie in [0, 1], got {conf['class_batches']}")
+        if int(conf["class_batch_min_images"]) < 2:
+            raise ValueError(f"class_batch_min_images must be >= 2, got {conf['class_batch_min_images']}")
+        self.class_images = category_images(self.images, int(conf["class_batch_min_images"]))
+        if float(conf["class_batches"]) > 0 and not self.class_images:
+            raise ClassBatchError(f"class_batches needs a category with at least {conf['class_batch_min_images']} "
+                             "training images holding a usable object of it; the data has none")
+        self.class_rng = np.random.default_rng([int(conf["seed"]), 11])
         self.setup_seconds = time.perf_counter() - started
 
         self.val_pairs: list[ObjectPair] = []
@@ -298,14 +314,34 @@ class Trainer:
         self._cursor += 1
         return index
 
+    def _class_batch_images(self) -> list[int]:
+        """This step's images of one category (conf class_batches), [] for a random batch."""
+        if float(self.conf["class_batches"]) <= 0 or self.class_rng.random() >= float(self.conf["class_batches"]):
+            return []
+        categories = sorted(self.class_images)
+        members = self.class_images[categories[int(self.class_rng.integers(len(categories)))]]
+        chosen: list[int] = []
+        sources: set[Path] = set()
+        for index in self.class_rng.permutation(members):
+            source = self.images[int(index)].record.path.resolve()
+            if source in sources:
+                continue  # an image's mirror shows the same objects: no negative of them
+            sources.add(source)
+            chosen.append(int(index))
+            if len(chosen) == int(self.conf["batch_images"]):
+                break
+        return chosen
+
     def sample_batch(self) -> list[ObjectPair]:
-        """Object pairs of ``batch_images`` images (more images if too few objects survive)."""
+        """Object pairs of ``batch_images`` images (more images if too few objects survive): random
+        ones from the epoch order, or under conf class_batches those of one category first."""
         pairs: list[ObjectPair] = []
         drawn = 0
         used: set[int] = set()
         limit = 4 * int(self.conf["batch_images"]) + len(self.images)
+        chosen = self._class_batch_images()
         while (drawn < int(self.conf["batch_images"]) or len(pairs) < int(self.conf["min_objects"])) and drawn < limit:
-            index = self._next_image()
+            index = chosen.pop(0) if chosen else self._next_image()
             drawn += 1
             if index in used:
                 continue  # across an epoch boundary: the same objects twice would be false negatives
@@ -530,6 +566,7 @@ class Trainer:
             "cursor": self._cursor,
             "rng": self.rng.bit_generator.state,
             "sequence_rng": self.sequence_rng.bit_generator.state,
+            "class_rng": self.class_rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
             "pool_generations": self.pool.generations(),
             "history": self.history,
@@ -641,6 +678,8 @@ class Trainer:
             self.rng.bit_generator.state = state["rng"]
             if "sequence_rng" in state:
                 self.sequence_rng.bit_generator.state = state["sequence_rng"]
+            if "class_rng" in state:
+                self.class_rng.bit_generator.state = state["class_rng"]
             self.pool.restore(state["pool_generations"])
         best_path = Path(path).with_name("checkpoint_best.pt")
         if self.best is not None and best_path.is_file():
@@ -837,6 +876,11 @@ class Trainer:
                 "lr_warmup": self.conf["lr_warmup"],
                 "average_from": self.conf["average_from"],
                 "negative_memory": self.conf["negative_memory"],
+                # absent = random batches only, so earlier cards keep their bytes
+                **({"class_batches": {"probability": float(self.conf["class_batches"]),
+                                      "min_images": int(self.conf["class_batch_min_images"]),
+                                      "categories": len(self.class_images)}}
+                   if self.conf["class_batches"] else {}),
                 # absent = one set per whole frame, so earlier cards keep their bytes
                 **({"frame_pooling": describe_frame_pooling(FRAME_POOLING_GRIDS)} if self.conf["frame_pooling"] else {}),
                 # absent = every module trained, so earlier cards keep their bytes
@@ -862,6 +906,10 @@ class Trainer:
                 **summary,
             }
         )
+
+
+class ClassBatchError(ValueError):
+    """conf class_batches is on and no category has enough training images to draw a batch from."""
 
 
 class CameraPathError(ValueError):
@@ -925,6 +973,19 @@ def pool_descriptor_rows(descriptor: torch.Tensor, groups: list[int] | None) -> 
                                     torch.tensor(groups, device=descriptor.device))
     total = descriptor.new_zeros(len(groups), descriptor.shape[1]).index_add(0, index, descriptor)
     return torch.nn.functional.normalize(total, p=2, dim=-1)
+
+
+def category_images(images: list[ImageObjects], min_images: int) -> dict[int, list[int]]:
+    """{category id: the indices of ``images`` holding a usable object of it}, only the categories
+    with at least ``min_images`` distinct source images (an image and its mirror count once)."""
+    members: dict[int, list[int]] = {}
+    for index, image in enumerate(images):
+        for category in sorted({image.record.objects[i].category_id for i in image.object_indices}):
+            members.setdefault(category, []).append(index)
+    return {
+        category: indices for category, indices in members.items()
+        if len({images[i].record.path.resolve() for i in indices}) >= min_images
+    }
 
 
 def not_negatives(pairs: list[ObjectPair]) -> torch.Tensor | None:
@@ -999,6 +1060,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "--export ships the average when validation prefers it")
     parser.add_argument("--negative-memory", type=int, default=train_conf["negative_memory"], metavar="STEPS",
                         help="also search the hardest negative among the descriptors of this many earlier steps (cross-batch memory)")
+    parser.add_argument("--class-batches", type=float, default=train_conf["class_batches"], metavar="P",
+                        help="hard negatives by category: with probability P a step's images all hold an object of one "
+                        "category (uniform over categories with >= 4 images), else a random batch; 0 = off")
     parser.add_argument("--frame-pooling", action="store_true",
                         help="train whole frames as served: a whole-frame pair's descriptor is the normalised sum over "
                         "the frame and its pooling boxes (encoder.regions.FRAME_POOLING_GRIDS); needs whole frames")
@@ -1123,6 +1187,7 @@ def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "max_minutes": args.max_minutes,
         "average_from": args.average_from,
         "negative_memory": args.negative_memory,
+        "class_batches": args.class_batches,
         "frame_pooling": args.frame_pooling,
         "frozen": list(args.freeze),
         "freeze_batchnorm": args.freeze_batchnorm,
@@ -1245,7 +1310,7 @@ def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``aircode-db train``; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("box_probability", "box_context_shift", "whole_frame_probability", "occlusion_probability"):
+    for name in ("box_probability", "box_context_shift", "whole_frame_probability", "occlusion_probability", "class_batches"):
         value = getattr(args, name)
         if value is not None and not 0.0 <= value <= 1.0:
             parser.error(f"--{name.replace('_', '-')} must lie in [0, 1], got {value}")
@@ -1376,10 +1441,16 @@ def train_main(argv: list[str] | None = None) -> int:
     except CameraPathError as exc:
         logger.error("--sequence-pairs: %s", exc)
         return 2
+    except ClassBatchError as exc:
+        logger.error("--class-batches: %s", exc)
+        return 2
     logger.info(
         "%d training images with objects, %d validation object pairs, setup %.1f s",
         len(trainer.images), len(trainer.val_pairs), trainer.setup_seconds,
     )
+    if conf["class_batches"]:
+        logger.info("class batches: %d categories with >= %d images each", len(trainer.class_images),
+                    int(trainer.conf["class_batch_min_images"]))
     if args.resume:
         trainer.load_checkpoint(out_dir / "checkpoint_last.pt")
         logger.info("resumed at step %d", trainer.step)
