@@ -323,7 +323,7 @@ class Trainer:
         chosen: list[int] = []
         sources: set[Path] = set()
         for index in self.class_rng.permutation(members):
-            source = self.images[int(index)].record.path.resolve()
+            source = self.images[int(index)].record.path
             if source in sources:
                 continue  # an image's mirror shows the same objects: no negative of them
             sources.add(source)
@@ -984,7 +984,7 @@ def category_images(images: list[ImageObjects], min_images: int) -> dict[int, li
             members.setdefault(category, []).append(index)
     return {
         category: indices for category, indices in members.items()
-        if len({images[i].record.path.resolve() for i in indices}) >= min_images
+        if len({images[i].record.path for i in indices}) >= min_images
     }
 
 
